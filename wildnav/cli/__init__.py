@@ -1,0 +1,16 @@
+"""The ``wildnav`` command line: each sub-command lives in its own module and registers on ``app``."""
+
+from __future__ import annotations
+
+from wildnav.cli.app import app
+
+# Sub-command modules register themselves on import (one line each).
+from wildnav.cli import version as _version  # noqa: F401  isort: skip
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+__all__ = ["app", "main"]

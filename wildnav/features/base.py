@@ -1,0 +1,42 @@
+"""The feature contract: what every extractor returns and every matcher takes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Features:
+    """Local features of one image.
+
+    keypoints:   (N, 2) float32, pixel ``(x, y)`` in the ORIGINAL image frame (corner-origin).
+    scores:      (N,) float32 detection scores.
+    descriptors: (N, D) float32 (float16 allowed in caches), L2-normalised rows.
+    image_size:  ``(width, height)`` of the original image.
+    """
+
+    keypoints: np.ndarray
+    scores: np.ndarray
+    descriptors: np.ndarray
+    image_size: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+    @classmethod
+    def empty(cls, image_size: tuple[int, int], dim: int) -> Features:
+        """A valid feature set with no keypoints (a uniform field, water)."""
+        return cls(np.zeros((0, 2), np.float32), np.zeros((0,), np.float32), np.zeros((0, dim), np.float32), image_size)
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Correspondences between two feature sets: ``indices[:, 0]`` into image 0, ``[:, 1]`` into image 1."""
+
+    indices: np.ndarray  # (M, 2) int64
+    scores: np.ndarray  # (M,) float32, higher is better
+
+    def __len__(self) -> int:
+        return int(self.indices.shape[0])

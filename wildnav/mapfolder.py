@@ -1,0 +1,280 @@
+"""The map folder: the on-disk contract between ``tilegen`` (writer) and ``wildnav`` (reader).
+
+Layout (format ``wildnav-map`` version 1, specified in the README)::
+
+    maps/NAME/
+      map.json               manifest (this module's MapManifest)
+      map.csv                original wildnav layout (CSV_COLUMNS)
+      ATTRIBUTION.txt
+      tiles/<tile-id>.tif    RGB GeoTIFF with an internal mask band (nodata is masked, never black)
+      features/<conf>/<tile-id>.npz
+
+Tile ids are ``r{row:04d}_c{col:04d}`` in the output grid (row 0 at the north edge).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from affine import Affine
+from pyproj import CRS
+
+from wildnav.atomic import write_json_atomic, write_text_atomic
+from wildnav.errors import MapFormatError
+from wildnav.geo import LngLatBbox, pixel_to_lonlat
+
+MAP_FORMAT = "wildnav-map"
+MAP_FORMAT_VERSION = 1
+MANIFEST_NAME = "map.json"
+CSV_NAME = "map.csv"
+ATTRIBUTION_NAME = "ATTRIBUTION.txt"
+TILES_DIR = "tiles"
+FEATURES_DIR = "features"
+CSV_COLUMNS = ("Filename", "Top_left_lat", "Top_left_lon", "Bottom_right_lat", "Bottom_right_long")
+CORNER_NAMES = ("top_left", "top_right", "bottom_right", "bottom_left")
+
+
+def tile_id(row: int, col: int) -> str:
+    """The id of the output tile at grid ``row``, ``col``."""
+    return f"r{row:04d}_c{col:04d}"
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def settings_hash(settings: dict[str, Any]) -> str:
+    """A stable short hash of a JSON-serialisable settings dict."""
+    blob = json.dumps(settings, sort_keys=True, separators=(",", ":"), default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+@dataclass
+class TileRecord:
+    """One output tile: where its pixels lie on Earth and how to check its file."""
+
+    id: str
+    file: str  # relative to the map folder
+    row: int
+    col: int
+    width: int
+    height: int
+    transform: tuple[float, float, float, float, float, float]  # affine a, b, c, d, e, f (map units)
+    corners: dict[str, tuple[float, float]]  # corner name -> (lat, lon), pixel-extent corners
+    valid_fraction: float
+    sha256: str
+    keypoints: dict[str, int] = field(default_factory=dict)  # extractor conf -> keypoint count
+
+    @property
+    def affine(self) -> Affine:
+        """The tile's pixel -> map affine transform."""
+        return Affine(*self.transform)
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(left, bottom, right, top) in the map CRS (axis-aligned tiles)."""
+        t = self.affine
+        xs = [t.c, t.c + t.a * self.width]
+        ys = [t.f, t.f + t.e * self.height]
+        return min(xs), min(ys), max(xs), max(ys)
+
+    @staticmethod
+    def corners_for(transform: Affine, crs: CRS | str, width: int, height: int) -> dict[str, tuple[float, float]]:
+        """The four pixel-extent corners of a ``width`` x ``height`` image as (lat, lon), via pyproj."""
+        px = np.array([0, width, width, 0], float)
+        py = np.array([0, 0, height, height], float)
+        lon, lat = pixel_to_lonlat(transform, crs, px, py)
+        return {n: (float(lat[i]), float(lon[i])) for i, n in enumerate(CORNER_NAMES)}
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["transform"] = list(self.transform)
+        d["corners"] = {k: list(v) for k, v in self.corners.items()}
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> TileRecord:
+        try:
+            return cls(
+                id=str(d["id"]),
+                file=str(d["file"]),
+                row=int(d["row"]),
+                col=int(d["col"]),
+                width=int(d["width"]),
+                height=int(d["height"]),
+                transform=tuple(float(v) for v in d["transform"])[:6],  # type: ignore[arg-type]
+                corners={k: (float(v[0]), float(v[1])) for k, v in d["corners"].items()},
+                valid_fraction=float(d["valid_fraction"]),
+                sha256=str(d["sha256"]),
+                keypoints={k: int(v) for k, v in d.get("keypoints", {}).items()},
+            )
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise MapFormatError(f"malformed tile entry in {MANIFEST_NAME}: {exc!r}") from exc
+
+
+@dataclass
+class MapManifest:
+    """``map.json``: everything ``wildnav`` needs to know about a map, and how it was built."""
+
+    name: str
+    crs: str  # "EPSG:32635" when it has an EPSG code, else WKT
+    gsd_m: float
+    tile_width: int
+    tile_height: int
+    overlap: float
+    bbox: LngLatBbox
+    sources: list[dict[str, Any]] = field(default_factory=list)
+    settings: dict[str, Any] = field(default_factory=dict)  # build settings that define the map
+    settings_hash: str = ""
+    tool_version: str = ""
+    created: str = ""
+    updated: str = ""
+    complete: bool = False
+    missing: list[str] = field(default_factory=list)  # planned tile ids not (yet) written
+    grid: dict[str, Any] = field(default_factory=dict)  # rows, cols, origin, step in pixels
+    features: dict[str, Any] = field(default_factory=dict)  # conf name -> summary (hash, tiles, keypoints)
+    tiles: list[TileRecord] = field(default_factory=list)
+    format: str = MAP_FORMAT
+    format_version: int = MAP_FORMAT_VERSION
+
+    @property
+    def pyproj_crs(self) -> CRS:
+        return CRS.from_user_input(self.crs)
+
+    def tile(self, tid: str) -> TileRecord:
+        for t in self.tiles:
+            if t.id == tid:
+                return t
+        raise KeyError(tid)
+
+    def to_json(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "format": self.format,
+            "format_version": self.format_version,
+            "name": self.name,
+            "crs": self.crs,
+            "gsd_m": self.gsd_m,
+            "tile_size_px": [self.tile_width, self.tile_height],
+            "overlap": self.overlap,
+            "bbox": list(self.bbox),
+            "sources": self.sources,
+            "settings": self.settings,
+            "settings_hash": self.settings_hash,
+            "tool_version": self.tool_version,
+            "created": self.created,
+            "updated": self.updated,
+            "complete": self.complete,
+            "missing": self.missing,
+            "grid": self.grid,
+            "features": self.features,
+            "tiles": [t.to_json() for t in self.tiles],
+        }
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> MapManifest:
+        if d.get("format") != MAP_FORMAT:
+            raise MapFormatError(f"not a wildnav map manifest (format={d.get('format')!r})")
+        version = d.get("format_version")
+        if version != MAP_FORMAT_VERSION:
+            raise MapFormatError(
+                f"map format version {version} is not supported (this wildnav reads {MAP_FORMAT_VERSION})"
+            )
+        try:
+            width, height = (int(v) for v in d["tile_size_px"])
+            return cls(
+                name=str(d["name"]),
+                crs=str(d["crs"]),
+                gsd_m=float(d["gsd_m"]),
+                tile_width=width,
+                tile_height=height,
+                overlap=float(d["overlap"]),
+                bbox=LngLatBbox(*(float(v) for v in d["bbox"])),
+                sources=list(d.get("sources", [])),
+                settings=dict(d.get("settings", {})),
+                settings_hash=str(d.get("settings_hash", "")),
+                tool_version=str(d.get("tool_version", "")),
+                created=str(d.get("created", "")),
+                updated=str(d.get("updated", "")),
+                complete=bool(d.get("complete", False)),
+                missing=[str(m) for m in d.get("missing", [])],
+                grid=dict(d.get("grid", {})),
+                features=dict(d.get("features", {})),
+                tiles=[TileRecord.from_json(t) for t in d.get("tiles", [])],
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise MapFormatError(f"malformed {MANIFEST_NAME}: {exc!r}") from exc
+
+
+class MapFolder:
+    """A map folder on disk: paths of its parts and its manifest."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.root / MANIFEST_NAME
+
+    @property
+    def tiles_dir(self) -> Path:
+        return self.root / TILES_DIR
+
+    def exists(self) -> bool:
+        return self.manifest_path.is_file()
+
+    def tile_path(self, tile: TileRecord | str) -> Path:
+        if isinstance(tile, TileRecord):
+            return self.root / tile.file
+        return self.tiles_dir / f"{tile}.tif"
+
+    def features_dir(self, conf_name: str) -> Path:
+        return self.root / FEATURES_DIR / conf_name
+
+    def cache_path(self, conf_name: str, tid: str) -> Path:
+        return self.features_dir(conf_name) / f"{tid}.npz"
+
+    def load(self) -> MapManifest:
+        """Read and validate ``map.json``; raise :class:`MapFormatError` with a clear message."""
+        if not self.root.is_dir():
+            raise MapFormatError(f"map folder {self.root} does not exist")
+        if not self.manifest_path.is_file():
+            raise MapFormatError(f"{self.root} is not a map folder: {MANIFEST_NAME} is missing")
+        try:
+            data = json.loads(self.manifest_path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise MapFormatError(f"cannot read {self.manifest_path}: {exc}") from exc
+        return MapManifest.from_json(data)
+
+    def save(self, manifest: MapManifest) -> None:
+        """Write ``map.json`` and ``map.csv`` atomically."""
+        write_json_atomic(self.manifest_path, manifest.to_json())
+        write_text_atomic(self.root / CSV_NAME, map_csv_text(manifest))
+
+
+def load_map(root: str | Path) -> tuple[MapFolder, MapManifest]:
+    """Open a map folder and read its manifest."""
+    folder = MapFolder(root)
+    return folder, folder.load()
+
+
+def map_csv_text(manifest: MapManifest) -> str:
+    """``map.csv`` in the original wildnav layout (one row per tile, corners as lat/lon)."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(CSV_COLUMNS)
+    for t in manifest.tiles:
+        tl, br = t.corners["top_left"], t.corners["bottom_right"]
+        writer.writerow([Path(t.file).name, f"{tl[0]:.8f}", f"{tl[1]:.8f}", f"{br[0]:.8f}", f"{br[1]:.8f}"])
+    return buf.getvalue()
