@@ -1,0 +1,97 @@
+"""The global tile index: build/load round trip, ranking, and refusal of stale indexes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scalekit import make_map, read_cache, unit, write_cache
+
+from wildnav.features.base import Features
+from wildnav.index import IndexConfig, StaleIndexError, TileIndex, build_index, index_paths, load_or_build
+
+CONF, HASH = "fake", "cafe0001"
+
+
+def _photo_of(folder, tid: str, n: int = 120, noise: float = 0.15, seed: int = 5) -> Features:
+    rng = np.random.default_rng(seed)
+    f = read_cache(folder, tid)
+    pick = rng.choice(len(f), n, replace=False)
+    d = unit(f.descriptors[pick] + noise * rng.normal(size=(n, f.descriptors.shape[1])) / np.sqrt(32))
+    distract = unit(rng.normal(size=(n, d.shape[1])))  # half the photo's features match nothing
+    desc = np.concatenate([d, distract])
+    return Features(np.zeros((2 * n, 2), np.float32), np.ones(2 * n, np.float32), desc, (640, 480))
+
+
+def _build(folder, **cfg):
+    manifest = folder.load()
+    loader = lambda tile: read_cache(folder, tile.id)  # noqa: E731
+    return manifest, loader, build_index(folder, manifest, CONF, HASH, loader=loader, config=IndexConfig(**cfg))
+
+
+def test_round_trip_and_rank(small_map):
+    manifest, _, meta = _build(small_map)
+    faiss_path, meta_path = index_paths(small_map, CONF)
+    assert faiss_path.is_file() and meta_path.is_file()
+    saved = json.loads(meta_path.read_text())
+    assert saved["format"] == "wildnav-tile-index" and saved["version"] == 1 and saved["config_hash"] == HASH
+    assert {t["id"] for t in saved["tiles"]} == {t.id for t in manifest.tiles}
+    index = TileIndex.load(small_map, manifest, CONF, HASH)
+    assert index.index.ntotal == meta.total == 20 * 200
+    for tid in ("r0000_c0000", "r0002_c0003", "r0003_c0004"):
+        ranked = index.rank(_photo_of(small_map, tid), top_k=5)
+        assert ranked[0][0] == tid
+        assert ranked[0][1] > 3 * ranked[1][1]
+
+
+def test_ivf_index_on_larger_map(tmp_path):
+    folder = make_map(tmp_path / "big", rows=8, cols=10, per_tile=300)  # 24,000 vectors: IVF + SQ8
+    manifest, _, meta = _build(folder)
+    assert meta.factory.startswith("IVF") and meta.factory.endswith("SQ8")
+    index = TileIndex.load(folder, manifest, CONF, HASH)
+    hits = sum(index.rank(_photo_of(folder, t.id, seed=i), top_k=10)[0][0] == t.id
+               for i, t in enumerate(manifest.tiles[::7]))
+    assert hits == len(manifest.tiles[::7])
+
+
+def test_allowed_tiles_restrict_the_ranking(small_map):
+    manifest, _, _ = _build(small_map)
+    index = TileIndex.load(small_map, manifest, CONF, HASH)
+    allowed = ["r0001_c0001", "r0001_c0002", "r0002_c0001"]
+    ranked = index.rank(_photo_of(small_map, "r0001_c0002"), top_k=10, allowed=allowed)
+    assert ranked[0][0] == "r0001_c0002"
+    assert {t for t, _ in ranked} <= set(allowed)
+
+
+def test_stale_index_is_refused_and_rebuilt(small_map):
+    manifest, loader, _ = _build(small_map)
+    with pytest.raises(StaleIndexError, match=r"built for fake \(hash cafe0001.*tilegen index"):
+        TileIndex.load(small_map, manifest, CONF, "otherhash")
+    # A cache rewritten with other content (same size): caught by its sha256.
+    write_cache(small_map, "r0001_c0001", unit(np.random.default_rng(9).normal(size=(200, 32))),
+                np.random.default_rng(9))
+    with pytest.raises(StaleIndexError, match="r0001_c0001 changed"):
+        TileIndex.load(small_map, manifest, CONF, HASH)
+    rebuilt = load_or_build(small_map, manifest, CONF, HASH, loader=loader)
+    assert rebuilt.rank(_photo_of(small_map, "r0001_c0001"))[0][0] == "r0001_c0001"
+    # A tile added to the map since.
+    manifest.tiles = manifest.tiles[:-1]
+    with pytest.raises(StaleIndexError, match="1 removed"):
+        TileIndex.load(small_map, manifest, CONF, HASH)
+
+
+def test_other_index_version_and_broken_file_are_refused(small_map):
+    manifest, _, _ = _build(small_map)
+    faiss_path, meta_path = index_paths(small_map, CONF)
+    saved = json.loads(meta_path.read_text())
+    meta_path.write_text(json.dumps({**saved, "version": 99}))
+    with pytest.raises(StaleIndexError, match="version 99"):
+        TileIndex.load(small_map, manifest, CONF, HASH)
+    meta_path.write_text(json.dumps(saved))
+    faiss_path.write_bytes(b"not an index")
+    with pytest.raises(StaleIndexError, match="cannot read"):
+        TileIndex.load(small_map, manifest, CONF, HASH)
+    faiss_path.unlink()
+    with pytest.raises(StaleIndexError, match="no fake tile index"):
+        TileIndex.load(small_map, manifest, CONF, HASH)

@@ -1,0 +1,92 @@
+"""Follow a folder a camera writes into: yield each new photo once it is completely written.
+
+A file counts as complete when its size and modification time have not changed for ``settle_s`` seconds
+and, for JPEG/MPO and PNG, it ends with the format's end marker (JPEG EOI ``FF D9``, possibly followed by
+padding zeros; PNG ``IEND`` chunk). Hidden files and temporary ``.part`` files are ignored. Following stops
+after ``idle_timeout_s`` seconds without a new photo (``None``: never), or when ``stop`` is set.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+PHOTO_SUFFIXES = frozenset({".jpg", ".jpeg", ".mpo", ".png", ".tif", ".tiff"})
+_PNG_END = b"IEND\xaeB`\x82"
+
+
+def has_end_marker(path: Path) -> bool:
+    """True when a JPEG/PNG file ends with its end marker (other formats: True)."""
+    suffix = path.suffix.lower()
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(0, 2)
+            size = fh.tell()
+            fh.seek(max(0, size - 4096))
+            tail = fh.read()
+    except OSError:
+        return False
+    if suffix in (".jpg", ".jpeg", ".mpo"):
+        return tail.rstrip(b"\x00").endswith(b"\xff\xd9")
+    if suffix == ".png":
+        return tail.endswith(_PNG_END)
+    return size > 0
+
+
+def _candidates(folder: Path) -> list[Path]:
+    try:
+        entries = list(folder.iterdir())
+    except OSError as exc:
+        log.warning("cannot list %s: %s", folder, exc)
+        return []
+    return sorted(
+        p for p in entries
+        if p.suffix.lower() in PHOTO_SUFFIXES and not p.name.startswith(".") and ".part" not in p.name and p.is_file()
+    )
+
+
+def follow_folder(
+    folder: str | Path,
+    *,
+    idle_timeout_s: float | None = None,
+    poll_s: float = 0.2,
+    settle_s: float = 0.5,
+    include_existing: bool = True,
+    stop: threading.Event | None = None,
+) -> Iterator[Path]:
+    """Yield photos appearing in ``folder`` (and those already there, with ``include_existing``), in order."""
+    folder = Path(folder)
+    seen: set[Path] = set() if include_existing else set(_candidates(folder))
+    pending: dict[Path, tuple[int, int, float]] = {}  # path -> (size, mtime_ns, when first seen so)
+    last_new = time.monotonic()
+    while stop is None or not stop.is_set():
+        now = time.monotonic()
+        for path in _candidates(folder):
+            if path in seen:
+                continue
+            try:
+                st = path.stat()
+            except OSError:
+                continue
+            key = (st.st_size, st.st_mtime_ns)
+            prev = pending.get(path)
+            if prev is None or prev[:2] != key:
+                pending[path] = (*key, now)
+                continue
+            if now - prev[2] >= settle_s and st.st_size > 0 and has_end_marker(path):
+                seen.add(path)
+                pending.pop(path, None)
+                yield path
+                now = last_new = time.monotonic()
+        if idle_timeout_s is not None and time.monotonic() - last_new > idle_timeout_s:
+            log.info("no new photo in %s for %.0f s: stop following", folder, idle_timeout_s)
+            return
+        if stop is not None:
+            stop.wait(poll_s)
+        else:
+            time.sleep(poll_s)

@@ -1,0 +1,138 @@
+"""Prior-driven search: which tiles to rank, given a prior disc or the last fixes of a flight.
+
+A :class:`SearchDisc` is a centre (lat, lon) and a radius in metres. Only tiles whose footprint polygon
+(its four corners from ``map.json``, projected with pyproj into an azimuthal-equidistant frame centred on
+the disc) intersects the disc are ranked. Along a flight, :class:`SearchPlanner` centres the disc on the
+last fix and grows its radius with the time since that fix times a maximum speed; after ``max_misses``
+photos in a row without a fix it falls back to a cold start (the whole map) until the next fix.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from pyproj import CRS, Transformer
+
+from wildnav.errors import InvalidInputError
+from wildnav.geo import WGS84
+from wildnav.mapfolder import CORNER_NAMES, MapManifest
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SearchDisc:
+    """Where to look: ground within ``radius_m`` of ``(lat, lon)``."""
+
+    lat: float
+    lon: float
+    radius_m: float
+
+    def __str__(self) -> str:
+        return f"{self.lat:.6f},{self.lon:.6f},{self.radius_m:.0f}"
+
+
+def parse_prior(text: str) -> SearchDisc:
+    """Parse ``"LAT,LON,RADIUS_M"``."""
+    parts = [p for p in text.replace(",", " ").split() if p]
+    try:
+        lat, lon, radius = (float(p) for p in parts)
+    except ValueError:
+        raise InvalidInputError(f"--prior must be LAT,LON,RADIUS_M (three numbers), got {text!r}") from None
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        raise InvalidInputError(f"--prior centre {lat},{lon} is not a valid latitude,longitude")
+    if not radius > 0:
+        raise InvalidInputError(f"--prior radius must be positive metres, got {radius}")
+    return SearchDisc(lat, lon, radius)
+
+
+def local_transformer(lat: float, lon: float) -> Transformer:
+    """WGS84 -> azimuthal-equidistant metres centred on ``(lat, lon)`` (distances from the centre are true)."""
+    aeqd = CRS.from_proj4(f"+proj=aeqd +lat_0={lat} +lon_0={lon} +datum=WGS84 +units=m +no_defs")
+    return Transformer.from_crs(WGS84, aeqd, always_xy=True)
+
+
+def _corner_array(manifest: MapManifest) -> np.ndarray:
+    """(T, 4, 2) tile corners as (lon, lat) in TL, TR, BR, BL order."""
+    return np.array([[t.corners[n][::-1] for n in CORNER_NAMES] for t in manifest.tiles], float).reshape(-1, 4, 2)
+
+
+def _polygons_meet_disc(poly: np.ndarray, radius: float) -> np.ndarray:
+    """(T,) whether each convex quad (T, 4, 2) in disc-centred metres meets the disc at the origin."""
+    a = poly
+    b = np.roll(poly, -1, axis=1)
+    ab = b - a
+    # Centre inside: the origin is on the same side of every edge.
+    cross = ab[..., 0] * (-a[..., 1]) - ab[..., 1] * (-a[..., 0])
+    inside = (cross >= 0).all(axis=1) | (cross <= 0).all(axis=1)
+    # Else: the nearest edge is within the radius.
+    t = np.clip(-(a * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    nearest = a + t[..., None] * ab
+    dist = np.sqrt((nearest**2).sum(-1)).min(axis=1)
+    return inside | (dist <= radius)
+
+
+def tiles_in_disc(manifest: MapManifest, disc: SearchDisc) -> list[str]:
+    """Ids of the tiles whose footprint intersects ``disc`` (manifest order)."""
+    if not manifest.tiles:
+        return []
+    corners = _corner_array(manifest)
+    x, y = local_transformer(disc.lat, disc.lon).transform(corners[..., 0], corners[..., 1])
+    poly = np.stack([np.asarray(x), np.asarray(y)], axis=-1)
+    hit = _polygons_meet_disc(poly, disc.radius_m)
+    return [t.id for t, h in zip(manifest.tiles, hit, strict=True) if h]
+
+
+@dataclass
+class SearchPlanner:
+    """The search disc for the next photo of a flight, from a ``--prior`` and the fixes so far.
+
+    ``region(t)`` is ``None`` for a cold start (rank the whole map). After a fix at time ``t0`` with
+    1-sigma ``sigma_m`` the disc is centred on it with radius
+    ``max(min_radius_m, 3 sigma_m) + max_speed_mps * (t - t0)``; a photo without a time counts
+    ``photo_interval_s`` after the previous one.
+    """
+
+    max_speed_mps: float = 25.0
+    min_radius_m: float = 150.0
+    max_misses: int = 3
+    photo_interval_s: float = 2.0
+    prior: SearchDisc | None = None
+    _last: tuple[float, float, float, float] | None = None  # lat, lon, t, sigma
+    _misses: int = 0
+    _clock: float = 0.0
+
+    def _time(self, t: float | None) -> float:
+        return t if t is not None else self._clock + self.photo_interval_s
+
+    def region(self, t: float | None = None) -> SearchDisc | None:
+        """The disc to search for a photo taken at ``t`` (seconds), or ``None`` for the whole map."""
+        if self._misses >= self.max_misses:
+            return None
+        if self._last is None:
+            return self.prior
+        lat, lon, t0, sigma = self._last
+        dt = max(0.0, self._time(t) - t0)
+        return SearchDisc(lat, lon, max(self.min_radius_m, 3.0 * sigma) + self.max_speed_mps * dt)
+
+    def record_fix(self, lat: float, lon: float, t: float | None = None, sigma_m: float = 0.0) -> None:
+        """A photo at ``t`` was localized (and accepted) at ``(lat, lon)``."""
+        t = self._time(t)
+        self._clock = t
+        self._last = (lat, lon, t, sigma_m)
+        self._misses = 0
+
+    def record_miss(self, t: float | None = None) -> None:
+        """A photo at ``t`` gave no (accepted) fix."""
+        self._clock = self._time(t)
+        self._misses += 1
+        if self._misses == self.max_misses:
+            log.info("%d photos without a fix: cold start over the whole map", self._misses)
+            self._last = None
+            self.prior = None
+
+    @property
+    def misses(self) -> int:
+        return self._misses

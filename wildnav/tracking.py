@@ -1,0 +1,132 @@
+"""Tracking along a flight: a constant-velocity Kalman filter over the fixes, with a Mahalanobis gate.
+
+State ``(east, north, v_east, v_north)`` in local metres (azimuthal-equidistant, centred on the first fix,
+via pyproj). Motion: constant velocity driven by white acceleration of 1-sigma ``accel_sigma_mps2``.
+Measurement: the fix's position with 1-sigma ``max(sigma_m, sigma_floor_m)`` per axis. A fix whose squared
+Mahalanobis distance to the prediction exceeds ``gate_chi2`` (chi-square, 2 degrees of freedom; 13.8 is
+the 99.9 % point) is rejected: the caller reports it as ``no_fix:rejected_by_track``. After
+``max_rejections`` rejections in a row the track restarts from the latest fixes (the earlier track is
+assumed wrong, e.g. it was started by a wrong fix).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from pyproj import Transformer
+
+from wildnav.prior import local_transformer
+
+REJECTED_BY_TRACK = "no_fix:rejected_by_track"
+
+
+@dataclass(frozen=True)
+class TrackUpdate:
+    """What the track made of one fix."""
+
+    accepted: bool
+    speed_mps: float | None  # after this fix (None until the track has two fixes)
+    course_deg: float | None  # degrees clockwise from north
+    mahalanobis2: float | None  # squared Mahalanobis distance to the prediction (None: nothing predicted)
+    restarted: bool = False
+
+
+@dataclass
+class Track:
+    """A constant-velocity Kalman filter over fixes (see module docstring)."""
+
+    max_speed_mps: float = 25.0
+    accel_sigma_mps2: float = 2.0
+    sigma_floor_m: float = 3.0
+    gate_chi2: float = 13.8
+    max_rejections: int = 3
+    photo_interval_s: float = 2.0
+    _proj: Transformer | None = None
+    _x: np.ndarray | None = None
+    _p: np.ndarray | None = None
+    _t: float = 0.0
+    _n: int = 0
+    _rejected: list[tuple[np.ndarray, float, float]] = field(default_factory=list)
+
+    def _enu(self, lat: float, lon: float) -> np.ndarray:
+        if self._proj is None:
+            self._proj = local_transformer(lat, lon)
+        e, n = self._proj.transform(lon, lat)
+        return np.array([float(e), float(n)])
+
+    def _start(self, z: np.ndarray, t: float, r: float, velocity: np.ndarray | None = None) -> None:
+        v_sigma = self.max_speed_mps / 3.0
+        self._x = np.array([z[0], z[1], 0.0, 0.0])
+        self._p = np.diag([r, r, v_sigma**2, v_sigma**2])
+        if velocity is not None:
+            self._x[2:] = velocity
+            self._p[2:, 2:] = np.eye(2) * (2.0 * r / max(self.photo_interval_s, 1e-3) ** 2 + self.accel_sigma_mps2**2)
+        self._t = t
+        self._n = 1 if velocity is None else 2
+        self._rejected.clear()
+
+    def _predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        assert self._x is not None and self._p is not None
+        dt = max(0.0, t - self._t)
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        q = self.accel_sigma_mps2**2
+        q1 = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]) * q
+        qm = np.zeros((4, 4))
+        qm[np.ix_([0, 2], [0, 2])] = q1
+        qm[np.ix_([1, 3], [1, 3])] = q1
+        return f @ self._x, f @ self._p @ f.T + qm
+
+    def predict(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Predicted local (east, north) and its 2x2 covariance at ``t``; None before the first fix."""
+        if self._x is None:
+            return None
+        x, p = self._predict(t)
+        return x[:2], p[:2, :2]
+
+    def _velocity(self) -> tuple[float | None, float | None]:
+        if self._x is None or self._n < 2:
+            return None, None
+        ve, vn = float(self._x[2]), float(self._x[3])
+        return math.hypot(ve, vn), math.degrees(math.atan2(ve, vn)) % 360.0
+
+    def update(self, lat: float, lon: float, t: float | None = None, sigma_m: float | None = None) -> TrackUpdate:
+        """Gate and (when accepted) fuse a fix at ``t`` seconds with 1-sigma ``sigma_m`` metres."""
+        t = t if t is not None else self._t + self.photo_interval_s
+        z = self._enu(lat, lon)
+        r = max(sigma_m or 0.0, self.sigma_floor_m) ** 2
+        if self._x is None:
+            self._start(z, t, r)
+            return TrackUpdate(True, None, None, None)
+        x, p = self._predict(t)
+        s = p[:2, :2] + np.eye(2) * r
+        y = z - x[:2]
+        d2 = float(y @ np.linalg.solve(s, y))
+        if d2 > self.gate_chi2:
+            self._rejected.append((z, t, r))
+            if len(self._rejected) >= self.max_rejections and self._consistent(self._rejected[-2:]):
+                (z0, t0, _), (z1, t1, r1) = self._rejected[-2:]
+                self._start(z1, t1, r1, velocity=(z1 - z0) / max(t1 - t0, 1e-3))
+                speed, course = self._velocity()
+                return TrackUpdate(False, speed, course, d2, restarted=True)
+            speed, course = self._velocity()
+            return TrackUpdate(False, speed, course, d2)
+        k = p[:, :2] @ np.linalg.inv(s)
+        self._x = x + k @ y
+        self._p = (np.eye(4) - k @ np.eye(2, 4)) @ p
+        self._t = t
+        self._n += 1
+        self._rejected.clear()
+        speed, course = self._velocity()
+        return TrackUpdate(True, speed, course, d2)
+
+    def _consistent(self, fixes: list[tuple[np.ndarray, float, float]]) -> bool:
+        (z0, t0, r0), (z1, t1, r1) = fixes
+        reach = self.max_speed_mps * max(t1 - t0, 0.0) + 3.0 * math.sqrt(r0 + r1)
+        return float(np.linalg.norm(z1 - z0)) <= reach
+
+    @property
+    def started(self) -> bool:
+        return self._x is not None
