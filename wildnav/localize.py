@@ -1,0 +1,564 @@
+"""Localize one drone photo against a map folder's cached tile features.
+
+Per photo (:meth:`Localizer.localize`):
+
+1. Views: the photo is rotated north-up with its heading (or, without a heading, at every
+   ``rotation_step_deg``) and scaled so that one working pixel covers one map pixel on the ground (from the
+   altitude and focal length; else a few scales as fractions of the tile size).
+2. Features of each view are extracted ONCE with the map's extractor.
+3. Candidate tiles (all tiles, or those whose footprint meets the ``prior`` disc) are ranked from the
+   cached descriptors (:func:`wildnav.ranking.rank_tiles`); the full matcher runs on the best few only.
+4. A homography (``cv2.USAC_MAGSAC``) per pair; the acceptance checks of :mod:`wildnav.acceptance`; the
+   best accepted hypothesis is compared with the best disagreeing one.
+5. The position is the ground point under the camera: :func:`wildnav.camera.nadir_pixel` (pitch/roll
+   corrected) mapped through the homography, the tile's affine transform and its CRS (pyproj).
+6. A calibrated confidence (:mod:`wildnav.confidence`); below ``min_confidence`` the status is
+   ``no_fix:low_confidence`` and the best guess is kept in the result.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from wildnav.acceptance import AcceptanceConfig, check_geometry, footprint_scale, project
+from wildnav.camera import CameraModel, CameraPose, footprint, nadir_pixel
+from wildnav.confidence import confidence, confidence_features
+from wildnav.errors import ImageReadError, InvalidInputError, MapFormatError, WildnavError
+from wildnav.features.base import Features
+from wildnav.geo import GEOD, from_lonlat, pixel_to_lonlat
+from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
+from wildnav.metadata import PhotoMetadata
+from wildnav.photos import load_photo
+from wildnav.ranking import DescriptorIndex, TileScore, rank_tiles
+
+log = logging.getLogger(__name__)
+
+FIX = "fix"
+
+
+@dataclass(frozen=True)
+class Prior:
+    """A search region: only tiles whose footprint meets this disc are ranked."""
+
+    latitude: float
+    longitude: float
+    radius_m: float
+
+    @classmethod
+    def parse(cls, text: str) -> Prior:
+        """``"LAT,LON,RADIUS_M"``."""
+        parts = [p for p in text.replace(",", " ").split() if p]
+        try:
+            lat, lon, radius = (float(p) for p in parts)
+        except ValueError:
+            raise InvalidInputError(f"prior must be LAT,LON,RADIUS_M (3 numbers), got {text!r}") from None
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180) or not radius > 0:
+            raise InvalidInputError(f"prior out of range (lat in [-90,90], lon in [-180,180], radius > 0): {text!r}")
+        return cls(lat, lon, radius)
+
+
+@dataclass
+class LocalizerConfig:
+    """Tunable parameters of the localizer (all documented in the README)."""
+
+    top_k: int = 3  # tiles passed to the full matcher (per photo; a rotation search adds a few)
+    rank_tile_keypoints: int = 1024  # strongest cached descriptors per tile used for ranking
+    rank_photo_keypoints: int = 1024
+    rank_min_similarity: float = 0.5
+    gsd_factor: float = 1.0  # working photo GSD = map GSD x gsd_factor
+    max_work_side: int = 1024  # cap on the working photo's long side (px)
+    unknown_scale_fractions: tuple[float, ...] = (0.35, 0.7)  # working long side / tile long side
+    rotation_step_deg: float = 45.0  # rotation search step when the heading is unknown
+    ransac_px: float = 4.0
+    ransac_iterations: int = 2000
+    border_px: int = 4  # drop keypoints this close to the rotated photo's border
+    min_confidence: float = 0.5
+    acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
+
+    @classmethod
+    def from_kwargs(cls, **conf: Any) -> LocalizerConfig:
+        known = {f.name for f in fields(cls)}
+        acc_known = {f.name for f in fields(AcceptanceConfig)}
+        acc = {k: conf.pop(k) for k in list(conf) if k in acc_known}
+        unknown = set(conf) - known
+        if unknown:
+            raise InvalidInputError(f"unknown localizer option(s): {sorted(unknown)}")
+        cfg = cls(**conf)
+        if acc:
+            cfg = replace(cfg, acceptance=replace(cfg.acceptance, **acc))
+        return cfg
+
+
+@dataclass
+class MatchDetail:
+    """What a hypothesis looked like, for plots: inliers and the photo footprint in tile pixels."""
+
+    tile: str
+    photo_points: np.ndarray  # (M, 2) inlier points in ORIGINAL photo pixels
+    tile_points: np.ndarray  # (M, 2) inlier points in tile pixels
+    footprint_tile_px: np.ndarray  # (4, 2) photo corners TL, TR, BR, BL projected into the tile
+    nadir_tile_px: tuple[float, float]
+    rotation_deg: float
+
+
+@dataclass
+class LocalizationResult:
+    """The answer for one photo. ``latitude``/``longitude`` are set only for a fix; the best guess always."""
+
+    filename: str
+    status: str
+    latitude: float | None = None
+    longitude: float | None = None
+    heading_deg: float | None = None
+    confidence: float = 0.0
+    inliers: int = 0
+    tile: str | None = None
+    time_s: float = 0.0
+    guess_latitude: float | None = None
+    guess_longitude: float | None = None
+    matches: int = 0
+    inlier_ratio: float = 0.0
+    second_ratio: float = 0.0
+    scale_error: float = float("nan")
+    rank_score: float = 0.0
+    message: str = ""
+    footprint_lonlat: list[tuple[float, float]] | None = None
+    detail: MatchDetail | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def is_fix(self) -> bool:
+        return self.status == FIX
+
+    @property
+    def reason(self) -> str | None:
+        return None if self.is_fix else self.status.split(":", 1)[-1]
+
+
+@dataclass
+class View:
+    """The photo rotated north-up and scaled: ``affine`` maps original photo pixels to working pixels."""
+
+    rotation_deg: float
+    scale: float
+    affine: np.ndarray  # 3x3
+    image: np.ndarray
+    valid: np.ndarray  # uint8 mask of pixels that come from the photo
+    expected_scale: float  # expected tile px per working px
+    scale_known: bool
+    original_size: tuple[int, int] = (0, 0)  # (width, height) of the photo before rotation/scaling
+    features: Features | None = None
+
+
+@dataclass
+class Hypothesis:
+    view: View
+    tile: TileRecord
+    rank_score: float
+    matches: int = 0
+    inliers: int = 0
+    h: np.ndarray | None = None  # working px -> tile px
+    inlier_mask: np.ndarray | None = None
+    pts_work: np.ndarray | None = None
+    pts_tile: np.ndarray | None = None
+    nadir_tile_px: tuple[float, float] | None = None
+    lonlat: tuple[float, float] | None = None
+    heading_deg: float | None = None
+    reason: str | None = "few_matches"
+
+
+def make_view(
+    image: np.ndarray,
+    rotation_deg: float,
+    scale: float,
+    *,
+    expected_scale: float = 1.0,
+    scale_known: bool = True,
+) -> View:
+    """Rotate ``image`` clockwise by ``rotation_deg`` (puts north up for heading = rotation) and scale it."""
+    h0, w0 = image.shape[:2]
+    small = cv2.resize(image, (max(8, round(w0 * scale)), max(8, round(h0 * scale))), interpolation=cv2.INTER_AREA)
+    sx, sy = small.shape[1] / w0, small.shape[0] / h0
+    t = math.radians(rotation_deg)
+    c, s = math.cos(t), math.sin(t)
+    rot = np.array([[c, -s], [s, c]])  # clockwise on screen (image y points down)
+    w1, h1 = small.shape[1], small.shape[0]
+    corners = np.array([[0, 0], [w1, 0], [w1, h1], [0, h1]], float) @ rot.T
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    out_w, out_h = math.ceil(hi[0] - lo[0]), math.ceil(hi[1] - lo[1])
+    m_rot = np.eye(3)
+    m_rot[:2, :2] = rot
+    m_rot[:2, 2] = -lo
+    m_scale = np.diag([sx, sy, 1.0])
+    if abs(rotation_deg % 360.0) < 1e-9:
+        work, valid = small, np.full(small.shape[:2], 255, np.uint8)
+    else:
+        work = cv2.warpAffine(small, m_rot[:2], (out_w, out_h), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
+        valid = cv2.warpAffine(
+            np.full(small.shape[:2], 255, np.uint8), m_rot[:2], (out_w, out_h), flags=cv2.INTER_NEAREST
+        )
+    return View(
+        rotation_deg, scale, m_rot @ m_scale, np.ascontiguousarray(work), valid, expected_scale, scale_known, (w0, h0)
+    )
+
+
+def _filter_border(features: Features, valid: np.ndarray, border_px: int) -> Features:
+    if len(features) == 0:
+        return features
+    mask = valid
+    if border_px > 0:
+        mask = cv2.erode(valid, np.ones((2 * border_px + 1, 2 * border_px + 1), np.uint8))
+    # pixels on the outer edge of the canvas are border too
+    mask = mask.copy()
+    if border_px > 0:
+        mask[:border_px], mask[-border_px:], mask[:, :border_px], mask[:, -border_px:] = 0, 0, 0, 0
+    xy = np.floor(features.keypoints).astype(int)
+    xy[:, 0] = np.clip(xy[:, 0], 0, mask.shape[1] - 1)
+    xy[:, 1] = np.clip(xy[:, 1], 0, mask.shape[0] - 1)
+    keep = mask[xy[:, 1], xy[:, 0]] > 0
+    if keep.all():
+        return features
+    return Features(features.keypoints[keep], features.scores[keep], features.descriptors[keep], features.image_size)
+
+
+def load_extractor(name: str, device: str = "cpu") -> Any:
+    """The shared extractor from :mod:`wildnav.features` (loaded once per process)."""
+    from wildnav.features import get_extractor
+
+    return get_extractor(name, device=device)
+
+
+def features_command(map_dir: str | Path, extractor: str) -> str:
+    """The command that makes a map's feature caches for ``extractor``."""
+    return f"tilegen features {map_dir} --extractor {extractor}"
+
+
+def load_tile_features(folder: MapFolder, manifest: MapManifest, extractor: Any) -> dict[str, Features]:
+    """All tiles' cached features (validated); a missing cache set is one clear error naming the fix."""
+    from wildnav.features.cache import load_map_features
+
+    cmd = features_command(folder.root, extractor.name)
+    if not folder.features_dir(extractor.name).is_dir():
+        raise MapFormatError(f"map {folder.root} has no feature caches for extractor {extractor.name!r}; run: {cmd}")
+    try:
+        return load_map_features(folder, manifest, extractor)
+    except WildnavError as exc:
+        raise type(exc)(f"{exc}; to rebuild the caches run: {cmd}") from exc
+
+
+class Localizer:
+    """Localize photos against one map folder with one extractor (loaded once)."""
+
+    def __init__(
+        self,
+        map_dir: str | Path,
+        extractor: str | Any = "aliked",
+        device: str = "cpu",
+        *,
+        tile_features: dict[str, Features] | None = None,
+        **conf: Any,
+    ) -> None:
+        self.folder = MapFolder(map_dir)
+        self.manifest = self.folder.load()
+        if not self.manifest.tiles:
+            raise MapFormatError(f"map {map_dir} has no tiles")
+        self.config = conf.pop("config", None) or LocalizerConfig.from_kwargs(**conf)
+        self.extractor = load_extractor(extractor, device) if isinstance(extractor, str) else extractor
+        self.matcher = self.extractor.matcher()
+        t0 = time.perf_counter()
+        self.tile_features = tile_features or load_tile_features(self.folder, self.manifest, self.extractor)
+        self.tiles = {t.id: t for t in self.manifest.tiles if t.id in self.tile_features}
+        self.index = DescriptorIndex(
+            {tid: self.tile_features[tid] for tid in self.tiles}, max_keypoints=self.config.rank_tile_keypoints
+        )
+        self.load_time_s = time.perf_counter() - t0
+        self.rotation_invariant = bool(getattr(self.extractor, "conf", {}).get("rotation_invariant", False)) or str(
+            self.extractor.name
+        ).startswith("sift")
+        self.ranker: Callable[[Features, Sequence[str]], list[TileScore]] = self._rank
+        log.info("map %s: %d tiles, caches loaded in %.2f s", map_dir, len(self.tiles), self.load_time_s)
+
+    # -- candidate tiles -------------------------------------------------------------------------------------
+    def candidate_tiles(self, prior: Prior | None = None) -> list[str]:
+        """All tile ids, or those whose footprint intersects the prior disc."""
+        ids = list(self.tiles)
+        if prior is None:
+            return ids
+        crs = self.manifest.crs
+        cx, cy = from_lonlat(crs, prior.longitude, prior.latitude)
+        az = np.linspace(0, 360, 24, endpoint=False)
+        lons, lats, _ = GEOD.fwd(
+            np.full(24, prior.longitude), np.full(24, prior.latitude), az, np.full(24, prior.radius_m)
+        )
+        px, py = from_lonlat(crs, lons, lats)
+        radius = float(np.max(np.hypot(px - cx, py - cy)))
+        out = []
+        for tid in ids:
+            left, bottom, right, top = self.tiles[tid].bounds()
+            dx = max(left - cx, 0.0, cx - right)
+            dy = max(bottom - cy, 0.0, cy - top)
+            if math.hypot(dx, dy) <= radius:
+                out.append(tid)
+        return out
+
+    def _rank(self, photo: Features, candidates: Sequence[str]) -> list[TileScore]:
+        return rank_tiles(
+            photo,
+            candidates,
+            self.index,
+            max_photo_keypoints=self.config.rank_photo_keypoints,
+            min_similarity=self.config.rank_min_similarity,
+        )
+
+    # -- views -----------------------------------------------------------------------------------------------
+    def plan_views(self, image: np.ndarray, meta: PhotoMetadata | None) -> list[View]:
+        """The rotated, scaled versions of ``image`` to extract features from."""
+        cfg = self.config
+        h0, w0 = image.shape[:2]
+        heading = meta.heading_deg if meta is not None else None
+        if heading is not None:
+            rotations = [heading]
+        elif self.rotation_invariant:
+            rotations = [0.0]
+        else:
+            step = max(cfg.rotation_step_deg, 1.0)
+            rotations = [float(r) for r in np.arange(0.0, 360.0 - 1e-9, step)]
+        cam = self._camera(meta, w0, h0)
+        alt = meta.altitude_m if meta is not None else None
+        map_gsd = self.manifest.gsd_m
+        scales: list[tuple[float, float, bool]] = []  # (scale, expected tile px per work px, known)
+        if cam is not None and alt is not None:
+            pose = CameraPose(
+                0.0, 0.0, alt, 0.0, meta.camera_pitch_deg if meta else -90.0, meta.camera_roll_deg if meta else 0.0
+            )
+            fp = footprint(cam, pose)
+            if np.all(np.isfinite(fp)):
+                area = 0.5 * abs(np.dot(fp[:, 0], np.roll(fp[:, 1], -1)) - np.dot(fp[:, 1], np.roll(fp[:, 0], -1)))
+                ground_gsd = math.sqrt(area / (w0 * h0))  # mean metres per original pixel
+            else:
+                ground_gsd = cam.nadir_gsd_m(alt)
+            s = ground_gsd / (map_gsd * cfg.gsd_factor)
+            s_used = min(s, cfg.max_work_side / max(w0, h0))
+            scales.append((s_used, cfg.gsd_factor * s / s_used, True))
+        else:
+            long_tile = max(self.manifest.tile_width, self.manifest.tile_height)
+            for frac in cfg.unknown_scale_fractions:
+                s = min(frac * long_tile, cfg.max_work_side) / max(w0, h0)
+                scales.append((s, 1.0, False))
+        return [
+            make_view(image, rot, s, expected_scale=exp, scale_known=known)
+            for rot in rotations
+            for s, exp, known in scales
+        ]
+
+    @staticmethod
+    def _camera(meta: PhotoMetadata | None, w0: int, h0: int) -> CameraModel | None:
+        if meta is None:
+            return None
+        cam = meta.camera()
+        if cam is None:
+            return None
+        if (cam.width, cam.height) != (w0, h0):  # metadata of another size than the pixels given
+            cam = cam.scaled(w0 / cam.width)
+        return cam
+
+    def extract_view(self, view: View) -> Features:
+        feats = self.extractor.extract(view.image)
+        view.features = _filter_border(feats, view.valid, self.config.border_px)
+        return view.features
+
+    # -- one hypothesis --------------------------------------------------------------------------------------
+    def verify(self, view: View, tile: TileRecord, rank_score: float, nadir_orig: tuple[float, float]) -> Hypothesis:
+        """Full matcher + robust homography between a view and a tile; position and acceptance checks."""
+        hyp = Hypothesis(view, tile, rank_score)
+        f0 = view.features
+        f1 = self.tile_features[tile.id]
+        if f0 is None or len(f0) < 4 or len(f1) < 4:
+            return hyp
+        m = self.matcher.match(f0, f1)
+        hyp.matches = len(m)
+        if len(m) < 4:
+            return hyp
+        p0 = f0.keypoints[m.indices[:, 0]].astype(np.float64)
+        p1 = f1.keypoints[m.indices[:, 1]].astype(np.float64)
+        h, mask = cv2.findHomography(
+            p0, p1, cv2.USAC_MAGSAC, self.config.ransac_px, maxIters=self.config.ransac_iterations, confidence=0.999
+        )
+        if h is None or mask is None:
+            hyp.reason = "degenerate_homography"
+            return hyp
+        inl = mask.ravel().astype(bool)
+        hyp.h, hyp.inlier_mask, hyp.inliers = h, inl, int(inl.sum())
+        hyp.pts_work, hyp.pts_tile = p0, p1
+        nadir_work = project(view.affine, np.array([nadir_orig]))[0]
+        nt = project(h, np.array([nadir_work]))[0]
+        hyp.nadir_tile_px = (float(nt[0]), float(nt[1]))
+        if np.all(np.isfinite(nt)):
+            lon, lat = pixel_to_lonlat(tile.affine, self.manifest.crs, nt[0], nt[1])
+            hyp.lonlat = (float(lon), float(lat))
+            # heading: direction on the ground of the photo's "up" at the nadir pixel
+            up_orig = np.array([[nadir_orig[0], nadir_orig[1] - 0.1 * view.original_size[1]]])
+            up_tile = project(h @ view.affine, up_orig)[0]
+            if np.all(np.isfinite(up_tile)):
+                lon1, lat1 = pixel_to_lonlat(tile.affine, self.manifest.crs, up_tile[0], up_tile[1])
+                az, _, _ = GEOD.inv(float(lon), float(lat), float(lon1), float(lat1))
+                hyp.heading_deg = float(az % 360.0)
+        work_h, work_w = view.image.shape[:2]
+        hyp.reason = check_geometry(
+            self.config.acceptance,
+            inliers=hyp.inliers,
+            matches=hyp.matches,
+            h=h,
+            work_size=(work_w, work_h),
+            expected_scale=view.expected_scale,
+            scale_known=view.scale_known,
+            nadir_tile_px=hyp.nadir_tile_px,
+            tile_size=(tile.width, tile.height),
+        )
+        return hyp
+
+    # -- one photo -------------------------------------------------------------------------------------------
+    def localize(
+        self,
+        image_or_path: np.ndarray | str | Path,
+        metadata: PhotoMetadata | None = None,
+        prior: Prior | None = None,
+        *,
+        filename: str | None = None,
+    ) -> LocalizationResult:
+        """Localize one photo (an RGB array or a file). Never raises for a bad photo: returns a ``no_fix``."""
+        t0 = time.perf_counter()
+        name = filename or (Path(image_or_path).name if isinstance(image_or_path, (str, Path)) else "photo")
+        try:
+            if isinstance(image_or_path, (str, Path)):
+                image, file_meta = load_photo(image_or_path)
+                metadata = metadata or file_meta
+            else:
+                image = np.asarray(image_or_path)
+                if image.ndim == 2:
+                    image = np.repeat(image[..., None], 3, axis=2)
+                if image.ndim != 3 or image.shape[2] < 3 or image.dtype != np.uint8:
+                    raise ImageReadError(f"expected an HxWx3 uint8 RGB image, got {image.shape} {image.dtype}")
+                image = np.ascontiguousarray(image[..., :3])
+        except ImageReadError as exc:
+            return LocalizationResult(
+                name, "no_fix:unreadable_image", message=str(exc), time_s=time.perf_counter() - t0
+            )
+        result = self._localize_image(image, metadata, prior, name)
+        result.time_s = time.perf_counter() - t0
+        return result
+
+    def _localize_image(
+        self, image: np.ndarray, meta: PhotoMetadata | None, prior: Prior | None, name: str
+    ) -> LocalizationResult:
+        cfg = self.config
+        candidates = self.candidate_tiles(prior)
+        if not candidates:
+            return LocalizationResult(name, "no_fix:outside_map", message="the prior region does not meet the map")
+        h0, w0 = image.shape[:2]
+        cam = self._camera(meta, w0, h0)
+        if cam is not None and meta is not None:
+            try:
+                nadir = nadir_pixel(cam, meta.camera_pitch_deg, meta.camera_roll_deg)
+            except InvalidInputError as exc:
+                return LocalizationResult(name, "no_fix:nadir_not_in_view", message=str(exc))
+        else:
+            nadir = (w0 / 2.0, h0 / 2.0)
+        views = self.plan_views(image, meta)
+        ranked: list[tuple[View, TileScore]] = []
+        for view in views:
+            feats = self.extract_view(view)
+            if len(feats) < 4:
+                continue
+            ranked.extend((view, s) for s in self.ranker(feats, candidates))
+        if not ranked:
+            return LocalizationResult(name, "no_fix:few_features", message="no usable keypoints in the photo")
+        ranked.sort(key=lambda vs: -vs[1].score)
+        budget = cfg.top_k if len(views) == 1 else cfg.top_k + min(len(views), 4)
+        picked = [vs for vs in ranked if vs[1].score > 0][:budget]
+        if not picked:
+            return LocalizationResult(name, "no_fix:few_matches", message="no tile shares descriptors with the photo")
+        hyps = [self.verify(v, self.tiles[s.tile], s.score, nadir) for v, s in picked]
+        return self._decide(name, hyps)
+
+    def _decide(self, name: str, hyps: list[Hypothesis]) -> LocalizationResult:
+        cfg = self.config
+        accepted = [h for h in hyps if h.reason is None]
+        pool = accepted or [h for h in hyps if h.lonlat is not None] or hyps
+        best = max(pool, key=lambda h: (h.inliers, h.rank_score))
+        second = 0
+        if best.lonlat is not None:
+            for h in hyps:
+                if h is best or h.lonlat is None or h.reason == "degenerate_homography":
+                    continue
+                d = GEOD.inv(best.lonlat[0], best.lonlat[1], h.lonlat[0], h.lonlat[1])[2]
+                if d > cfg.acceptance.agree_m:
+                    second = max(second, h.inliers)
+        second_ratio = second / best.inliers if best.inliers else 0.0
+        scale_err = float("nan")
+        if best.h is not None:
+            hh, ww = best.view.image.shape[:2]
+            scale_err = footprint_scale(best.h, ww, hh) / best.view.expected_scale
+        ratio = best.inliers / best.matches if best.matches else 0.0
+        conf = confidence(confidence_features(best.inliers, ratio, second_ratio, scale_err, best.rank_score))
+        reason = best.reason
+        if reason is None and second_ratio > cfg.acceptance.max_second_ratio:
+            reason = "ambiguous"
+        if reason is not None:
+            conf = min(conf, 0.0 if reason in ("few_matches", "degenerate_homography") else conf)
+        if reason is None and conf < cfg.min_confidence:
+            reason = "low_confidence"
+        res = LocalizationResult(
+            name,
+            FIX if reason is None else f"no_fix:{reason}",
+            confidence=round(conf, 4),
+            inliers=best.inliers,
+            tile=best.tile.id,
+            matches=best.matches,
+            inlier_ratio=ratio,
+            second_ratio=second_ratio,
+            scale_error=scale_err,
+            rank_score=best.rank_score,
+        )
+        if best.lonlat is not None:
+            res.guess_longitude, res.guess_latitude = best.lonlat
+            res.heading_deg = best.heading_deg
+            if reason is None:
+                res.longitude, res.latitude = best.lonlat
+        if best.h is not None and best.inlier_mask is not None:
+            res.detail = self._detail(best)
+            lon, lat = pixel_to_lonlat(
+                best.tile.affine,
+                self.manifest.crs,
+                res.detail.footprint_tile_px[:, 0],
+                res.detail.footprint_tile_px[:, 1],
+            )
+            if np.all(np.isfinite(lon)) and np.all(np.isfinite(lat)):
+                res.footprint_lonlat = [(float(a), float(b)) for a, b in zip(lon, lat, strict=True)]
+        return res
+
+    @staticmethod
+    def _detail(h: Hypothesis) -> MatchDetail:
+        assert h.h is not None and h.inlier_mask is not None and h.pts_work is not None and h.pts_tile is not None
+        inv = np.linalg.inv(h.view.affine)
+        photo_pts = project(inv, h.pts_work[h.inlier_mask])
+        w0, h0 = h.view.original_size
+        corners = np.array([[0, 0], [w0, 0], [w0, h0], [0, h0]], float)
+        fp = project(h.h @ h.view.affine, corners)
+        return MatchDetail(
+            h.tile.id,
+            photo_pts,
+            h.pts_tile[h.inlier_mask],
+            fp,
+            h.nadir_tile_px or (float("nan"), float("nan")),
+            h.view.rotation_deg,
+        )

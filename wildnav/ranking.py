@@ -1,0 +1,95 @@
+"""Cheap candidate-tile ranking from cached descriptors (no tile is ever re-processed).
+
+:func:`rank_tiles` scores every candidate tile by the number of mutual nearest neighbours between the
+photo's descriptors and the tile's strongest cached descriptors, in one batched matrix product (chunked
+over tiles to bound memory). It takes the candidate tile ids explicitly, so a prior region or a global
+index can narrow or replace the candidate set without touching the localization loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from wildnav.features.base import Features
+
+
+@dataclass(frozen=True)
+class TileScore:
+    """A candidate tile and its ranking score (mutual-nearest-neighbour count)."""
+
+    tile: str
+    score: float
+
+
+class DescriptorIndex:
+    """The strongest ``max_keypoints`` descriptors of every tile, stacked as one (T, K, D) float32 array."""
+
+    def __init__(self, tile_features: Mapping[str, Features], max_keypoints: int = 1024) -> None:
+        self.tile_ids: list[str] = list(tile_features)
+        self.position = {tid: i for i, tid in enumerate(self.tile_ids)}
+        dims = {f.descriptors.shape[1] for f in tile_features.values() if f.descriptors.ndim == 2}
+        self.dim = dims.pop() if len(dims) == 1 else (max(dims) if dims else 1)
+        k = min(max_keypoints, max((len(f) for f in tile_features.values()), default=1)) or 1
+        self.stack = np.zeros((len(self.tile_ids), k, self.dim), np.float32)
+        self.counts = np.zeros(len(self.tile_ids), np.int64)
+        for i, tid in enumerate(self.tile_ids):
+            f = tile_features[tid]
+            if len(f) == 0:
+                continue
+            order = np.argsort(-np.asarray(f.scores, np.float32), kind="stable")[:k]
+            d = np.asarray(f.descriptors[order], np.float32)
+            self.stack[i, : len(order)] = d
+            self.counts[i] = len(order)
+
+    def __len__(self) -> int:
+        return len(self.tile_ids)
+
+
+def mutual_nn_counts(
+    photo_descriptors: np.ndarray,
+    stack: np.ndarray,
+    min_similarity: float = 0.5,
+    chunk_elements: int = 24_000_000,
+) -> np.ndarray:
+    """Mutual-nearest-neighbour counts between (N, D) photo descriptors and each tile of a (T, K, D) stack."""
+    n_tiles, k, dim = stack.shape
+    out = np.zeros(n_tiles, np.int64)
+    if photo_descriptors.shape[0] == 0 or n_tiles == 0:
+        return out
+    p = np.ascontiguousarray(photo_descriptors, np.float32)
+    n = p.shape[0]
+    step = max(1, chunk_elements // max(1, n * k))
+    rows = np.arange(n)
+    for start in range(0, n_tiles, step):
+        block = stack[start : start + step]
+        c = block.shape[0]
+        sim = (p @ block.reshape(c * k, dim).T).reshape(n, c, k)
+        nn_photo = sim.argmax(axis=2)  # (N, c): best tile keypoint for each photo keypoint
+        nn_tile = sim.argmax(axis=0)  # (c, K): best photo keypoint for each tile keypoint
+        best = np.take_along_axis(sim, nn_photo[:, :, None], axis=2)[:, :, 0]
+        back = np.take_along_axis(nn_tile.T, nn_photo, axis=0)  # (N, c): nn_tile[t, nn_photo[i, t]]
+        mutual = (back == rows[:, None]) & (best > min_similarity)
+        out[start : start + c] = mutual.sum(axis=0)
+    return out
+
+
+def rank_tiles(
+    photo: Features,
+    candidates: Sequence[str],
+    index: DescriptorIndex,
+    *,
+    max_photo_keypoints: int = 1024,
+    min_similarity: float = 0.5,
+) -> list[TileScore]:
+    """Score the ``candidates`` tiles for ``photo``; best first. Unknown ids are ignored."""
+    if len(photo) == 0 or not candidates:
+        return [TileScore(t, 0.0) for t in candidates]
+    order = np.argsort(-np.asarray(photo.scores, np.float32), kind="stable")[:max_photo_keypoints]
+    desc = np.asarray(photo.descriptors[order], np.float32)
+    pos = [index.position[t] for t in candidates if t in index.position]
+    counts = mutual_nn_counts(desc, index.stack[pos], min_similarity=min_similarity)
+    scores = [TileScore(index.tile_ids[i], float(c)) for i, c in zip(pos, counts, strict=True)]
+    return sorted(scores, key=lambda s: -s.score)
