@@ -1,0 +1,352 @@
+"""Per-tile feature caches: ``features/<conf>/<tile-id>.npz``, written atomically, validated on every read.
+
+Each ``.npz`` holds ``keypoints`` (N, 2) float32 (original tile pixels, corner-origin), ``scores`` (N,) float32,
+``descriptors`` (N, D) in the configuration's ``descriptor_dtype``, ``image_size`` (2,) int32 ``(w, h)`` and
+``metadata``: a JSON string with the extractor name, its full configuration, the configuration hash, the
+weight file sha256, the wildnav version and the tile's sha256. Caches are data: they load with
+``allow_pickle=False``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wildnav import __version__
+from wildnav.atomic import atomic_open
+from wildnav.errors import CacheCorruptError, CacheMismatchError, ImageReadError
+from wildnav.features.base import Features
+from wildnav.features.registry import CACHE_FORMAT_VERSION, CONFS, config_hash, resolve_conf
+from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
+
+log = logging.getLogger(__name__)
+
+ARRAY_KEYS = ("keypoints", "scores", "descriptors", "image_size", "metadata")
+
+
+class CacheMissingError(CacheMismatchError):
+    """A tile has no feature cache for the requested configuration."""
+
+
+@dataclass(frozen=True)
+class CacheProblem:
+    """One fault found by :func:`verify_caches`."""
+
+    conf: str
+    tile: str
+    kind: str  # missing | corrupt | mismatch | orphan
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.conf}/{self.tile}: {self.kind}: {self.message}"
+
+
+def recompute_hint(folder: MapFolder, conf_name: str, overwrite: bool = True) -> str:
+    """The command that recomputes a map's caches for ``conf_name``."""
+    return f"`tilegen features --map {folder.root} --extractor {conf_name}{' --overwrite' if overwrite else ''}`"
+
+
+def read_tile_image(folder: MapFolder, tile: TileRecord) -> tuple[np.ndarray, np.ndarray]:
+    """A tile GeoTIFF as (HxWx3 uint8 RGB, HxW bool valid mask); unreadable -> :class:`ImageReadError`."""
+    import rasterio
+
+    path = folder.tile_path(tile)
+    try:
+        with rasterio.open(path) as ds:
+            if ds.count < 3:
+                raise ImageReadError(f"tile {path} has {ds.count} band(s), expected RGB")
+            rgb = ds.read([1, 2, 3])
+            valid = ds.dataset_mask() > 0
+    except rasterio.RasterioIOError as exc:
+        raise ImageReadError(f"cannot read tile {path}: {exc}") from exc
+    if rgb.dtype != np.uint8:
+        hi = float(np.nanmax(rgb)) if rgb.size else 1.0
+        rgb = np.clip(rgb.astype(np.float64) * (255.0 / max(hi, 1e-9)), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(np.transpose(rgb, (1, 2, 0))), valid
+
+
+def read_tile_mask(folder: MapFolder, tile: TileRecord) -> np.ndarray:
+    """A tile GeoTIFF's valid-pixel mask (HxW bool)."""
+    import rasterio
+
+    path = folder.tile_path(tile)
+    try:
+        with rasterio.open(path) as ds:
+            return ds.dataset_mask() > 0
+    except rasterio.RasterioIOError as exc:
+        raise ImageReadError(f"cannot read tile {path}: {exc}") from exc
+
+
+def cache_metadata(extractor: Any, tile: TileRecord, n: int) -> dict[str, Any]:
+    """The metadata entry stored with a cache."""
+    return {
+        "cache_format": CACHE_FORMAT_VERSION,
+        "extractor": extractor.name,
+        "conf": extractor.conf,
+        "config_hash": extractor.config_hash,
+        "weights_sha256": extractor.weights_sha256,
+        "wildnav_version": __version__,
+        "tile_id": tile.id,
+        "tile_sha256": tile.sha256,
+        "num_keypoints": int(n),
+        "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    }
+
+
+def save_features(path: Path, features: Features, metadata: dict[str, Any], descriptor_dtype: str) -> Path:
+    """Write one cache file atomically."""
+    arrays = {
+        "keypoints": np.ascontiguousarray(features.keypoints, np.float32).reshape(-1, 2),
+        "scores": np.ascontiguousarray(features.scores, np.float32).reshape(-1),
+        "descriptors": np.ascontiguousarray(features.descriptors, descriptor_dtype),
+        "image_size": np.asarray(features.image_size, np.int32).reshape(2),
+        "metadata": np.array(json.dumps(metadata, sort_keys=True)),
+    }
+    with atomic_open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+    return path
+
+
+def load_cache_file(path: Path) -> tuple[Features, dict[str, Any]]:
+    """Read and structurally check one cache file; any fault is a :class:`CacheCorruptError`."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in ARRAY_KEYS if k not in z.files]
+            if missing:
+                raise CacheCorruptError(f"feature cache {path} lacks {', '.join(missing)}")
+            data = {k: z[k] for k in ARRAY_KEYS}
+        meta = json.loads(str(data["metadata"]))
+    except CacheCorruptError:
+        raise
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+        raise CacheCorruptError(f"feature cache {path} is unreadable ({exc.__class__.__name__}: {exc})") from exc
+    kps, scores, desc, size = data["keypoints"], data["scores"], data["descriptors"], data["image_size"]
+    n = kps.shape[0] if kps.ndim == 2 else -1
+    if (
+        not isinstance(meta, dict)
+        or kps.ndim != 2
+        or kps.shape[1] != 2
+        or kps.dtype != np.float32
+        or scores.shape != (n,)
+        or desc.ndim != 2
+        or desc.shape[0] != n
+        or desc.dtype not in (np.float16, np.float32)
+        or size.shape != (2,)
+        or meta.get("num_keypoints", n) != n
+    ):
+        raise CacheCorruptError(f"feature cache {path} has inconsistent arrays")
+    feats = Features(kps, scores.astype(np.float32), desc.astype(np.float32), (int(size[0]), int(size[1])))
+    return feats, meta
+
+
+def _check_identity(
+    path: Path, meta: dict[str, Any], tile: TileRecord, chash: str, wsha: str | None, hint: str
+) -> None:
+    if meta.get("config_hash") != chash:
+        raise CacheMismatchError(
+            f"feature cache {path} was made with another configuration (hash {meta.get('config_hash')}, "
+            f"expected {chash}); recompute it with {hint}"
+        )
+    if wsha is not None and meta.get("weights_sha256") != wsha:
+        raise CacheMismatchError(
+            f"feature cache {path} was made with other weights (sha256 {str(meta.get('weights_sha256'))[:12]}, "
+            f"expected {wsha[:12]}); recompute it with {hint}"
+        )
+    if meta.get("tile_sha256") != tile.sha256:
+        raise CacheMismatchError(
+            f"feature cache {path} belongs to another version of tile {tile.id} (tile checksum differs); "
+            f"recompute it with {hint}"
+        )
+
+
+def write_tile_features(
+    folder: MapFolder,
+    tile: TileRecord,
+    extractor: Any,
+    image: np.ndarray | None = None,
+    *,
+    mask: np.ndarray | None = None,
+) -> Path:
+    """Extract ``tile``'s features (reading its GeoTIFF unless ``image`` is given) and cache them atomically.
+
+    Keypoints in masked (nodata) pixels are dropped. Sets ``tile.keypoints[extractor.name]``.
+    Raises :class:`ImageReadError` when the tile cannot be read.
+    """
+    if image is None:
+        image, file_mask = read_tile_image(folder, tile)
+        mask = file_mask if mask is None else mask
+    elif mask is None and tile.valid_fraction < 1.0 and folder.tile_path(tile).is_file():
+        mask = read_tile_mask(folder, tile)
+    if mask is not None and mask.all():
+        mask = None
+    feats = extractor.extract(image, mask=mask)
+    path = folder.cache_path(extractor.name, tile.id)
+    save_features(path, feats, cache_metadata(extractor, tile, len(feats)), extractor.conf["descriptor_dtype"])
+    tile.keypoints[extractor.name] = len(feats)
+    return path
+
+
+def read_tile_features(folder: MapFolder, tile: TileRecord, extractor: Any) -> Features:
+    """The validated cached features of ``tile`` for ``extractor``.
+
+    Raises :class:`CacheMissingError` (no file), :class:`CacheCorruptError` (unreadable) or
+    :class:`CacheMismatchError` (other configuration, weights or tile), each naming the command that fixes it.
+    """
+    path = folder.cache_path(extractor.name, tile.id)
+    try:
+        feats, meta = load_cache_file(path)
+    except FileNotFoundError:
+        raise CacheMissingError(
+            f"tile {tile.id} has no {extractor.name} feature cache ({path}); compute it with "
+            f"{recompute_hint(folder, extractor.name, overwrite=False)}"
+        ) from None
+    except CacheCorruptError as exc:
+        raise CacheCorruptError(f"{exc}; recompute it with {recompute_hint(folder, extractor.name, False)}") from None
+    hint = recompute_hint(folder, extractor.name)
+    _check_identity(path, meta, tile, extractor.config_hash, extractor.weights_sha256, hint)
+    if feats.image_size != (tile.width, tile.height):
+        raise CacheMismatchError(f"feature cache {path} is for a {feats.image_size} image, tile is "
+                                 f"{tile.width}x{tile.height}; recompute it with {hint}")
+    if feats.descriptors.shape[1] != extractor.descriptor_dim:
+        raise CacheCorruptError(f"feature cache {path} has {feats.descriptors.shape[1]}-D descriptors, "
+                                f"expected {extractor.descriptor_dim}")
+    return feats
+
+
+def load_map_features(
+    folder: MapFolder, manifest: MapManifest, extractor: Any, *, workers: int = 4
+) -> dict[str, Features]:
+    """Every tile's validated features for ``extractor`` (flight time: nothing is recomputed).
+
+    Any missing, corrupt or mismatched cache raises (the first one found, with the command that fixes it).
+    """
+    tiles = list(manifest.tiles)
+    if not tiles:
+        return {}
+    with ThreadPoolExecutor(max_workers=max(1, min(workers, len(tiles)))) as pool:
+        feats = list(pool.map(lambda t: read_tile_features(folder, t, extractor), tiles))
+    return {t.id: f for t, f in zip(tiles, feats, strict=True)}
+
+
+def expected_identity(conf_name: str) -> tuple[str, str | None] | None:
+    """(config hash, weights sha256 or None when unknown here) of the registry's ``conf_name``, or None."""
+    if conf_name not in CONFS:
+        return None
+    conf = resolve_conf(conf_name)
+    wsha: str | None = None
+    try:
+        from wildnav.features.weights import find_weights, weights_sha256
+
+        key = {"aliked": conf.get("variant"), "disk": "disk-depth", "superpoint": "superpoint"}.get(conf["model"])
+        if conf["model"] == "sift":
+            wsha = ""
+        elif key is not None and (p := find_weights(key)) is not None and p.is_file():
+            wsha = weights_sha256(p)
+    except OSError:
+        wsha = None
+    return config_hash(conf), wsha
+
+
+def cache_status(folder: MapFolder, tile: TileRecord, extractor: Any) -> str:
+    """``ok``, ``missing``, ``corrupt`` or ``mismatch`` for one tile's cache."""
+    try:
+        read_tile_features(folder, tile, extractor)
+    except CacheMissingError:
+        return "missing"
+    except CacheCorruptError:
+        return "corrupt"
+    except CacheMismatchError:
+        return "mismatch"
+    return "ok"
+
+
+def verify_caches(folder: MapFolder, manifest: MapManifest) -> list[CacheProblem]:
+    """Check every feature cache of the map: readable, of its tile's checksum and of one configuration.
+
+    A configuration folder listed in ``map.json`` ``features`` must hold a cache for every tile; caches of a
+    registry configuration must match its current hash (and weights, where they are installed here).
+    """
+    problems: list[CacheProblem] = []
+    root = folder.root / "features"
+    names = set(manifest.features)
+    if root.is_dir():
+        names |= {p.name for p in root.iterdir() if p.is_dir()}
+    tile_ids = {t.id for t in manifest.tiles}
+    for name in sorted(names):
+        summary = manifest.features.get(name, {})
+        declared_hash = summary.get("config_hash")
+        expected = expected_identity(name)
+        hint = recompute_hint(folder, name)
+        hashes: set[str] = set()
+        for tile in manifest.tiles:
+            path = folder.cache_path(name, tile.id)
+            if not path.exists():
+                if name in manifest.features:
+                    problems.append(CacheProblem(name, tile.id, "missing", f"{path} is missing; run {hint}"))
+                continue
+            try:
+                feats, meta = load_cache_file(path)
+            except CacheCorruptError as exc:
+                problems.append(CacheProblem(name, tile.id, "corrupt", f"{exc}; run {hint}"))
+                continue
+            stored_conf = meta.get("conf")
+            if not isinstance(stored_conf, dict) or config_hash(stored_conf) != meta.get("config_hash"):
+                problems.append(CacheProblem(name, tile.id, "corrupt", f"{path} metadata hash does not match its conf"))
+                continue
+            chash = declared_hash or (expected[0] if expected else meta["config_hash"])
+            wsha = expected[1] if expected and chash == expected[0] else None
+            try:
+                _check_identity(path, meta, tile, chash, wsha, hint)
+                if feats.image_size != (tile.width, tile.height):
+                    raise CacheMismatchError(f"{path} is for a {feats.image_size} image, tile is "
+                                             f"{tile.width}x{tile.height}; run {hint}")
+            except CacheMismatchError as exc:
+                problems.append(CacheProblem(name, tile.id, "mismatch", str(exc)))
+                continue
+            hashes.add(str(meta["config_hash"]))
+        if expected and hashes and hashes != {expected[0]}:
+            problems.append(CacheProblem(name, "*", "mismatch", f"caches in features/{name} were made with another "
+                                         f"configuration than this wildnav's {name!r}; run {hint}"))
+        conf_dir = folder.features_dir(name)
+        if conf_dir.is_dir():
+            for p in sorted(conf_dir.glob("*.npz")):
+                if p.stem not in tile_ids and not p.name.startswith("."):
+                    problems.append(CacheProblem(name, p.stem, "orphan", f"{p} belongs to no tile of the map"))
+    return problems
+
+
+def features_summary(manifest: MapManifest, extractor: Any) -> dict[str, Any]:
+    """The ``map.json`` ``features`` entry for ``extractor`` from the tiles' keypoint counts."""
+    counts = [t.keypoints[extractor.name] for t in manifest.tiles if extractor.name in t.keypoints]
+    arr = np.asarray(counts, np.int64) if counts else np.zeros(0, np.int64)
+    return {
+        "model": extractor.conf["model"],
+        "config_hash": extractor.config_hash,
+        "weights_sha256": extractor.weights_sha256,
+        "conf": extractor.conf,
+        "tiles_cached": len(counts),
+        "tiles_total": len(manifest.tiles),
+        "keypoints_total": int(arr.sum()),
+        "keypoints_min": int(arr.min()) if len(arr) else 0,
+        "keypoints_mean": round(float(arr.mean()), 1) if len(arr) else 0.0,
+        "keypoints_max": int(arr.max()) if len(arr) else 0,
+        "tiles_without_keypoints": int((arr == 0).sum()),
+        "updated": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    }
+
+
+def update_features_summary(folder: MapFolder, manifest: MapManifest, extractor: Any, *, save: bool = True) -> None:
+    """Record ``extractor``'s summary in ``manifest.features`` (and save ``map.json`` via MapFolder.save)."""
+    manifest.features[extractor.name] = features_summary(manifest, extractor)
+    if save:
+        folder.save(manifest)
