@@ -1,0 +1,727 @@
+"""Plan and build a map folder, one output tile at a time.
+
+``plan_build`` turns the request into a :class:`BuildPlan` of small picklable :class:`TileTask` values;
+``run_tile_task`` is a pure function (task in, :class:`TileResult` out) that renders and writes one tile
+atomically and can run in any process; ``build_map`` orchestrates: checks the output folder, skips tiles
+already complete, runs the tasks (in-process or in a process pool) and is the only writer of ``map.json``.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import shutil
+import time
+from collections.abc import Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from affine import Affine
+from pyproj import CRS
+
+import tilegen
+from tilegen.grid import OutputGrid, bbox_to_crs, crs_to_bbox, intersects, make_grid
+from tilegen.http import DEFAULT_CACHE_DIR, FetchConfig, install_process_limiters
+from tilegen.providers import Provider, load_providers
+from tilegen.render import render_raster
+from tilegen.sources import SourceSpec, native_ground_gsd, parse_source, raster_bounds_in
+from tilegen.tiffio import write_tile_tiff
+from tilegen.xyz import output_tile_xyz, render_remote
+from wildnav.atomic import is_partial, write_text_atomic
+from wildnav.errors import InvalidInputError, MapMismatchError, SourceError, WildnavError
+from wildnav.geo import LngLatBbox, utm_crs_for, validate_bbox, xyz_ground_gsd, zoom_for_gsd
+from wildnav.mapfolder import (
+    ATTRIBUTION_NAME,
+    MapFolder,
+    MapManifest,
+    TileRecord,
+    settings_hash,
+    sha256_file,
+    tile_id,
+)
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TILE_SIZE = (1400, 1200)
+DEFAULT_MAX_SOURCE_TILES = 5000
+EST_SOURCE_TILE_BYTES = 20_000  # typical 256 px JPEG
+MANIFEST_SAVE_EVERY_S = 2.0
+RESAMPLING_DEFAULT = "bilinear"
+
+
+# ----------------------------------------------------------------------------------------------- values
+@dataclass(frozen=True)
+class TileTask:
+    """Everything a worker in any process needs to render and write one output tile (no live objects)."""
+
+    map_dir: str
+    tile_id: str
+    row: int
+    col: int
+    width: int
+    height: int
+    transform: tuple[float, float, float, float, float, float]
+    crs: str
+    sources: tuple[SourceSpec, ...]
+    raster_files: tuple[tuple[int, ...], ...]  # per source: indexes of its files touching this tile
+    zoom: int | None
+    resampling: str
+    fetch: FetchConfig
+    features: str = "none"
+    copyright: str = ""
+    source_tiles: int = 0  # remote source tiles this tile needs (planning estimate)
+
+
+@dataclass
+class TileResult:
+    """What ``run_tile_task`` did with one tile."""
+
+    tile_id: str
+    status: str  # "written", "empty" (no valid pixel, nothing written) or "missing" (a source failed)
+    record: TileRecord | None = None
+    message: str = ""
+    fetched: int = 0
+    from_cache: int = 0
+    holes: int = 0
+    seconds: float = 0.0
+
+
+@dataclass
+class BuildPlan:
+    """The planned build: grid, tasks, and the settings that define the map."""
+
+    out: Path
+    bbox: LngLatBbox
+    grid: OutputGrid
+    sources: tuple[SourceSpec, ...]
+    tasks: list[TileTask]
+    empty: list[str]  # grid cells no source covers (never written)
+    zoom: int | None
+    gsd: float
+    settings: dict[str, Any]
+    settings_hash: str
+    source_tiles: int  # distinct remote source tiles to fetch (0 for local rasters)
+    features: str = "none"
+
+    @property
+    def bytes_estimate(self) -> int:
+        """Rough download size (remote source tiles) plus output size (about 1.5 bytes per pixel)."""
+        out = len(self.tasks) * self.grid.tile_width * self.grid.tile_height * 3 // 2
+        return self.source_tiles * EST_SOURCE_TILE_BYTES + out
+
+    def summary(self) -> dict[str, Any]:
+        g = self.grid
+        return {
+            "out": str(self.out),
+            "bbox": list(self.bbox),
+            "crs": g.crs,
+            "gsd_m": self.gsd,
+            "zoom": self.zoom,
+            "tile_size_px": [g.tile_width, g.tile_height],
+            "grid": [g.rows, g.cols],
+            "output_tiles": len(self.tasks),
+            "empty_cells": len(self.empty),
+            "source_tiles": self.source_tiles,
+            "bytes_estimate": self.bytes_estimate,
+            "sources": [s.describe() for s in self.sources],
+        }
+
+
+@dataclass
+class BuildReport:
+    """The outcome of ``build_map``."""
+
+    map_dir: Path
+    tiles_written: int = 0
+    tiles_skipped: int = 0
+    tiles_empty: int = 0
+    missing: list[str] = field(default_factory=list)
+    complete: bool = False
+    planned: int = 0
+    fetched: int = 0
+    from_cache: int = 0
+    holes: int = 0
+    seconds: float = 0.0
+    messages: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def tiles_per_s(self) -> float:
+        return self.tiles_written / self.seconds if self.seconds > 0 else 0.0
+
+
+# ----------------------------------------------------------------------------------------------- planning
+def _union_bbox(specs: Iterable[SourceSpec]) -> LngLatBbox:
+    boxes = [crs_to_bbox(f.bounds, CRS.from_wkt(f.crs)) for s in specs for f in s.files]
+    return validate_bbox(
+        LngLatBbox(min(b.west for b in boxes), min(b.south for b in boxes), max(b.east for b in boxes),
+                   max(b.north for b in boxes))
+    )  # fmt: skip
+
+
+def _features_api() -> Any:
+    """The ``wildnav.features`` modules once the features package provides its cache API, else None."""
+    try:
+        from wildnav import features as feat_mod
+        from wildnav.features import cache as cache_mod
+    except ImportError:
+        return None
+    if not (hasattr(feat_mod, "get_extractor") and hasattr(cache_mod, "write_tile_features")):
+        return None
+    return feat_mod, cache_mod
+
+
+def _check_features(name: str) -> str:
+    name = (name or "none").lower()
+    if name == "none":
+        return name
+    api = _features_api()
+    if api is None:
+        raise InvalidInputError(
+            f"--features {name}: feature extraction is not available in this install yet; use --features none"
+        )
+    feat_mod, _ = api
+    if hasattr(feat_mod, "resolve_conf"):
+        feat_mod.resolve_conf(name)  # unknown names raise InvalidInputError with the known ones
+    return name
+
+
+def plan_build(
+    sources: list[str],
+    out: str | Path,
+    *,
+    bbox: LngLatBbox | None = None,
+    gsd: float | None = None,
+    zoom: int | None = None,
+    tile_size: tuple[int, int] = DEFAULT_TILE_SIZE,
+    overlap: float = 0.25,
+    crs: str | None = None,
+    features: str = "none",
+    offline: bool = False,
+    tms: bool = False,
+    providers: str | Path | dict[str, Provider] | None = None,
+    cache_dir: str | Path | None = None,
+    user_agent: str | None = None,
+    resampling: str = RESAMPLING_DEFAULT,
+    timeout: float = 20.0,
+    retries: int = 5,
+    backoff: float = 0.5,
+    max_connections: int | None = None,
+    placeholders: tuple[str, ...] = (),
+    allow_restricted: bool = False,
+    **_ignored: Any,
+) -> BuildPlan:
+    """Work out the output grid and one task per output tile; reads only raster headers, fetches nothing."""
+    if not sources:
+        raise InvalidInputError("at least one --source is needed")
+    if resampling not in ("nearest", "bilinear", "cubic"):
+        raise InvalidInputError(f"resampling must be nearest, bilinear or cubic, got {resampling!r}")
+    features = _check_features(features)
+    registry = providers if isinstance(providers, dict) else load_providers(providers)
+    specs = tuple(
+        parse_source(s, registry, tms=tms, allow_restricted=allow_restricted, placeholders=placeholders)
+        for s in sources
+    )
+    rasters = [s for s in specs if s.kind == "raster"]
+    remote = [s for s in specs if s.is_remote]
+    from_rasters = bbox is None
+    if bbox is None:
+        if remote:
+            raise InvalidInputError("--bbox is required when a source is a tile server")
+        bbox = _union_bbox(rasters)
+    bbox = validate_bbox(bbox)
+    lon_c, lat_c = bbox.center
+    try:
+        out_crs = CRS.from_user_input(crs) if crs else utm_crs_for(lon_c, lat_c)
+    except Exception as exc:  # pyproj.exceptions.CRSError
+        raise InvalidInputError(f"--crs {crs!r} is not a CRS pyproj knows: {exc}") from exc
+    if not out_crs.is_projected:
+        raise InvalidInputError(f"--crs must be a projected CRS in metres, got {crs!r}")
+    if from_rasters:  # the rasters' own footprint, not the (larger) footprint of their lon/lat box
+        fps = [raster_bounds_in(f, out_crs) for s in rasters for f in s.files]
+        bounds = (min(b[0] for b in fps), min(b[1] for b in fps), max(b[2] for b in fps), max(b[3] for b in fps))
+    else:
+        bounds = bbox_to_crs(bbox, out_crs)
+
+    # which raster files touch the bbox at all
+    footprints = {
+        id(s): [raster_bounds_in(f, out_crs) for f in s.files] for s in rasters
+    }
+    if rasters and not remote and not any(intersects(fp, bounds) for fps in footprints.values() for fp in fps):
+        raise InvalidInputError(f"bbox {tuple(round(v, 6) for v in bbox)} is outside every source raster")
+
+    max_zoom = min((s.max_zoom for s in remote), default=23)
+    if zoom is not None:
+        if not 0 <= zoom <= 30:
+            raise InvalidInputError(f"--zoom must be in 0..30, got {zoom}")
+        if remote and zoom > max_zoom:
+            raise InvalidInputError(f"--zoom {zoom} is above the provider's maximum zoom {max_zoom}")
+    if gsd is None:
+        touching = [
+            f for s in rasters for f, fp in zip(s.files, footprints[id(s)], strict=True) if intersects(fp, bounds)
+        ]
+        if touching:
+            gsd = min(native_ground_gsd(f, out_crs) for f in touching)
+            gsd = max(round(gsd, 4), 1e-4)
+        elif zoom is not None:
+            gsd = round(xyz_ground_gsd(zoom, lat_c), 4)
+        elif remote and any(s.provider for s in remote):
+            zoom = max_zoom
+            gsd = round(xyz_ground_gsd(zoom, lat_c), 4)
+        else:
+            raise InvalidInputError("a tile-server source needs --gsd METRES or --zoom Z")
+    if gsd <= 0:
+        raise InvalidInputError(f"--gsd must be positive, got {gsd}")
+    if remote and zoom is None:
+        zoom = zoom_for_gsd(gsd, lat_c, max_zoom=30)
+        if zoom > max_zoom:
+            raise InvalidInputError(
+                f"--gsd {gsd} needs zoom {zoom}, above the provider's maximum zoom {max_zoom} "
+                f"(finest there: {xyz_ground_gsd(max_zoom, lat_c):.3f} m)"
+            )
+
+    anchor = (0.0, 0.0)
+    for f in (f for s in rasters for f in s.files):
+        if CRS.from_wkt(f.crs) == out_crs and abs(f.res[0] - gsd) < 1e-9 and abs(f.res[1] - gsd) < 1e-9:
+            anchor = (f.bounds[0], f.bounds[3])  # keep the first such raster's pixel grid: no resampling
+            break
+    grid = make_grid(bounds, out_crs, gsd, tile_size, overlap, anchor=anchor)
+
+    fetch = FetchConfig(
+        cache_dir=str(Path(cache_dir).expanduser()) if cache_dir else str(DEFAULT_CACHE_DIR),
+        offline=offline,
+        user_agent=user_agent or tilegen.USER_AGENT,
+        timeout=timeout,
+        retries=retries,
+        backoff=backoff,
+        max_connections=max_connections,
+    )
+    copyright_text = "; ".join(s.attribution for s in specs if s.attribution)
+    tasks: list[TileTask] = []
+    empty: list[str] = []
+    all_xyz: set[tuple[int, int, int]] = set()
+    for row, col in grid.cells():
+        tb = grid.tile_bounds(row, col)
+        per_source = tuple(
+            tuple(i for i, fp in enumerate(footprints[id(s)]) if intersects(fp, tb)) if s.kind == "raster" else ()
+            for s in specs
+        )
+        if not remote and not any(per_source):
+            empty.append(tile_id(row, col))
+            continue
+        n_src = 0
+        if remote:
+            tiles = output_tile_xyz(grid.crs, grid.tile_transform(row, col), grid.tile_width, grid.tile_height, zoom)
+            all_xyz.update(tiles)
+            n_src = len(tiles)
+        tasks.append(
+            TileTask(
+                map_dir=str(Path(out)),
+                tile_id=tile_id(row, col),
+                row=row,
+                col=col,
+                width=grid.tile_width,
+                height=grid.tile_height,
+                transform=tuple(grid.tile_transform(row, col))[:6],  # type: ignore[arg-type]
+                crs=grid.crs,
+                sources=specs,
+                raster_files=per_source,
+                zoom=zoom if remote else None,
+                resampling=resampling,
+                fetch=fetch,
+                features=features,
+                copyright=copyright_text,
+                source_tiles=n_src,
+            )
+        )
+    settings = {
+        "format_version": 1,
+        "sources": [s.text for s in specs],
+        "tms": [s.tms for s in specs],
+        "bbox": [round(v, 9) for v in bbox],
+        "crs": grid.crs,
+        "gsd_m": gsd,
+        "zoom": zoom if remote else None,
+        "tile_size_px": [grid.tile_width, grid.tile_height],
+        "overlap": overlap,
+        "resampling": resampling,
+        "features": features,
+        "grid_origin": [grid.origin_x, grid.origin_y],
+    }
+    return BuildPlan(
+        out=Path(out),
+        bbox=bbox,
+        grid=grid,
+        sources=specs,
+        tasks=tasks,
+        empty=empty,
+        zoom=zoom if remote else None,
+        gsd=gsd,
+        settings=settings,
+        settings_hash=settings_hash(settings),
+        source_tiles=len(all_xyz),
+        features=features,
+    )
+
+
+# ----------------------------------------------------------------------------------------------- one tile
+def run_tile_task(task: TileTask) -> TileResult:
+    """Render, write and describe one output tile. Pure and picklable: safe in any worker process.
+
+    Raises only for fatal source errors (e.g. a server that forbids access); a tile that cannot be
+    completed because some source tiles failed comes back with status ``"missing"``.
+    """
+    t0 = time.perf_counter()
+    transform = Affine(*task.transform)
+    folder = MapFolder(task.map_dir)
+    rgb = np.zeros((3, task.height, task.width), np.uint8)
+    valid = np.zeros((task.height, task.width), bool)
+    stats = {"fetched": 0, "from_cache": 0, "holes": 0}
+    for spec, file_idx in zip(task.sources, task.raster_files, strict=True):
+        if spec.kind == "raster":
+            if not file_idx:
+                continue
+            files = [spec.files[i] for i in file_idx]
+            s_rgb, s_valid = render_raster(files, task.crs, transform, task.width, task.height, task.resampling)
+        else:
+            try:
+                s_rgb, s_valid, st = render_remote(
+                    spec, task.zoom, task.crs, transform, task.width, task.height, task.resampling, task.fetch
+                )
+            except SourceError as exc:
+                if getattr(exc, "fatal", False):
+                    raise
+                return TileResult(task.tile_id, "missing", message=str(exc), seconds=time.perf_counter() - t0)
+            for k in stats:
+                stats[k] += st.get(k, 0)
+        fill = s_valid & ~valid
+        rgb[:, fill] = s_rgb[:, fill]
+        valid |= fill
+        if valid.all():
+            break
+    path = folder.tile_path(task.tile_id)
+    frac = float(valid.mean())
+    if frac == 0.0:
+        path.unlink(missing_ok=True)
+        return TileResult(task.tile_id, "empty", seconds=time.perf_counter() - t0, **stats)
+    write_tile_tiff(
+        path, rgb, valid, transform, task.crs, description=f"wildnav map tile {task.tile_id}", copyright=task.copyright
+    )
+    record = TileRecord(
+        id=task.tile_id,
+        file=str(path.relative_to(folder.root)),
+        row=task.row,
+        col=task.col,
+        width=task.width,
+        height=task.height,
+        transform=task.transform,
+        corners=TileRecord.corners_for(transform, task.crs, task.width, task.height),
+        valid_fraction=round(frac, 6),
+        sha256=sha256_file(path),
+    )
+    if task.features != "none":
+        _write_features(folder, record, task.features, rgb, valid)
+    return TileResult(task.tile_id, "written", record=record, seconds=time.perf_counter() - t0, **stats)
+
+
+def _write_features(folder: MapFolder, record: TileRecord, name: str, rgb: np.ndarray, valid: np.ndarray) -> None:
+    """Compute and cache the tile's features (sets ``record.keypoints``)."""
+    feat_mod, cache_mod = _features_api()
+    extractor = feat_mod.get_extractor(name)
+    image = np.ascontiguousarray(rgb.transpose(1, 2, 0))
+    cache_mod.write_tile_features(folder, record, extractor, image, mask=valid)
+
+
+def _features_complete(folder: MapFolder, record: TileRecord, features: str) -> bool:
+    """Whether a tile's feature cache for ``features`` is present and valid for this tile and configuration."""
+    if features == "none":
+        return True
+    feat_mod, cache_mod = _features_api()
+    return bool(cache_mod.cache_status(folder, record, feat_mod.get_extractor(features)) == "ok")
+
+
+# ----------------------------------------------------------------------------------------------- orchestration
+def _now() -> str:
+    return datetime.now(timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+
+
+def _prepare_folder(plan: BuildPlan, overwrite: bool) -> tuple[MapFolder, MapManifest | None]:
+    """Check the output folder; return the previous manifest when it holds this same map."""
+    folder = MapFolder(plan.out)
+    root = folder.root
+    if root.exists() and not root.is_dir():
+        raise InvalidInputError(f"output {root} exists and is not a folder")
+    previous: MapManifest | None = None
+    if folder.exists():
+        try:
+            previous = folder.load()
+        except WildnavError:
+            if not overwrite:
+                raise
+            previous = None
+        if previous is not None and previous.settings_hash != plan.settings_hash:
+            if not overwrite:
+                changed = sorted(
+                    k for k in set(previous.settings) | set(plan.settings)
+                    if previous.settings.get(k) != plan.settings.get(k)
+                )  # fmt: skip
+                raise MapMismatchError(
+                    f"{root} holds a map built with different settings ({', '.join(changed) or 'settings hash'}); "
+                    "use another --out or --overwrite"
+                )
+            previous = None
+        if overwrite and previous is None:
+            _clear_map(folder)
+    elif not overwrite and root.is_dir() and any(p for p in root.iterdir() if not p.name.startswith(".")):
+        raise MapMismatchError(f"output folder {root} is not empty and holds no map.json; use another --out")
+    folder.tiles_dir.mkdir(parents=True, exist_ok=True)
+    for p in folder.tiles_dir.iterdir():  # leftovers of an interrupted atomic write
+        if is_partial(p):
+            p.unlink(missing_ok=True)
+    return folder, previous
+
+
+def _clear_map(folder: MapFolder) -> None:
+    """Remove a previous map's files (only the parts tilegen writes)."""
+    for name in ("tiles", "features"):
+        shutil.rmtree(folder.root / name, ignore_errors=True)
+    for name in ("map.json", "map.csv", ATTRIBUTION_NAME, "preview.png"):
+        (folder.root / name).unlink(missing_ok=True)
+
+
+def attribution_text(plan: BuildPlan) -> str:
+    """The text of ``ATTRIBUTION.txt``."""
+    lines = [f"Map {plan.out.name} built by tilegen {tilegen.__version__}.", "", "Imagery sources:"]
+    for s in plan.sources:
+        lines.append(f"- {s.describe()['source']}")
+        lines.append(f"  attribution: {s.attribution or '(none given; check the source terms)'}")
+        lines.append(f"  licence: {s.licence or '(not recorded)'}")
+        if s.kind == "raster":
+            lines.append(f"  files: {len(s.files)} local raster(s)")
+    lines.append("")
+    lines.append("The imagery keeps its own licence; redistribute this map only where it allows.")
+    return "\n".join(lines) + "\n"
+
+
+def _manifest(plan: BuildPlan, records: dict[str, TileRecord], missing: list[str], created: str) -> MapManifest:
+    g = plan.grid
+    grid_json = g.to_json()
+    grid_json["empty"] = sorted(plan.empty)
+    manifest = MapManifest(
+        name=plan.out.resolve().name,
+        crs=g.crs,
+        gsd_m=plan.gsd,
+        tile_width=g.tile_width,
+        tile_height=g.tile_height,
+        overlap=plan.settings["overlap"],
+        bbox=plan.bbox,
+        sources=[s.describe() for s in plan.sources],
+        settings=plan.settings,
+        settings_hash=plan.settings_hash,
+        tool_version=f"tilegen {tilegen.__version__}",
+        created=created,
+        updated=_now(),
+        complete=not missing,
+        missing=sorted(missing),
+        grid=grid_json,
+        tiles=[records[k] for k in sorted(records)],
+    )
+    if plan.features != "none":
+        feat_mod, cache_mod = _features_api()
+        extractor = feat_mod.get_extractor(plan.features)
+        manifest.features[extractor.name] = cache_mod.features_summary(manifest, extractor)
+    return manifest
+
+
+def _tile_is_complete(folder: MapFolder, rec: TileRecord, features: str) -> bool:
+    path = folder.tile_path(rec)
+    return path.is_file() and sha256_file(path) == rec.sha256 and _features_complete(folder, rec, features)
+
+
+def _run_serial(tasks: list[TileTask]) -> Iterator[TileResult]:
+    for task in tasks:
+        yield run_tile_task(task)
+
+
+def _pool_init(limits: dict[str, Any]) -> None:
+    install_process_limiters(limits)
+
+
+def _run_executor(tasks: list[TileTask], ex: Any, window: int) -> Iterator[TileResult]:
+    """Run tasks on a ``concurrent.futures``-style executor with at most ``window`` in flight (bounded memory)."""
+    pending: set[Future[TileResult]] = set()
+    it = iter(tasks)
+    try:
+        while True:
+            while len(pending) < window:
+                task = next(it, None)
+                if task is None:
+                    break
+                pending.add(ex.submit(run_tile_task, task))
+            if not pending:
+                break
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                yield fut.result()
+    except BaseException:
+        for fut in pending:
+            fut.cancel()
+        raise
+
+
+def _run_pool(tasks: list[TileTask], workers: int) -> Iterator[TileResult]:
+    """Run tasks in a local process pool; the per-host HTTP caps are shared by every worker process."""
+    ctx = multiprocessing.get_context("spawn" if os.name != "posix" else "fork")
+    hosts: dict[str, int] = {}
+    for t in tasks[:1]:
+        for s in t.sources:
+            if s.is_remote:
+                hosts[s.host] = t.fetch.max_connections or s.max_connections
+    limits = {h: ctx.BoundedSemaphore(n) for h, n in hosts.items()}
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_pool_init, initargs=(limits,)) as ex:
+        yield from _run_executor(tasks, ex, 2 * workers)
+
+
+class _Progress:
+    """tqdm on a terminal, plain log-style lines otherwise."""
+
+    def __init__(self, total: int, enabled: bool, desc: str = "tiles") -> None:
+        import sys
+
+        self.total, self.n, self.enabled = total, 0, enabled
+        self.bar = None
+        self.tty = enabled and sys.stderr.isatty()
+        self.last = 0.0
+        if self.tty:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=desc, unit="tile", dynamic_ncols=True)
+
+    def update(self, status: str) -> None:
+        self.n += 1
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix_str(status, refresh=False)
+        elif self.enabled:
+            now = time.monotonic()
+            if now - self.last >= 5.0 or self.n == self.total:
+                self.last = now
+                import sys
+
+                print(f"tilegen: {self.n}/{self.total} tiles", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def build_map(
+    sources: list[str],
+    out: Path,
+    *,
+    bbox: LngLatBbox | None = None,
+    gsd: float | None = None,
+    zoom: int | None = None,
+    tile_size: tuple[int, int] = DEFAULT_TILE_SIZE,
+    overlap: float = 0.25,
+    crs: str | None = None,
+    features: str = "none",
+    resume: bool = False,
+    overwrite: bool = False,
+    offline: bool = False,
+    workers: int = 1,
+    max_missing: int = 0,
+    progress: bool = False,
+    yes: bool = True,
+    max_source_tiles: int = DEFAULT_MAX_SOURCE_TILES,
+    plan: BuildPlan | None = None,
+    executor: Any = None,
+    scheduler: str | None = None,
+    **more: Any,
+) -> BuildReport:
+    """Build (or complete) the map folder ``out``; see the README section "tilegen: building a map".
+
+    A re-run into a folder holding the same map resumes it (``resume`` is accepted for clarity; a folder
+    with other settings is refused unless ``overwrite``). ``report.complete`` is True when no planned
+    tile is missing; the manifest lists the missing ones. ``executor`` (any ``concurrent.futures``-style
+    executor, e.g. :class:`tilegen.cluster.ClusterExecutor`) replaces the local pool when given;
+    ``scheduler`` (``"local"`` or ``tcp://HOST:8786``) runs the tasks on a dask cluster (README "Cluster builds").
+    """
+    t0 = time.perf_counter()
+    if plan is None:
+        plan = plan_build(
+            sources, out, bbox=bbox, gsd=gsd, zoom=zoom, tile_size=tile_size, overlap=overlap, crs=crs,
+            features=features, offline=offline, **more,
+        )  # fmt: skip
+    if plan.source_tiles > max_source_tiles and not yes and not offline:
+        raise InvalidInputError(
+            f"this build needs {plan.source_tiles} source tiles (> {max_source_tiles}); check with --dry-run, "
+            "then re-run with --yes"
+        )
+    if workers < 1:
+        raise InvalidInputError(f"--workers must be >= 1, got {workers}")
+    folder, previous = _prepare_folder(plan, overwrite)
+    if previous is not None and not resume:
+        log.info("%s holds this map already: resuming", folder.root)
+    created = previous.created if previous else _now()
+    records: dict[str, TileRecord] = {}
+    if previous is not None:
+        planned = {t.tile_id for t in plan.tasks}
+        for rec in previous.tiles:
+            if rec.id in planned and _tile_is_complete(folder, rec, plan.features):
+                records[rec.id] = rec
+    todo = [t for t in plan.tasks if t.tile_id not in records]
+    report = BuildReport(map_dir=folder.root, planned=len(plan.tasks), tiles_skipped=len(records))
+    missing: set[str] = {t.tile_id for t in todo}
+    write_text_atomic(folder.root / ATTRIBUTION_NAME, attribution_text(plan))
+    folder.save(_manifest(plan, records, sorted(missing), created))
+    bar = _Progress(len(todo), progress)
+    last_save = time.monotonic()
+    failed: dict[str, str] = {}
+    try:
+        if scheduler is not None or getattr(executor, "is_cluster", False):
+            from tilegen.cluster import cluster_results  # dask is imported only here
+
+            results = cluster_results(todo, scheduler=scheduler, executor=executor, n_workers=workers)
+        elif executor is not None:
+            results = _run_executor(todo, executor, max(2, 2 * workers))
+        elif workers == 1:
+            results = _run_serial(todo)
+        else:
+            results = _run_pool(todo, workers)
+        for res in results:
+            report.fetched += res.fetched
+            report.from_cache += res.from_cache
+            report.holes += res.holes
+            if res.status == "written" and res.record is not None:
+                records[res.tile_id] = res.record
+                missing.discard(res.tile_id)
+                report.tiles_written += 1
+            elif res.status == "empty":
+                missing.discard(res.tile_id)
+                plan.empty.append(res.tile_id)
+                report.tiles_empty += 1
+            else:
+                failed[res.tile_id] = res.message
+                log.warning("tile %s missing: %s", res.tile_id, res.message)
+            bar.update(res.status)
+            if time.monotonic() - last_save >= MANIFEST_SAVE_EVERY_S:
+                folder.save(_manifest(plan, records, sorted(missing), created))
+                last_save = time.monotonic()
+    finally:
+        bar.close()
+        folder.save(_manifest(plan, records, sorted(missing), created))
+    report.missing = sorted(missing)
+    report.messages = failed
+    report.complete = not missing
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+def with_overrides(task: TileTask, **changes: Any) -> TileTask:
+    """A copy of ``task`` with some fields changed (e.g. another cache folder)."""
+    return replace(task, **changes)

@@ -1,0 +1,100 @@
+"""Render one output tile from its sources: windowed, reprojected reads into an RGB array plus a mask.
+
+Every renderer returns ``(rgb, valid)`` with ``rgb`` a ``(3, H, W)`` uint8 array and ``valid`` a
+``(H, W)`` bool array (False = nodata). Sources are composited in order: an earlier source wins, a later
+one only fills the pixels still invalid.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from functools import lru_cache
+
+import numpy as np
+import rasterio
+from affine import Affine
+from pyproj import CRS
+from rasterio.enums import ColorInterp, Resampling
+from rasterio.errors import RasterioError
+from rasterio.vrt import WarpedVRT
+
+from tilegen.sources import RasterFile
+from wildnav.errors import SourceError
+
+log = logging.getLogger(__name__)
+
+RESAMPLING = {"nearest": Resampling.nearest, "bilinear": Resampling.bilinear, "cubic": Resampling.cubic}
+
+
+@lru_cache(maxsize=16)
+def _open(path: str) -> rasterio.io.DatasetReader:
+    """A per-process cache of open datasets (reads are windowed, so this stays small)."""
+    return rasterio.open(path)
+
+
+def close_cached() -> None:
+    """Forget the datasets cached by this process (they close when garbage-collected)."""
+    _open.cache_clear()
+
+
+def _rgb_indexes(ds: rasterio.io.DatasetReader) -> tuple[list[int], int | None]:
+    """Band indexes to read as R, G, B, and the alpha band index if the source has one."""
+    interp = list(ds.colorinterp)
+    alpha = interp.index(ColorInterp.alpha) + 1 if ColorInterp.alpha in interp else None
+    if ds.count == 4 and alpha is None:
+        alpha = 4  # RGBA written without colour interpretation
+    color = [i for i in range(1, ds.count + 1) if i != alpha]
+    if len(color) >= 3:
+        return color[:3], alpha
+    return [color[0]] * 3, alpha
+
+
+def render_raster(
+    files: Sequence[RasterFile],
+    crs: CRS | str,
+    transform: Affine,
+    width: int,
+    height: int,
+    resampling: str = "bilinear",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Warp the given rasters (in order of priority) onto one output tile."""
+    rgb = np.zeros((3, height, width), np.uint8)
+    valid = np.zeros((height, width), bool)
+    dst_crs = CRS.from_user_input(crs)
+    for f in files:
+        try:
+            src = _open(f.path)
+            bands, alpha = _rgb_indexes(src)
+            with WarpedVRT(
+                src,
+                crs=dst_crs,
+                transform=transform,
+                width=width,
+                height=height,
+                resampling=RESAMPLING[resampling],
+                add_alpha=alpha is None,
+            ) as vrt:
+                data = vrt.read(bands)
+                mask = vrt.dataset_mask() > 0
+        except RasterioError as exc:
+            raise SourceError(f"cannot read raster {f.path}: {exc}") from exc
+        if data.dtype != np.uint8:
+            data = _to_uint8(data, mask)
+        fill = mask & ~valid
+        rgb[:, fill] = data[:, fill]
+        valid |= fill
+        if valid.all():
+            break
+    rgb[:, ~valid] = 0
+    return rgb, valid
+
+
+def _to_uint8(data: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Scale a non-8-bit image to 0..255 with a 2-98 percentile stretch of its valid pixels."""
+    if not mask.any():
+        return np.zeros(data.shape, np.uint8)
+    vals = data[:, mask].astype(np.float64)
+    lo, hi = np.percentile(vals, 2), np.percentile(vals, 98)
+    scale = 255.0 / (hi - lo) if hi > lo else 1.0
+    return np.clip((data.astype(np.float64) - lo) * scale, 0, 255).astype(np.uint8)
