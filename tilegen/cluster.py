@@ -1,47 +1,58 @@
 """Run tilegen's per-tile tasks on a ``dask.distributed`` cluster (optional extra: ``pip install wildnav[cluster]``).
 
-:class:`ClusterExecutor` is a :class:`concurrent.futures.Executor`: ``build_map(..., executor=...)`` consumes it
-exactly like its own process pool (``submit`` + ``concurrent.futures.as_completed``). Each task runs the same
-pure :func:`tilegen.build.run_tile_task` on a worker, which reads its window (a raster path every worker can
-reach, or the tile server), writes its tile and feature cache atomically into the map folder (which must be on
-a filesystem shared by the client and every worker) and returns its record with the tile's sha256. The client
-alone writes the manifest.
+:class:`ClusterExecutor` is a :class:`concurrent.futures.Executor`, and :func:`run_on_executor` drains a task list
+through any such executor with a bounded number of tasks in flight; ``build_map(..., scheduler=...)`` or
+``build_map(..., executor=...)`` uses them. Each task runs the same pure :func:`tilegen.build.run_tile_task` on a
+worker, which reads its window (a raster path every worker can reach, or the tile server), writes its tile and
+feature cache atomically into the map folder and returns its record with the tile's sha256. The map folder
+must be on a filesystem shared by the client and every worker, mounted at the same path (checked before the
+build starts). The client alone writes ``map.json``.
 
 Failure model:
 
 * A worker that dies mid-task (killed, out of memory, machine lost) loses nothing: the scheduler reruns its
   tasks elsewhere (up to ``distributed.scheduler.allowed-failures`` worker deaths per task), and atomic writes
-  (temp file + rename) mean a half-written tile never takes a tile's name. A task that *raises* is retried
-  ``retries`` times.
-* HTTP politeness limits hold for the whole cluster, not per worker: every worker's HTTP client takes a lease
-  from one ``distributed.Semaphore`` per host (named ``tilegen-http-<host>-<limit>``) around each request.
+  (temp file + rename) mean a half-written tile never takes a tile's name. Results are fetched and released
+  as soon as a task ends, so tiles already delivered are not recomputed when a worker is lost later.
+* A task raising a :class:`~wildnav.errors.WildnavError` (a server refusing access, an unreadable raster) fails
+  the build at once, as in the serial path; any other exception (a flaky network filesystem, ...) is retried
+  ``retries`` times first.
+* HTTP politeness limits hold for the whole cluster, not per worker: each worker makes its host limiters
+  (:func:`tilegen.http.set_limiter_factory`) from ``distributed.Semaphore`` objects named
+  ``tilegen-http-<host>-<limit>`` held by the scheduler, so at most ``limit`` requests to a host run at once
+  across all workers (and across concurrent builds using the same limit).
 
-``dask`` is imported only when a :class:`ClusterExecutor` is made, never by ``import tilegen``.
+``dask`` is imported only when a cluster is used, never by ``import tilegen`` or ``import tilegen.cluster``.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
 import functools
 import logging
 import os
 import threading
 import uuid
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from wildnav.errors import InvalidInputError, WildnavError
+
+if TYPE_CHECKING:
+    from tilegen.build import TileResult, TileTask
 
 logger = logging.getLogger(__name__)
 
 LOCAL = "local"
 DEFAULT_RETRIES = 2
 SEMAPHORE_PREFIX = "tilegen-http-"
+IN_FLIGHT_PER_THREAD = 4  # tasks queued per worker thread: keeps workers busy, bounds client/scheduler memory
 
 
 class ClusterError(WildnavError):
-    """The dask cluster cannot be used (dask missing, scheduler unreachable, map folder not shared)."""
+    """The dask cluster cannot be used (dask missing, scheduler unreachable, map folder not shared, ...)."""
 
 
 def import_distributed() -> Any:
@@ -56,7 +67,7 @@ def import_distributed() -> Any:
 
 
 def semaphore_name(host: str, limit: int) -> str:
-    """The cluster-wide semaphore that caps connections to ``host`` at ``limit``."""
+    """The cluster-wide semaphore that caps concurrent connections to ``host`` at ``limit``."""
     return f"{SEMAPHORE_PREFIX}{host}-{int(limit)}"
 
 
@@ -71,18 +82,20 @@ def validate_scheduler(scheduler: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Worker side: cluster-wide HTTP limiter, installed once per worker process
+# Worker side
 
 
-class _LeaseLimiter:
-    """A limiter (acquire/release and context manager) backed by a ``distributed.Semaphore``."""
+class ClusterLimiter:
+    """A host limiter (acquire/release, context manager) backed by a scheduler-held ``distributed.Semaphore``."""
 
-    def __init__(self, name: str, limit: int) -> None:
+    def __init__(self, host: str, limit: int, *, scheduler_rpc: Any = None, loop: Any = None) -> None:
         from distributed import Semaphore
 
-        self.name = name
-        self.limit = limit
-        self._semaphore = Semaphore(max_leases=limit, name=name)
+        self.host = host
+        self.limit = int(limit)
+        self.name = semaphore_name(host, limit)
+        # bound explicitly: the HTTP client may make its limiter in a fetch thread, outside any task context
+        self._semaphore = Semaphore(max_leases=self.limit, name=self.name, scheduler_rpc=scheduler_rpc, loop=loop)
 
     def acquire(self, blocking: bool = True, timeout: float | None = None) -> bool:
         return bool(self._semaphore.acquire(timeout=timeout if blocking else 0))
@@ -90,7 +103,7 @@ class _LeaseLimiter:
     def release(self) -> None:
         self._semaphore.release()
 
-    def __enter__(self) -> _LeaseLimiter:
+    def __enter__(self) -> ClusterLimiter:
         self.acquire()
         return self
 
@@ -98,31 +111,43 @@ class _LeaseLimiter:
         self.release()
 
 
-_limiters: dict[str, _LeaseLimiter] = {}
-_limiters_lock = threading.Lock()
+_installed = False
+_installed_lock = threading.Lock()
 
 
-def cluster_limiter(host: str, limit: int) -> _LeaseLimiter:
-    """The (per-process cached) cluster-wide limiter for ``host`` with ``limit`` concurrent connections."""
-    name = semaphore_name(host, limit)
-    with _limiters_lock:
-        limiter = _limiters.get(name)
-        if limiter is None:
-            limiter = _limiters[name] = _LeaseLimiter(name, limit)
-        return limiter
+def install_cluster_limiters() -> None:
+    """Make this worker process's tilegen HTTP client take every host limit from the cluster's semaphores (once).
+
+    Call it from a task: the semaphores are bound to the worker running it.
+    """
+    global _installed
+    with _installed_lock:
+        if not _installed:
+            from distributed import get_worker
+
+            from tilegen import http
+
+            worker = get_worker()
+            http.set_limiter_factory(
+                functools.partial(ClusterLimiter, scheduler_rpc=worker.scheduler, loop=worker.loop)
+            )
+            _installed = True
 
 
-def _install_cluster_limits() -> None:
-    """Make this worker process's tilegen HTTP client take its per-host limits from the cluster."""
-    from tilegen import http
+@dataclasses.dataclass
+class _Raised:
+    """A WildnavError raised by a task, returned (not raised) so that dask does not retry it."""
 
-    http.set_limiter_factory(cluster_limiter)
+    error: BaseException
 
 
 def _run_on_worker(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
-    """What a worker runs: install the cluster-wide HTTP limits (once), then ``fn(*args, **kwargs)``."""
-    _install_cluster_limits()
-    return fn(*args, **kwargs)
+    """What a worker runs: install the cluster-wide HTTP limiters (once), then ``fn(*args, **kwargs)``."""
+    install_cluster_limiters()
+    try:
+        return fn(*args, **kwargs)
+    except WildnavError as exc:
+        return _Raised(exc)
 
 
 def _worker_info() -> dict[str, Any]:
@@ -138,6 +163,10 @@ def _can_see(path: str, token: str) -> bool:
         return False
 
 
+def _missing_paths(paths: Sequence[str]) -> list[str]:
+    return [p for p in paths if not Path(p).exists()]
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Client side
 
@@ -145,11 +174,13 @@ def _can_see(path: str, token: str) -> bool:
 class ClusterExecutor(cf.Executor):
     """A ``concurrent.futures`` executor running tasks on a dask cluster.
 
-    ``scheduler`` is ``"local"`` (start a ``LocalCluster`` of ``n_workers`` processes on this machine) or the
-    address of a running scheduler (``tcp://HOST:8786``). Returned futures are plain
+    ``scheduler`` is ``"local"`` (start a ``LocalCluster`` of ``n_workers`` processes on this machine, default:
+    the CPU count) or the address of a running scheduler (``tcp://HOST:8786``). Returned futures are plain
     :class:`concurrent.futures.Future` objects, so ``concurrent.futures.as_completed``/``wait`` work on them.
     Use as a context manager; :meth:`shutdown` closes the client and any cluster it started.
     """
+
+    is_cluster = True  # build_map routes executors with this flag through cluster_results
 
     def __init__(
         self,
@@ -165,6 +196,9 @@ class ClusterExecutor(cf.Executor):
         self.scheduler = validate_scheduler(scheduler)
         self.retries = int(retries)
         self._cluster: Any = None
+        self._pending: set[Any] = set()  # dask futures not yet delivered
+        self._pending_lock = threading.Lock()
+        self._shutdown = False
         try:
             if self.scheduler == LOCAL:
                 self._cluster = distributed.LocalCluster(
@@ -180,13 +214,21 @@ class ClusterExecutor(cf.Executor):
         except (OSError, TimeoutError) as exc:
             self._close_cluster()
             raise ClusterError(f"cannot reach the dask scheduler at {self.scheduler}: {exc}") from exc
-        self._executor = self.client.get_executor(pure=False, retries=self.retries)
-        logger.info("dask cluster %s: %d workers", self.address, len(self.workers()))
+        logger.info("dask scheduler %s (%s)", self.address, "local cluster" if self._cluster else "remote")
 
     # -- information -------------------------------------------------------------------------------------------
     @property
     def address(self) -> str:
         return str(self.client.scheduler.address)
+
+    def nthreads(self) -> int:
+        """Worker threads now connected (from the client's cached view of the scheduler)."""
+        workers = self.client.scheduler_info().get("workers", {})
+        return sum(int(w.get("nthreads", 1)) for w in workers.values())
+
+    def max_in_flight(self) -> int:
+        """How many tasks to keep submitted at once."""
+        return max(8, IN_FLIGHT_PER_THREAD * self.nthreads())
 
     def workers(self) -> dict[str, dict[str, Any]]:
         """Worker address -> {pid, version} for every worker now connected."""
@@ -206,8 +248,8 @@ class ClusterExecutor(cf.Executor):
         except TimeoutError as exc:
             raise ClusterError(f"no {n} dask worker(s) connected to {self.address} within {timeout:.0f} s") from exc
 
-    def check_workers(self, map_dir: str | Path) -> None:
-        """Every worker runs the same tilegen version and sees ``map_dir`` (a shared filesystem)."""
+    def check_workers(self, map_dir: str | Path, inputs: Sequence[str] = ()) -> None:
+        """Every worker runs this tilegen version, sees ``map_dir`` (a shared filesystem) and the ``inputs``."""
         import tilegen
 
         self.wait_for_workers(1)
@@ -232,34 +274,79 @@ class ClusterExecutor(cf.Executor):
         blind = sorted(addr for addr, ok in seen.items() if not ok)
         if blind:
             raise ClusterError(
-                f"map folder {root} is not visible to dask worker(s) {', '.join(blind)}: "
-                "--scheduler builds write into the map folder from the workers, so it must be on a shared filesystem "
-                "mounted at the same path everywhere"
+                f"map folder {root} is not visible to dask worker(s) {', '.join(blind)}: cluster builds write "
+                "tiles from the workers, so the map folder must be on a shared filesystem mounted at the same path"
             )
+        if inputs:
+            lost = {a: m for a, m in self.client.run(_missing_paths, list(inputs)).items() if m}
+            if lost:
+                addr, paths = next(iter(lost.items()))
+                raise ClusterError(
+                    f"dask worker {addr} cannot see source raster {paths[0]}"
+                    + (f" (and {len(paths) - 1} more)" if len(paths) > 1 else "")
+                    + ": put the rasters on the shared filesystem"
+                )
 
     # -- concurrent.futures.Executor ---------------------------------------------------------------------------
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> cf.Future[Any]:
-        """Run ``fn(*args, **kwargs)`` on a worker (not pure: reruns are allowed, results are not shared)."""
-        return self._executor.submit(functools.partial(_run_on_worker, fn), *args, **kwargs)
+        """Run ``fn(*args, **kwargs)`` on a worker; return a :class:`concurrent.futures.Future` of its result.
 
-    def map(
-        self, fn: Callable[..., Any], *iterables: Iterable[Any], timeout: float | None = None, chunksize: int = 1
-    ) -> Iterator[Any]:
-        futures = [self.submit(fn, *args) for args in zip(*iterables, strict=False)]
+        Tasks are not pure (each submission runs; reruns are allowed). Once its result is fetched the dask future
+        is released, so a worker lost later does not make the cluster recompute tasks already delivered.
+        """
+        if self._shutdown:
+            raise RuntimeError("cannot submit to a ClusterExecutor after shutdown")
+        dask_future = self.client.submit(
+            functools.partial(_run_on_worker, fn), *args, pure=False, retries=self.retries, **kwargs
+        )
+        future: cf.Future[Any] = cf.Future()
+        with self._pending_lock:
+            self._pending.add(dask_future)
 
-        def results() -> Iterator[Any]:
+        def deliver(done: Any) -> None:  # runs in dask's callback thread
             try:
-                for future in futures:
-                    yield future.result(timeout=timeout)
-            finally:
-                for future in futures:
+                if future.cancelled():
+                    return
+                if done.status == "finished":
+                    try:
+                        result = done.result()
+                    except BaseException as exc:  # the result could not be fetched
+                        future.set_exception(exc)
+                        return
+                    if isinstance(result, _Raised):
+                        future.set_exception(result.error)
+                    else:
+                        future.set_result(result)
+                elif done.status == "cancelled":
                     future.cancel()
+                else:
+                    future.set_exception(_explain(done.exception()))
+            finally:
+                with self._pending_lock:
+                    self._pending.discard(done)
+                done.release()
 
-        return results()
+        def cancel_dask(f: cf.Future[Any]) -> None:
+            if f.cancelled():
+                dask_future.cancel()
+
+        future.add_done_callback(cancel_dask)
+        dask_future.add_done_callback(deliver)
+        return future
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        """Stop accepting tasks; wait for (or cancel) those pending; close the client and any cluster started."""
+        if self._shutdown:
+            return
+        self._shutdown = True
         try:
-            self._executor.shutdown(wait=wait and not cancel_futures)
+            with self._pending_lock:
+                pending = list(self._pending)
+            if pending:
+                if wait and not cancel_futures:
+                    import_distributed().wait(pending)
+                else:
+                    self.client.cancel(pending)
         finally:
             self.client.close()
             self._close_cluster()
@@ -270,29 +357,112 @@ class ClusterExecutor(cf.Executor):
             self._cluster = None
 
 
-def run_tasks(
+def _explain(exc: BaseException | None) -> BaseException:
+    """Turn dask's KilledWorker into a ClusterError that says what it means."""
+    if exc is not None and type(exc).__name__ == "KilledWorker":
+        return ClusterError(
+            f"a tile task killed {getattr(exc, 'allowed_failures', 3) + 1} dask workers in a row "
+            f"(out of memory? raise the workers' --memory-limit): {exc}"
+        )
+    return exc if exc is not None else ClusterError("a dask task failed without an exception")
+
+
+def run_on_executor(
     tasks: Iterable[Any],
-    scheduler: str = LOCAL,
-    *,
+    executor: cf.Executor,
     fn: Callable[[Any], Any] | None = None,
-    **executor_kwargs: Any,
+    *,
+    max_in_flight: int | None = None,
 ) -> Iterator[Any]:
-    """Run ``fn(task)`` (default :func:`tilegen.build.run_tile_task`) for every task on a cluster; yield results
-    as they complete. Raises the first task error after its retries are spent."""
+    """Yield ``fn(task)`` (default :func:`tilegen.build.run_tile_task`) for every task as each completes, keeping
+    at most ``max_in_flight`` submitted (default: the executor's ``max_in_flight()``, else 8). The first task error
+    is raised after the remaining submitted tasks are cancelled."""
     if fn is None:
         from tilegen.build import run_tile_task as fn
-    with ClusterExecutor(scheduler, **executor_kwargs) as executor:
-        futures = [executor.submit(fn, task) for task in tasks]
-        for future in cf.as_completed(futures):
-            yield future.result()
+    it = iter(tasks)
+    pending: set[cf.Future[Any]] = set()
+    try:
+        while True:
+            limit = max_in_flight or (executor.max_in_flight() if hasattr(executor, "max_in_flight") else 8)
+            while len(pending) < limit:
+                task = next(it, None)
+                if task is None:
+                    break
+                pending.add(executor.submit(fn, task))
+            if not pending:
+                return
+            done, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+            for future in done:
+                yield future.result()
+    finally:
+        for future in pending:
+            future.cancel()
+
+
+def portable_tasks(tasks: Sequence[TileTask]) -> list[TileTask]:
+    """The tasks with every path made absolute (map folder, source rasters, tile cache), as remote workers need."""
+    resolved: dict[int, Any] = {}
+
+    def spec_abs(spec: Any) -> Any:
+        if id(spec) not in resolved:
+            files = tuple(dataclasses.replace(f, path=str(Path(f.path).resolve())) for f in spec.files)
+            resolved[id(spec)] = dataclasses.replace(spec, files=files) if spec.files else spec
+        return resolved[id(spec)]
+
+    out = []
+    for task in tasks:
+        fetch = task.fetch
+        if fetch.cache_dir:
+            fetch = dataclasses.replace(fetch, cache_dir=str(Path(fetch.cache_dir).expanduser().resolve()))
+        out.append(
+            dataclasses.replace(
+                task,
+                map_dir=str(Path(task.map_dir).resolve()),
+                sources=tuple(spec_abs(s) for s in task.sources),
+                fetch=fetch,
+            )
+        )
+    return out
+
+
+def cluster_results(
+    tasks: Sequence[TileTask],
+    *,
+    scheduler: str | None = None,
+    executor: cf.Executor | None = None,
+    n_workers: int | None = None,
+    max_in_flight: int | None = None,
+) -> Iterator[TileResult]:
+    """Run tile tasks on ``executor`` (e.g. a :class:`ClusterExecutor`), or on a cluster started or joined for this
+    call from ``scheduler`` (``"local"`` or ``tcp://HOST:8786``); yield each :class:`TileResult` as it completes."""
+    if executor is None and scheduler is None:
+        raise InvalidInputError("cluster_results needs a scheduler or an executor")
+    own = executor is None
+    if executor is None:
+        executor = ClusterExecutor(scheduler or LOCAL, n_workers=n_workers)
+    try:
+        if not tasks:
+            return
+        portable = portable_tasks(tasks)
+        if isinstance(executor, ClusterExecutor):
+            inputs = sorted({f.path for s in portable[0].sources for f in s.files})
+            executor.check_workers(portable[0].map_dir, inputs)
+            logger.info("building %d tiles on %d dask worker threads", len(portable), executor.nthreads())
+        yield from run_on_executor(portable, executor, max_in_flight=max_in_flight)
+    finally:
+        if own:
+            executor.shutdown(wait=False, cancel_futures=True)
 
 
 __all__ = [
     "ClusterError",
     "ClusterExecutor",
-    "cluster_limiter",
+    "ClusterLimiter",
+    "cluster_results",
     "import_distributed",
-    "run_tasks",
+    "install_cluster_limiters",
+    "portable_tasks",
+    "run_on_executor",
     "semaphore_name",
     "validate_scheduler",
 ]
