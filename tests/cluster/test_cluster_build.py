@@ -13,14 +13,14 @@ import pytest
 
 pytest.importorskip("distributed")
 
-from typer.testing import CliRunner  # noqa: E402
+from typer.testing import CliRunner
 
-from tilegen.build import build_map, plan_build  # noqa: E402
-from tilegen.cli import app  # noqa: E402
-from tilegen.cluster import ClusterError, ClusterExecutor, semaphore_name  # noqa: E402
-from wildnav.atomic import is_partial  # noqa: E402
-from wildnav.geo import LngLatBbox  # noqa: E402
-from wildnav.mapfolder import MapFolder, sha256_file  # noqa: E402
+from tilegen.build import build_map, plan_build
+from tilegen.cli import app
+from tilegen.cluster import ClusterError, ClusterExecutor, semaphore_name
+from wildnav.atomic import is_partial
+from wildnav.geo import LngLatBbox
+from wildnav.mapfolder import MapFolder, sha256_file
 
 TILE = (256, 200)
 
@@ -107,12 +107,10 @@ def test_killed_worker_mid_build_loses_nothing(
     assert killed[0][0] not in executor.worker_pids() or pids[killed[0][0]] not in executor.worker_pids().values()
 
 
-def test_http_concurrency_is_capped_across_the_cluster(
-    executor: ClusterExecutor, tile_server, tmp_path: Path
-) -> None:
+def test_http_concurrency_is_capped_across_the_cluster(executor: ClusterExecutor, tile_server, tmp_path: Path) -> None:
     """2 workers x 2 fetch threads each would make 4 concurrent requests; the cluster-wide cap of 2 holds."""
     bbox = LngLatBbox(24.9400, 60.1700, 24.9480, 60.1730)
-    kwargs = dict(bbox=bbox, zoom=17, tile_size=TILE, max_connections=2, cache_dir=tmp_path / "cache")
+    kwargs = {"bbox": bbox, "zoom": 17, "tile_size": TILE, "max_connections": 2, "cache_dir": tmp_path / "cache"}
     plan = plan_build([tile_server.url], tmp_path / "http", **kwargs)
     assert len(plan.tasks) >= 4 and plan.source_tiles >= 8
     tile_server.reset()
