@@ -1,0 +1,525 @@
+"""A seeded synthetic "wild" area as a georeferenced GeoTIFF, for offline demos, tests and benchmarks.
+
+The scene imitates aerial imagery of the paper's area in south-west Finland at ~0.15 m/px: mixed
+conifer/birch forest canopy (tree crowns with shadows), clearings, fields with furrows and tramlines,
+gravel roads, a shoreline with featureless water, and a few buildings with gabled roofs.
+
+Every pixel is a pure function of its global position and the seed, so the raster is written block by
+block (tiled, compressed GeoTIFF with overviews) and never held in memory whole; any block can be
+regenerated independently and the result does not depend on the block size.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rasterio
+from affine import Affine
+from pyproj import CRS
+from rasterio.enums import Resampling
+from rasterio.windows import Window
+
+from wildnav.atomic import atomic_path
+from wildnav.errors import InvalidInputError
+from wildnav.geo import from_lonlat
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CRS = "EPSG:3067"  # ETRS89 / TM35FIN: the UTM zone 35 grid Finnish orthophotos use
+DEFAULT_ORIGIN_LONLAT = (22.30, 60.40)  # near Turku, the paper's flights
+BLOCK = 512  # GeoTIFF block and generation block size (px)
+COARSE = 8  # land-cover layout resolution: one coarse cell per COARSE x COARSE pixels
+MARGIN = 48  # extra pixels generated around a block so blurs and crowns cross block edges seamlessly
+SUN = np.array([-0.6, -0.8])  # shadows fall away from the sun, towards +x / +y in pixels (sun in the north-west... )
+
+# ---------------------------------------------------------------------------------------------------------
+# Hash-based noise (global-coordinate, seed-deterministic)
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _hash(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
+    """Uniform [0, 1) float32 from integer lattice coordinates (vectorised integer mixing)."""
+    h = (np.asarray(ix, np.int64).astype(np.uint32) * np.uint32(374761393)) ^ (
+        np.asarray(iy, np.int64).astype(np.uint32) * np.uint32(668265263)
+    )
+    h = h + np.uint32((seed * 2654435761) & 0xFFFFFFFF)
+    h = (h ^ (h >> np.uint32(13))) * np.uint32(1274126177)
+    h = h ^ (h >> np.uint32(16))
+    h = h * np.uint32(2246822519)
+    h = h ^ (h >> np.uint32(15))
+    return (h >> np.uint32(8)).astype(np.float32) / np.float32(1 << 24)
+
+
+def _value_noise(x0: int, y0: int, w: int, h: int, scale: float, seed: int, step: int = 1) -> np.ndarray:
+    """Smooth value noise in [0, 1) on the pixel grid ``x0 + step*i``, ``y0 + step*j``; lattice spacing ``scale`` px."""
+    xs = (x0 + step * np.arange(w, dtype=np.float64)) / scale
+    ys = (y0 + step * np.arange(h, dtype=np.float64)) / scale
+    ix0, iy0 = math.floor(xs[0]), math.floor(ys[0])
+    ixs, iys = np.floor(xs).astype(np.int64) - ix0, np.floor(ys).astype(np.int64) - iy0
+    lx, ly = int(ixs[-1]) + 2, int(iys[-1]) + 2
+    gx, gy = np.meshgrid(np.arange(ix0, ix0 + lx), np.arange(iy0, iy0 + ly))
+    lattice = _hash(gx, gy, seed)
+    fx = (xs - np.floor(xs)).astype(np.float32)
+    fy = (ys - np.floor(ys)).astype(np.float32)
+    fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+    rows = lattice[iys] * (1 - fy)[:, None] + lattice[iys + 1] * fy[:, None]  # (h, lx)
+    return rows[:, ixs] * (1 - fx)[None, :] + rows[:, ixs + 1] * fx[None, :]
+
+
+def _fbm(x0: int, y0: int, w: int, h: int, scale: float, seed: int, octaves: int = 4, step: int = 1) -> np.ndarray:
+    """Fractal value noise, roughly in [0, 1)."""
+    out = np.zeros((h, w), np.float32)
+    amp, norm = 1.0, 0.0
+    for o in range(octaves):
+        out += amp * _value_noise(x0, y0, w, h, scale / 2**o, seed + 101 * o, step)
+        norm += amp
+        amp *= 0.5
+    return out / norm
+
+
+def _white(x0: int, y0: int, w: int, h: int, seed: int) -> np.ndarray:
+    """Per-pixel white noise in [0, 1)."""
+    gx, gy = np.meshgrid(np.arange(x0, x0 + w), np.arange(y0, y0 + h))
+    return _hash(gx, gy, seed)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Scene layout (vector features in global pixel coordinates, decided once from the seed)
+# ---------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Field:
+    polygon: np.ndarray  # (4, 2) px
+    angle: float  # furrow direction (radians)
+    period_px: float
+    color: tuple[float, float, float]
+    stripe_color: tuple[float, float, float]
+
+
+@dataclass
+class _Building:
+    polygon: np.ndarray  # (4, 2) px, long axis first edge
+    roof: tuple[float, float, float]
+    height_px: float
+
+
+@dataclass
+class _Layout:
+    width: int
+    height: int
+    gsd_m: float
+    seed: int
+    shore_angle: float
+    shore_offset: float
+    fields: list[_Field]
+    roads: list[np.ndarray]  # polylines (N, 2) px
+    road_width_px: float
+    buildings: list[_Building]
+    coarse_label: np.ndarray  # uint8 per coarse cell: 0 forest, 1 water, 2 field, 3 road/yard, 4 clearing
+    coarse_density: np.ndarray  # float32 tree density 0..1
+    coarse_wobble: np.ndarray  # float32 shoreline displacement (px) per coarse cell
+
+
+LABEL_FOREST, LABEL_WATER, LABEL_FIELD, LABEL_ROAD, LABEL_CLEARING = 0, 1, 2, 3, 4
+
+
+def _rect(cx: float, cy: float, w: float, h: float, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    pts = np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]])
+    return pts @ np.array([[c, s], [-s, c]]) + np.array([cx, cy])
+
+
+def _water_signed(layout_angle: float, offset: float, x: np.ndarray, y: np.ndarray, wobble: np.ndarray) -> np.ndarray:
+    """Positive on the water side of the shoreline."""
+    return x * math.cos(layout_angle) + y * math.sin(layout_angle) - offset + wobble
+
+
+def _plan_layout(width: int, height: int, gsd_m: float, seed: int) -> _Layout:
+    rng = np.random.default_rng(seed)
+    m = 1.0 / gsd_m  # pixels per metre
+    cw, ch = math.ceil(width / COARSE), math.ceil(height / COARSE)
+    diag = math.hypot(width, height)
+    # Shoreline: water fills one corner, ~15 % of the area.
+    shore_angle = rng.uniform(0, 2 * math.pi)
+    corners = np.array([[0, 0], [width, 0], [width, height], [0, height]], float)
+    proj = corners @ np.array([math.cos(shore_angle), math.sin(shore_angle)])
+    shore_offset = proj.max() - 0.32 * (proj.max() - proj.min())
+    xs = (np.arange(cw) + 0.5) * COARSE
+    ys = (np.arange(ch) + 0.5) * COARSE
+    gx, gy = np.meshgrid(xs, ys)
+    wobble = (_fbm(COARSE // 2, COARSE // 2, cw, ch, 220 * m, seed + 7, 4, COARSE) - 0.5) * 90 * m
+    water = _water_signed(shore_angle, shore_offset, gx, gy, wobble) > 0
+    label = np.full((ch, cw), LABEL_FOREST, np.uint8)
+    label[water] = LABEL_WATER
+    density = 0.45 + 0.9 * _fbm(COARSE // 2, COARSE // 2, cw, ch, 90 * m, seed + 11, 3, COARSE)
+    density = np.clip(density, 0, 1).astype(np.float32)
+    clearing = density < 0.6
+    label[clearing & ~water] = LABEL_CLEARING
+
+    def land_at(p: np.ndarray) -> bool:
+        cx, cy = int(p[0] // COARSE), int(p[1] // COARSE)
+        return 0 <= cx < cw and 0 <= cy < ch and not water[cy, cx]
+
+    # Fields: a few large rotated rectangles on land.
+    fields: list[_Field] = []
+    palette = [
+        ((112, 88, 62), (92, 70, 50)),  # ploughed soil
+        ((128, 140, 70), (100, 118, 58)),  # young crop
+        ((176, 160, 100), (150, 134, 84)),  # stubble
+        ((96, 124, 60), (82, 106, 52)),  # pasture
+    ]
+    n_fields = max(1, round(width * height * gsd_m**2 / 60000))
+    for _ in range(60):
+        if len(fields) >= n_fields:
+            break
+        fw, fh = rng.uniform(70, 160) * m, rng.uniform(50, 110) * m
+        c = rng.uniform([0.1 * width, 0.1 * height], [0.9 * width, 0.9 * height])
+        ang = rng.uniform(-0.5, 0.5)
+        poly = _rect(c[0], c[1], fw, fh, ang)
+        if not all(land_at(p) for p in [*poly, c]):
+            continue
+        if any(cv2.pointPolygonTest(f.polygon.astype(np.float32), (float(c[0]), float(c[1])), True) > -60 * m
+               for f in fields):
+            continue
+        col, stripe = palette[int(rng.integers(len(palette)))]
+        fields.append(_Field(poly, ang + rng.choice([0.0, math.pi / 2]), rng.uniform(1.2, 2.6) * m, col, stripe))
+    field_mask = np.zeros((ch, cw), np.uint8)
+    for f in fields:
+        cv2.fillPoly(field_mask, [np.round(f.polygon / COARSE * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+    label[(field_mask > 0) & ~water] = LABEL_FIELD
+
+    # Roads: smooth random curves crossing the area, clipped where they meet the water.
+    roads: list[np.ndarray] = []
+    n_roads = 2 + int(diag * gsd_m > 900)
+    for k in range(n_roads):
+        start_side = (k + int(rng.integers(4))) % 4
+        p = {0: [rng.uniform(0, width), -20.0], 1: [width + 20.0, rng.uniform(0, height)],
+             2: [rng.uniform(0, width), height + 20.0], 3: [-20.0, rng.uniform(0, height)]}[start_side]
+        p = np.array(p)
+        heading = math.atan2(height / 2 - p[1], width / 2 - p[0]) + rng.uniform(-0.6, 0.6)
+        pts = [p.copy()]
+        step = 8 * m
+        turn = 0.0
+        for _ in range(int(2 * diag / step)):
+            turn = 0.85 * turn + rng.normal(0, 0.035)
+            heading += turn
+            p = p + step * np.array([math.cos(heading), math.sin(heading)])
+            if not land_at(p) and 0 <= p[0] < width and 0 <= p[1] < height:
+                break
+            pts.append(p.copy())
+            if not (-40 <= p[0] <= width + 40 and -40 <= p[1] <= height + 40):
+                break
+        if len(pts) > 3:
+            roads.append(np.array(pts))
+    road_width_px = 4.5 * m
+    road_mask = np.zeros((ch, cw), np.uint8)
+    for r in roads:
+        cv2.polylines(road_mask, [np.round(r / COARSE * 16).astype(np.int32)], False, 1,
+                      thickness=max(1, round((road_width_px + 6 * m) / COARSE)), shift=4)
+    label[road_mask > 0] = LABEL_ROAD
+
+    # Buildings: beside the roads, aligned with them, with a yard.
+    buildings: list[_Building] = []
+    roofs = [(150, 62, 48), (120, 52, 44), (88, 90, 94), (60, 62, 66), (140, 120, 100)]
+    n_build = max(2, round(width * height * gsd_m**2 / 25000))
+    for _ in range(n_build * 10):
+        if len(buildings) >= n_build or not roads:
+            break
+        r = roads[int(rng.integers(len(roads)))]
+        i = int(rng.integers(1, len(r) - 1))
+        d = r[i + 1] - r[i - 1]
+        ang = math.atan2(d[1], d[0])
+        side = rng.choice([-1.0, 1.0])
+        bw, bh = rng.uniform(9, 18) * m, rng.uniform(6, 10) * m
+        normal = np.array([-math.sin(ang), math.cos(ang)])
+        c = r[i] + side * normal * (road_width_px / 2 + rng.uniform(8, 16) * m + bh / 2)
+        if not (0.02 * width < c[0] < 0.98 * width and 0.02 * height < c[1] < 0.98 * height) or not land_at(c):
+            continue
+        if any(np.hypot(*(c - b.polygon.mean(0))) < 25 * m for b in buildings):
+            continue
+        if any(cv2.pointPolygonTest(f.polygon.astype(np.float32), (float(c[0]), float(c[1])), True) > -10 * m
+               for f in fields):
+            continue
+        buildings.append(_Building(_rect(c[0], c[1], bw, bh, ang), roofs[int(rng.integers(len(roofs)))],
+                                   rng.uniform(4, 8) * m))
+    for b in buildings:
+        yard = _rect(*b.polygon.mean(0), np.hypot(*(b.polygon[1] - b.polygon[0])) + 14 * m,
+                     np.hypot(*(b.polygon[2] - b.polygon[1])) + 14 * m,
+                     math.atan2(*(b.polygon[1] - b.polygon[0])[::-1]))
+        cv2.fillPoly(label, [np.round(yard / COARSE * 16).astype(np.int32)], LABEL_ROAD, shift=4)
+    return _Layout(width, height, gsd_m, seed, shore_angle, shore_offset, fields, roads, road_width_px, buildings,
+                   label, density, wobble.astype(np.float32))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Block renderer
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _coarse_lookup(arr: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    cx = np.clip((x // COARSE).astype(np.int64), 0, arr.shape[1] - 1)
+    cy = np.clip((y // COARSE).astype(np.int64), 0, arr.shape[0] - 1)
+    return arr[cy, cx]
+
+
+def _coarse_upsample(arr: np.ndarray, x0: int, y0: int, w: int, h: int) -> np.ndarray:
+    """Bilinear upsampling of a coarse float map to the pixel grid of a block (seamless across blocks)."""
+    xs = (x0 + np.arange(w) + 0.5) / COARSE - 0.5
+    ys = (y0 + np.arange(h) + 0.5) / COARSE - 0.5
+    mx, my = np.meshgrid(xs.astype(np.float32), ys.astype(np.float32))
+    return cv2.remap(arr.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _poly_px(poly: np.ndarray, x0: int, y0: int) -> np.ndarray:
+    return np.round((poly - [x0, y0]) * 16).astype(np.int32)
+
+
+def _render_block(L: _Layout, x0: int, y0: int, w: int, h: int) -> np.ndarray:
+    """RGB uint8 pixels of the global window ``[x0, x0+w) x [y0, y0+h)``."""
+    m = 1.0 / L.gsd_m
+    s = L.seed
+    # Work on an enlarged window so every blur and crown is seamless at block edges.
+    X0, Y0, W, H = x0 - MARGIN, y0 - MARGIN, w + 2 * MARGIN, h + 2 * MARGIN
+    gx = (X0 + np.arange(W, dtype=np.float32))[None, :] + 0.5
+    gy = (Y0 + np.arange(H, dtype=np.float32))[:, None] + 0.5
+    fine = _white(X0, Y0, W, H, s + 1)
+    n_mid = _fbm(X0, Y0, W, H, 6 * m, s + 2, 3)
+    n_low = _fbm(X0, Y0, W, H, 40 * m, s + 3, 3)
+
+    # Forest floor / clearing ground: moss, heather, grass.
+    img = np.empty((H, W, 3), np.float32)
+    base = np.array([70, 84, 48], np.float32)
+    tint = np.array([34, 26, 10], np.float32)
+    g = (0.75 + 0.5 * n_mid + 0.15 * (fine - 0.5))[..., None]
+    img[:] = (base + tint * (n_low[..., None] - 0.5) * 2) * g
+
+    # Fields with furrows and tramlines.
+    def outside(poly: np.ndarray, pad: float = 0.0) -> bool:
+        return bool(poly[:, 0].max() + pad < X0 or poly[:, 0].min() - pad > X0 + W
+                    or poly[:, 1].max() + pad < Y0 or poly[:, 1].min() - pad > Y0 + H)
+
+    for f in L.fields:
+        if outside(f.polygon):
+            continue
+        mask = np.zeros((H, W), np.uint8)
+        cv2.fillPoly(mask, [_poly_px(f.polygon, X0, Y0)], 1, lineType=cv2.LINE_AA, shift=4)
+        if not mask.any():
+            continue
+        bx, by, bw, bh = cv2.boundingRect(mask)
+        bx, by = max(bx - 2, 0), max(by - 2, 0)
+        sl = (slice(by, by + bh + 4), slice(bx, bx + bw + 4))
+        c, si = math.cos(f.angle), math.sin(f.angle)
+        across = -gx[:, sl[1]] * si + gy[sl[0], :] * c
+        stripes = (0.5 + 0.5 * np.sin(2 * np.pi * across / f.period_px + 3 * n_mid[sl]))[..., None]
+        tram = (np.abs(((across / (18 * m)) % 1.0) - 0.5) < 0.35 / 18).astype(np.float32)[..., None]
+        col = np.array(f.color, np.float32) * (1 - 0.24 * stripes)
+        col = col * 0.35 + np.array(f.stripe_color, np.float32) * 0.65 * (1 - 0.25 * stripes)
+        col *= 0.85 + 0.3 * n_low[sl][..., None] + 0.12 * (fine[sl][..., None] - 0.5) - 0.25 * tram
+        a = cv2.GaussianBlur(mask[sl].astype(np.float32), (3, 3), 0)[..., None]
+        img[sl] = img[sl] * (1 - a) + col * a
+
+    # Water with a sand/rock shore: smooth, almost featureless.
+    sd = _water_signed(L.shore_angle, L.shore_offset, gx, gy, _coarse_upsample(L.coarse_wobble, X0, Y0, W, H))
+    shore_w = 3.0 * m
+    if sd.max() > -2 * shore_w:
+        sand = np.clip(1 - np.abs(sd + shore_w * 0.3) / shore_w, 0, 1)[..., None]
+        grain = 0.8 + 0.35 * n_mid[..., None] + 0.2 * (fine[..., None] - 0.5)
+        sand_col = np.array([150, 142, 120], np.float32) * grain
+        img = img * (1 - sand) + sand_col * sand
+        wet = np.clip(sd / (1.5 * m), 0, 1)[..., None]
+        depth = np.clip(sd / (25 * m), 0, 1)[..., None]
+        water_col = (np.array([58, 72, 70], np.float32) * (1 - depth) + np.array([26, 38, 46], np.float32) * depth)
+        water_col = water_col * (0.97 + 0.06 * n_low[..., None])
+        img = img * (1 - wet) + water_col * wet
+        if np.abs(sd).min() < 5 * m:  # rocks along the shore
+            rock_n = _value_noise(X0, Y0, W, H, 1.5 * m, s + 13)
+            rocks = ((rock_n > 0.82) & (np.abs(sd) < 5 * m)).astype(np.float32)[..., None]
+            img = img * (1 - rocks) + np.array([125, 122, 118], np.float32) * (0.7 + 0.5 * rock_n[..., None]) * rocks
+
+    # Gravel roads with grass verges and wheel tracks.
+    for r in L.roads:
+        if outside(r, L.road_width_px * 2):
+            continue
+        pts = _poly_px(r, X0, Y0)
+        for width_px, col, k in (
+            (L.road_width_px + 3 * m, np.array([104, 120, 62], np.float32), 0.6),
+            (L.road_width_px, np.array([168, 158, 136], np.float32), 1.0),
+        ):
+            mask = np.zeros((H, W), np.uint8)
+            cv2.polylines(mask, [pts], False, 1, thickness=max(1, round(width_px)), lineType=cv2.LINE_AA, shift=4)
+            if not mask.any():
+                break
+            a = cv2.GaussianBlur(mask.astype(np.float32), (5, 5), 0)[..., None] * k
+            c2 = col * (0.85 + 0.25 * n_mid[..., None] + 0.3 * (fine[..., None] - 0.5))
+            img = img * (1 - a) + c2 * a
+        else:
+            # wheel tracks: two darker lines offset from the centre line
+            d = np.diff(r, axis=0)
+            nrm = np.column_stack([-d[:, 1], d[:, 0]]) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
+            nrm = np.vstack([nrm, nrm[-1:]])
+            mask = np.zeros((H, W), np.uint8)
+            for sgn in (-1, 1):
+                track = r + sgn * nrm * 0.85 * m
+                cv2.polylines(mask, [_poly_px(track, X0, Y0)], False, 1, thickness=max(1, round(0.45 * m)),
+                              lineType=cv2.LINE_AA, shift=4)
+            a = cv2.GaussianBlur(mask.astype(np.float32), (3, 3), 0)[..., None] * 0.35
+            img = img * (1 - a)
+
+    # Trees on a jittered grid: shadows first, then layered crowns lit from the sun side.
+    cell = 3.6 * m
+    shadow = np.zeros((H, W), np.float32)
+    crowns = np.zeros((H, W, 3), np.float32)
+    crown_a = np.zeros((H, W), np.float32)
+    ci0, ci1 = math.floor((X0 - 4 * m) / cell), math.ceil((X0 + W + 4 * m) / cell)
+    cj0, cj1 = math.floor((Y0 - 4 * m) / cell), math.ceil((Y0 + H + 4 * m) / cell)
+    ci, cj = np.meshgrid(np.arange(ci0, ci1), np.arange(cj0, cj1))
+    ci, cj = ci.ravel(), cj.ravel()
+    r0, r1, r2, r3, r4 = (_hash(ci, cj, s + 20 + k) for k in range(5))
+    tx = (ci + 0.1 + 0.8 * r0) * cell
+    ty = (cj + 0.1 + 0.8 * r1) * cell
+    lab = _coarse_lookup(L.coarse_label, tx, ty)
+    dens = _coarse_lookup(L.coarse_density, tx, ty)
+    keep = ((lab == LABEL_FOREST) & (r2 < dens)) | ((lab == LABEL_CLEARING) & (r2 < 0.12))
+    sdt = _water_signed(L.shore_angle, L.shore_offset, tx, ty, _coarse_lookup(L.coarse_wobble, tx, ty))
+    keep &= sdt < -4 * m
+    shadow_vec = -SUN / np.hypot(*SUN)
+    x, y, a_, b_ = tx[keep] - X0, ty[keep] - Y0, r3[keep], r4[keep]
+    conifer = b_ < 0.62
+    rad = np.where(conifer, (0.9 + 1.3 * a_) * m, (1.4 + 1.6 * a_) * m)
+    base_c = np.where(conifer[:, None], np.array([34, 58, 34]) * (0.8 + 0.4 * a_)[:, None],
+                      np.array([84, 112, 52]) * (0.8 + 0.35 * b_)[:, None])
+    shadow_ang = math.degrees(math.atan2(shadow_vec[1], shadow_vec[0]))
+    sh_c = np.round(np.column_stack([x + shadow_vec[0] * rad * 1.6, y + shadow_vec[1] * rad * 1.6]) * 16).astype(int)
+    sh_ax = np.round(np.column_stack([rad * 1.25, rad]) * 16).astype(int)
+    for k in range(len(x)):
+        cv2.ellipse(shadow, tuple(sh_c[k].tolist()), tuple(sh_ax[k].tolist()), shadow_ang, 0, 360, 1.0, -1,
+                    cv2.LINE_AA, 4)
+    for level, (fr, br) in enumerate(((1.0, 0.62), (0.72, 0.9), (0.42, 1.2))):
+        off = (1 - fr) * rad * 0.7
+        centres = np.round(np.column_stack([x + SUN[0] * off, y + SUN[1] * off]) * 16).astype(int).tolist()
+        radii = np.maximum(1, np.round(rad * fr * 16)).astype(int).tolist()
+        cols = np.clip(base_c * br, 0, 255).tolist()
+        for c_, r_, col in zip(centres, radii, cols, strict=True):
+            cv2.circle(crowns, tuple(c_), r_, col, -1, cv2.LINE_AA, 4)
+            if level == 0:
+                cv2.circle(crown_a, tuple(c_), r_, 1.0, -1, cv2.LINE_AA, 4)
+    shadow = cv2.GaussianBlur(shadow, (0, 0), 0.25 * m)
+    img *= (1 - 0.55 * np.clip(shadow, 0, 1))[..., None]
+    crown_tex = (0.78 + 0.44 * _value_noise(X0, Y0, W, H, 0.35 * m, s + 30) + 0.12 * (fine - 0.5))[..., None]
+    ca = np.clip(crown_a, 0, 1)[..., None]
+    img = img * (1 - ca) + crowns * crown_tex * ca
+
+    # Buildings: shadow, then a gabled roof (two halves lit differently) with a ridge line.
+    for b in L.buildings:
+        sh = b.polygon + shadow_vec * b.height_px
+        hull = cv2.convexHull(np.vstack([b.polygon, sh]).astype(np.float32))[:, 0, :]
+        if outside(hull, 4):
+            continue
+        bx0, by0 = max(int(hull[:, 0].min()) - X0 - 4, 0), max(int(hull[:, 1].min()) - Y0 - 4, 0)
+        bx1, by1 = min(int(hull[:, 0].max()) - X0 + 5, W), min(int(hull[:, 1].max()) - Y0 + 5, H)
+        sl = (slice(by0, by1), slice(bx0, bx1))
+        ox, oy = X0 + bx0, Y0 + by0
+        sw, shh = bx1 - bx0, by1 - by0
+        mask = np.zeros((shh, sw), np.uint8)
+        cv2.fillPoly(mask, [_poly_px(hull, ox, oy)], 1, lineType=cv2.LINE_AA, shift=4)
+        sub = img[sl] * (1 - 0.5 * cv2.GaussianBlur(mask.astype(np.float32), (3, 3), 0))[..., None]
+        p = b.polygon
+        mid_a, mid_b = (p[0] + p[3]) / 2, (p[1] + p[2]) / 2
+        for half, shade in (([p[0], p[1], mid_b, mid_a], 1.0), ([mid_a, mid_b, p[2], p[3]], 0.72)):
+            mask = np.zeros((shh, sw), np.uint8)
+            cv2.fillPoly(mask, [_poly_px(np.array(half), ox, oy)], 1, lineType=cv2.LINE_AA, shift=4)
+            a = mask.astype(np.float32)[..., None]
+            col = np.array(b.roof, np.float32) * shade * (0.95 + 0.1 * fine[sl][..., None])
+            sub = sub * (1 - a) + col * a
+        ridge = np.zeros((shh, sw), np.uint8)
+        cv2.line(ridge, tuple(_poly_px(mid_a[None], ox, oy)[0]), tuple(_poly_px(mid_b[None], ox, oy)[0]), 1,
+                 max(1, round(0.3 * m)), cv2.LINE_AA, 4)
+        img[sl] = sub * (1 - 0.3 * ridge[..., None])
+
+    # Atmosphere / sensor: a touch of blur and grain, then crop the margin.
+    img = cv2.GaussianBlur(img, (0, 0), 0.6)
+    img += (fine[..., None] - 0.5) * 6
+    out = np.clip(img[MARGIN:MARGIN + h, MARGIN:MARGIN + w], 0, 255)
+    return out.astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Public API
+# ---------------------------------------------------------------------------------------------------------
+
+
+def generate_world(
+    path: str | Path,
+    *,
+    size_px: tuple[int, int] | int,
+    gsd_m: float = 0.15,
+    crs: str | CRS | None = DEFAULT_CRS,
+    origin_lonlat: tuple[float, float] = DEFAULT_ORIGIN_LONLAT,
+    seed: int = 0,
+    overviews: bool = True,
+    progress: bool = False,
+) -> Path:
+    """Write a synthetic wild-area RGB GeoTIFF of ``size_px`` = (width, height) pixels and return its path.
+
+    ``origin_lonlat`` is the (lon, lat) of the world's centre; ``crs`` a projected CRS in metres (default
+    ETRS-TM35FIN, EPSG:3067). The raster is generated block by block (512 px, deflate, tiled) with average
+    overviews, written atomically. Same arguments -> same pixels.
+    """
+    width, height = (size_px, size_px) if isinstance(size_px, int) else (int(size_px[0]), int(size_px[1]))
+    if width < 64 or height < 64:
+        raise InvalidInputError(f"world size must be at least 64x64 px, got {width}x{height}")
+    if not 0.01 <= gsd_m <= 10:
+        raise InvalidInputError(f"world GSD must be in [0.01, 10] m/px, got {gsd_m}")
+    crs_obj = CRS.from_user_input(crs) if crs is not None else None
+    if crs_obj is None:
+        from wildnav.geo import utm_crs_for
+
+        crs_obj = utm_crs_for(*origin_lonlat)
+    if not crs_obj.is_projected:
+        raise InvalidInputError(f"world CRS must be projected (metres), got {crs_obj.name}")
+    cx, cy = from_lonlat(crs_obj, origin_lonlat[0], origin_lonlat[1])
+    transform = Affine(gsd_m, 0, float(cx) - width * gsd_m / 2, 0, -gsd_m, float(cy) + height * gsd_m / 2)
+    layout = _plan_layout(width, height, gsd_m, seed)
+    path = Path(path)
+    profile = {
+        "driver": "GTiff", "width": width, "height": height, "count": 3, "dtype": "uint8", "crs": crs_obj,
+        "transform": transform, "tiled": True, "blockxsize": BLOCK, "blockysize": BLOCK, "compress": "deflate",
+        "predictor": 2, "photometric": "RGB", "interleave": "pixel", "BIGTIFF": "IF_SAFER",
+    }
+    step = 2 * BLOCK  # generate 2x2 GeoTIFF blocks at a time (less margin overhead)
+    blocks = [(x, y) for y in range(0, height, step) for x in range(0, width, step)]
+    it = blocks
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(blocks, desc="world", unit="block")
+    with atomic_path(path) as tmp:
+        with rasterio.open(tmp, "w", **profile) as dst:
+            dst.update_tags(SOFTWARE="wildnav.world", SEED=str(seed), ORIGIN_LONLAT=f"{origin_lonlat}")
+            for x, y in it:
+                w, h = min(step, width - x), min(step, height - y)
+                block = _render_block(layout, x, y, w, h)
+                dst.write(np.moveaxis(block, -1, 0), window=Window(x, y, w, h))
+        if overviews:
+            factors = [f for f in (2, 4, 8, 16, 32) if min(width, height) // f >= 64]
+            if factors:
+                with rasterio.open(tmp, "r+") as dst:
+                    dst.build_overviews(factors, Resampling.average)
+    log.info("wrote synthetic world %s (%dx%d px, %.2f m/px, %s)", path, width, height, gsd_m, crs_obj.to_string())
+    return path
+
+
+def render_preview(path: str | Path, out_png: str | Path, max_size: int = 1200) -> Path:
+    """A downsampled PNG of a raster (reads an overview), for looking at a world."""
+    with rasterio.open(path) as src:
+        f = max(1.0, max(src.width, src.height) / max_size)
+        arr = src.read([1, 2, 3], out_shape=(3, round(src.height / f), round(src.width / f)),
+                       resampling=Resampling.average)
+    cv2.imwrite(str(out_png), cv2.cvtColor(np.moveaxis(arr, 0, -1), cv2.COLOR_RGB2BGR))
+    return Path(out_png)
