@@ -120,6 +120,21 @@ class TileServer:
             self.server = None
 
 
+def _wms_tile(path: str) -> tuple[int, int, int]:
+    """The XYZ tile a WMS GetMap request in EPSG:3857 asks for (the tests' WMS serves the same pixels)."""
+    import math
+    from urllib.parse import parse_qsl, urlsplit
+
+    import mercantile
+
+    q = {k.lower(): v for k, v in parse_qsl(urlsplit(path).query)}
+    left, bottom, right, top = (float(v) for v in q["bbox"].split(","))
+    z = round(math.log2(2 * 20037508.342789244 / (right - left)))
+    lon, lat = mercantile.lnglat((left + right) / 2, (bottom + top) / 2)
+    t = mercantile.tile(lon, lat, z)
+    return z, t.x, t.y
+
+
 def _handler(ts: TileServer) -> type[BaseHTTPRequestHandler]:
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
@@ -151,8 +166,11 @@ def _handler(ts: TileServer) -> type[BaseHTTPRequestHandler]:
         def _serve(self) -> None:
             parts = self.path.split("?")[0].strip("/").split("/")
             try:
-                z, x, y = int(parts[1]), int(parts[2]), int(parts[3].split(".")[0])
-            except (IndexError, ValueError):
+                if parts[0] == "wms":
+                    z, x, y = _wms_tile(self.path)
+                else:
+                    z, x, y = int(parts[1]), int(parts[2]), int(parts[3].split(".")[0])
+            except (IndexError, ValueError, KeyError):
                 self._send(400, b"bad path", "text/plain")
                 return
             with ts.lock:
