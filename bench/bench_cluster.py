@@ -1,0 +1,213 @@
+"""Benchmark: tilegen build throughput serial, with local processes and on a dask LocalCluster; 64-core projection.
+
+    .venv/bin/python bench/bench_cluster.py            # 6x4 tiles without features, 2x2 tiles with aliked
+    .venv/bin/python bench/bench_cluster.py --quick    # 2x2 tiles, no features (about 30 s)
+
+Every configuration builds the same map from the same synthetic GeoTIFF (a local raster source, so no HTTP
+politeness limit is involved) into a fresh folder and checks that all configurations give byte-identical
+tiles. Each process runs its math on one thread (OMP_NUM_THREADS=1, set before torch loads), so "N
+processes" means N cores and the scaling efficiency is a per-core number that can be projected.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # before numpy/torch load: one core per process
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse
+import math
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rasterio
+from rasterio.transform import from_origin
+
+TILE = (1400, 1200)
+OVERLAP = 0.25
+GSD = 0.15
+
+
+@dataclass
+class Row:
+    mode: str
+    features: str
+    tiles: int
+    seconds: float
+    startup_s: float = 0.0
+
+    @property
+    def tps(self) -> float:
+        return self.tiles / self.seconds if self.seconds > 0 else float("nan")
+
+
+def write_raster(path: Path, cols: int, rows: int) -> Path:
+    """A textured RGB GeoTIFF exactly covering ``cols`` x ``rows`` output tiles at 0.15 m in UTM 35N."""
+    step_x, step_y = round(TILE[0] * (1 - OVERLAP)), round(TILE[1] * (1 - OVERLAP))
+    width, height = TILE[0] + (cols - 1) * step_x, TILE[1] + (rows - 1) * step_y
+    rng = np.random.default_rng(3)
+    profile = {
+        "driver": "GTiff", "width": width, "height": height, "count": 3, "dtype": "uint8",
+        "crs": "EPSG:32635", "transform": from_origin(500_000.0, 6_700_000.0, GSD, GSD), "nodata": 0,
+        "tiled": True, "blockxsize": 512, "blockysize": 512, "compress": "deflate",
+    }  # fmt: skip
+    with rasterio.open(path, "w", **profile) as dst:
+        for _, window in dst.block_windows(1):
+            h, w = window.height, window.width
+            yy, xx = np.mgrid[window.row_off : window.row_off + h, window.col_off : window.col_off + w]
+            base = 128 + 50 * np.sin(xx / 31.0) * np.cos(yy / 43.0) + 30 * np.sin((xx + yy) / 97.0)
+            blobs = rng.normal(0, 1, size=(3, h // 8 + 1, w // 8 + 1)).repeat(8, 1).repeat(8, 2)[:, :h, :w] * 25
+            dst.write(np.clip(base[None] + blobs + rng.normal(0, 6, (3, h, w)), 1, 255).astype(np.uint8), window=window)
+    return path
+
+
+def tile_hashes(map_dir: Path) -> dict[str, str]:
+    from wildnav.mapfolder import MapFolder
+
+    return {t.id: t.sha256 for t in MapFolder(map_dir).load().tiles}
+
+
+def run_build(
+    raster: Path, out: Path, features: str, *, workers: int = 1, executor: object = None
+) -> tuple[int, float]:
+    from tilegen.build import build_map
+
+    kwargs: dict[str, object] = {"tile_size": TILE, "overlap": OVERLAP, "features": features, "workers": workers}
+    if executor is not None:
+        kwargs["executor"] = executor
+    t0 = time.perf_counter()
+    report = build_map([str(raster)], out, **kwargs)  # type: ignore[arg-type]
+    seconds = time.perf_counter() - t0
+    if not report.complete:
+        raise SystemExit(f"build into {out} is incomplete: {report.missing}")
+    return report.tiles_written, seconds
+
+
+def projection(rows: list[Row], features: str, area_km2: float, cores: int) -> list[str]:
+    """Wall time for a square ``area_km2`` map at 0.15 m/px (1400x1200 tiles, overlap 0.25) on ``cores`` cores.
+
+    Assumptions: the tile count of tilegen's own grid; the single-process s/tile measured here; the 2-worker
+    LocalCluster scaling efficiency measured here holds up to ``cores`` (and, for comparison, 100%).
+    """
+    from tilegen.grid import step_px, tiles_along
+
+    by_mode = {r.mode: r for r in rows if r.features == features}
+    serial, cluster = by_mode.get("1 process"), by_mode.get("LocalCluster 2 workers")
+    if serial is None or cluster is None:
+        return []
+    side_px = round(math.sqrt(area_km2) * 1000 / GSD)
+    cols = tiles_along(side_px, TILE[0], step_px(TILE[0], OVERLAP))
+    nrows = tiles_along(side_px, TILE[1], step_px(TILE[1], OVERLAP))
+    n_tiles = cols * nrows
+    s_per_tile = 1 / serial.tps
+    efficiency = min(1.0, cluster.tps / (2 * serial.tps))
+    one_core_h = n_tiles * s_per_tile / 3600
+    measured_min = one_core_h * 60 / (cores * efficiency)
+    ideal_min = one_core_h * 60 / cores
+    return [
+        f"- features={features}: {area_km2:g} km² at {GSD} m/px = {cols} x {nrows} = {n_tiles} tiles "
+        f"({TILE[0]}x{TILE[1]} px, overlap {OVERLAP}) x {s_per_tile:.2f} s/tile (1 process here) = "
+        f"{one_core_h:.1f} core-hours; on {cores} cores at the measured 2-worker LocalCluster efficiency "
+        f"{efficiency:.0%}: {measured_min:.0f} min (at 100%: {ideal_min:.0f} min)",
+    ]
+
+
+def _warm(task: object) -> None:
+    """Run one tile task into a scratch folder: imports, GDAL/PROJ set-up and the extractor's weights, i.e. what a
+    long build pays once per worker process, so that the timed builds measure steady-state throughput."""
+    from tilegen.build import run_tile_task
+
+    run_tile_task(task)  # type: ignore[arg-type]
+
+
+def _warm_task(raster: Path, features: str, scratch: Path) -> object:
+    from tilegen.build import plan_build
+    from tilegen.cluster import portable_tasks
+
+    plan = plan_build([str(raster)], scratch, tile_size=TILE, overlap=OVERLAP, features=features)
+    return portable_tasks(plan.tasks[:1])[0]
+
+
+def bench_features(features: str, cols: int, rows_: int, root: Path) -> list[Row]:
+    """Build the same map serially, with 2 local processes and on a 2-worker LocalCluster; check equal bytes."""
+    from tilegen.cluster import ClusterExecutor
+
+    raster = write_raster(root / f"area-{features}.tif", cols, rows_)
+    warm = _warm_task(raster, features, root / f"warm-{features}")
+    _warm(warm)  # in the parent; the forked pool workers inherit its state
+    rows: list[Row] = []
+    reference: dict[str, str] = {}
+    for mode, workers in (("1 process", 1), ("2 processes", 2)):
+        out = root / f"{features}-{workers}"
+        n, s = run_build(raster, out, features, workers=workers)
+        rows.append(Row(mode, features, n, s))
+        reference = reference or tile_hashes(out)
+        if tile_hashes(out) != reference:
+            raise SystemExit(f"{mode} tiles differ from the serial build")
+        print(f"  {mode:24s} features={features:8s} {n} tiles {s:7.2f} s", file=sys.stderr)
+    t0 = time.perf_counter()
+    with ClusterExecutor("local", n_workers=2, memory_limit="4GiB") as executor:
+        executor.wait_for_workers(2)
+        executor.client.run(_warm, warm)
+        startup = time.perf_counter() - t0
+        out = root / f"{features}-cluster"
+        n, s = run_build(raster, out, features, executor=executor)
+    rows.append(Row("LocalCluster 2 workers", features, n, s, startup))
+    if tile_hashes(out) != reference:
+        raise SystemExit("cluster tiles differ from the serial build")
+    print(f"  {'LocalCluster 2 workers':24s} features={features:8s} {n} tiles {s:7.2f} s", file=sys.stderr)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--grid", default="6x4", help="COLSxROWS output tiles of the map without features")
+    parser.add_argument("--features", default="aliked", help="extractor for the with-features runs ('' to skip)")
+    parser.add_argument("--features-grid", default="2x2", help="COLSxROWS output tiles of the map with features")
+    parser.add_argument("--quick", action="store_true", help="2x2 tiles without features, no feature runs")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.grid, args.features = "2x2", ""
+    grids = {"none": tuple(int(v) for v in args.grid.split("x"))}
+    if args.features:
+        grids[args.features] = tuple(int(v) for v in args.features_grid.split("x"))
+    load_before = os.getloadavg()
+    rows: list[Row] = []
+    with tempfile.TemporaryDirectory(prefix="bench-cluster-") as tmp:
+        for features, (cols, nrows) in grids.items():
+            rows += bench_features(features, cols, nrows, Path(tmp))
+    load_after = os.getloadavg()
+
+    print(
+        f"tilegen build throughput, tiles of {TILE[0]}x{TILE[1]} px at {GSD} m from a local GeoTIFF, "
+        f"{os.cpu_count()} CPU cores, 1 thread per process; maps: "
+        + ", ".join(f"features={f}: {c}x{r} tiles" for f, (c, r) in grids.items())
+    )
+    print(f"load average (1 min) before {load_before[0]:.1f}, after {load_after[0]:.1f}")
+    print()
+    print("| mode | features | tiles | build s | tiles/s | s/tile | speed-up | efficiency | cluster start s |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        base = next(b for b in rows if b.features == r.features and b.mode == "1 process")
+        workers = 1 if r.mode == "1 process" else 2
+        speedup = r.tps / base.tps
+        start = f"{r.startup_s:.1f}" if r.startup_s else ""
+        print(
+            f"| {r.mode} | {r.features} | {r.tiles} | {r.seconds:.2f} | {r.tps:.3f} | {1 / r.tps:.2f} | "
+            f"{speedup:.2f}x | {speedup / workers:.0%} | {start} |"
+        )
+    print()
+    print("projection, 100 km² map on 64 cores (local raster source, or a prefilled tile cache):")
+    for features in grids:
+        for line in projection(rows, features, 100.0, 64):
+            print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
