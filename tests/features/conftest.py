@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from pathlib import Path
+
+# ``tests/tilegen`` (a folder without __init__.py) would shadow the ``tilegen`` package as a namespace package
+# once pytest puts ``tests/`` on sys.path; make the project root win.
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np
 import pytest
@@ -21,7 +26,8 @@ def aliked() -> Extractor:
 
 @pytest.fixture(scope="session")
 def disk() -> Extractor:
-    return get_extractor("disk", threads=2)
+    """DISK with real weights, capped at 1024 keypoints (LightGlue's CPU time grows with the keypoint count)."""
+    return get_extractor("disk", threads=2, overrides={"max_keypoints": 1024})
 
 
 @pytest.fixture(scope="session")

@@ -193,6 +193,15 @@ def _build(name: str, conf: dict[str, Any], device: str, weights: str | Path | N
     return SiftExtractor(name, conf, device, weights)
 
 
+def _weights_key(conf: dict[str, Any], weights: str | Path | None) -> str:
+    """The weight file a configuration would load now (explicit, env variable, user cache, bundled)."""
+    from wildnav.features.weights import find_weights
+
+    key = {"aliked": conf.get("variant"), "disk": "disk-depth", "superpoint": "superpoint"}.get(conf["model"])
+    path = find_weights(key, weights) if key else (Path(weights) if weights else None)
+    return str(path.expanduser().resolve()) if path is not None else ""
+
+
 def get_extractor(
     name: str = "aliked",
     device: str = "cpu",
@@ -210,7 +219,7 @@ def get_extractor(
     configure_threads(threads)
     conf = resolve_conf(name, overrides)
     dev = resolve_device(device)
-    key = (name, dev, str(Path(weights).expanduser().resolve()) if weights else "", json.dumps(conf, sort_keys=True))
+    key = (name, dev, _weights_key(conf, weights), json.dumps(conf, sort_keys=True))
     with _LOCK:
         ext = _EXTRACTORS.get(key)
         if ext is None:

@@ -1,0 +1,55 @@
+"""``tilegen features``: add (or repair) one extractor's feature caches in an existing map folder."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import typer
+
+from tilegen.cli.app import app
+from wildnav.cli.common import cli_errors
+from wildnav.errors import ImageReadError
+
+
+@app.command()
+@cli_errors
+def features(
+    map_dir: Path = typer.Option(..., "--map", "-m", help="Map folder, e.g. maps/NAME."),
+    extractor: str = typer.Option("aliked", "--extractor", "-e", help="Extractor configuration: aliked, disk, "
+                                  "superpoint or sift (`wildnav models list` shows the weights)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Recompute every cache, also valid ones and ones made "
+                                   "with another configuration, weights or tile version."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda (falls back to cpu with a warning)."),
+    weights: Path | None = typer.Option(None, "--weights", help="Weight file (SuperPoint, or a custom checkpoint)."),
+    threads: int | None = typer.Option(None, "--threads", help="CPU threads for torch/OpenCV "
+                                       "(default: $WILDNAV_NUM_THREADS or torch's default)."),
+    density: Path | None = typer.Option(None, "--density", help="Also write a keypoint-density overview PNG here."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar (tiles/s)."),
+) -> None:
+    """Compute EXTRACTOR's keypoint/descriptor caches for every tile of a map (resumable).
+
+    Valid caches are kept; missing or corrupt ones are computed. Caches made with another configuration are
+    refused unless --overwrite. An unreadable tile is reported and skipped; the rest is still cached (exit 1).
+    """
+    from wildnav.features import get_extractor
+    from wildnav.features.mapjob import compute_map_features
+    from wildnav.mapfolder import load_map
+
+    folder, manifest = load_map(map_dir)
+    ext = get_extractor(extractor, device=device, weights=weights, threads=threads)
+    report = compute_map_features(folder, manifest, ext, overwrite=overwrite, progress=progress and sys.stderr.isatty())
+    summary = manifest.features.get(ext.name, {})
+    typer.echo(
+        f"{ext.name}: {len(report.computed)} tile(s) computed ({report.tiles_per_second:.2f} tiles/s), "
+        f"{len(report.kept)} kept, {len(report.corrupt_recomputed)} corrupt recomputed, {len(report.failed)} failed; "
+        f"keypoints per tile min/mean/max {summary.get('keypoints_min', 0)}/{summary.get('keypoints_mean', 0)}/"
+        f"{summary.get('keypoints_max', 0)} -> {folder.features_dir(ext.name)}"
+    )
+    if density is not None:
+        from wildnav.features.density import keypoint_density_png
+
+        typer.echo(f"density overview: {keypoint_density_png(folder, manifest, ext.name, density)}")
+    if report.failed:
+        first, why = next(iter(report.failed.items()))
+        raise ImageReadError(f"{len(report.failed)} tile(s) could not be read and were skipped (first: {first}: {why})")

@@ -1,0 +1,63 @@
+"""``wildnav models list|path|fetch``: where the feature models' weight files are, and fetching them."""
+
+from __future__ import annotations
+
+import typer
+
+from wildnav.cli.app import app
+from wildnav.cli.common import cli_errors
+
+models_app = typer.Typer(help="Feature-model weight files: list, locate, fetch.", no_args_is_help=True)
+app.add_typer(models_app, name="models")
+
+ALIASES = {"aliked": "aliked-n16", "disk": "disk-depth"}
+
+
+def _key(name: str) -> str:
+    from wildnav.errors import InvalidInputError
+    from wildnav.features.weights import WEIGHTS
+
+    key = ALIASES.get(name, name)
+    if key not in WEIGHTS:
+        raise InvalidInputError(f"unknown model {name!r}; known: {', '.join(WEIGHTS)}")
+    return key
+
+
+@models_app.command("list")
+@cli_errors
+def list_models() -> None:
+    """List every weight file wildnav knows, where it was found, and its licence."""
+    from wildnav.features.weights import WEIGHTS, find_weights, user_model_dir
+
+    for key, spec in WEIGHTS.items():
+        path = find_weights(key)
+        where = str(path) if path is not None and path.is_file() else "MISSING"
+        typer.echo(f"{key:22s} {where}\n{'':22s} source: {spec.source}; licence: {spec.licence}")
+    typer.echo(f"user model cache: {user_model_dir()}")
+
+
+@models_app.command("path")
+@cli_errors
+def path(name: str = typer.Argument(..., help="Model key, e.g. aliked-n16, disk-depth, superpoint.")) -> None:
+    """Print the path of a model's weight file (exit 1 with instructions when it is missing)."""
+    from wildnav.features.weights import require_weights
+
+    typer.echo(str(require_weights(_key(name))))
+
+
+@models_app.command("fetch")
+@cli_errors
+def fetch(
+    name: str = typer.Argument(..., help="superpoint, superpoint_lightglue (downloads) or a bundled model."),
+) -> None:
+    """Download a model's weights into the user cache and verify their sha256 (bundled ones: print the path).
+
+    SuperPoint's official weights are licensed for NON-COMMERCIAL use only (Magic Leap); by fetching them you
+    accept that licence. wildnav's default extractor, ALIKED, has no such restriction.
+    """
+    from wildnav.features.weights import WEIGHTS, fetch_weights
+
+    key = _key(name)
+    if "non-commercial" in WEIGHTS[key].licence:
+        typer.echo(f"note: {WEIGHTS[key].filename} is licensed {WEIGHTS[key].licence}", err=True)
+    typer.echo(str(fetch_weights(key)))
