@@ -11,6 +11,7 @@ horizontal 1-sigma. Points are Hartley-normalised first for a well-conditioned `
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -89,3 +90,25 @@ def fix_sigma_m(
         return None
     px = math.sqrt(max(float(np.trace(cov)), 0.0) + floor_px**2)
     return inflation * px * gsd_m
+
+
+def result_sigma_m(result: Any, gsd_m: float, **kwargs: Any) -> float | None:
+    """1-sigma metres of a localization result from its inlier pairs (``result.detail``); None without them.
+
+    The photo -> tile homography is refitted by least squares on the inliers (what the robust fit kept), and
+    the point of interest is the nadir's tile pixel mapped back into the photo.
+    """
+    import cv2
+
+    detail = getattr(result, "detail", None)
+    if detail is None or len(detail.photo_points) < 5:
+        return None
+    src = np.asarray(detail.photo_points, np.float64)
+    dst = np.asarray(detail.tile_points, np.float64)
+    h, _ = cv2.findHomography(src, dst, 0)
+    if h is None or not np.all(np.isfinite(detail.nadir_tile_px)):
+        return None
+    nadir = np.linalg.solve(h, np.array([*detail.nadir_tile_px, 1.0]))
+    if abs(nadir[2]) < 1e-12:
+        return None
+    return fix_sigma_m(h, src, dst, (float(nadir[0] / nadir[2]), float(nadir[1] / nadir[2])), gsd_m, **kwargs)

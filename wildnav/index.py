@@ -402,3 +402,101 @@ def set_threads(n: int | None) -> None:
         n = int(env) if env and env.isdigit() else None
     if n:
         _faiss().omp_set_num_threads(n)
+
+
+class LazyTileFeatures(Mapping[str, Features]):
+    """Tile id -> validated cached features, read on first use and kept in a bounded LRU (flight-time memory)."""
+
+    def __init__(self, folder: MapFolder, manifest: MapManifest, extractor: Any, cache_tiles: int = 256) -> None:
+        from collections import OrderedDict
+
+        self.folder, self.extractor, self.cache_tiles = folder, extractor, cache_tiles
+        self._tiles = {t.id: t for t in manifest.tiles}
+        self._lru: OrderedDict[str, Features] = OrderedDict()
+        self.reads = 0
+
+    def __getitem__(self, tid: str) -> Features:
+        f = self._lru.get(tid)
+        if f is not None:
+            self._lru.move_to_end(tid)
+            return f
+        from wildnav.features.cache import read_tile_features
+
+        f = read_tile_features(self.folder, self._tiles[tid], self.extractor)
+        self.reads += 1
+        self._lru[tid] = f
+        if len(self._lru) > self.cache_tiles:
+            self._lru.popitem(last=False)
+        return f
+
+    def __contains__(self, tid: object) -> bool:
+        return tid in self._tiles
+
+    def __iter__(self):  # type: ignore[no-untyped-def]
+        return iter(self._tiles)
+
+    def __len__(self) -> int:
+        return len(self._tiles)
+
+
+class IndexRanker:
+    """A drop-in ``Localizer.ranker``: ``(photo_features, candidate_ids) -> list[TileScore]``, best first.
+
+    Over the whole map (cold start) the FAISS index shortlists ``shortlist`` tiles, which are then re-scored
+    exactly by mutual nearest neighbours (:func:`wildnav.ranking.mutual_nn_counts`). A small candidate set
+    (a prior disc, tracking: at most ``exact_below`` tiles) skips the index and is scored exactly.
+    """
+
+    def __init__(
+        self,
+        index: TileIndex,
+        tile_features: Mapping[str, Features],
+        *,
+        shortlist: int = 10,
+        exact_below: int = 64,
+        max_tile_keypoints: int = 1024,
+        max_photo_keypoints: int = 1024,
+        min_similarity: float = 0.5,
+    ) -> None:
+        self.index, self.tile_features = index, tile_features
+        self.shortlist, self.exact_below = shortlist, exact_below
+        self.max_tile_keypoints, self.max_photo_keypoints = max_tile_keypoints, max_photo_keypoints
+        self.min_similarity = min_similarity
+        self._strong: dict[str, np.ndarray] = {}
+        self.last_searched = 0  # tiles the last call considered (for benchmarks and tests)
+
+    def _tile_desc(self, tid: str) -> np.ndarray:
+        d = self._strong.get(tid)
+        if d is None:
+            f = self.tile_features[tid]
+            d = np.asarray(f.descriptors, np.float32)[strongest(f, self.max_tile_keypoints)]
+            if len(self._strong) >= 256:  # bounded: flight-time memory must not grow with the map
+                self._strong.clear()
+            self._strong[tid] = d
+        return d
+
+    def exact(self, photo: Features, tiles: Collection[str]) -> list[Any]:
+        """Mutual-nearest-neighbour counts against ``tiles``, best first."""
+        from wildnav.ranking import TileScore, mutual_nn_counts
+
+        tiles = [t for t in tiles if t in self.tile_features]
+        if not tiles or len(photo) == 0:
+            return [TileScore(t, 0.0) for t in tiles]
+        q = np.asarray(photo.descriptors, np.float32)[strongest(photo, self.max_photo_keypoints)]
+        descs = [self._tile_desc(t) for t in tiles]
+        k = max(1, max(len(d) for d in descs))
+        stack = np.zeros((len(tiles), k, q.shape[1]), np.float32)
+        for i, d in enumerate(descs):
+            stack[i, : len(d)] = d
+        counts = mutual_nn_counts(q, stack, min_similarity=self.min_similarity)
+        return sorted((TileScore(t, float(c)) for t, c in zip(tiles, counts, strict=True)), key=lambda s: -s.score)
+
+    def __call__(self, photo: Features, candidates: Collection[str]) -> list[Any]:
+        cand = list(candidates)
+        if len(cand) <= self.exact_below:
+            self.last_searched = len(cand)
+            return self.exact(photo, cand)
+        allowed = None if len(cand) >= len(self.index) else cand
+        self.last_searched = len(cand)
+        short = [t for t, _ in self.index.rank(photo, top_k=self.shortlist, allowed=allowed)]
+        return self.exact(photo, short)

@@ -1,0 +1,599 @@
+"""Speed at scale and tracking (issue 6): cold start, prior/tracking, index recall, growth, memory, sigma.
+
+Run: ``.venv/bin/python bench/bench_scale.py [--photos N] [--views N] [--threads 2]``. It prints a table and
+writes it into bench/RESULTS.md, section "scale". Maps and rendered photos are cached in bench/out/scale/.
+
+Maps:
+
+* ``map40``: a synthetic world (seed 11, 0.15 m/px, EPSG:3067) built by ``tilegen.build.build_map`` into
+  1400x1200 tiles with 25 % overlap and real ALIKED caches (default configuration).
+* ``pool``: a second synthetic world (seed 23, same size) built the same way: real tiles and caches of
+  *another* area, used as distractors.
+* ``map1000``: 1,000 tiles on a 40 x 25 grid with the same tile spacing. The true ``map40`` tiles sit in the
+  middle at their real positions (same tile files and caches, hard-linked); the other 960 grid cells hold
+  hard links to the ``pool`` tiles and caches (each pool tile used ~24 times, under distinct tile ids and
+  footprints). Every cache is a real ALIKED cache of a real tile; the 960 distractors are NOT all distinct.
+
+Everything is cached under ``bench/out/scale/`` and reused by later runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import rasterio
+from affine import Affine
+from rasterio.windows import Window
+
+from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, tile_id
+
+log = logging.getLogger("bench.scale")
+
+OUT = Path(__file__).resolve().parent / "out" / "scale"
+GSD = 0.15
+COLS, ROWS = 8, 5  # the real map's grid
+WORLD_PX = (1400 + (COLS - 1) * 1050, 1200 + (ROWS - 1) * 900)
+BIG_COLS, BIG_ROWS = 40, 25
+CONF = "aliked"
+
+
+def build_real_map(name: str, seed: int) -> MapFolder:
+    """A world raster and its tilegen map with ALIKED caches (cached)."""
+    from tilegen.build import build_map
+    from wildnav.world import generate_world
+
+    OUT.mkdir(parents=True, exist_ok=True)
+    world = OUT / f"world_{name}.tif"
+    if not world.is_file():
+        t0 = time.perf_counter()
+        generate_world(world, size_px=WORLD_PX, gsd_m=GSD, seed=seed)
+        log.info("world %s: %.0f s", world.name, time.perf_counter() - t0)
+    folder = MapFolder(OUT / name)
+    if folder.exists() and folder.load().complete:
+        return folder
+    t0 = time.perf_counter()
+    report = build_map([str(world)], folder.root, features=CONF, workers=1, progress=True, resume=True)
+    log.info("map %s: %d tiles in %.0f s (complete=%s)", name, report.tiles_written, time.perf_counter() - t0,
+             report.complete)
+    return folder
+
+
+def _link(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if dst.exists():
+        dst.unlink()
+    os.link(src, dst)
+
+
+def assemble_big_map(real: MapFolder, pool: MapFolder, name: str = "map1000") -> MapFolder:
+    """The 1,000-tile map: ``real`` in the middle of a grid filled with hard links to ``pool``'s tiles."""
+    folder = MapFolder(OUT / name)
+    if folder.exists() and len(folder.load().tiles) == BIG_COLS * BIG_ROWS:
+        return folder
+    rm, pm = real.load(), pool.load()
+    by_rc = {(t.row, t.col): t for t in rm.tiles}
+    rows, cols = max(t.row for t in rm.tiles) + 1, max(t.col for t in rm.tiles) + 1
+    t00 = by_rc[(0, 0)]
+    step_x = by_rc[(0, 1)].transform[2] - t00.transform[2]
+    step_y = by_rc[(1, 0)].transform[5] - t00.transform[5]
+    r0, c0 = (BIG_ROWS - rows) // 2, (BIG_COLS - cols) // 2
+    tiles: list[TileRecord] = []
+    k = 0
+    for r in range(BIG_ROWS):
+        for c in range(BIG_COLS):
+            tid = tile_id(r, c)
+            real_tile = by_rc.get((r - r0, c - c0))
+            if real_tile is not None:
+                src_folder, src = real, real_tile
+            else:
+                src_folder, src = pool, pm.tiles[k % len(pm.tiles)]
+                k += 1
+            a = Affine(*src.transform)
+            tr = Affine(a.a, a.b, t00.transform[2] + (c - c0) * step_x, a.d, a.e, t00.transform[5] + (r - r0) * step_y)
+            rec = replace(src, id=tid, file=f"tiles/{tid}.tif", row=r, col=c, transform=tuple(tr)[:6],
+                          corners=TileRecord.corners_for(tr, rm.crs, src.width, src.height),
+                          keypoints=dict(src.keypoints))
+            _link(src_folder.tile_path(src), folder.tile_path(rec))
+            _link(src_folder.cache_path(CONF, src.id), folder.cache_path(CONF, tid))
+            tiles.append(rec)
+    manifest = MapManifest(
+        name=name, crs=rm.crs, gsd_m=rm.gsd_m, tile_width=rm.tile_width, tile_height=rm.tile_height,
+        overlap=rm.overlap, bbox=rm.bbox, sources=rm.sources, settings={**rm.settings, "bench": "assembled"},
+        settings_hash=rm.settings_hash, tool_version=rm.tool_version, created=rm.created, updated=rm.updated,
+        complete=True, grid={"rows": BIG_ROWS, "cols": BIG_COLS, "real_offset": [r0, c0]},
+        features=rm.features, tiles=tiles,
+    )
+    folder.save(manifest)
+    return folder
+
+
+def build_all() -> tuple[MapFolder, MapFolder]:
+    real = build_real_map("map40", seed=11)
+    pool = build_real_map("pool", seed=23)
+    return real, assemble_big_map(real, pool)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Photos: rendered from the real map's world raster with a known pose (pinhole camera over flat ground)
+# ---------------------------------------------------------------------------------------------------------
+CAMERA = "h20t-small"  # 1024 x 768, 82.9 deg diagonal FOV (the paper's H20T wide camera, downsized)
+ALTITUDE = 120.0
+INTERVAL_S = 2.0
+SPEED = 12.0
+
+
+def _world_frame(world: Path) -> tuple[Affine, str, tuple[int, int]]:
+    with rasterio.open(world) as src:
+        return src.transform, src.crs.to_string(), (src.width, src.height)
+
+
+def render_photo(world: Path, pose: Any, rng: np.random.Generator) -> np.ndarray:
+    """The view of ``world`` from ``pose`` (east/north in the world's CRS metres), with photometric change."""
+    from wildnav.camera import camera_preset, footprint, homography_ground_to_image
+
+    cam = camera_preset(CAMERA)
+    tr, _, (ww, wh) = _world_frame(world)
+    fp = footprint(cam, pose)
+    cols, rows = ~tr * (fp[:, 0], fp[:, 1])
+    x0, y0 = max(0, int(np.floor(np.min(cols))) - 4), max(0, int(np.floor(np.min(rows))) - 4)
+    x1, y1 = min(ww, int(np.ceil(np.max(cols))) + 4), min(wh, int(np.ceil(np.max(rows))) + 4)
+    with rasterio.open(world) as src:
+        win = np.moveaxis(src.read([1, 2, 3], window=Window(x0, y0, x1 - x0, y1 - y0)), 0, -1)
+    a = tr * Affine.translation(x0, y0)
+    ground_from_px = np.array([[a.a, a.b, a.c], [a.d, a.e, a.f], [0, 0, 1.0]])
+    h = homography_ground_to_image(cam, pose) @ ground_from_px
+    img = cv2.warpPerspective(np.ascontiguousarray(win), h, (cam.width, cam.height), flags=cv2.INTER_AREA,
+                              borderMode=cv2.BORDER_REFLECT)
+    # photometric change: gain, gamma, a colour cast, blur and sensor noise
+    f = img.astype(np.float32) / 255.0
+    f = np.clip(f * rng.uniform(0.85, 1.15) * rng.uniform(0.95, 1.05, 3), 0, 1) ** rng.uniform(0.85, 1.15)
+    f = cv2.GaussianBlur(f, (0, 0), 0.6)
+    f = f + rng.normal(0, 0.012, f.shape).astype(np.float32)
+    return (np.clip(f, 0, 1) * 255).astype(np.uint8)
+
+
+def metadata_for(name: str, pose: Any, t: float) -> Any:
+    from datetime import datetime, timedelta, timezone
+
+    from wildnav.camera import FULL_FRAME_DIAGONAL_MM, camera_preset
+    from wildnav.metadata import PhotoMetadata
+
+    cam = camera_preset(CAMERA)
+    f35 = cam.fx / math.hypot(cam.width, cam.height) * FULL_FRAME_DIAGONAL_MM
+    return PhotoMetadata(path=name, width=cam.width, height=cam.height, focal_35mm=f35,
+                         gimbal_yaw_deg=pose.heading_deg, gimbal_pitch_deg=pose.pitch_deg,
+                         gimbal_roll_deg=pose.roll_deg, relative_altitude_m=pose.altitude_m,
+                         datetime_original=datetime(2026, 6, 1, 10, 0, tzinfo=timezone.utc) + timedelta(seconds=t))
+
+
+def real_area(real: MapFolder) -> tuple[float, float, float, float]:
+    """(left, bottom, right, top) of the real map's tiles, in its CRS."""
+    b = np.array([t.bounds() for t in real.load().tiles])
+    return float(b[:, 0].min()), float(b[:, 1].min()), float(b[:, 2].max()), float(b[:, 3].max())
+
+
+def make_poses(real: MapFolder, n_flight: int, n_views: int, seed: int = 7) -> tuple[list, list]:
+    """A flight (a curved line at SPEED, one photo every INTERVAL_S) and random single views, inside the map."""
+    from wildnav.camera import CameraPose
+
+    rng = np.random.default_rng(seed)
+    left, bottom, right, top = real_area(real)
+    m = 110.0  # keep the footprint inside the map
+    flight = []
+    e, n = left + m + 40.0, bottom + (top - bottom) * 0.35
+    course = 70.0
+    for i in range(n_flight):
+        course += rng.normal(0, 3.0)
+        heading = (course + rng.normal(0, 4.0)) % 360.0
+        flight.append((i * INTERVAL_S, CameraPose(e, n, ALTITUDE + rng.normal(0, 2), heading,
+                                                   -90.0 + rng.normal(0, 2.0), rng.normal(0, 1.5))))
+        e += SPEED * INTERVAL_S * math.sin(math.radians(course))
+        n += SPEED * INTERVAL_S * math.cos(math.radians(course))
+        if not (left + m < e < right - m and bottom + m < n < top - m):
+            course += 180.0
+    views = [
+        CameraPose(rng.uniform(left + m, right - m), rng.uniform(bottom + m, top - m), ALTITUDE + rng.normal(0, 5),
+                   rng.uniform(0, 360), -90.0 + rng.normal(0, 3.0), rng.normal(0, 2.0))
+        for _ in range(n_views)
+    ]
+    return flight, views
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Measurements
+# ---------------------------------------------------------------------------------------------------------
+def _lonlat(crs: str, e: float, n: float) -> tuple[float, float]:
+    from wildnav.geo import to_lonlat
+
+    lon, lat = to_lonlat(crs, e, n)
+    return float(lon), float(lat)
+
+
+def _tiles_containing(manifest: MapManifest, x: float, y: float) -> set[str]:
+    out = set()
+    for t in manifest.tiles:
+        left, bottom, right, top = t.bounds()
+        if left <= x <= right and bottom <= y <= top:
+            out.add(t.id)
+    return out
+
+
+class CachedExtraction:
+    """Extract each (photo, view) once and share it between the configurations measured."""
+
+    def __init__(self) -> None:
+        self.memo: dict[tuple, Any] = {}
+        self.seconds: dict[str, float] = {}
+        self.current = ""
+
+    def wrap(self, loc: Any) -> None:
+        original = loc.extract_view
+
+        def extract_view(view: Any) -> Any:
+            key = (self.current, round(view.rotation_deg, 3), round(view.scale, 5), view.image.shape)
+            if key not in self.memo:
+                t0 = time.perf_counter()
+                self.memo[key] = original(view)
+                self.seconds[self.current] = self.seconds.get(self.current, 0.0) + time.perf_counter() - t0
+            view.features = self.memo[key]
+            return view.features
+
+        loc.extract_view = extract_view
+
+
+def make_localizer(folder: MapFolder, *, index: bool, lazy: bool) -> tuple[Any, Any]:
+    """A Localizer on ``folder``; with ``index`` its ranker is the FAISS IndexRanker."""
+    from wildnav.features import get_extractor
+    from wildnav.index import IndexRanker, LazyTileFeatures, load_or_build
+    from wildnav.localize import Localizer
+
+    ext = get_extractor(CONF)
+    manifest = folder.load()
+    feats = LazyTileFeatures(folder, manifest, ext) if lazy else None
+    loc = Localizer(folder.root, ext, tile_features=feats)
+    ranker = None
+    if index:
+        from wildnav.features.cache import read_tile_features
+
+        tindex = load_or_build(folder, manifest, ext.name, ext.config_hash,
+                               loader=lambda tile: read_tile_features(folder, tile, ext))
+        ranker = IndexRanker(tindex, loc.tile_features)
+        loc.ranker = ranker
+    return loc, ranker
+
+
+def run_config(loc: Any, photos: list, cache: CachedExtraction, *, prior_mode: bool = False,
+               crs: str = "") -> list[dict[str, Any]]:
+    """Localize ``photos`` (name, image, meta, truth (lon, lat), t); prior_mode: prior from a SearchPlanner."""
+    from wildnav.accuracy import result_sigma_m
+    from wildnav.geo import distance_m
+    from wildnav.localize import Prior
+    from wildnav.prior import SearchPlanner, tiles_in_disc
+
+    planner = SearchPlanner(max_speed_mps=25.0)
+    rows = []
+    for name, image, meta, truth, t in photos:
+        cache.current = name
+        prior = None
+        searched = len(loc.tiles)
+        if prior_mode:
+            disc = planner.region(t)
+            if disc is not None:
+                prior = Prior(disc.lat, disc.lon, disc.radius_m)
+                searched = len(tiles_in_disc(loc.manifest, disc))
+        before = cache.seconds.get(name, 0.0)
+        t0 = time.perf_counter()
+        res = loc.localize(image, meta, prior, filename=name)
+        wall = time.perf_counter() - t0
+        extract_s = cache.seconds.get(name, 0.0)
+        fresh = cache.seconds.get(name, 0.0) - before  # extraction done in this call (0 when shared)
+        guess = (res.guess_longitude, res.guess_latitude)
+        err = distance_m(guess[0], guess[1], *truth) if guess[0] is not None else float("nan")
+        sigma = result_sigma_m(res, loc.manifest.gsd_m)
+        if prior_mode:
+            if res.is_fix:
+                planner.record_fix(res.latitude, res.longitude, t, sigma or 0.0)
+            else:
+                planner.record_miss(t)
+        rows.append({"name": name, "status": res.status, "err": err, "sigma": sigma, "t": t,
+                     "lat": res.guess_latitude, "lon": res.guess_longitude, "tile": res.tile,
+                     "time_s": wall - fresh + extract_s, "match_s": wall - fresh, "extract_s": extract_s,
+                     "searched": searched, "confidence": res.confidence})
+    return rows
+
+
+def track_filter(rows: list[dict[str, Any]]) -> list[bool]:
+    """Gate each fix of a flight through a Track; True where the track accepts (non-fixes: False)."""
+    from wildnav.tracking import Track
+
+    track = Track(max_speed_mps=25.0)
+    out = []
+    for r in rows:
+        if r["status"] != "fix":
+            out.append(False)
+            continue
+        out.append(track.update(r["lat"], r["lon"], r["t"], r["sigma"]).accepted)
+    return out
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _median(xs: list[float]) -> float:
+    xs = [x for x in xs if x == x]
+    return statistics.median(xs) if xs else float("nan")
+
+
+def memory_probe(map_dir: Path, photos_npz: Path) -> None:
+    """Child process: flight-time RSS of the 1,000-tile map with the index (printed as JSON)."""
+    import psutil
+
+    loc, _ = make_localizer(MapFolder(map_dir), index=True, lazy=True)
+    rss_loaded = psutil.Process().memory_info().rss / 2**20
+    data = np.load(photos_npz, allow_pickle=False)
+    for i in range(min(3, len(data["images"]))):
+        loc.localize(data["images"][i], None, None, filename=f"p{i}")
+    print(json.dumps({"rss_loaded_mb": rss_loaded, "rss_mb": psutil.Process().memory_info().rss / 2**20,
+                      "peak_rss_mb": peak_rss_mb()}))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--photos", type=int, default=24, help="photos in the benchmark flight")
+    ap.add_argument("--cold-photos", type=int, default=10, help="flight photos used for the cold-start timings")
+    ap.add_argument("--views", type=int, default=40, help="extra random views for the index recall")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--memory-probe", nargs=2, metavar=("MAP", "NPZ"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    os.environ["WILDNAV_NUM_THREADS"] = str(args.threads)
+    os.environ["OMP_NUM_THREADS"] = str(args.threads)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    log.setLevel(logging.INFO)
+    from wildnav.features import configure_threads
+    from wildnav.index import set_threads
+
+    configure_threads(args.threads)
+    set_threads(args.threads)
+    if args.memory_probe:
+        memory_probe(Path(args.memory_probe[0]), Path(args.memory_probe[1]))
+        return
+    real, big = build_all()
+    world = OUT / "world_map40.tif"
+    crs = real.load().crs
+    flight, views = make_poses(real, args.photos, args.views)
+    rng = np.random.default_rng(99)
+    photos = []
+    for i, (t, pose) in enumerate(flight):
+        name = f"flight_{i:03d}.jpg"
+        photos.append((name, render_photo(world, pose, rng), metadata_for(name, pose, t),
+                       _lonlat(crs, pose.east, pose.north), t))
+    view_photos = []
+    for i, pose in enumerate(views):
+        name = f"view_{i:03d}.jpg"
+        view_photos.append((name, render_photo(world, pose, rng), metadata_for(name, pose, 0.0),
+                            _lonlat(crs, pose.east, pose.north), 0.0, pose))
+    npz = OUT / "probe_photos.npz"
+    np.savez(npz, images=np.stack([p[1] for p in photos[:3]]))
+
+    cache = CachedExtraction()
+    table: dict[str, Any] = {"threads": args.threads, "load_avg_start": os.getloadavg()[0]}
+    # ---- index build times and recall ----
+    from wildnav.features import get_extractor
+    from wildnav.features.cache import read_tile_features
+    from wildnav.index import build_index
+
+    ext = get_extractor(CONF)
+    for label, folder in (("40", real), ("1000", big)):
+        manifest = folder.load()
+        t0 = time.perf_counter()
+        meta = build_index(folder, manifest, ext.name, ext.config_hash,
+                           loader=lambda tile, f=folder: read_tile_features(f, tile, ext))
+        table[f"index_build_s_{label}"] = time.perf_counter() - t0
+        table[f"index_vectors_{label}"] = meta.total
+        table[f"index_factory_{label}"] = meta.factory
+        table[f"tiles_{label}"] = len(manifest.tiles)
+    loc40, rk40 = make_localizer(real, index=True, lazy=True)
+    loc1000, rk1000 = make_localizer(big, index=True, lazy=True)
+    cache.wrap(loc40)
+    cache.wrap(loc1000)
+    # recall: features of each north-up, GSD-scaled view (as the localizer makes it), ranked by the index alone
+    big_manifest = big.load()
+    hits = {1: 0, 3: 0, 10: 0}
+    hits_exact = {1: 0, 3: 0}
+    rank_times: dict[str, list[float]] = {"40": [], "1000": []}
+    n_recall = 0
+    for name, image, meta, truth, _, pose in view_photos + [(*p, None) for p in photos]:
+        cache.current = name
+        view = loc1000.plan_views(image, meta)[0]
+        feats = loc1000.extract_view(view)
+        if pose is None:  # flight photo: truth from its lon/lat
+            from wildnav.geo import from_lonlat
+
+            x, y = (float(v) for v in from_lonlat(crs, *truth))
+        else:
+            x, y = pose.east, pose.north
+        true_tiles = _tiles_containing(big_manifest, x, y)
+        for label, rk in (("40", rk40), ("1000", rk1000)):
+            t0 = time.perf_counter()
+            ranked = rk.index.rank(feats, top_k=10)
+            rank_times[label].append(time.perf_counter() - t0)
+            if label == "1000":
+                ids = [t for t, _ in ranked]
+                for k in hits:
+                    hits[k] += bool(true_tiles & set(ids[:k]))
+                exact = [s.tile for s in rk.exact(feats, ids)]
+                for k in hits_exact:
+                    hits_exact[k] += bool(true_tiles & set(exact[:k]))
+        n_recall += 1
+    table["recall_views"] = n_recall
+    for k, v in hits.items():
+        table[f"recall_top{k}"] = v / n_recall
+    for k, v in hits_exact.items():
+        table[f"recall_rerank_top{k}"] = v / n_recall
+    table["rank_s_40"] = _median(rank_times["40"])
+    table["rank_s_1000"] = _median(rank_times["1000"])
+    # ---- end to end: cold start on 40 and 1,000 tiles, and the flight with prior + tracking on 1,000 ----
+    cold = photos[: args.cold_photos]
+    runs = {
+        "cold_40": run_config(loc40, cold, cache),
+        "cold_1000": run_config(loc1000, cold, cache),
+        "track_1000": run_config(loc1000, photos, cache, prior_mode=True),
+    }
+    for key, rows in runs.items():
+        table[f"{key}_time_s"] = _median([r["time_s"] for r in rows])
+        table[f"{key}_match_s"] = _median([r["match_s"] for r in rows])
+        table[f"{key}_extract_s"] = _median([r["extract_s"] for r in rows])
+        table[f"{key}_fixes"] = sum(r["status"] == "fix" for r in rows)
+        table[f"{key}_n"] = len(rows)
+        table[f"{key}_wrong"] = sum(r["status"] == "fix" and r["err"] > 50 for r in rows)
+        table[f"{key}_searched"] = _median([r["searched"] for r in rows])
+        table[f"{key}_median_err_m"] = _median([r["err"] for r in rows if r["status"] == "fix"])
+    table["growth_40_to_1000"] = table["cold_1000_time_s"] / table["cold_40_time_s"]
+    table["growth_match_40_to_1000"] = table["cold_1000_match_s"] / table["cold_40_match_s"]
+    # ---- tracking gate: on the flight (prior mode) and on the cold results with injected wrong fixes ----
+    flight_rows = runs["track_1000"]
+    gate = track_filter(flight_rows)
+    table["track_wrong_before"] = sum(r["status"] == "fix" and r["err"] > 50 for r in flight_rows)
+    table["track_wrong_after"] = sum(g and r["err"] > 50 for g, r in zip(gate, flight_rows, strict=True))
+    correct = [r["status"] == "fix" and r["err"] <= 50 for r in flight_rows]
+    table["track_correct_before"] = sum(correct)
+    table["track_correct_lost"] = sum(c and not g for c, g in zip(correct, gate, strict=True))
+    inj = [dict(r) for r in flight_rows]
+    irng = np.random.default_rng(5)
+    injected = 0
+    for i, r in enumerate(inj):
+        if r["status"] == "fix" and i > 0 and i % 5 == 0:  # every 5th fix replaced by a confident wrong one
+            from wildnav.geo import GEOD
+
+            lon, lat, _ = GEOD.fwd(r["lon"], r["lat"], irng.uniform(0, 360), irng.uniform(80, 1500))
+            r["lon"], r["lat"], r["err"] = lon, lat, 999.0
+            injected += 1
+    igate = track_filter(inj)
+    table["inject_wrong"] = injected
+    table["inject_wrong_after"] = sum(g and r["err"] > 50 for g, r in zip(igate, inj, strict=True))
+    icorrect = [r["status"] == "fix" and r["err"] <= 50 for r in inj]
+    table["inject_correct_lost"] = sum(c and not g for c, g in zip(icorrect, igate, strict=True))
+    table["inject_correct"] = sum(icorrect)
+    # ---- per-fix sigma against truth ----
+    fixes = [r for rows in runs.values() for r in rows if r["status"] == "fix" and r["sigma"]]
+    table["sigma_fixes"] = len(fixes)
+    table["sigma_within_2"] = float(np.mean([r["err"] <= 2 * r["sigma"] for r in fixes])) if fixes else float("nan")
+    table["sigma_median_m"] = _median([r["sigma"] for r in fixes])
+    # ---- memory: a fresh process with the 1,000-tile map at flight time ----
+    out = subprocess.run([sys.executable, __file__, "--memory-probe", str(big.root), str(npz),
+                          "--threads", str(args.threads)], capture_output=True, text=True, check=False)
+    try:
+        mem = json.loads(out.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        mem = {"peak_rss_mb": float("nan")}
+        log.warning("memory probe failed: %s", out.stderr[-2000:])
+    table.update({f"mem_{k}": v for k, v in mem.items()})
+    table["load_avg_end"] = os.getloadavg()[0]
+    (OUT / "scale_results.json").write_text(json.dumps({"table": table, "runs": runs}, indent=1, default=str))
+    text = format_table(table)
+    print(text)
+    if not args.no_record:
+        record(text)
+
+
+def format_table(t: dict[str, Any]) -> str:
+    def ok(cond: bool) -> str:
+        return "yes" if cond else "**no**"
+
+    lines = [
+        f"Measured with `.venv/bin/python bench/bench_scale.py --photos {t['track_1000_n']} "
+        f"--cold-photos {t['cold_40_n']} --views {t['recall_views'] - t['track_1000_n']}` "
+        f"({t['threads']} CPU threads; load average {t['load_avg_start']:.1f} at start, {t['load_avg_end']:.1f} at "
+        "end, on a machine shared with other jobs). Medians per photo.",
+        "",
+        "| measure | value | goal | met |",
+        "|---|---|---|---|",
+        f"| tiles (real map / big map) | {t['tiles_40']} / {t['tiles_1000']} | 40 / 1,000 | |",
+        f"| index: vectors, factory (big map) | {t['index_vectors_1000']}, {t['index_factory_1000']} | | |",
+        f"| index build time (real / big map) | {t['index_build_s_40']:.1f} s / {t['index_build_s_1000']:.1f} s | | |",
+        f"| index ranking time per photo (real / big map) | {t['rank_s_40'] * 1000:.0f} ms / "
+        f"{t['rank_s_1000'] * 1000:.0f} ms | | |",
+        f"| recall of the true tile, big map, index top-1 / top-3 / top-10 ({t['recall_views']} views) | "
+        f"{t['recall_top1']:.1%} / {t['recall_top3']:.1%} / {t['recall_top10']:.1%} | top-10 >= 95 % | "
+        f"{ok(t['recall_top10'] >= 0.95)} |",
+        f"| recall after exact re-ranking of the top-10, top-1 / top-3 (top-3 go to LightGlue) | "
+        f"{t['recall_rerank_top1']:.1%} / {t['recall_rerank_top3']:.1%} | | |",
+    ]
+    for key, label in (("cold_40", "cold start, real map"), ("cold_1000", "cold start, big map"),
+                       ("track_1000", "prior + tracking, big map")):
+        goal = "<= 1 s" if key == "track_1000" else ("<= 3 s" if key == "cold_1000" else "")
+        lim = 1.0 if key == "track_1000" else 3.0
+        lines.append(
+            f"| {label}: time per photo (extraction + ranking + matching) | {t[key + '_time_s']:.2f} s "
+            f"(extraction {t[key + '_extract_s']:.2f} s, rest {t[key + '_match_s']:.2f} s); tiles searched "
+            f"{t[key + '_searched']:.0f}; fixes {t[key + '_fixes']}/{t[key + '_n']}, wrong {t[key + '_wrong']}, "
+            f"median error {t[key + '_median_err_m']:.1f} m | {goal} | "
+            f"{ok(t[key + '_time_s'] <= lim) if goal else ''} |"
+        )
+    lines += [
+        f"| growth of time per photo, 40 -> 1,000 tiles (total / without extraction) | "
+        f"{t['growth_40_to_1000']:.2f}x / {t['growth_match_40_to_1000']:.2f}x | <= 1.5x | "
+        f"{ok(t['growth_40_to_1000'] <= 1.5)} |",
+        f"| flight-time memory, big map with index (fresh process, peak RSS) | {t['mem_peak_rss_mb']:.0f} MB | "
+        f"<= 2 GB | {ok(t['mem_peak_rss_mb'] <= 2048)} |",
+        f"| tracking: wrong fixes (> 50 m) reported as fix, before -> after the gate | "
+        f"{t['track_wrong_before']} -> {t['track_wrong_after']} | 0 after | {ok(t['track_wrong_after'] == 0)} |",
+        f"| tracking: correct fixes lost to the gate | {t['track_correct_lost']} of {t['track_correct_before']} | "
+        f"<= 2 % | {ok(t['track_correct_lost'] <= 0.02 * max(1, t['track_correct_before']))} |",
+        f"| tracking with {t['inject_wrong']} injected wrong fixes (80-1500 m off): still reported / correct lost | "
+        f"{t['inject_wrong_after']} / {t['inject_correct_lost']} of {t['inject_correct']} | 0 / <= 2 % | "
+        f"{ok(t['inject_wrong_after'] == 0 and t['inject_correct_lost'] <= 0.02 * max(1, t['inject_correct']))} |",
+        f"| per-fix sigma: share of errors within 2 sigma ({t['sigma_fixes']} fixes), median sigma | "
+        f"{t['sigma_within_2']:.1%}, {t['sigma_median_m']:.2f} m | ~95 % | |",
+    ]
+    return "\n".join(lines)
+
+
+def record(text: str) -> None:
+    """Replace the "scale" section of bench/RESULTS.md (created when missing)."""
+    path = Path(__file__).resolve().parent / "RESULTS.md"
+    head = "## scale"
+    body = f"{head}\n\n{MAP_NOTE}\n\n{text}\n"
+    old = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmark results\n"
+    if head in old:
+        start = old.index(head)
+        nxt = old.find("\n## ", start + len(head))
+        new = old[:start] + body + (old[nxt + 1 :] if nxt >= 0 else "")
+    else:
+        new = old.rstrip("\n") + "\n\n" + body
+    from wildnav.atomic import write_text_atomic
+
+    write_text_atomic(path, new)
+
+
+MAP_NOTE = (
+    "How the maps were made (bench/bench_scale.py): the real map is a synthetic world (seed 11, 8750x4800 px "
+    "at 0.15 m/px, EPSG:3067) built by `tilegen.build.build_map` into 1400x1200 tiles (25 % overlap) with real "
+    "ALIKED caches (default `aliked` configuration). The 1,000-tile map is a 40 x 25 grid with the same tile "
+    "spacing: the real tiles in the middle at their true positions, and 1,000 - N distractor cells holding hard "
+    "links to the real tiles and real ALIKED caches of a second synthetic world (seed 23, built the same way), "
+    "each of those ~54 tiles repeated ~18 times under distinct tile ids and footprints. So every cache is a "
+    "real cache of a real tile, but the distractors are not all distinct (a full 1,000-tile ALIKED build takes "
+    "hours on 2 cores). Photos: 1024x768 views (H20T wide FOV) rendered from the real world raster at ~120 m "
+    "with known heading, gimbal pitch/roll jitter of a few degrees, gain/gamma/colour cast, blur and noise."
+)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""``tilegen index`` on a real (small) map: SIFT caches built by ``tilegen build``, then indexed and refused stale."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tilegen.cli import app as tilegen_app
+from wildnav.features import get_extractor
+from wildnav.features.base import Features
+from wildnav.index import IndexRanker, LazyTileFeatures, StaleIndexError, TileIndex, index_paths
+from wildnav.mapfolder import load_map
+from wildnav.prior import SearchDisc, tiles_in_disc
+
+
+@pytest.fixture(scope="module")
+def sift_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from wildnav.world import generate_world
+
+    root = tmp_path_factory.mktemp("scale_cli")
+    world = generate_world(root / "world.tif", size_px=(1100, 900), gsd_m=0.5, seed=4, overviews=False)
+    out = root / "map"
+    res = CliRunner().invoke(tilegen_app, ["-q", "build", "--source", str(world), "--out", str(out),
+                                           "--tile-size", "320x240", "--features", "sift", "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def test_tilegen_index_builds_then_is_up_to_date_then_rebuilds_stale(sift_map: Path):
+    runner = CliRunner()
+    res = runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift"])
+    assert res.exit_code == 0, res.output
+    folder, manifest = load_map(sift_map)
+    faiss_path, meta_path = index_paths(folder, "sift")
+    assert faiss_path.is_file() and meta_path.is_file()
+    ext = get_extractor("sift")
+    index = TileIndex.load(folder, manifest, "sift", ext.config_hash)
+    assert len(index) == len(manifest.tiles) >= 9
+    res = runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift"])
+    assert res.exit_code == 0 and "up to date" in res.output
+    # A recomputed cache (other content) makes the index stale: refused, then rebuilt by the command.
+    from wildnav.features.cache import load_cache_file, save_features
+
+    tile = manifest.tiles[0]
+    path = folder.cache_path("sift", tile.id)
+    feats, meta = load_cache_file(path)
+    keep = slice(0, max(1, len(feats) // 2))
+    save_features(path, Features(feats.keypoints[keep], feats.scores[keep], feats.descriptors[keep], feats.image_size),
+                  meta | {"num_keypoints": len(feats.keypoints[keep])}, "float32")
+    with pytest.raises(StaleIndexError, match="changed since"):
+        TileIndex.load(folder, manifest, "sift", ext.config_hash)
+    res = runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift"])
+    assert res.exit_code == 0 and "rebuilding" in res.output
+    TileIndex.load(folder, manifest, "sift", ext.config_hash)
+
+
+def test_prior_restricts_the_tiles_searched(sift_map: Path):
+    folder, manifest = load_map(sift_map)
+    ext = get_extractor("sift")
+    runner = CliRunner()
+    assert runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift"]).exit_code == 0
+    feats = LazyTileFeatures(folder, manifest, ext)
+    ranker = IndexRanker(TileIndex.load(folder, manifest, "sift", ext.config_hash), feats, exact_below=4)
+    target = manifest.tiles[len(manifest.tiles) // 2]
+    photo = feats[target.id]
+    # Cold start: the whole map is searched through the index.
+    cold = ranker(photo, [t.id for t in manifest.tiles])
+    assert ranker.last_searched == len(manifest.tiles) and cold[0].tile == target.id
+    # A prior disc around the tile's centre: only the tiles meeting the disc are ranked.
+    lat = float(np.mean([c[0] for c in target.corners.values()]))
+    lon = float(np.mean([c[1] for c in target.corners.values()]))
+    near = tiles_in_disc(manifest, SearchDisc(lat, lon, 20.0))
+    assert target.id in near and len(near) < len(manifest.tiles)
+    ranked = ranker(photo, near)
+    assert ranker.last_searched == len(near)
+    assert {s.tile for s in ranked} <= set(near) and ranked[0].tile == target.id
+    assert feats.reads <= len(manifest.tiles)  # each cache read at most once
