@@ -32,7 +32,7 @@ import numpy as np
 from wildnav.acceptance import AcceptanceConfig, check_geometry, footprint_scale, project
 from wildnav.camera import CameraModel, CameraPose, footprint, nadir_pixel
 from wildnav.confidence import confidence, confidence_features
-from wildnav.errors import ImageReadError, InvalidInputError, MapFormatError, WildnavError
+from wildnav.errors import ImageReadError, InvalidInputError, MapFormatError
 from wildnav.features.base import Features
 from wildnav.geo import GEOD, from_lonlat, pixel_to_lonlat
 from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
@@ -74,7 +74,7 @@ class LocalizerConfig:
     rank_tile_keypoints: int = 1024  # strongest cached descriptors per tile used for ranking
     rank_photo_keypoints: int = 1024
     rank_min_similarity: float = 0.5
-    gsd_factor: float = 1.0  # working photo GSD = map GSD x gsd_factor
+    gsd_factor: float = 1.0  # working photo GSD = tile-feature GSD x gsd_factor (see Localizer.feature_gsd_m)
     max_work_side: int = 1024  # cap on the working photo's long side (px)
     unknown_scale_fractions: tuple[float, ...] = (0.35, 0.7)  # working long side / tile long side
     rotation_step_deg: float = 45.0  # rotation search step when the heading is unknown
@@ -131,6 +131,10 @@ class LocalizationResult:
     scale_error: float = float("nan")
     rank_score: float = 0.0
     message: str = ""
+    true_latitude: float | None = None
+    true_longitude: float | None = None
+    error_m: float | None = None  # fix to truth (set when truth is known and there is a fix)
+    guess_error_m: float | None = None  # best guess to truth, also for a no_fix
     footprint_lonlat: list[tuple[float, float]] | None = None
     detail: MatchDetail | None = None
     extra: dict[str, Any] = field(default_factory=dict)
@@ -194,7 +198,7 @@ def make_view(
     w1, h1 = small.shape[1], small.shape[0]
     corners = np.array([[0, 0], [w1, 0], [w1, h1], [0, h1]], float) @ rot.T
     lo, hi = corners.min(axis=0), corners.max(axis=0)
-    out_w, out_h = math.ceil(hi[0] - lo[0]), math.ceil(hi[1] - lo[1])
+    out_w, out_h = math.ceil(hi[0] - lo[0] - 1e-6), math.ceil(hi[1] - lo[1] - 1e-6)
     m_rot = np.eye(3)
     m_rot[:2, :2] = rot
     m_rot[:2, 2] = -lo
@@ -237,22 +241,16 @@ def load_extractor(name: str, device: str = "cpu") -> Any:
     return get_extractor(name, device=device)
 
 
-def features_command(map_dir: str | Path, extractor: str) -> str:
-    """The command that makes a map's feature caches for ``extractor``."""
-    return f"tilegen features {map_dir} --extractor {extractor}"
-
-
 def load_tile_features(folder: MapFolder, manifest: MapManifest, extractor: Any) -> dict[str, Features]:
     """All tiles' cached features (validated); a missing cache set is one clear error naming the fix."""
-    from wildnav.features.cache import load_map_features
+    from wildnav.features.cache import load_map_features, recompute_hint
 
-    cmd = features_command(folder.root, extractor.name)
     if not folder.features_dir(extractor.name).is_dir():
-        raise MapFormatError(f"map {folder.root} has no feature caches for extractor {extractor.name!r}; run: {cmd}")
-    try:
-        return load_map_features(folder, manifest, extractor)
-    except WildnavError as exc:
-        raise type(exc)(f"{exc}; to rebuild the caches run: {cmd}") from exc
+        raise MapFormatError(
+            f"map {folder.root} has no feature caches for extractor {extractor.name!r}; compute them with "
+            f"{recompute_hint(folder, extractor.name, overwrite=False)}"
+        )
+    return load_map_features(folder, manifest, extractor)
 
 
 class Localizer:
@@ -286,6 +284,18 @@ class Localizer:
         ).startswith("sift")
         self.ranker: Callable[[Features, Sequence[str]], list[TileScore]] = self._rank
         log.info("map %s: %d tiles, caches loaded in %.2f s", map_dir, len(self.tiles), self.load_time_s)
+
+    @property
+    def feature_gsd_m(self) -> float:
+        """Ground size of one pixel of the image the tile features were detected in (metres).
+
+        The extractor resizes a tile whose long side exceeds its ``max_side`` (ALIKED: 1400 px -> 1024 px), so
+        the photo is scaled to that coarser GSD: same scale on both sides, and a smaller photo to process.
+        """
+        max_side = int(getattr(self.extractor, "conf", {}).get("max_side", 0) or 0)
+        long_tile = max(self.manifest.tile_width, self.manifest.tile_height)
+        factor = long_tile / max_side if 0 < max_side < long_tile else 1.0
+        return self.manifest.gsd_m * factor
 
     # -- candidate tiles -------------------------------------------------------------------------------------
     def candidate_tiles(self, prior: Prior | None = None) -> list[str]:
@@ -334,7 +344,7 @@ class Localizer:
             rotations = [float(r) for r in np.arange(0.0, 360.0 - 1e-9, step)]
         cam = self._camera(meta, w0, h0)
         alt = meta.altitude_m if meta is not None else None
-        map_gsd = self.manifest.gsd_m
+        map_gsd = self.feature_gsd_m
         scales: list[tuple[float, float, bool]] = []  # (scale, expected tile px per work px, known)
         if cam is not None and alt is not None:
             pose = CameraPose(
@@ -372,7 +382,9 @@ class Localizer:
         return cam
 
     def extract_view(self, view: View) -> Features:
-        feats = self.extractor.extract(view.image)
+        """Features of a view; keypoints near the rotated photo's border are dropped."""
+        mask = None if view.valid.all() else view.valid > 0
+        feats = self.extractor.extract(view.image, mask=mask)
         view.features = _filter_border(feats, view.valid, self.config.border_px)
         return view.features
 
@@ -483,7 +495,7 @@ class Localizer:
         if not ranked:
             return LocalizationResult(name, "no_fix:few_features", message="no usable keypoints in the photo")
         ranked.sort(key=lambda vs: -vs[1].score)
-        budget = cfg.top_k if len(views) == 1 else cfg.top_k + min(len(views), 4)
+        budget = cfg.top_k if len(views) == 1 else cfg.top_k + 1
         picked = [vs for vs in ranked if vs[1].score > 0][:budget]
         if not picked:
             return LocalizationResult(name, "no_fix:few_matches", message="no tile shares descriptors with the photo")
@@ -562,3 +574,21 @@ class Localizer:
             h.nadir_tile_px or (float("nan"), float("nan")),
             h.view.rotation_deg,
         )
+
+
+def localize_file(
+    localizer: Localizer, path: str | Path, *, heading_offset_deg: float = 0.0, prior: Prior | None = None
+) -> LocalizationResult:
+    """One photo file: read it and its metadata, apply the heading offset, localize. Never raises for the photo."""
+    t0 = time.perf_counter()
+    try:
+        image, meta = load_photo(path)
+    except ImageReadError as exc:
+        return LocalizationResult(Path(path).name, "no_fix:unreadable_image", message=str(exc))
+    if heading_offset_deg:
+        meta = meta.with_heading_offset(heading_offset_deg)
+    result = localizer.localize(image, meta, prior, filename=Path(path).name)
+    result.time_s = time.perf_counter() - t0
+    # recorded for scoring only (the estimate never reads the photo's GPS)
+    result.extra["exif_latitude"], result.extra["exif_longitude"] = meta.latitude, meta.longitude
+    return result
