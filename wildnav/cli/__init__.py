@@ -7,6 +7,8 @@ from wildnav.cli.app import app
 # Sub-command modules register themselves on import (one line each).
 from wildnav.cli import version as _version  # noqa: F401  isort: skip
 from wildnav.cli import simulate as _simulate  # noqa: F401  isort: skip
+from wildnav.cli import demo as _demo  # noqa: F401  isort: skip
+from wildnav.cli import forecast as _forecast  # noqa: F401  isort: skip
 from wildnav.cli import run as _run  # noqa: F401  isort: skip
 from wildnav.cli import models as _models  # noqa: F401  isort: skip
 
