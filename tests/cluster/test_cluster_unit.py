@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
+import time
 
 import pytest
 
@@ -47,3 +49,70 @@ def test_dask_is_not_a_core_import() -> None:
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_run_on_executor_bounds_tasks_in_flight() -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tilegen.cluster import run_on_executor
+
+    lock = threading.Lock()
+    state = {"now": 0, "peak": 0}
+
+    def slow_square(x: int) -> int:
+        with lock:
+            state["now"] += 1
+            state["peak"] = max(state["peak"], state["now"])
+        time.sleep(0.01)
+        with lock:
+            state["now"] -= 1
+        return x * x
+
+    submitted: list[int] = []
+
+    def tasks():
+        for i in range(30):
+            submitted.append(i)
+            yield i
+
+    with ThreadPoolExecutor(8) as pool:
+        out = []
+        for result in run_on_executor(tasks(), pool, slow_square, max_in_flight=3):
+            out.append(result)
+            assert len(submitted) - len(out) <= 3
+    assert sorted(out) == [i * i for i in range(30)]
+    assert state["peak"] <= 3
+
+
+def test_run_on_executor_raises_the_first_error() -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tilegen.cluster import run_on_executor
+
+    def fail_on_5(x: int) -> int:
+        if x == 5:
+            raise InvalidInputError("task 5 is bad")
+        return x
+
+    with ThreadPoolExecutor(2) as pool, pytest.raises(InvalidInputError, match="task 5"):
+        list(run_on_executor(range(20), pool, fail_on_5, max_in_flight=4))
+
+
+def test_portable_tasks_makes_paths_absolute(tmp_path, monkeypatch, texture_raster) -> None:
+    import shutil
+
+    from tilegen.build import plan_build
+    from tilegen.cluster import portable_tasks
+
+    monkeypatch.chdir(tmp_path)
+    shutil.copy(texture_raster, tmp_path / "area.tif")
+    plan = plan_build(["area.tif"], "maps/rel", tile_size=(256, 200), cache_dir="cache")
+    tasks = portable_tasks(plan.tasks)
+    assert len(tasks) == len(plan.tasks)
+    for task in tasks:
+        assert task.map_dir == str(tmp_path / "maps" / "rel")
+        assert task.fetch.cache_dir == str(tmp_path / "cache")
+        assert all(f.path == str(tmp_path / "area.tif") for s in task.sources for f in s.files)
+    # everything else is unchanged
+    assert [t.tile_id for t in tasks] == [t.tile_id for t in plan.tasks]
+    assert tasks[0].transform == plan.tasks[0].transform
