@@ -74,7 +74,8 @@ class TileTask:
     fetch: FetchConfig
     features: str = "none"
     copyright: str = ""
-    source_tiles: int = 0  # remote source tiles this tile needs (planning estimate)
+    source_tiles: int = 0
+    src_nodata: float | None = None  # remote source tiles this tile needs (planning estimate)
 
 
 @dataclass
@@ -213,6 +214,7 @@ def plan_build(
     max_connections: int | None = None,
     placeholders: tuple[str, ...] = (),
     allow_restricted: bool = False,
+    src_nodata: float | None = None,
     **_ignored: Any,
 ) -> BuildPlan:
     """Work out the output grid and one task per output tile; reads only raster headers, fetches nothing."""
@@ -336,6 +338,7 @@ def plan_build(
                 features=features,
                 copyright=copyright_text,
                 source_tiles=n_src,
+                src_nodata=src_nodata,
             )
         )
     settings = {
@@ -349,6 +352,7 @@ def plan_build(
         "tile_size_px": [grid.tile_width, grid.tile_height],
         "overlap": overlap,
         "resampling": resampling,
+        "src_nodata": src_nodata,
         "features": features,
         "grid_origin": [grid.origin_x, grid.origin_y],
     }
@@ -386,7 +390,9 @@ def run_tile_task(task: TileTask) -> TileResult:
             if not file_idx:
                 continue
             files = [spec.files[i] for i in file_idx]
-            s_rgb, s_valid = render_raster(files, task.crs, transform, task.width, task.height, task.resampling)
+            s_rgb, s_valid = render_raster(
+                files, task.crs, transform, task.width, task.height, task.resampling, task.src_nodata
+            )
         else:
             try:
                 s_rgb, s_valid, st = render_remote(
@@ -641,6 +647,7 @@ def build_map(
     plan: BuildPlan | None = None,
     executor: Any = None,
     scheduler: str | None = None,
+    cluster_write: str = "workers",
     **more: Any,
 ) -> BuildReport:
     """Build (or complete) the map folder ``out``; see the README section "tilegen: building a map".
@@ -649,7 +656,8 @@ def build_map(
     with other settings is refused unless ``overwrite``). ``report.complete`` is True when no planned
     tile is missing; the manifest lists the missing ones. ``executor`` (any ``concurrent.futures``-style
     executor, e.g. :class:`tilegen.cluster.ClusterExecutor`) replaces the local pool when given;
-    ``scheduler`` (``"local"`` or ``tcp://HOST:8786``) runs the tasks on a dask cluster (README "Cluster builds").
+    ``scheduler`` (``"local"`` or ``tcp://HOST:8786``) runs the tasks on a dask cluster (README "Cluster builds");
+    ``cluster_write`` ("workers" or "client") says who writes the tiles there.
     """
     t0 = time.perf_counter()
     if plan is None:
@@ -686,7 +694,9 @@ def build_map(
         if scheduler is not None or getattr(executor, "is_cluster", False):
             from tilegen.cluster import cluster_results  # dask is imported only here
 
-            results = cluster_results(todo, scheduler=scheduler, executor=executor, n_workers=workers)
+            results = cluster_results(
+                todo, scheduler=scheduler, executor=executor, n_workers=workers, write=cluster_write
+            )
         elif executor is not None:
             results = _run_executor(todo, executor, max(2, 2 * workers))
         elif workers == 1:

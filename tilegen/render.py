@@ -57,8 +57,13 @@ def render_raster(
     width: int,
     height: int,
     resampling: str = "bilinear",
+    src_nodata: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Warp the given rasters (in order of priority) onto one output tile."""
+    """Warp the given rasters (in order of priority) onto one output tile.
+
+    ``src_nodata`` overrides the rasters' own nodata value (for files that fill their edges with, say,
+    black without declaring it): pixels whose bands all equal it are masked.
+    """
     rgb = np.zeros((3, height, width), np.uint8)
     valid = np.zeros((height, width), bool)
     dst_crs = CRS.from_user_input(crs)
@@ -66,8 +71,10 @@ def render_raster(
         try:
             src = _open(f.path)
             bands, alpha = _rgb_indexes(src)
+            extra = {"src_nodata": src_nodata, "nodata": src_nodata} if src_nodata is not None else {}
             with WarpedVRT(
                 src,
+                **extra,
                 crs=dst_crs,
                 transform=transform,
                 width=width,

@@ -77,6 +77,9 @@ def build(
     scheduler: str | None = typer.Option(None, "--scheduler", help="Run the tile tasks on a dask cluster: 'local' "
                                          "(start a LocalCluster) or tcp://HOST:8786. The map folder must be on a "
                                          "filesystem shared with the workers. Needs pip install 'wildnav[cluster]'."),
+    cluster_write: str = typer.Option("workers", "--cluster-write", help="With --scheduler: 'workers' write tiles "
+                                      "into the shared map folder; 'client': workers send the bytes back and this "
+                                      "process writes them (no shared map folder needed)."),
     offline: bool = typer.Option(False, "--offline", help="Use only the tile cache; make no HTTP request."),
     max_missing: int = typer.Option(0, "--max-missing", help="Missing tiles tolerated before exiting non-zero."),
     tms: bool = typer.Option(False, "--tms", help="The URL template's {y} counts rows from the south (TMS)."),
@@ -90,6 +93,8 @@ def build(
     placeholder: list[str] = typer.Option([], "--placeholder", help="Known 'no data' tile (image file or sha256), "
                                           "treated as a hole. Repeatable."),
     resampling: str = typer.Option("bilinear", "--resampling", help="nearest|bilinear|cubic."),
+    src_nodata: float | None = typer.Option(None, "--src-nodata", help="Treat this raster value (in every band) "
+                                            "as nodata, for files that fill their edges without declaring it."),
     timeout: float = typer.Option(20.0, "--timeout", help="HTTP timeout in seconds."),
     retries: int = typer.Option(5, "--retries", help="Retries per source tile (exponential back-off + jitter)."),
     allow_restricted: bool = typer.Option(False, "--allow-restricted", help="Use a registered provider whose public "
@@ -116,6 +121,7 @@ def build(
         "max_connections": max_connections,
         "placeholders": _placeholders(placeholder),
         "allow_restricted": allow_restricted,
+        "src_nodata": src_nodata,
     }
     quiet = logging.getLogger().getEffectiveLevel() > logging.WARNING
     plan = plan_build(source, out, **kwargs)  # type: ignore[arg-type]
@@ -129,6 +135,7 @@ def build(
     report = build_map(
         source, out, plan=plan, resume=resume, overwrite=overwrite, workers=workers, max_missing=max_missing,
         progress=not quiet, yes=yes, max_source_tiles=max_source_tiles, offline=offline, scheduler=scheduler,
+        cluster_write=cluster_write,
     )  # fmt: skip
     if as_json:
         typer.echo(json.dumps({
