@@ -404,9 +404,12 @@ def run_tile_task(task: TileTask) -> TileResult:
                 return TileResult(task.tile_id, "missing", message=str(exc), seconds=time.perf_counter() - t0)
             for k in stats:
                 stats[k] += st.get(k, 0)
-        fill = s_valid & ~valid
-        rgb[:, fill] = s_rgb[:, fill]
-        valid |= fill
+        if not valid.any():
+            rgb, valid = s_rgb, s_valid
+        else:
+            fill = s_valid & ~valid
+            np.copyto(rgb, s_rgb, where=fill[None])
+            valid |= fill
         if valid.all():
             break
     path = folder.tile_path(task.tile_id)

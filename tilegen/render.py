@@ -64,8 +64,8 @@ def render_raster(
     ``src_nodata`` overrides the rasters' own nodata value (for files that fill their edges with, say,
     black without declaring it): pixels whose bands all equal it are masked.
     """
-    rgb = np.zeros((3, height, width), np.uint8)
-    valid = np.zeros((height, width), bool)
+    rgb: np.ndarray | None = None
+    valid: np.ndarray | None = None
     dst_crs = CRS.from_user_input(crs)
     for f in files:
         try:
@@ -82,18 +82,25 @@ def render_raster(
                 resampling=RESAMPLING[resampling],
                 add_alpha=alpha is None,
             ) as vrt:
-                data = vrt.read(bands)
-                mask = vrt.dataset_mask() > 0
+                alpha_idx = alpha if alpha is not None else vrt.count
+                data = vrt.read([*bands, alpha_idx])  # one warp for colour and validity
         except RasterioError as exc:
             raise SourceError(f"cannot read raster {f.path}: {exc}") from exc
-        if data.dtype != np.uint8:
-            data = _to_uint8(data, mask)
-        fill = mask & ~valid
-        rgb[:, fill] = data[:, fill]
-        valid |= fill
+        mask = data[3] > 0
+        colour = data[:3]
+        if colour.dtype != np.uint8:
+            colour = _to_uint8(colour, mask)
+        if rgb is None or valid is None:
+            rgb, valid = np.ascontiguousarray(colour), mask
+        else:
+            fill = mask & ~valid
+            np.copyto(rgb, colour, where=fill[None])
+            valid |= fill
         if valid.all():
             break
-    rgb[:, ~valid] = 0
+    if rgb is None or valid is None:
+        return np.zeros((3, height, width), np.uint8), np.zeros((height, width), bool)
+    rgb *= valid[None]  # nodata is 0 under the mask
     return rgb, valid
 
 
