@@ -248,8 +248,9 @@ class ClusterExecutor(cf.Executor):
         except TimeoutError as exc:
             raise ClusterError(f"no {n} dask worker(s) connected to {self.address} within {timeout:.0f} s") from exc
 
-    def check_workers(self, map_dir: str | Path, inputs: Sequence[str] = ()) -> None:
-        """Every worker runs this tilegen version, sees ``map_dir`` (a shared filesystem) and the ``inputs``."""
+    def check_workers(self, map_dir: str | Path | None, inputs: Sequence[str] = ()) -> None:
+        """Every worker runs this tilegen version, sees ``map_dir`` (a shared filesystem; None: not needed) and the
+        ``inputs`` (source rasters)."""
         import tilegen
 
         self.wait_for_workers(1)
@@ -262,7 +263,19 @@ class ClusterExecutor(cf.Executor):
             raise ClusterError(
                 f"dask workers run another tilegen version than this client ({tilegen.__version__}): {wrong}"
             )
-        root = Path(map_dir).resolve()
+        if map_dir is not None:
+            self._check_shared(Path(map_dir).resolve())
+        if inputs:
+            lost = {a: m for a, m in self.client.run(_missing_paths, list(inputs)).items() if m}
+            if lost:
+                addr, paths = next(iter(lost.items()))
+                raise ClusterError(
+                    f"dask worker {addr} cannot see source raster {paths[0]}"
+                    + (f" (and {len(paths) - 1} more)" if len(paths) > 1 else "")
+                    + ": put the rasters on the shared filesystem"
+                )
+
+    def _check_shared(self, root: Path) -> None:
         root.mkdir(parents=True, exist_ok=True)
         token = uuid.uuid4().hex
         probe = root / f".tilegen-probe-{token}"
@@ -274,18 +287,10 @@ class ClusterExecutor(cf.Executor):
         blind = sorted(addr for addr, ok in seen.items() if not ok)
         if blind:
             raise ClusterError(
-                f"map folder {root} is not visible to dask worker(s) {', '.join(blind)}: cluster builds write "
-                "tiles from the workers, so the map folder must be on a shared filesystem mounted at the same path"
+                f"map folder {root} is not visible to dask worker(s) {', '.join(blind)}: workers write the tiles, "
+                "so the map folder must be on a shared filesystem mounted at the same path (or use --cluster-write "
+                "client)"
             )
-        if inputs:
-            lost = {a: m for a, m in self.client.run(_missing_paths, list(inputs)).items() if m}
-            if lost:
-                addr, paths = next(iter(lost.items()))
-                raise ClusterError(
-                    f"dask worker {addr} cannot see source raster {paths[0]}"
-                    + (f" (and {len(paths) - 1} more)" if len(paths) > 1 else "")
-                    + ": put the rasters on the shared filesystem"
-                )
 
     # -- concurrent.futures.Executor ---------------------------------------------------------------------------
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> cf.Future[Any]:
@@ -425,6 +430,58 @@ def portable_tasks(tasks: Sequence[TileTask]) -> list[TileTask]:
     return out
 
 
+@dataclasses.dataclass
+class ShippedTile:
+    """A tile task's result plus the bytes of the files it wrote (relative path -> bytes), for the client to write."""
+
+    result: Any
+    files: dict[str, bytes]
+
+
+def run_tile_task_shipped(task: TileTask) -> ShippedTile:
+    """Run a tile task into a scratch folder on the worker and return the files' bytes instead of leaving them."""
+    import tempfile
+
+    from tilegen.build import run_tile_task
+    from wildnav.atomic import is_partial
+
+    with tempfile.TemporaryDirectory(prefix="tilegen-task-") as tmp:
+        result = run_tile_task(dataclasses.replace(task, map_dir=tmp))
+        root = Path(tmp)
+        files = {
+            p.relative_to(root).as_posix(): p.read_bytes()
+            for p in sorted(root.rglob("*"))
+            if p.is_file() and not is_partial(p)
+        }
+    return ShippedTile(result, files)
+
+
+def _write_shipped(shipped: ShippedTile, map_dir: Path) -> Any:
+    """Write a shipped tile's files atomically under ``map_dir`` after checking the tile's checksum."""
+    import hashlib
+
+    from wildnav.atomic import write_bytes_atomic
+
+    result = shipped.result
+    record = getattr(result, "record", None)
+    if record is not None:
+        data = shipped.files.get(record.file)
+        if data is None or hashlib.sha256(data).hexdigest() != record.sha256:
+            raise ClusterError(f"tile {record.id} came back from its worker damaged or incomplete")
+    elif getattr(result, "status", "") == "empty":
+        (map_dir / "tiles" / f"{result.tile_id}.tif").unlink(missing_ok=True)
+    root = map_dir.resolve()
+    for rel, data in shipped.files.items():
+        target = (root / rel).resolve()
+        if root not in target.parents:
+            raise ClusterError(f"a worker returned a file outside the map folder: {rel!r}")
+        write_bytes_atomic(target, data)
+    return result
+
+
+WRITE_MODES = ("workers", "client")
+
+
 def cluster_results(
     tasks: Sequence[TileTask],
     *,
@@ -432,37 +489,53 @@ def cluster_results(
     executor: cf.Executor | None = None,
     n_workers: int | None = None,
     max_in_flight: int | None = None,
+    write: str = "workers",
 ) -> Iterator[TileResult]:
     """Run tile tasks on ``executor`` (e.g. a :class:`ClusterExecutor`), or on a cluster started or joined for this
-    call from ``scheduler`` (``"local"`` or ``tcp://HOST:8786``); yield each :class:`TileResult` as it completes."""
+    call from ``scheduler`` (``"local"`` or ``tcp://HOST:8786``); yield each :class:`TileResult` as it completes.
+
+    ``write="workers"``: workers write tiles and caches into the map folder (a shared filesystem).
+    ``write="client"``: workers return the files' bytes and this process writes them (no shared map folder needed;
+    every tile then crosses the network to the client).
+    """
+    if write not in WRITE_MODES:
+        raise InvalidInputError(f"cluster write mode must be one of {', '.join(WRITE_MODES)}, got {write!r}")
     if executor is None and scheduler is None:
         raise InvalidInputError("cluster_results needs a scheduler or an executor")
+    if not tasks:
+        return
     own = executor is None
     if executor is None:
         executor = ClusterExecutor(scheduler or LOCAL, n_workers=n_workers)
     try:
-        if not tasks:
-            return
         portable = portable_tasks(tasks)
+        map_dir = Path(portable[0].map_dir)
         if isinstance(executor, ClusterExecutor):
             inputs = sorted({f.path for s in portable[0].sources for f in s.files})
-            executor.check_workers(portable[0].map_dir, inputs)
+            executor.check_workers(map_dir if write == "workers" else None, inputs)
             logger.info("building %d tiles on %d dask worker threads", len(portable), executor.nthreads())
-        yield from run_on_executor(portable, executor, max_in_flight=max_in_flight)
+        if write == "workers":
+            yield from run_on_executor(portable, executor, max_in_flight=max_in_flight)
+        else:
+            for shipped in run_on_executor(portable, executor, run_tile_task_shipped, max_in_flight=max_in_flight):
+                yield _write_shipped(shipped, map_dir)
     finally:
         if own:
             executor.shutdown(wait=False, cancel_futures=True)
 
 
 __all__ = [
+    "WRITE_MODES",
     "ClusterError",
     "ClusterExecutor",
     "ClusterLimiter",
+    "ShippedTile",
     "cluster_results",
     "import_distributed",
     "install_cluster_limiters",
     "portable_tasks",
     "run_on_executor",
+    "run_tile_task_shipped",
     "semaphore_name",
     "validate_scheduler",
 ]

@@ -159,3 +159,9 @@ def tile_server() -> Iterator[TileServer]:
     finally:
         httpd.shutdown()
         httpd.server_close()
+
+
+@pytest.fixture(scope="session")
+def small_raster(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """600 x 500 px at 0.5 m in UTM 35N: 9 output tiles of 256 x 200 px at overlap 0.25."""
+    return write_texture_raster(tmp_path_factory.mktemp("small") / "small.tif", 600, 500)

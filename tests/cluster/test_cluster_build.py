@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import threading
@@ -9,6 +10,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("distributed")
@@ -71,6 +73,44 @@ def test_cluster_build_is_byte_identical_to_serial(
     # a re-run resumes: nothing left to do, nothing submitted
     again = build_map([str(texture_raster)], out, tile_size=TILE, executor=executor)
     assert again.complete and again.tiles_written == 0 and again.tiles_skipped == report.tiles_written
+
+
+def test_client_write_mode_is_byte_identical(
+    executor: ClusterExecutor, texture_raster: Path, serial_map: Path, tmp_path: Path
+) -> None:
+    """--cluster-write client: workers ship the bytes, the client writes them (no shared map folder needed)."""
+    out = tmp_path / "client"
+    report = build_map([str(texture_raster)], out, tile_size=TILE, executor=executor, cluster_write="client")
+    assert report.complete
+    assert_verified(out, serial_map)
+
+
+def npz_content(path: Path) -> dict[str, object]:
+    """A feature cache's arrays and metadata, without its creation time."""
+    with np.load(path) as npz:
+        out: dict[str, object] = {k: npz[k].tobytes() for k in npz.files if k != "metadata"}
+        meta = json.loads(str(npz["metadata"]))
+    meta.pop("created", None)
+    out["metadata"] = meta
+    return out
+
+
+@pytest.mark.parametrize("write", ["workers", "client"])
+def test_cluster_feature_caches_match_serial(
+    executor: ClusterExecutor, small_raster: Path, tmp_path: Path, write: str
+) -> None:
+    serial = build_map([str(small_raster)], tmp_path / "serial", tile_size=TILE, features="sift", workers=1)
+    cluster = build_map(
+        [str(small_raster)], tmp_path / "cluster", tile_size=TILE, features="sift", executor=executor,
+        cluster_write=write,
+    )  # fmt: skip
+    assert serial.complete and cluster.complete
+    assert_verified(tmp_path / "cluster", tmp_path / "serial")
+    caches = sorted((tmp_path / "serial" / "features").rglob("*.npz"))
+    assert len(caches) == serial.tiles_written
+    for path in caches:
+        twin = tmp_path / "cluster" / path.relative_to(tmp_path / "serial")
+        assert npz_content(twin) == npz_content(path), path.name
 
 
 def test_killed_worker_mid_build_loses_nothing(
