@@ -60,7 +60,7 @@ CONFS: dict[str, dict[str, Any]] = {
     "aliked": {
         "model": "aliked",
         "variant": "aliked-n16",
-        "max_side": 1024,
+        "max_side": 800,  # measured (bench/RESULTS.md "features"): as good as 1024 on the warped tile, 2.4x faster
         "grayscale": False,
         "max_keypoints": 2048,
         "detection_threshold": 0.2,
@@ -80,7 +80,7 @@ CONFS: dict[str, dict[str, Any]] = {
     "disk": {
         "model": "disk",
         "checkpoint": "depth",
-        "max_side": 1024,
+        "max_side": 800,
         "grayscale": False,
         "max_keypoints": 2048,
         "detection_threshold": 0.0,
