@@ -1,0 +1,129 @@
+"""Unit tests of the pieces: ranking, acceptance checks, confidence model, result writers."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+
+import numpy as np
+import pytest
+
+from wildnav.acceptance import AcceptanceConfig, check_geometry, footprint_scale, is_degenerate
+from wildnav.confidence import (
+    confidence,
+    confidence_features,
+    conservative_intercept,
+    fit_logistic,
+)
+from wildnav.features.base import Features
+from wildnav.localize import LocalizationResult, LocalizerConfig
+from wildnav.ranking import DescriptorIndex, mutual_nn_counts, rank_tiles
+from wildnav.results import RESULT_COLUMNS, Truth, geojson, results_csv_text, score, summarize
+
+
+def _feats(desc: np.ndarray) -> Features:
+    n = len(desc)
+    return Features(np.zeros((n, 2), np.float32), np.linspace(1, 0, n).astype(np.float32), desc, (100, 100))
+
+
+def _unit(rng, n, d=32):
+    x = rng.normal(size=(n, d)).astype(np.float32)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def test_mutual_nn_ranks_the_tile_that_shares_descriptors():
+    rng = np.random.default_rng(0)
+    tiles = {f"t{i}": _feats(_unit(rng, 200)) for i in range(6)}
+    shared = tiles["t4"].descriptors[:80] + 0.05 * _unit(rng, 80)
+    photo = _feats((shared / np.linalg.norm(shared, axis=1, keepdims=True)).astype(np.float32))
+    index = DescriptorIndex(tiles, max_keypoints=150)
+    ranked = rank_tiles(photo, list(tiles), index, min_similarity=0.5)
+    assert ranked[0].tile == "t4" and ranked[0].score >= 60 and ranked[1].score < 0.4 * ranked[0].score
+    only = rank_tiles(photo, ["t1", "t2"], index)  # candidate ids narrow the search
+    assert {s.tile for s in only} == {"t1", "t2"}
+    # chunking gives the same counts as one block
+    a = mutual_nn_counts(photo.descriptors, index.stack, chunk_elements=10)
+    b = mutual_nn_counts(photo.descriptors, index.stack)
+    assert np.array_equal(a, b)
+    assert rank_tiles(Features.empty((10, 10), 32), ["t1"], index)[0].score == 0
+
+
+def test_acceptance_checks():
+    cfg = AcceptanceConfig()
+    ident = np.eye(3)
+    args = {
+        "work_size": (100, 80),
+        "expected_scale": 1.0,
+        "scale_known": True,
+        "nadir_tile_px": (50, 40),
+        "tile_size": (320, 256),
+    }
+    assert check_geometry(cfg, inliers=100, matches=120, h=ident, **args) is None
+    assert check_geometry(cfg, inliers=5, matches=120, h=ident, **args) == "few_matches"
+    assert check_geometry(cfg, inliers=20, matches=1000, h=ident, **args) == "low_inlier_ratio"
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    assert check_geometry(cfg, inliers=100, matches=120, h=mirror, **args) == "degenerate_homography"
+    big = np.diag([3.0, 3.0, 1.0])
+    assert check_geometry(cfg, inliers=100, matches=120, h=big, **args) == "implausible_scale"
+    far = {**args, "nadir_tile_px": (400.0, 40.0)}
+    assert check_geometry(cfg, inliers=100, matches=120, h=ident, **far) == "outside_tile"
+    assert footprint_scale(np.diag([2.0, 2.0, 1.0]), 10, 10) == pytest.approx(2.0)
+    skew = np.array([[1.0, 0, 0], [0, 0.1, 0], [0, 0, 1]])
+    assert is_degenerate(skew, 100, 80, 3.0) and not is_degenerate(ident, 100, 80, 3.0)
+    bowtie = np.array([[1.0, 0, 0], [0, 1, 0], [-0.02, 0, 1]])  # sends part of the photo past infinity
+    assert is_degenerate(bowtie, 100, 80, 3.0)
+    assert is_degenerate(None, 100, 80, 3.0)
+
+
+def test_confidence_model_and_fit():
+    strong = confidence(confidence_features(300, 0.9, 0.0, 1.0, 300))
+    weak = confidence(confidence_features(16, 0.2, 0.7, 1.4, 20))
+    assert 0.0 <= weak < 0.5 <= strong <= 1.0
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(400, 2))
+    y = (x[:, 0] + 0.5 * rng.normal(size=400)) > 0
+    w, b = fit_logistic(x, y)
+    assert w[0] > 1.0 and abs(w[1]) < 0.5
+    b2 = conservative_intercept(x, ~y, w, b, max_wrong_share=0.01)
+    sel = x @ w + b2 >= 0
+    assert b2 <= b and (~y[sel]).mean() < 0.01
+
+
+def test_config_keywords():
+    cfg = LocalizerConfig.from_kwargs(top_k=5, min_inliers=30)
+    assert cfg.top_k == 5 and cfg.acceptance.min_inliers == 30
+    with pytest.raises(ValueError, match="unknown localizer option"):
+        LocalizerConfig.from_kwargs(topk=5)
+
+
+def _results() -> list[LocalizationResult]:
+    fix = LocalizationResult("a.jpg", "fix", 60.1, 22.2, 12.34, 0.97, 150, "r0000_c0001", 1.2, 60.1, 22.2)
+    fix.footprint_lonlat = [(22.19, 60.11), (22.21, 60.11), (22.21, 60.09), (22.19, 60.09)]
+    score(fix, Truth(60.1001, 22.2))
+    guess = LocalizationResult("b.jpg", "no_fix:low_confidence", confidence=0.2, inliers=20, tile="r0000_c0000")
+    guess.guess_latitude, guess.guess_longitude = 60.2, 22.3
+    score(guess, Truth(60.2, 22.3))
+    return [fix, guess, LocalizationResult("c.jpg", "no_fix:unreadable_image")]
+
+
+def test_results_csv_and_summary():
+    rs = _results()
+    rows = list(csv.reader(io.StringIO(results_csv_text(rs))))
+    assert tuple(rows[0]) == RESULT_COLUMNS
+    a = dict(zip(RESULT_COLUMNS, rows[1], strict=True))
+    assert a["status"] == "fix" and float(a["error_m"]) == pytest.approx(11.1, abs=0.2)
+    b = dict(zip(RESULT_COLUMNS, rows[2], strict=True))
+    assert b["latitude"] == "" and b["error_m"] == "" and b["true_latitude"] != ""
+    s = summarize(rs)
+    assert (s.photos, s.fixes, s.with_truth, s.within_10, s.within_25, s.wrong) == (3, 1, 2, 0, 1, 0)
+    text = "\n".join(s.lines())
+    assert "within 10 m" in text and "unreadable_image 1" in text
+
+
+def test_geojson_keeps_best_guesses():
+    gj = geojson(_results())
+    json.dumps(gj)
+    kinds = [f["properties"]["kind"] for f in gj["features"]]
+    assert kinds.count("fix") == 1 and kinds.count("guess") == 1 and "footprint" in kinds
+    assert "truth_track" in kinds
