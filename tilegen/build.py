@@ -343,7 +343,8 @@ def plan_build(
         )
     settings = {
         "format_version": 1,
-        "sources": [s.text for s in specs],
+        # rasters by absolute file path (a re-run from another folder is the same map), servers by URL
+        "sources": [s.text if s.is_remote else [str(Path(f.path).resolve()) for f in s.files] for s in specs],
         "tms": [s.tms for s in specs],
         "bbox": [round(v, 9) for v in bbox],
         "crs": grid.crs,
@@ -685,8 +686,13 @@ def build_map(
         for rec in previous.tiles:
             if rec.id in planned and _tile_is_complete(folder, rec, plan.features):
                 records[rec.id] = rec
-    todo = [t for t in plan.tasks if t.tile_id not in records]
-    report = BuildReport(map_dir=folder.root, planned=len(plan.tasks), tiles_skipped=len(records))
+    known_empty = set(previous.grid.get("empty", [])) if previous is not None else set()
+    known_empty -= set(plan.empty)
+    plan.empty.extend(sorted(known_empty))  # cells found empty by an earlier run are not re-rendered
+    todo = [t for t in plan.tasks if t.tile_id not in records and t.tile_id not in known_empty]
+    report = BuildReport(
+        map_dir=folder.root, planned=len(plan.tasks), tiles_skipped=len(records), tiles_empty=len(known_empty)
+    )
     missing: set[str] = {t.tile_id for t in todo}
     write_text_atomic(folder.root / ATTRIBUTION_NAME, attribution_text(plan))
     folder.save(_manifest(plan, records, sorted(missing), created))
