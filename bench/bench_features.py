@@ -54,6 +54,11 @@ def fp16(f: Features) -> Features:
     return Features(f.keypoints, f.scores, f.descriptors.astype(np.float16).astype(np.float32), f.image_size)
 
 
+def top(f: Features, n: int) -> Features:
+    """The ``n`` strongest keypoints (features are sorted by score)."""
+    return Features(f.keypoints[:n], f.scores[:n], f.descriptors[:n], f.image_size)
+
+
 def timed(fn, repeat: int = 1):
     times, out = [], None
     for _ in range(repeat):
@@ -84,6 +89,9 @@ def run(names: list[str], threads: int, repeat: int) -> tuple[list[dict], str]:
         matcher.match(f0, f1)  # warm-up
         m32, t_match = timed(lambda matcher=matcher, f0=f0, f1=f1: matcher.match(f0, f1), repeat)
         c32 = check_homography(f0, f1, m32, true_h)
+        k0, k1 = top(f0, 1024), top(f1, 1024)
+        m1k, t_match1k = timed(lambda matcher=matcher, k0=k0, k1=k1: matcher.match(k0, k1), repeat)
+        c1k = check_homography(k0, k1, m1k, true_h)
         h0, h1 = fp16(f0), fp16(f1)
         m16 = matcher.match(h0, h1)
         c16 = check_homography(h0, h1, m16, true_h)
@@ -95,6 +103,7 @@ def run(names: list[str], threads: int, repeat: int) -> tuple[list[dict], str]:
             "extractor": spec, "model_side": int(ext.conf["max_side"]), "s_per_tile": t_ext, "keypoints": len(f0),
             "cache_kb": size / 1024, "load_ms": t_load * 1e3, "match_s": t_match, "matcher": type(matcher).__name__,
             "matches": c32.matches, "inliers": c32.inliers, "err_px": c32.centre_error_px,
+            "match1k_s": t_match1k, "inliers1k": c1k.inliers, "err1k_px": c1k.centre_error_px,
             "matches16": c16.matches, "inliers16": c16.inliers, "err16_px": c16.centre_error_px,
         })
         print(f"  {spec}: {t_ext:.2f} s, {len(f0)} kp, {c32.inliers} inliers", file=sys.stderr, flush=True)
@@ -103,7 +112,8 @@ def run(names: list[str], threads: int, repeat: int) -> tuple[list[dict], str]:
 
 def table(rows: list[dict], what: str, threads: int, load: str) -> str:
     head = ("| extractor | model input (max side) | s / tile | keypoints | cache KB / tile | cache load ms | "
-            "matcher | match s / pair | matches | inliers | centre err px | fp16: matches / inliers / err px |")
+            "matcher | match s / pair | matches | inliers | centre err px | fp16: matches / inliers / err px | "
+            "top-1024 kp: match s / inliers / err px |")
     lines = [
         f"Tile: 1400x1200 {what}; warped copy: rot 20 deg, scale 0.85, perspective 1.5e-4, brightness x1.15 +12. "
         f"CPU threads: {threads}; load average at start: {load} (shared 2-core machine: times are upper bounds).",
@@ -118,7 +128,8 @@ def table(rows: list[dict], what: str, threads: int, load: str) -> str:
         lines.append(
             f"| {r['extractor']} | {r['model_side']} | {r['s_per_tile']:.2f} | {r['keypoints']} | "
             f"{r['cache_kb']:.0f} | {r['load_ms']:.1f} | {r['matcher']} | {r['match_s']:.2f} | {r['matches']} | "
-            f"{r['inliers']} | {r['err_px']:.2f} | {r['matches16']} / {r['inliers16']} / {r['err16_px']:.2f} |"
+            f"{r['inliers']} | {r['err_px']:.2f} | {r['matches16']} / {r['inliers16']} / {r['err16_px']:.2f} | "
+            f"{r['match1k_s']:.2f} / {r['inliers1k']} / {r['err1k_px']:.2f} |"
         )
     return "\n".join(lines)
 
