@@ -80,10 +80,17 @@ def preview(
     out: Path | None = typer.Option(None, "--out", "-o", help="PNG to write (default MAP/preview.png)."),
     size: int = typer.Option(2000, "--size", help="Longest side of the PNG in pixels."),
     labels: bool = typer.Option(True, "--labels/--no-labels", help="Write tile ids on the outlines."),
+    density: str | None = typer.Option(None, "--density", help="Also write a keypoint-density overview of this "
+                                       "extractor's caches (e.g. aliked) as density_<name>.png beside the PNG."),
 ) -> None:
     """Write a PNG overview of the map with tile outlines (missing tiles in red)."""
     path = render_preview(map_dir, out, max_px=size, labels=labels)
     typer.echo(str(path))
+    if density:
+        from wildnav.features.density import keypoint_density_png
+        from wildnav.mapfolder import load_map
+
+        typer.echo(str(keypoint_density_png(*load_map(map_dir), density, path.with_name(f"density_{density}.png"))))
 
 
 @app.command()
