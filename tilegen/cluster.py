@@ -59,7 +59,7 @@ def import_distributed() -> Any:
     """``distributed``, or a clear error telling how to install the optional extra."""
     try:
         import distributed
-    except ImportError as exc:  # pragma: no cover - exercised only without the extra
+    except ImportError as exc:
         raise ClusterError(
             "--scheduler needs dask.distributed, which is not installed: pip install 'wildnav[cluster]'"
         ) from exc
@@ -482,6 +482,24 @@ def _write_shipped(shipped: ShippedTile, map_dir: Path) -> Any:
 WRITE_MODES = ("workers", "client")
 
 
+def sweep_partials(map_dir: Path) -> int:
+    """Remove the temp files that killed tasks left in the map folder's tiles/ and features/; return how many."""
+    from wildnav.atomic import is_partial
+
+    removed = 0
+    for sub in ("tiles", "features"):
+        base = map_dir / sub
+        if not base.is_dir():
+            continue
+        for p in base.rglob(".*"):
+            if p.is_file() and is_partial(p):
+                p.unlink(missing_ok=True)
+                removed += 1
+    if removed:
+        logger.info("removed %d temp file(s) left by interrupted tile tasks in %s", removed, map_dir)
+    return removed
+
+
 def cluster_results(
     tasks: Sequence[TileTask],
     *,
@@ -516,6 +534,7 @@ def cluster_results(
             logger.info("building %d tiles on %d dask worker threads", len(portable), executor.nthreads())
         if write == "workers":
             yield from run_on_executor(portable, executor, max_in_flight=max_in_flight)
+            sweep_partials(map_dir)  # temp files of tasks whose worker was killed mid-write
         else:
             for shipped in run_on_executor(portable, executor, run_tile_task_shipped, max_in_flight=max_in_flight):
                 yield _write_shipped(shipped, map_dir)
@@ -537,5 +556,6 @@ __all__ = [
     "run_on_executor",
     "run_tile_task_shipped",
     "semaphore_name",
+    "sweep_partials",
     "validate_scheduler",
 ]

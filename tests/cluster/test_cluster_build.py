@@ -194,3 +194,25 @@ def test_cli_bad_scheduler_is_one_clear_error(texture_raster: Path, tmp_path: Pa
 def test_unreachable_scheduler(tmp_path: Path) -> None:
     with pytest.raises(ClusterError, match="cannot reach the dask scheduler"):
         ClusterExecutor("tcp://127.0.0.1:9", connect_timeout=2)
+
+
+def test_scheduler_local_starts_and_stops_its_own_cluster(small_raster: Path, tmp_path: Path) -> None:
+    psutil = pytest.importorskip("psutil")
+
+    def children() -> set[int]:  # multiprocessing's resource tracker lives as long as this process: not a leftover
+        return {
+            p.pid for p in psutil.Process().children(recursive=True) if "resource_tracker" not in " ".join(p.cmdline())
+        }
+
+    before = children()
+    serial = build_map([str(small_raster)], tmp_path / "serial", tile_size=TILE, workers=1)
+    report = build_map([str(small_raster)], tmp_path / "local", tile_size=TILE, scheduler="local", workers=1)
+    assert serial.complete and report.complete
+    assert_verified(tmp_path / "local", tmp_path / "serial")
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        left = children() - before
+        if not left:
+            break
+        time.sleep(0.2)
+    assert not left, f"LocalCluster processes left running: {left}"

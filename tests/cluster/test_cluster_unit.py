@@ -116,3 +116,22 @@ def test_portable_tasks_makes_paths_absolute(tmp_path, monkeypatch, texture_rast
     # everything else is unchanged
     assert [t.tile_id for t in tasks] == [t.tile_id for t in plan.tasks]
     assert tasks[0].transform == plan.tasks[0].transform
+
+
+def test_without_dask_the_scheduler_option_is_one_clear_error(tmp_path, monkeypatch, small_raster) -> None:
+    """As on an install without the [cluster] extra: --scheduler fails with one line and exit 1."""
+    from typer.testing import CliRunner
+
+    from tilegen.cli import app
+    from tilegen.cluster import ClusterError, import_distributed
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # `import distributed` now raises ImportError
+    with pytest.raises(ClusterError, match=r"pip install 'wildnav\[cluster\]'"):
+        import_distributed()
+    out = tmp_path / "m"
+    result = CliRunner().invoke(
+        app,
+        ["build", "--source", str(small_raster), "--out", str(out), "--tile-size", "256x200", "--scheduler", "local"],
+    )
+    assert result.exit_code == 1
+    assert "error: --scheduler needs dask.distributed" in result.output
