@@ -47,11 +47,12 @@ OUT = Path(__file__).resolve().parent / "out" / "scale"
 GSD = 0.15
 COLS, ROWS = 8, 5  # the real map's grid
 WORLD_PX = (1400 + (COLS - 1) * 1050, 1200 + (ROWS - 1) * 900)
+POOL_PX = (1400 + 3 * 1050, 1200 + 2 * 900)  # the distractor world: smaller, to keep the build short
 BIG_COLS, BIG_ROWS = 40, 25
 CONF = "aliked"
 
 
-def build_real_map(name: str, seed: int) -> MapFolder:
+def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX) -> MapFolder:
     """A world raster and its tilegen map with ALIKED caches (cached)."""
     from tilegen.build import build_map
     from wildnav.world import generate_world
@@ -60,7 +61,7 @@ def build_real_map(name: str, seed: int) -> MapFolder:
     world = OUT / f"world_{name}.tif"
     if not world.is_file():
         t0 = time.perf_counter()
-        generate_world(world, size_px=WORLD_PX, gsd_m=GSD, seed=seed)
+        generate_world(world, size_px=size_px, gsd_m=GSD, seed=seed)
         log.info("world %s: %.0f s", world.name, time.perf_counter() - t0)
     folder = MapFolder(OUT / name)
     if folder.exists() and folder.load().complete:
@@ -123,7 +124,7 @@ def assemble_big_map(real: MapFolder, pool: MapFolder, name: str = "map1000") ->
 
 def build_all() -> tuple[MapFolder, MapFolder]:
     real = build_real_map("map40", seed=11)
-    pool = build_real_map("pool", seed=23)
+    pool = build_real_map("pool", seed=23, size_px=POOL_PX)
     return real, assemble_big_map(real, pool)
 
 
@@ -180,18 +181,22 @@ def metadata_for(name: str, pose: Any, t: float) -> Any:
                          datetime_original=datetime(2026, 6, 1, 10, 0, tzinfo=timezone.utc) + timedelta(seconds=t))
 
 
-def real_area(real: MapFolder) -> tuple[float, float, float, float]:
-    """(left, bottom, right, top) of the real map's tiles, in its CRS."""
-    b = np.array([t.bounds() for t in real.load().tiles])
-    return float(b[:, 0].min()), float(b[:, 1].min()), float(b[:, 2].max()), float(b[:, 3].max())
+def real_area(real: MapFolder, world_crs: str) -> tuple[float, float, float, float]:
+    """(left, bottom, right, top) in the world raster's CRS of the area inside all of the real map's tiles."""
+    from wildnav.geo import from_lonlat
+
+    lat = np.array([c[0] for t in real.load().tiles for c in t.corners.values()])
+    lon = np.array([c[1] for t in real.load().tiles for c in t.corners.values()])
+    x, y = from_lonlat(world_crs, lon, lat)
+    return float(np.min(x)) + 20, float(np.min(y)) + 20, float(np.max(x)) - 20, float(np.max(y)) - 20
 
 
-def make_poses(real: MapFolder, n_flight: int, n_views: int, seed: int = 7) -> tuple[list, list]:
+def make_poses(real: MapFolder, world_crs: str, n_flight: int, n_views: int, seed: int = 7) -> tuple[list, list]:
     """A flight (a curved line at SPEED, one photo every INTERVAL_S) and random single views, inside the map."""
     from wildnav.camera import CameraPose
 
     rng = np.random.default_rng(seed)
-    left, bottom, right, top = real_area(real)
+    left, bottom, right, top = real_area(real, world_crs)
     m = 110.0  # keep the footprint inside the map
     flight = []
     e, n = left + m + 40.0, bottom + (top - bottom) * 0.35
@@ -223,13 +228,10 @@ def _lonlat(crs: str, e: float, n: float) -> tuple[float, float]:
     return float(lon), float(lat)
 
 
-def _tiles_containing(manifest: MapManifest, x: float, y: float) -> set[str]:
-    out = set()
-    for t in manifest.tiles:
-        left, bottom, right, top = t.bounds()
-        if left <= x <= right and bottom <= y <= top:
-            out.add(t.id)
-    return out
+def _tiles_containing(manifest: MapManifest, lon: float, lat: float) -> set[str]:
+    from wildnav.prior import SearchDisc, tiles_in_disc
+
+    return set(tiles_in_disc(manifest, SearchDisc(lat, lon, 0.01)))
 
 
 class CachedExtraction:
@@ -276,41 +278,39 @@ def make_localizer(folder: MapFolder, *, index: bool, lazy: bool) -> tuple[Any, 
     return loc, ranker
 
 
-def run_config(loc: Any, photos: list, cache: CachedExtraction, *, prior_mode: bool = False,
-               crs: str = "") -> list[dict[str, Any]]:
-    """Localize ``photos`` (name, image, meta, truth (lon, lat), t); prior_mode: prior from a SearchPlanner."""
+def run_config(loc: Any, photos: list, cache: CachedExtraction, *, prior_mode: bool = False) -> list[dict[str, Any]]:
+    """Localize ``photos`` (name, image, meta, truth (lon, lat), t); prior_mode: FlightTracker prior + gate."""
     from wildnav.accuracy import result_sigma_m
     from wildnav.geo import distance_m
     from wildnav.localize import Prior
-    from wildnav.prior import SearchPlanner, tiles_in_disc
+    from wildnav.prior import tiles_in_disc
+    from wildnav.tracking import FlightTracker
 
-    planner = SearchPlanner(max_speed_mps=25.0)
+    tracker = FlightTracker(loc.manifest.gsd_m, max_speed_mps=25.0)
     rows = []
     for name, image, meta, truth, t in photos:
         cache.current = name
         prior = None
         searched = len(loc.tiles)
         if prior_mode:
-            disc = planner.region(t)
+            disc = tracker.prior_for(t)
             if disc is not None:
                 prior = Prior(disc.lat, disc.lon, disc.radius_m)
                 searched = len(tiles_in_disc(loc.manifest, disc))
         before = cache.seconds.get(name, 0.0)
         t0 = time.perf_counter()
         res = loc.localize(image, meta, prior, filename=name)
+        raw_status = res.status
+        sigma = result_sigma_m(res, loc.manifest.gsd_m)
+        if prior_mode:
+            tracker.process(res, t)
         wall = time.perf_counter() - t0
         extract_s = cache.seconds.get(name, 0.0)
         fresh = cache.seconds.get(name, 0.0) - before  # extraction done in this call (0 when shared)
         guess = (res.guess_longitude, res.guess_latitude)
         err = distance_m(guess[0], guess[1], *truth) if guess[0] is not None else float("nan")
-        sigma = result_sigma_m(res, loc.manifest.gsd_m)
-        if prior_mode:
-            if res.is_fix:
-                planner.record_fix(res.latitude, res.longitude, t, sigma or 0.0)
-            else:
-                planner.record_miss(t)
-        rows.append({"name": name, "status": res.status, "err": err, "sigma": sigma, "t": t,
-                     "lat": res.guess_latitude, "lon": res.guess_longitude, "tile": res.tile,
+        rows.append({"name": name, "status": res.status, "raw_status": raw_status, "err": err, "sigma": sigma,
+                     "t": t, "lat": res.guess_latitude, "lon": res.guess_longitude, "tile": res.tile,
                      "time_s": wall - fresh + extract_s, "match_s": wall - fresh, "extract_s": extract_s,
                      "searched": searched, "confidence": res.confidence})
     return rows
@@ -339,27 +339,30 @@ def _median(xs: list[float]) -> float:
     return statistics.median(xs) if xs else float("nan")
 
 
-def memory_probe(map_dir: Path, photos_npz: Path) -> None:
-    """Child process: flight-time RSS of the 1,000-tile map with the index (printed as JSON)."""
+def memory_probe(map_dir: Path) -> None:
+    """Child process: flight-time RSS of the 1,000-tile map with the index, one photo localized (JSON)."""
     import psutil
 
     loc, _ = make_localizer(MapFolder(map_dir), index=True, lazy=True)
     rss_loaded = psutil.Process().memory_info().rss / 2**20
-    data = np.load(photos_npz, allow_pickle=False)
-    for i in range(min(3, len(data["images"]))):
-        loc.localize(data["images"][i], None, None, filename=f"p{i}")
+    world = OUT / "world_map40.tif"
+    crs = _world_frame(world)[1]
+    flight, _ = make_poses(MapFolder(OUT / "map40"), crs, 1, 0)
+    t, pose = flight[0]
+    image = render_photo(world, pose, np.random.default_rng(99))
+    res = loc.localize(image, metadata_for("probe.jpg", pose, t), None, filename="probe.jpg")
     print(json.dumps({"rss_loaded_mb": rss_loaded, "rss_mb": psutil.Process().memory_info().rss / 2**20,
-                      "peak_rss_mb": peak_rss_mb()}))
+                      "peak_rss_mb": peak_rss_mb(), "status": res.status}))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--photos", type=int, default=24, help="photos in the benchmark flight")
-    ap.add_argument("--cold-photos", type=int, default=10, help="flight photos used for the cold-start timings")
-    ap.add_argument("--views", type=int, default=40, help="extra random views for the index recall")
+    ap.add_argument("--photos", type=int, default=12, help="photos in the benchmark flight")
+    ap.add_argument("--cold-photos", type=int, default=4, help="flight photos used for the cold-start timings")
+    ap.add_argument("--views", type=int, default=8, help="extra random views for the index recall")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
-    ap.add_argument("--memory-probe", nargs=2, metavar=("MAP", "NPZ"), help=argparse.SUPPRESS)
+    ap.add_argument("--memory-probe", metavar="MAP", help=argparse.SUPPRESS)
     args = ap.parse_args()
     os.environ["WILDNAV_NUM_THREADS"] = str(args.threads)
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
@@ -371,12 +374,12 @@ def main() -> None:
     configure_threads(args.threads)
     set_threads(args.threads)
     if args.memory_probe:
-        memory_probe(Path(args.memory_probe[0]), Path(args.memory_probe[1]))
+        memory_probe(Path(args.memory_probe))
         return
     real, big = build_all()
     world = OUT / "world_map40.tif"
-    crs = real.load().crs
-    flight, views = make_poses(real, args.photos, args.views)
+    crs = _world_frame(world)[1]  # poses are in the world raster's CRS (the map may use another)
+    flight, views = make_poses(real, crs, args.photos, args.views)
     rng = np.random.default_rng(99)
     photos = []
     for i, (t, pose) in enumerate(flight):
@@ -388,8 +391,6 @@ def main() -> None:
         name = f"view_{i:03d}.jpg"
         view_photos.append((name, render_photo(world, pose, rng), metadata_for(name, pose, 0.0),
                             _lonlat(crs, pose.east, pose.north), 0.0, pose))
-    npz = OUT / "probe_photos.npz"
-    np.savez(npz, images=np.stack([p[1] for p in photos[:3]]))
 
     cache = CachedExtraction()
     table: dict[str, Any] = {"threads": args.threads, "load_avg_start": os.getloadavg()[0]}
@@ -418,17 +419,11 @@ def main() -> None:
     hits_exact = {1: 0, 3: 0}
     rank_times: dict[str, list[float]] = {"40": [], "1000": []}
     n_recall = 0
-    for name, image, meta, truth, _, pose in view_photos + [(*p, None) for p in photos]:
+    for name, image, meta, truth, _t, _pose in view_photos + [(*p, None) for p in photos]:
         cache.current = name
         view = loc1000.plan_views(image, meta)[0]
         feats = loc1000.extract_view(view)
-        if pose is None:  # flight photo: truth from its lon/lat
-            from wildnav.geo import from_lonlat
-
-            x, y = (float(v) for v in from_lonlat(crs, *truth))
-        else:
-            x, y = pose.east, pose.north
-        true_tiles = _tiles_containing(big_manifest, x, y)
+        true_tiles = _tiles_containing(big_manifest, *truth)
         for label, rk in (("40", rk40), ("1000", rk1000)):
             t0 = time.perf_counter()
             ranked = rk.index.rank(feats, top_k=10)
@@ -468,13 +463,12 @@ def main() -> None:
     table["growth_match_40_to_1000"] = table["cold_1000_match_s"] / table["cold_40_match_s"]
     # ---- tracking gate: on the flight (prior mode) and on the cold results with injected wrong fixes ----
     flight_rows = runs["track_1000"]
-    gate = track_filter(flight_rows)
-    table["track_wrong_before"] = sum(r["status"] == "fix" and r["err"] > 50 for r in flight_rows)
-    table["track_wrong_after"] = sum(g and r["err"] > 50 for g, r in zip(gate, flight_rows, strict=True))
-    correct = [r["status"] == "fix" and r["err"] <= 50 for r in flight_rows]
+    table["track_wrong_before"] = sum(r["raw_status"] == "fix" and r["err"] > 50 for r in flight_rows)
+    table["track_wrong_after"] = sum(r["status"] == "fix" and r["err"] > 50 for r in flight_rows)
+    correct = [r["raw_status"] == "fix" and r["err"] <= 50 for r in flight_rows]
     table["track_correct_before"] = sum(correct)
-    table["track_correct_lost"] = sum(c and not g for c, g in zip(correct, gate, strict=True))
-    inj = [dict(r) for r in flight_rows]
+    table["track_correct_lost"] = sum(c and r["status"] != "fix" for c, r in zip(correct, flight_rows, strict=True))
+    inj = [dict(r, status=r["raw_status"]) for r in flight_rows]
     irng = np.random.default_rng(5)
     injected = 0
     for i, r in enumerate(inj):
@@ -491,12 +485,12 @@ def main() -> None:
     table["inject_correct_lost"] = sum(c and not g for c, g in zip(icorrect, igate, strict=True))
     table["inject_correct"] = sum(icorrect)
     # ---- per-fix sigma against truth ----
-    fixes = [r for rows in runs.values() for r in rows if r["status"] == "fix" and r["sigma"]]
+    fixes = [r for rows in runs.values() for r in rows if r["raw_status"] == "fix" and r["sigma"]]
     table["sigma_fixes"] = len(fixes)
     table["sigma_within_2"] = float(np.mean([r["err"] <= 2 * r["sigma"] for r in fixes])) if fixes else float("nan")
     table["sigma_median_m"] = _median([r["sigma"] for r in fixes])
     # ---- memory: a fresh process with the 1,000-tile map at flight time ----
-    out = subprocess.run([sys.executable, __file__, "--memory-probe", str(big.root), str(npz),
+    out = subprocess.run([sys.executable, __file__, "--memory-probe", str(big.root),
                           "--threads", str(args.threads)], capture_output=True, text=True, check=False)
     try:
         mem = json.loads(out.stdout.strip().splitlines()[-1])
@@ -508,8 +502,10 @@ def main() -> None:
     (OUT / "scale_results.json").write_text(json.dumps({"table": table, "runs": runs}, indent=1, default=str))
     text = format_table(table)
     print(text)
+    note = map_note(len(real.load().tiles), len(MapFolder(OUT / "pool").load().tiles), len(big.load().tiles))
+    print(note)
     if not args.no_record:
-        record(text)
+        record(text, note)
 
 
 def format_table(t: dict[str, Any]) -> str:
@@ -565,11 +561,11 @@ def format_table(t: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def record(text: str) -> None:
+def record(text: str, note: str) -> None:
     """Replace the "scale" section of bench/RESULTS.md (created when missing)."""
     path = Path(__file__).resolve().parent / "RESULTS.md"
     head = "## scale"
-    body = f"{head}\n\n{MAP_NOTE}\n\n{text}\n"
+    body = f"{head}\n\n{note}\n\n{text}\n"
     old = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmark results\n"
     if head in old:
         start = old.index(head)
@@ -582,17 +578,22 @@ def record(text: str) -> None:
     write_text_atomic(path, new)
 
 
-MAP_NOTE = (
-    "How the maps were made (bench/bench_scale.py): the real map is a synthetic world (seed 11, 8750x4800 px "
-    "at 0.15 m/px, EPSG:3067) built by `tilegen.build.build_map` into 1400x1200 tiles (25 % overlap) with real "
-    "ALIKED caches (default `aliked` configuration). The 1,000-tile map is a 40 x 25 grid with the same tile "
-    "spacing: the real tiles in the middle at their true positions, and 1,000 - N distractor cells holding hard "
-    "links to the real tiles and real ALIKED caches of a second synthetic world (seed 23, built the same way), "
-    "each of those ~54 tiles repeated ~18 times under distinct tile ids and footprints. So every cache is a "
-    "real cache of a real tile, but the distractors are not all distinct (a full 1,000-tile ALIKED build takes "
-    "hours on 2 cores). Photos: 1024x768 views (H20T wide FOV) rendered from the real world raster at ~120 m "
-    "with known heading, gimbal pitch/roll jitter of a few degrees, gain/gamma/colour cast, blur and noise."
-)
+def map_note(n_real: int, n_pool: int, n_big: int) -> str:
+    """How the bench maps were made, with their actual tile counts."""
+    return (
+        "How the maps were made (bench/bench_scale.py): the real map is a synthetic world (seed 11, "
+        f"{WORLD_PX[0]}x{WORLD_PX[1]} px at {GSD} m/px, EPSG:3067) built by `tilegen.build.build_map` into "
+        f"{n_real} tiles of 1400x1200 px (25 % overlap) with real ALIKED caches (default `aliked` configuration). "
+        f"The {n_big}-tile map is a {BIG_COLS} x {BIG_ROWS} grid with the same tile spacing: the {n_real} real tiles "
+        f"in the middle at their true positions, and {n_big - n_real} distractor cells holding hard links to the "
+        f"real tiles and real ALIKED caches of a second synthetic world (seed 23, {POOL_PX[0]}x{POOL_PX[1]} px, "
+        f"built the same way: {n_pool} tiles), each repeated ~{(n_big - n_real) / max(n_pool, 1):.0f} times under "
+        "distinct tile ids and footprints. Every cache is a real cache of a real tile, but the distractors are "
+        "not all distinct (a 1,000-tile ALIKED build takes hours on 2 shared cores). Photos: 1024x768 views "
+        f"(H20T wide FOV) rendered from the real world raster at ~{ALTITUDE:.0f} m with a known heading, gimbal "
+        "pitch/roll jitter of a few degrees, gain/gamma/colour cast, blur and noise; the flight moves at "
+        f"{SPEED:.0f} m/s with a photo every {INTERVAL_S:.0f} s."
+    )
 
 
 if __name__ == "__main__":

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from pyproj import Transformer
 
-from wildnav.prior import local_transformer
+from wildnav.prior import SearchDisc, SearchPlanner, local_transformer
 
 REJECTED_BY_TRACK = "no_fix:rejected_by_track"
 
@@ -130,3 +131,55 @@ class Track:
     @property
     def started(self) -> bool:
         return self._x is not None
+
+
+@dataclass
+class FlightTracker:
+    """Wraps the per-photo loop of a flight: the search disc for each photo, and the track gate on each result.
+
+    ``prior_for(t)`` gives the disc to search (``None``: cold start over the whole map); ``process(result, t)``
+    gates a fix through the :class:`Track` (a rejected fix becomes ``no_fix:rejected_by_track`` with its raw
+    estimate kept in ``guess_latitude``/``guess_longitude``), attaches ``sigma_m``, ``speed_mps`` and
+    ``course_deg`` to ``result.extra`` and feeds the search planner.
+    """
+
+    gsd_m: float
+    track: bool = True
+    max_speed_mps: float = 25.0
+    max_misses: int = 3
+    prior: SearchDisc | None = None
+    use_fixes_as_prior: bool = True
+    _planner: SearchPlanner | None = None
+    _track: Track | None = None
+
+    def __post_init__(self) -> None:
+        self._planner = SearchPlanner(max_speed_mps=self.max_speed_mps, max_misses=self.max_misses, prior=self.prior)
+        self._track = Track(max_speed_mps=self.max_speed_mps)
+
+    def prior_for(self, t: float | None) -> SearchDisc | None:
+        assert self._planner is not None
+        if not self.use_fixes_as_prior:
+            return self.prior
+        return self._planner.region(t)
+
+    def process(self, result: Any, t: float | None) -> Any:
+        from wildnav.accuracy import result_sigma_m
+
+        assert self._planner is not None and self._track is not None
+        sigma = result_sigma_m(result, self.gsd_m)
+        result.extra["sigma_m"] = sigma
+        if result.status != "fix" or result.latitude is None:
+            self._planner.record_miss(t)
+            return result
+        if self.track:
+            upd = self._track.update(result.latitude, result.longitude, t, sigma)
+            result.extra["speed_mps"], result.extra["course_deg"] = upd.speed_mps, upd.course_deg
+            result.extra["track_mahalanobis2"] = upd.mahalanobis2
+            if not upd.accepted:
+                result.status = REJECTED_BY_TRACK
+                result.guess_latitude, result.guess_longitude = result.latitude, result.longitude
+                result.latitude = result.longitude = None
+                self._planner.record_miss(t)
+                return result
+        self._planner.record_fix(result.latitude, result.longitude, t, sigma or 0.0)
+        return result
