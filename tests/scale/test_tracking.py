@@ -58,3 +58,24 @@ def test_long_gap_widens_the_gate():
         track.update(lat, lon, t, sigma_m=4.0)
     lat, lon, t = _flight(40)[-1]  # 70 s later, on the same line
     assert track.update(lat, lon, t, sigma_m=4.0).accepted
+
+
+def test_flight_tracker_rejects_a_wrong_fix_keeps_its_estimate_and_narrows_the_search():
+    from wildnav.localize import LocalizationResult
+    from wildnav.tracking import REJECTED_BY_TRACK, FlightTracker
+
+    ft = FlightTracker(gsd_m=0.15, max_speed_mps=25.0)
+    assert ft.prior_for(0.0) is None  # no prior, no fix yet: cold start
+    statuses = []
+    for i, (lat, lon, t) in enumerate(_flight(10)):
+        if i == 6:
+            lat += 0.01  # ~1.1 km north: a confident wrong match
+        res = LocalizationResult(f"p{i}.jpg", "fix", latitude=lat, longitude=lon)
+        ft.process(res, t)
+        statuses.append(res.status)
+        if i == 6:
+            assert res.latitude is None and res.guess_latitude == pytest.approx(lat)
+    assert statuses == ["fix"] * 6 + [REJECTED_BY_TRACK] + ["fix"] * 3
+    assert res.extra["speed_mps"] == pytest.approx(10.0, abs=3.0)
+    disc = ft.prior_for(20.0)
+    assert disc is not None and disc.radius_m == pytest.approx(150.0 + 25.0 * 2.0)
