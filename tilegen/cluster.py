@@ -134,6 +134,16 @@ def install_cluster_limiters() -> None:
             _installed = True
 
 
+def uninstall_cluster_limiters() -> None:
+    """Go back to this process's own per-host limiters (threading semaphores); the next cluster task reinstalls."""
+    global _installed
+    with _installed_lock:
+        from tilegen import http
+
+        http.set_limiter_factory(None)
+        _installed = False
+
+
 @dataclasses.dataclass
 class _Raised:
     """A WildnavError raised by a task, returned (not raised) so that dask does not retry it."""
@@ -557,5 +567,6 @@ __all__ = [
     "run_tile_task_shipped",
     "semaphore_name",
     "sweep_partials",
+    "uninstall_cluster_limiters",
     "validate_scheduler",
 ]

@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 
 from tilegen.build import build_map, plan_build
 from tilegen.cli import app
-from tilegen.cluster import ClusterError, ClusterExecutor, semaphore_name
+from tilegen.cluster import ClusterError, ClusterExecutor, semaphore_name, uninstall_cluster_limiters
 from wildnav.atomic import is_partial
 from wildnav.geo import LngLatBbox
 from wildnav.mapfolder import MapFolder, sha256_file
@@ -170,6 +170,20 @@ def test_http_concurrency_is_capped_across_the_cluster(executor: ClusterExecutor
     max_leases, acquired = executor.client.run_on_scheduler(semaphore_state)
     assert max_leases == 2
     assert acquired >= tile_server.requests
+
+    # control: the same build through a plain dask executor, each worker with only its own per-process cap,
+    # goes above 2 -- so the server would have seen it had the cluster-wide cap not held
+    executor.client.run(uninstall_cluster_limiters)
+    tile_server.reset()
+    tile_server.delay_s = 0.1
+    try:
+        plain = executor.client.get_executor(pure=False)
+        kwargs["cache_dir"] = tmp_path / "cache2"
+        control = build_map([tile_server.url], tmp_path / "http2", executor=plain, workers=2, **kwargs)
+    finally:
+        tile_server.delay_s = 0.05
+    assert control.complete
+    assert tile_server.peak > 2, f"control run saw only {tile_server.peak} concurrent requests"
 
 
 def test_cli_scheduler_build(scheduler_address: str, texture_raster: Path, serial_map: Path, tmp_path: Path) -> None:
