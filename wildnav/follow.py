@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -90,3 +91,20 @@ def follow_folder(
             stop.wait(poll_s)
         else:
             time.sleep(poll_s)
+
+
+def photo_line(result: Any) -> str:
+    """One line per photo for ``--follow``: name, status, position, sigma, speed/course, time."""
+    parts = [result.filename, result.status]
+    if result.latitude is not None and result.longitude is not None:
+        parts.append(f"{result.latitude:.7f},{result.longitude:.7f}")
+    sigma = result.extra.get("sigma_m")
+    if sigma is not None and result.latitude is not None:
+        parts.append(f"sigma {sigma:.1f} m")
+    speed, course = result.extra.get("speed_mps"), result.extra.get("course_deg")
+    if speed is not None and course is not None:
+        parts.append(f"{speed:.1f} m/s {course:.0f} deg")
+    if getattr(result, "error_m", None) is not None:
+        parts.append(f"err {result.error_m:.1f} m")
+    parts.append(f"{result.time_s:.2f} s")
+    return "  ".join(parts)

@@ -500,3 +500,48 @@ class IndexRanker:
         self.last_searched = len(cand)
         short = [t for t, _ in self.index.rank(photo, top_k=self.shortlist, allowed=allowed)]
         return self.exact(photo, short)
+
+
+AUTO_INDEX_MIN_TILES = 64  # with --index left to auto, smaller maps without an index rank exhaustively quietly
+
+
+def indexed_localizer(
+    map_dir: str | Path,
+    extractor: str | Any = "aliked",
+    device: str = "cpu",
+    use_index: bool | None = None,
+    **conf: Any,
+) -> tuple[Any, str]:
+    """A :class:`wildnav.localize.Localizer` whose cold-start ranking uses the map's tile index.
+
+    ``use_index``: True: use the index, building it first when missing or stale; None (auto): use it when a
+    fresh one is saved, else rank exhaustively; False: rank exhaustively. With the index, tile caches are
+    read lazily (bounded memory). Returns the localizer and a one-line note on the ranking used.
+    """
+    from wildnav.localize import Localizer, load_extractor
+
+    folder = MapFolder(map_dir)
+    manifest = folder.load()
+    ext = load_extractor(extractor, device) if isinstance(extractor, str) else extractor
+    if use_index is False:
+        return Localizer(map_dir, ext, device, **conf), "ranking: exhaustive (--no-index)"
+    try:
+        index = TileIndex.load(folder, manifest, ext.name, ext.config_hash)
+        note = f"ranking: tile index ({len(index)} tiles, {index.meta.total} vectors, {index.meta.factory})"
+    except StaleIndexError as exc:
+        if use_index is None:
+            if len(manifest.tiles) >= AUTO_INDEX_MIN_TILES:
+                log.warning("%s; ranking every tile instead (slower on a large map)", exc)
+            return Localizer(map_dir, ext, device, **conf), f"ranking: exhaustive (no usable tile index: {exc})"
+        from wildnav.features.cache import read_tile_features
+
+        log.warning("%s: building it now", exc)
+        build_index(folder, manifest, ext.name, ext.config_hash, loader=lambda t: read_tile_features(folder, t, ext))
+        index = TileIndex.load(folder, manifest, ext.name, ext.config_hash)
+        note = f"ranking: tile index, rebuilt ({len(index)} tiles, {index.meta.total} vectors)"
+    lazy = LazyTileFeatures(folder, manifest, ext)
+    loc = Localizer(map_dir, ext, device, tile_features=lazy, **conf)
+    cfg = loc.config
+    loc.ranker = IndexRanker(index, lazy, shortlist=max(10, cfg.top_k), max_tile_keypoints=cfg.rank_tile_keypoints,
+                             max_photo_keypoints=cfg.rank_photo_keypoints, min_similarity=cfg.rank_min_similarity)
+    return loc, note

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -183,3 +184,27 @@ class FlightTracker:
                 return result
         self._planner.record_fix(result.latitude, result.longitude, t, sigma or 0.0)
         return result
+
+
+def capture_seconds(path: str | Path) -> float | None:
+    """The photo's capture time (EXIF DateTimeOriginal) as POSIX seconds, or None when unknown/unreadable."""
+    from wildnav.errors import WildnavError
+    from wildnav.metadata import read_photo_metadata
+
+    try:
+        dt = read_photo_metadata(path).datetime_original
+    except (WildnavError, OSError, ValueError):
+        return None
+    return dt.timestamp() if dt is not None else None
+
+
+def prior_disc(tracker: FlightTracker | None, t: float | None, fallback: Any = None) -> Any:
+    """The localizer's ``Prior`` for the next photo: the tracker's search disc, else ``fallback``."""
+    if tracker is None:
+        return fallback
+    disc = tracker.prior_for(t)
+    if disc is None:
+        return None
+    from wildnav.localize import Prior
+
+    return Prior(disc.lat, disc.lon, disc.radius_m)
