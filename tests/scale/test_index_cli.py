@@ -30,11 +30,13 @@ def sift_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_tilegen_index_builds_then_is_up_to_date_then_rebuilds_stale(sift_map: Path):
+    folder, manifest = load_map(sift_map)
+    faiss_path, meta_path = index_paths(folder, "sift")
+    assert faiss_path.is_file() and meta_path.is_file()  # `tilegen build --features sift` built it at the end
+    faiss_path.unlink()
     runner = CliRunner()
     res = runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift"])
     assert res.exit_code == 0, res.output
-    folder, manifest = load_map(sift_map)
-    faiss_path, meta_path = index_paths(folder, "sift")
     assert faiss_path.is_file() and meta_path.is_file()
     ext = get_extractor("sift")
     index = TileIndex.load(folder, manifest, "sift", ext.config_hash)

@@ -159,6 +159,10 @@ def build(
             err=True,
         )
         raise typer.Exit(EXIT_INCOMPLETE)
+    if plan.features != "none" and report.complete:  # the global tile index over the caches (issue 6)
+        from tilegen.cli.index import build_map_index
+
+        typer.echo(build_map_index(out, plan.features, progress=not quiet), err=True)
 
 
 def _print_plan(s: dict[str, object], as_json: bool) -> None:
