@@ -1,12 +1,13 @@
 """Benchmark: tilegen build throughput serial, with local processes and on a dask LocalCluster; 64-core projection.
 
-    .venv/bin/python bench/bench_cluster.py            # 6x4 tiles without features, 2x2 tiles with aliked
-    .venv/bin/python bench/bench_cluster.py --quick    # 2x2 tiles, no features (about 30 s)
+    .venv/bin/python bench/bench_cluster.py            # 6x4 tiles without features, 2x2 with aliked; records
+    .venv/bin/python bench/bench_cluster.py --quick    # 2x2 tiles, no features (about 30 s); does not record
 
 Every configuration builds the same map from the same synthetic GeoTIFF (a local raster source, so no HTTP
 politeness limit is involved) into a fresh folder and checks that all configurations give byte-identical
-tiles. Each process runs its math on one thread (OMP_NUM_THREADS=1, set before torch loads), so "N
-processes" means N cores and the scaling efficiency is a per-core number that can be projected.
+tiles. The table goes into bench/RESULTS.md, section "cluster" (--no-record: print only). Each process runs its
+math on one thread (OMP_NUM_THREADS=1, set before torch loads), so "N processes" means N cores and the scaling
+efficiency is a per-core number that can be projected.
 """
 
 from __future__ import annotations
@@ -133,6 +134,23 @@ def _warm_task(raster: Path, features: str, scratch: Path) -> object:
     return portable_tasks(plan.tasks[:1])[0]
 
 
+OVERHEAD: dict[str, float] = {}
+
+
+def _noop(x: int) -> int:
+    return x
+
+
+def task_overhead(executor: object, n: int = 400) -> dict[str, float]:
+    """Round-trip cost of a no-op task through ClusterExecutor + run_on_executor (scheduling, not work)."""
+    from tilegen.cluster import run_on_executor
+
+    t0 = time.perf_counter()
+    done = sum(1 for _ in run_on_executor(range(n), executor, _noop))  # type: ignore[arg-type]
+    seconds = time.perf_counter() - t0
+    return {"tasks": done, "tasks_per_s": done / seconds, "ms_per_task": 1000 * seconds / done}
+
+
 def bench_features(features: str, cols: int, rows_: int, root: Path) -> list[Row]:
     """Build the same map serially, with 2 local processes and on a 2-worker LocalCluster; check equal bytes."""
     from tilegen.cluster import ClusterExecutor
@@ -157,11 +175,75 @@ def bench_features(features: str, cols: int, rows_: int, root: Path) -> list[Row
         startup = time.perf_counter() - t0
         out = root / f"{features}-cluster"
         n, s = run_build(raster, out, features, executor=executor)
+        if features == "none":
+            OVERHEAD.update(task_overhead(executor))
     rows.append(Row("LocalCluster 2 workers", features, n, s, startup))
     if tile_hashes(out) != reference:
         raise SystemExit("cluster tiles differ from the serial build")
     print(f"  {'LocalCluster 2 workers':24s} features={features:8s} {n} tiles {s:7.2f} s", file=sys.stderr)
     return rows
+
+
+def report(rows: list[Row], grids: dict[str, tuple[int, int]], load: tuple[float, float]) -> str:
+    """The results as Markdown: conditions, table, projection and its assumptions."""
+    lines = [
+        f"Tiles of {TILE[0]}x{TILE[1]} px at {GSD} m/px (overlap {OVERLAP}) from a local GeoTIFF; "
+        + ", ".join(f"features={f}: {c}x{r} tiles" for f, (c, r) in grids.items())
+        + f". {os.cpu_count()} CPU cores, one thread per process (OMP_NUM_THREADS=1). Each mode builds the same "
+        "map into a fresh folder after a warm-up tile (imports, GDAL/PROJ, weights) in every process; the builds "
+        "are checked byte-identical. 'cluster start s' = LocalCluster start + warm-up, paid once per build. "
+        f"Load average (1 min) before/after: {load[0]:.1f} / {load[1]:.1f} (the machine is shared: with a load "
+        "above its 2 cores, the speed-ups below are what the other jobs left, not the code's scaling).",
+        "",
+        "| mode | features | tiles | build s | tiles/s | s/tile | speed-up | efficiency | cluster start s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        base = next(b for b in rows if b.features == r.features and b.mode == "1 process")
+        workers = 1 if r.mode == "1 process" else 2
+        speedup = r.tps / base.tps
+        start = f"{r.startup_s:.1f}" if r.startup_s else ""
+        lines.append(
+            f"| {r.mode} | {r.features} | {r.tiles} | {r.seconds:.2f} | {r.tps:.3f} | {1 / r.tps:.2f} | "
+            f"{speedup:.2f}x | {speedup / workers:.0%} | {start} |"
+        )
+    if OVERHEAD:
+        lines += [
+            "",
+            f"Scheduling cost: {OVERHEAD['tasks']:.0f} no-op tasks through the same ClusterExecutor path ran at "
+            f"{OVERHEAD['tasks_per_s']:.0f} tasks/s ({OVERHEAD['ms_per_task']:.1f} ms each, 2 workers); "
+            "64 workers at the s/tile above need only a few tasks per second.",
+        ]
+    lines += [
+        "",
+        "Projection, a 100 km² square map on 64 cores. Assumptions: tilegen's own grid for the tile count; the "
+        "1-process s/tile measured here stands for one core of the cluster; the 2-worker LocalCluster efficiency "
+        "measured here holds up to 64 workers (100% shown too); a local raster source on a shared filesystem "
+        "or a prefilled tile cache (from a tile server the cluster-wide cap of 2 connections per host, not the "
+        "cores, sets the pace of the download).",
+        "",
+    ]
+    for features in grids:
+        lines += projection(rows, features, 100.0, 64)
+    return "\n".join(lines)
+
+
+def record(text: str) -> None:
+    """Replace the "cluster" section of bench/RESULTS.md (created when missing)."""
+    from wildnav.atomic import write_text_atomic
+
+    path = Path(__file__).resolve().parent / "RESULTS.md"
+    head = "## cluster"
+    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    body = f"{head}\n\n`.venv/bin/python bench/bench_cluster.py` ({when})\n\n{text}\n"
+    old = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmark results\n"
+    if head in old:
+        start = old.index(head)
+        nxt = old.find("\n## ", start + len(head))
+        new = old[:start] + body + (old[nxt + 1 :] if nxt >= 0 else "")
+    else:
+        new = old.rstrip("\n") + "\n\n" + body
+    write_text_atomic(path, new)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -170,42 +252,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--features", default="aliked", help="extractor for the with-features runs ('' to skip)")
     parser.add_argument("--features-grid", default="2x2", help="COLSxROWS output tiles of the map with features")
     parser.add_argument("--quick", action="store_true", help="2x2 tiles without features, no feature runs")
+    parser.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
     args = parser.parse_args(argv)
     if args.quick:
         args.grid, args.features = "2x2", ""
     grids = {"none": tuple(int(v) for v in args.grid.split("x"))}
     if args.features:
         grids[args.features] = tuple(int(v) for v in args.features_grid.split("x"))
-    load_before = os.getloadavg()
+    load_before = os.getloadavg()[0]
     rows: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="bench-cluster-") as tmp:
         for features, (cols, nrows) in grids.items():
             rows += bench_features(features, cols, nrows, Path(tmp))
-    load_after = os.getloadavg()
-
-    print(
-        f"tilegen build throughput, tiles of {TILE[0]}x{TILE[1]} px at {GSD} m from a local GeoTIFF, "
-        f"{os.cpu_count()} CPU cores, 1 thread per process; maps: "
-        + ", ".join(f"features={f}: {c}x{r} tiles" for f, (c, r) in grids.items())
-    )
-    print(f"load average (1 min) before {load_before[0]:.1f}, after {load_after[0]:.1f}")
-    print()
-    print("| mode | features | tiles | build s | tiles/s | s/tile | speed-up | efficiency | cluster start s |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
-    for r in rows:
-        base = next(b for b in rows if b.features == r.features and b.mode == "1 process")
-        workers = 1 if r.mode == "1 process" else 2
-        speedup = r.tps / base.tps
-        start = f"{r.startup_s:.1f}" if r.startup_s else ""
-        print(
-            f"| {r.mode} | {r.features} | {r.tiles} | {r.seconds:.2f} | {r.tps:.3f} | {1 / r.tps:.2f} | "
-            f"{speedup:.2f}x | {speedup / workers:.0%} | {start} |"
-        )
-    print()
-    print("projection, 100 km² map on 64 cores (local raster source, or a prefilled tile cache):")
-    for features in grids:
-        for line in projection(rows, features, 100.0, 64):
-            print(line)
+    text = report(rows, grids, (load_before, os.getloadavg()[0]))  # type: ignore[arg-type]
+    print(text)
+    if not (args.no_record or args.quick):
+        record(text)
     return 0
 
 
