@@ -5,8 +5,9 @@ through any such executor with a bounded number of tasks in flight; ``build_map(
 ``build_map(..., executor=...)`` uses them. Each task runs the same pure :func:`tilegen.build.run_tile_task` on a
 worker, which reads its window (a raster path every worker can reach, or the tile server), writes its tile and
 feature cache atomically into the map folder and returns its record with the tile's sha256. The map folder
-must be on a filesystem shared by the client and every worker, mounted at the same path (checked before the
-build starts). The client alone writes ``map.json``.
+must then be on a filesystem shared by the client and every worker, mounted at the same path (checked before
+the build starts). With ``write="client"`` a worker renders into a scratch folder and returns the files' bytes,
+which the client checks and writes: no shared map folder needed. The client alone writes ``map.json``.
 
 Failure model:
 
@@ -414,8 +415,12 @@ def run_on_executor(
             future.cancel()
 
 
+DEFAULT_CACHE_TEMPLATE = "~/.cache/tilegen"  # expanded by each worker (tilegen.http.TileCache)
+
+
 def portable_tasks(tasks: Sequence[TileTask]) -> list[TileTask]:
-    """The tasks with every path made absolute (map folder, source rasters, tile cache), as remote workers need."""
+    """The tasks with every path made absolute (map folder, source rasters, an explicit tile cache), as remote
+    workers need; the default tile cache becomes each worker's own ``~/.cache/tilegen``."""
     resolved: dict[int, Any] = {}
 
     def spec_abs(spec: Any) -> Any:
@@ -424,10 +429,14 @@ def portable_tasks(tasks: Sequence[TileTask]) -> list[TileTask]:
             resolved[id(spec)] = dataclasses.replace(spec, files=files) if spec.files else spec
         return resolved[id(spec)]
 
+    from tilegen.http import DEFAULT_CACHE_DIR
+
     out = []
     for task in tasks:
         fetch = task.fetch
-        if fetch.cache_dir:
+        if fetch.cache_dir == str(DEFAULT_CACHE_DIR):  # the default: each worker's own ~/.cache/tilegen
+            fetch = dataclasses.replace(fetch, cache_dir=DEFAULT_CACHE_TEMPLATE)
+        elif fetch.cache_dir:
             fetch = dataclasses.replace(fetch, cache_dir=str(Path(fetch.cache_dir).expanduser().resolve()))
         out.append(
             dataclasses.replace(

@@ -113,6 +113,9 @@ def test_portable_tasks_makes_paths_absolute(tmp_path, monkeypatch, texture_rast
         assert task.map_dir == str(tmp_path / "maps" / "rel")
         assert task.fetch.cache_dir == str(tmp_path / "cache")
         assert all(f.path == str(tmp_path / "area.tif") for s in task.sources for f in s.files)
+    # the default source-tile cache stays each worker's own home folder
+    default = portable_tasks(plan_build(["area.tif"], "maps/rel2", tile_size=(256, 200)).tasks)
+    assert {t.fetch.cache_dir for t in default} == {"~/.cache/tilegen"}
     # everything else is unchanged
     assert [t.tile_id for t in tasks] == [t.tile_id for t in plan.tasks]
     assert tasks[0].transform == plan.tasks[0].transform
