@@ -75,7 +75,7 @@ def test_density_png_of_a_cached_map(map_factory, sift):
     assert out.stat().st_size > 1000
     grid, _, missing = density_grid(folder, manifest, "sift")
     assert missing == [] and grid.shape == (4, 10)
-    assert np.nanmean(grid[:, -2:]) < np.nanmean(grid[:, :4])  # the masked half of the last tile is empty
+    assert np.isnan(grid[:, -2:]).all() and np.nanmin(grid[:, :4]) > 0  # masked half of the last tile: no imagery
     r = runner.invoke(tilegen_app, ["preview", str(folder.root), "--density", "sift"])
     assert r.exit_code == 0, r.output
     assert (folder.root / "density_sift.png").read_bytes()[:4] == b"\x89PNG"

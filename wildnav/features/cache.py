@@ -287,17 +287,18 @@ def verify_caches(folder: MapFolder, manifest: MapManifest) -> list[CacheProblem
         declared_hash = summary.get("config_hash")
         expected = expected_identity(name)
         hint = recompute_hint(folder, name)
+        plain = recompute_hint(folder, name, overwrite=False)
         hashes: set[str] = set()
         for tile in manifest.tiles:
             path = folder.cache_path(name, tile.id)
             if not path.exists():
                 if name in manifest.features:
-                    problems.append(CacheProblem(name, tile.id, "missing", f"{path} is missing; run {hint}"))
+                    problems.append(CacheProblem(name, tile.id, "missing", f"{path} is missing; run {plain}"))
                 continue
             try:
                 feats, meta = load_cache_file(path)
             except CacheCorruptError as exc:
-                problems.append(CacheProblem(name, tile.id, "corrupt", f"{exc}; run {hint}"))
+                problems.append(CacheProblem(name, tile.id, "corrupt", f"{exc}; run {plain}"))
                 continue
             stored_conf = meta.get("conf")
             if not isinstance(stored_conf, dict) or config_hash(stored_conf) != meta.get("config_hash"):

@@ -22,6 +22,20 @@ def _apply(aff, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return aff.a * x + aff.b * y + aff.c, aff.d * x + aff.e * y + aff.f
 
 
+def _valid_cells(folder: MapFolder, tile, shape: tuple[int, int]) -> np.ndarray:
+    """Which density cells of a tile hold mostly valid pixels (from its decimated mask; all when unreadable)."""
+    if tile.valid_fraction >= 1.0:
+        return np.ones(shape, bool)
+    try:
+        import rasterio
+
+        with rasterio.open(folder.tile_path(tile)) as ds:
+            mask = ds.dataset_mask(out_shape=shape, resampling=rasterio.enums.Resampling.average)
+        return mask >= 128
+    except Exception:  # a tile that cannot be read is reported elsewhere; do not hide its cells
+        return np.ones(shape, bool)
+
+
 def density_grid(
     folder: MapFolder, manifest: MapManifest, conf: str, cell_px: int = CELL_PX
 ) -> tuple[np.ndarray, tuple[float, float, float, float], list[str]]:
@@ -49,8 +63,10 @@ def density_grid(
             missing.append(tile.id)
             continue
         aff = tile.affine
-        # coverage: the tile's cells (sampled at cell centres of the tile's pixel grid)
+        # coverage: the tile's cells with valid (not nodata) pixels, sampled at cell centres of its pixel grid
         gx, gy = np.meshgrid(np.arange(cell_px / 2, tile.width, cell_px), np.arange(cell_px / 2, tile.height, cell_px))
+        valid = _valid_cells(folder, tile, gx.shape)
+        gx, gy = gx[valid], gy[valid]
         cx, cy = _apply(aff, gx.ravel(), gy.ravel())
         ci = np.clip(((np.asarray(cx) - left) / cell).astype(int), 0, cols - 1)
         ri = np.clip(((top - np.asarray(cy)) / cell).astype(int), 0, rows - 1)
@@ -86,9 +102,11 @@ def keypoint_density_png(folder: MapFolder, manifest: MapManifest, conf: str, ou
         ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.5 if bad else 0.4,
                                ec="red" if bad else "white", alpha=0.9 if bad else 0.35))
     total = sum(t.keypoints.get(conf, 0) for t in manifest.tiles)
-    ax.set_title(f"{manifest.name}: {conf} keypoint density ({total} keypoints, {len(missing)} tile(s) uncached)")
+    ax.set_title(f"{manifest.name}: {conf} keypoint density ({total} keypoints, {len(missing)} tile(s) uncached; "
+                 "grey: no imagery)", fontsize=10)
     ax.set_xlabel(f"easting ({manifest.crs if len(manifest.crs) < 20 else 'map CRS'})")
     ax.set_ylabel("northing")
+    ax.ticklabel_format(useOffset=False, style="plain")
     fig.tight_layout()
     with atomic_path(out_png) as tmp:
         fig.savefig(tmp, format="png")
