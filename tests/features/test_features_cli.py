@@ -93,3 +93,38 @@ def test_wildnav_models_list_and_path(tmp_path, monkeypatch):
     r = runner.invoke(wildnav_app, ["models", "fetch", "superpoint"])  # no network in tests: says where to put it
     assert r.exit_code == 1 and "cannot download" in r.output and "52b67086" in r.output
     assert not list(tmp_path.iterdir())
+
+
+def test_models_fetch_downloads_verifies_sha256_and_refuses_a_bad_file(tmp_path, monkeypatch):
+    """`wildnav models fetch` against a real HTTP server on loopback serving a stand-in weights file."""
+    import dataclasses
+    import functools
+    import hashlib
+    import http.server
+    import threading
+
+    from wildnav.features import weights as weights_mod
+
+    served = tmp_path / "served"
+    served.mkdir()
+    payload = b"stand-in checkpoint bytes" * 100
+    (served / "superpoint_v1.pth").write_bytes(payload)
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(served))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}/superpoint_v1.pth"
+        spec = dataclasses.replace(weights_mod.WEIGHTS["superpoint"], url=url,
+                                   sha256=hashlib.sha256(payload).hexdigest())
+        monkeypatch.setitem(weights_mod.WEIGHTS, "superpoint", spec)
+        monkeypatch.setenv("WILDNAV_MODEL_DIR", str(tmp_path / "models"))
+        r = runner.invoke(wildnav_app, ["models", "fetch", "superpoint"])
+        assert r.exit_code == 0, r.output
+        assert (tmp_path / "models" / "superpoint_v1.pth").read_bytes() == payload
+        (tmp_path / "models" / "superpoint_v1.pth").unlink()
+        monkeypatch.setitem(weights_mod.WEIGHTS, "superpoint", dataclasses.replace(spec, sha256="0" * 64))
+        r = runner.invoke(wildnav_app, ["models", "fetch", "superpoint"])
+        assert r.exit_code == 1 and "expected 0000" in r.output
+        assert not list((tmp_path / "models").iterdir())  # nothing half-written or unverified is kept
+    finally:
+        server.shutdown()
