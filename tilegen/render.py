@@ -8,6 +8,7 @@ one only fills the pixels still invalid.
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Sequence
 from functools import lru_cache
 
@@ -23,6 +24,10 @@ from tilegen.sources import RasterFile
 from wildnav.errors import SourceError
 
 log = logging.getLogger(__name__)
+
+# GDAL's block cache defaults to 5 % of RAM (1.2 GB on a 24 GB machine) and a long build fills it: cap it
+# (MB) so that a build's memory stays small whatever the raster size. Set before the first read.
+os.environ.setdefault("GDAL_CACHEMAX", "256")
 
 RESAMPLING = {"nearest": Resampling.nearest, "bilinear": Resampling.bilinear, "cubic": Resampling.cubic}
 
