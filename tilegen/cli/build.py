@@ -76,7 +76,7 @@ def build(
                                 "count); with --scheduler local, the LocalCluster's worker count."),
     scheduler: str | None = typer.Option(None, "--scheduler", help="Run the tile tasks on a dask cluster: 'local' "
                                          "(start a LocalCluster) or tcp://HOST:8786. The map folder must be on a "
-                                         "filesystem shared with the workers. Needs pip install 'wildnav[cluster]'."),
+                                         "filesystem shared with the workers. Needs pip install 'wildnav\\[cluster]'."),
     cluster_write: str = typer.Option("workers", "--cluster-write", help="With --scheduler: 'workers' write tiles "
                                       "into the shared map folder; 'client': workers send the bytes back and this "
                                       "process writes them (no shared map folder needed)."),
