@@ -60,7 +60,7 @@ def _world_is_current(path: Path, stamp: dict[str, Any]) -> bool:
 def run_demo(
     out: Path,
     *,
-    world_size: tuple[int, int] = (4400, 3600),
+    world_size: tuple[int, int] = (4500, 3000),
     tile_size: tuple[int, int] = (1400, 1200),
     count: int = 15,
     altitude_m: float = 120.0,
@@ -150,7 +150,7 @@ def run_demo(
 @cli_errors
 def demo(
     out: Path = typer.Option(Path("demo"), "--out", help="Folder for the world, map, flight, results and plots."),
-    world_size: str = typer.Option("4400x3600", "--world-size", help="Synthetic world size in px (0.15 m/px)."),
+    world_size: str = typer.Option("4500x3000", "--world-size", help="Synthetic world size in px (0.15 m/px)."),
     tile_size: str = typer.Option("1400x1200", "--tile-size", help="Map tile size in px."),
     count: int = typer.Option(15, "--count", min=1, help="Photos in the simulated flight."),
     altitude: float = typer.Option(120.0, "--altitude", help="Flight height above the ground (m)."),
