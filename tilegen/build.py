@@ -15,7 +15,7 @@ import shutil
 import time
 from collections.abc import Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -708,7 +708,7 @@ def build_map(
             )
         elif executor is not None:
             results = _run_executor(todo, executor, max(2, 2 * workers))
-        elif workers == 1:
+        elif workers == 1 or len(todo) <= 1:
             results = _run_serial(todo)
         else:
             results = _run_pool(todo, workers)
@@ -739,8 +739,3 @@ def build_map(
     report.complete = not missing
     report.seconds = time.perf_counter() - t0
     return report
-
-
-def with_overrides(task: TileTask, **changes: Any) -> TileTask:
-    """A copy of ``task`` with some fields changed (e.g. another cache folder)."""
-    return replace(task, **changes)

@@ -315,3 +315,24 @@ def test_killed_build_resumes_byte_identical(tmp_path: Path, tile_server: TileSe
     assert got_h == ref_h and len(ref_h) >= 6
     assert MapFolder(out).load().complete
     np.testing.assert_equal(len(MapFolder(out).load().tiles), len(ref_h))
+
+    # Ctrl-C: exit 130, whole tiles only, a manifest listing what is missing; a re-run completes it
+    tile_server.delay = 0.08
+    out2 = tmp_path / "map2"
+    proc = subprocess.Popen([*base, "-o", str(out2)], stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (
+        (out2 / "tiles").is_dir() and len(list((out2 / "tiles").glob("r*.tif"))) >= 2
+    ):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert not [p for p in (out2 / "tiles").iterdir() if p.name.startswith(".")]
+    m2 = MapFolder(out2).load()
+    assert not m2.complete and m2.missing
+    assert all(sha256_file(out2 / t.file) == ref_h[Path(t.file).name] for t in m2.tiles)
+    tile_server.delay = 0.0
+    assert subprocess.run([*base, "-o", str(out2)], capture_output=True, timeout=120).returncode == 0
+    assert {p.name: sha256_file(p) for p in (out2 / "tiles").iterdir()} == ref_h
