@@ -33,6 +33,7 @@ import dataclasses
 import functools
 import logging
 import os
+import sys
 import threading
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -57,13 +58,24 @@ class ClusterError(WildnavError):
 
 
 def import_distributed() -> Any:
-    """``distributed``, or a clear error telling how to install the optional extra."""
+    """``distributed``, or a clear error telling how to install the optional extra.
+
+    dask sets its own loggers to INFO when imported; they are brought back to the application's level (the
+    CLI's ``-v``/``-q``) so that a build does not print dozens of cluster lines by default.
+    """
+    first = "distributed" not in sys.modules
     try:
         import distributed
     except ImportError as exc:
         raise ClusterError(
             "--scheduler needs dask.distributed, which is not installed: pip install 'wildnav[cluster]'"
         ) from exc
+    if first:
+        app_level = logging.getLogger().getEffectiveLevel()
+        for name in ("distributed", "distributed.client", "distributed.scheduler", "distributed.nanny"):
+            log = logging.getLogger(name)
+            if log.level and log.level < app_level:
+                log.setLevel(app_level)
     return distributed
 
 
@@ -321,8 +333,12 @@ class ClusterExecutor(cf.Executor):
 
         def deliver(done: Any) -> None:  # runs in dask's callback thread
             try:
-                if future.cancelled():
+                if done.status == "cancelled":
+                    future.cancel()
+                    future.set_running_or_notify_cancel()  # wakes wait()/as_completed() on it
                     return
+                if not future.set_running_or_notify_cancel():
+                    return  # cancelled by the caller meanwhile; from here on it can no longer be
                 if done.status == "finished":
                     try:
                         result = done.result()
@@ -333,8 +349,6 @@ class ClusterExecutor(cf.Executor):
                         future.set_exception(result.error)
                     else:
                         future.set_result(result)
-                elif done.status == "cancelled":
-                    future.cancel()
                 else:
                     future.set_exception(_explain(done.exception()))
             finally:

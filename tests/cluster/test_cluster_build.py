@@ -230,3 +230,16 @@ def test_scheduler_local_starts_and_stops_its_own_cluster(small_raster: Path, tm
             break
         time.sleep(0.2)
     assert not left, f"LocalCluster processes left running: {left}"
+
+
+def test_cancelled_on_the_cluster_wakes_the_waiter(executor: ClusterExecutor) -> None:
+    """A task cancelled on the dask side (scheduler restart, another client) ends the cf future too."""
+    import concurrent.futures as cf
+
+    future = executor.submit(time.sleep, 3)
+    time.sleep(0.5)
+    with executor._pending_lock:
+        dask_futures = list(executor._pending)
+    executor.client.cancel(dask_futures)
+    done, _ = cf.wait([future], timeout=20)
+    assert future in done and future.cancelled()
