@@ -39,8 +39,12 @@ def render_preview(root: str | Path, out: str | Path | None = None, *, max_px: i
         ox, oy = g["origin"]
         sx, sy = g["step_px"]
         for tid in m.missing:
-            row, col = int(tid[1:5]), int(tid[7:11])
-            assert tile_id(row, col) == tid
+            try:
+                row, col = int(tid[1:5]), int(tid[7:11])
+            except ValueError:
+                continue
+            if tile_id(row, col) != tid:
+                continue
             t = (m.gsd_m, 0.0, ox + col * sx * m.gsd_m, 0.0, -m.gsd_m, oy - row * sy * m.gsd_m)
             missing_recs.append(TileRecord(tid, "", row, col, m.tile_width, m.tile_height, t, {}, 0.0, ""))
     left, bottom, right, top = _extent(m.tiles + missing_recs)
