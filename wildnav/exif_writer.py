@@ -78,7 +78,7 @@ def dji_xmp(tags: DroneTags) -> bytes:
         ("dc:format", "image/jpeg"),
     ]
     if tags.latitude is not None and tags.longitude is not None:
-        attrs += [("drone-dji:GpsLatitude", f"{tags.latitude:.8f}"),
+        attrs += [("drone-dji:GpsLatitude", f"{tags.latitude:+.8f}"),
                   ("drone-dji:GpsLongtitude", f"{tags.longitude:+.8f}")]  # sic: DJI's spelling
     attrs += [
         ("drone-dji:AbsoluteAltitude", _signed(tags.absolute_altitude_m)),

@@ -288,7 +288,6 @@ def _write_png(path: Path, folder: MapFolder, transform: Affine, rows: int, cols
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from rasterio.enums import Resampling
 
     arr = _bands(rows, cols, points)
     left, top = transform.c, transform.f
@@ -301,7 +300,6 @@ def _write_png(path: Path, folder: MapFolder, transform: Affine, rows: int, cols
         by = np.array([src.bounds[1], src.bounds[3]])
         rgb, _, bt = src.read(bx, by, decim)
         bg_extent = (bt.c, bt.c + rgb.shape[1] * bt.a, bt.f + rgb.shape[0] * bt.e, bt.f)
-    del Resampling
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.5), constrained_layout=True)
     err = arr[1]
     panels = ((axes[0], arr[0], "fix rate (1 = localized)", "RdYlGn", 0.0, 1.0),

@@ -89,6 +89,9 @@ def test_metadata_round_trip_through_wildnav_reader(tiny_world, tmp_path):
         assert md.relative_altitude_m == pytest.approx(40.0)
         assert md.gps_latitude == pytest.approx(p.latitude, abs=1e-6)
         assert md.gps_longitude == pytest.approx(p.longitude, abs=1e-6)
+        assert md.xmp_latitude == pytest.approx(p.latitude, abs=1e-7)
+        assert md.xmp_longitude == pytest.approx(p.longitude, abs=1e-7)
+        assert (md.heading_deg - p.recorded_heading_deg + 180) % 360 - 180 == pytest.approx(0, abs=0.006)
         # the heading bias is in the recorded yaw, not in the truth
         assert ((p.recorded_heading_deg - p.heading_deg + 180) % 360 - 180) == pytest.approx(10.0, abs=4.0)
     with Image.open(photos[0].path) as im:  # an independent reader agrees
