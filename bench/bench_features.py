@@ -59,12 +59,18 @@ def top(f: Features, n: int) -> Features:
     return Features(f.keypoints[:n], f.scores[:n], f.descriptors[:n], f.image_size)
 
 
+CPU_TIMES: list[float] = []  # process CPU seconds of the last timed() call (load-independent)
+
+
 def timed(fn, repeat: int = 1):
-    times, out = [], None
+    """(result, median wall seconds); the median CPU seconds go to CPU_TIMES[-1]."""
+    times, cpu, out = [], [], None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    CPU_TIMES.append(statistics.median(cpu))
     return out, statistics.median(times)
 
 
@@ -84,13 +90,16 @@ def run(names: list[str], threads: int, repeat: int) -> tuple[list[dict], str]:
         ext = get_extractor(name, threads=threads, overrides=overrides)
         ext.extract(image[:480, :640])  # warm-up
         f0, t_ext = timed(lambda ext=ext: ext.extract(image), repeat)
+        cpu_ext = CPU_TIMES[-1]
         f1 = ext.extract(warped)
         matcher = ext.matcher()
         matcher.match(f0, f1)  # warm-up
         m32, t_match = timed(lambda matcher=matcher, f0=f0, f1=f1: matcher.match(f0, f1), repeat)
+        cpu_match = CPU_TIMES[-1]
         c32 = check_homography(f0, f1, m32, true_h)
         k0, k1 = top(f0, 1024), top(f1, 1024)
         m1k, t_match1k = timed(lambda matcher=matcher, k0=k0, k1=k1: matcher.match(k0, k1), repeat)
+        cpu_match1k = CPU_TIMES[-1]
         c1k = check_homography(k0, k1, m1k, true_h)
         h0, h1 = fp16(f0), fp16(f1)
         m16 = matcher.match(h0, h1)
@@ -101,6 +110,7 @@ def run(names: list[str], threads: int, repeat: int) -> tuple[list[dict], str]:
             _, t_load = timed(lambda path=path: load_cache_file(path), 20)
         rows.append({
             "extractor": spec, "model_side": int(ext.conf["max_side"]), "s_per_tile": t_ext, "keypoints": len(f0),
+            "cpu_ext": cpu_ext, "cpu_match": cpu_match, "cpu_match1k": cpu_match1k,
             "cache_kb": size / 1024, "load_ms": t_load * 1e3, "match_s": t_match, "matcher": type(matcher).__name__,
             "matches": c32.matches, "inliers": c32.inliers, "err_px": c32.centre_error_px,
             "match1k_s": t_match1k, "inliers1k": c1k.inliers, "err1k_px": c1k.centre_error_px,
@@ -111,12 +121,14 @@ def run(names: list[str], threads: int, repeat: int) -> tuple[list[dict], str]:
 
 
 def table(rows: list[dict], what: str, threads: int, load: str) -> str:
-    head = ("| extractor | model input (max side) | s / tile | keypoints | cache KB / tile | cache load ms | "
-            "matcher | match s / pair | matches | inliers | centre err px | fp16: matches / inliers / err px | "
-            "top-1024 kp: match s / inliers / err px |")
+    head = ("| extractor | model input (max side) | s / tile (wall; CPU) | keypoints | cache KB / tile | "
+            "cache load ms | matcher | match s / pair (wall; CPU) | matches | inliers | centre err px | "
+            "fp16: matches / inliers / err px | top-1024 kp: match s (wall; CPU) / inliers / err px |")
     lines = [
         f"Tile: 1400x1200 {what}; warped copy: rot 20 deg, scale 0.85, perspective 1.5e-4, brightness x1.15 +12. "
-        f"CPU threads: {threads}; load average at start: {load} (shared 2-core machine: times are upper bounds).",
+        f"CPU threads: {threads}; load average at start: {load} on a shared 2-core machine, so wall times are upper "
+        "bounds; CPU = process CPU seconds (all threads), a load-independent measure: on an idle machine the wall "
+        "time lies between CPU/threads and CPU.",
         "",
         head,
         "|" + "---|" * (head.count("|") - 1),
@@ -126,10 +138,11 @@ def table(rows: list[dict], what: str, threads: int, load: str) -> str:
             lines.append(f"| {r['extractor']} | {r['note']} |" + " |" * (head.count("|") - 3))
             continue
         lines.append(
-            f"| {r['extractor']} | {r['model_side']} | {r['s_per_tile']:.2f} | {r['keypoints']} | "
-            f"{r['cache_kb']:.0f} | {r['load_ms']:.1f} | {r['matcher']} | {r['match_s']:.2f} | {r['matches']} | "
+            f"| {r['extractor']} | {r['model_side']} | {r['s_per_tile']:.2f}; {r['cpu_ext']:.2f} | {r['keypoints']} | "
+            f"{r['cache_kb']:.0f} | {r['load_ms']:.1f} | {r['matcher']} | {r['match_s']:.2f}; {r['cpu_match']:.2f} | "
+            f"{r['matches']} | "
             f"{r['inliers']} | {r['err_px']:.2f} | {r['matches16']} / {r['inliers16']} / {r['err16_px']:.2f} | "
-            f"{r['match1k_s']:.2f} / {r['inliers1k']} / {r['err1k_px']:.2f} |"
+            f"{r['match1k_s']:.2f}; {r['cpu_match1k']:.2f} / {r['inliers1k']} / {r['err1k_px']:.2f} |"
         )
     return "\n".join(lines)
 

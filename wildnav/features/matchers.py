@@ -116,15 +116,21 @@ class MutualNNMatcher(Matcher):
     def match(self, f0: Features, f1: Features) -> Matches:
         if len(f0) == 0 or len(f1) == 0:
             return _empty()
-        sim = np.asarray(f0.descriptors, np.float32) @ np.asarray(f1.descriptors, np.float32).T
-        nn01 = np.argmax(sim, axis=1)
-        nn10 = np.argmax(sim, axis=0)
+        import torch
+
+        with torch.inference_mode():
+            sim_t = torch.from_numpy(np.ascontiguousarray(f0.descriptors, np.float32)) @ torch.from_numpy(
+                np.ascontiguousarray(f1.descriptors, np.float32)
+            ).T
+            top = torch.topk(sim_t, k=min(2, sim_t.shape[1]), dim=1)
+            nn10 = torch.argmax(sim_t, dim=0).numpy()
+        vals, idx = top.values.numpy(), top.indices.numpy()
+        nn01, best = idx[:, 0], vals[:, 0]
         i0 = np.arange(len(f0))
-        best = sim[i0, nn01]
         keep = nn10[nn01] == i0
         keep &= best >= self.min_similarity
-        if self.ratio < 1.0 and sim.shape[1] > 1:
-            second = np.partition(sim, -2, axis=1)[:, -2]
+        if self.ratio < 1.0 and vals.shape[1] > 1:
+            second = vals[:, 1]
             d1 = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0))
             d2 = np.sqrt(np.maximum(2.0 - 2.0 * second, 0.0))
             keep &= d1 < self.ratio * d2
