@@ -11,6 +11,7 @@ assumed wrong, e.g. it was started by a wrong fix).
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +21,8 @@ import numpy as np
 from pyproj import Transformer
 
 from wildnav.prior import SearchDisc, SearchPlanner, local_transformer
+
+log = logging.getLogger(__name__)
 
 REJECTED_BY_TRACK = "no_fix:rejected_by_track"
 
@@ -45,6 +48,7 @@ class Track:
     gate_chi2: float = 13.8
     max_rejections: int = 3
     photo_interval_s: float = 2.0
+    time_resolution_s: float = 1.0
     _proj: Transformer | None = None
     _x: np.ndarray | None = None
     _p: np.ndarray | None = None
@@ -71,7 +75,7 @@ class Track:
 
     def _predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         assert self._x is not None and self._p is not None
-        dt = max(0.0, t - self._t)
+        dt = max(self.time_resolution_s, t - self._t)  # EXIF times have 1 s resolution: never trust a smaller gap
         f = np.eye(4)
         f[0, 2] = f[1, 3] = dt
         q = self.accel_sigma_mps2**2
@@ -152,6 +156,7 @@ class FlightTracker:
     use_fixes_as_prior: bool = True
     _planner: SearchPlanner | None = None
     _track: Track | None = None
+    _last_t: float | None = None
 
     def __post_init__(self) -> None:
         self._planner = SearchPlanner(max_speed_mps=self.max_speed_mps, max_misses=self.max_misses, prior=self.prior)
@@ -169,6 +174,12 @@ class FlightTracker:
         assert self._planner is not None and self._track is not None
         sigma = result_sigma_m(result, self.gsd_m)
         result.extra["sigma_m"] = sigma
+        if t is None:  # no capture time: the photo cannot be placed on the flight's time line; not tracked
+            return result
+        if self._last_t is not None and t < self._last_t:
+            log.warning("photo %s was taken before the previous one: track restarted", result.filename)
+            self._track = Track(max_speed_mps=self.max_speed_mps)
+        self._last_t = t
         if result.status != "fix" or result.latitude is None:
             self._planner.record_miss(t)
             return result
@@ -200,7 +211,7 @@ def capture_seconds(path: str | Path) -> float | None:
 
 def prior_disc(tracker: FlightTracker | None, t: float | None, fallback: Any = None) -> Any:
     """The localizer's ``Prior`` for the next photo: the tracker's search disc, else ``fallback``."""
-    if tracker is None:
+    if tracker is None or t is None:
         return fallback
     disc = tracker.prior_for(t)
     if disc is None:
