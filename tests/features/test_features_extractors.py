@@ -87,3 +87,20 @@ def test_real_orthophoto_warped_copy(name, request, shared_data):
     f0, f1 = ext.extract(image), ext.extract(warped_copy(image, true_h, gain=0.85, bias=-5.0))
     check = check_homography(f0, f1, ext.matcher().match(f0, f1), true_h)
     assert check.inliers >= 30 and check.centre_error_px < 2.0, check
+
+
+def test_thread_count_from_option_or_environment(monkeypatch):
+    import torch
+
+    from wildnav.features import configure_threads
+
+    before = torch.get_num_threads()
+    try:
+        monkeypatch.setenv("WILDNAV_NUM_THREADS", "1")
+        assert configure_threads() == 1 and torch.get_num_threads() == 1
+        assert configure_threads(2) == 2 and torch.get_num_threads() == 2
+        monkeypatch.setenv("WILDNAV_NUM_THREADS", "many")
+        with pytest.raises(InvalidInputError, match="WILDNAV_NUM_THREADS"):
+            configure_threads()
+    finally:
+        torch.set_num_threads(before)

@@ -245,10 +245,10 @@ def expected_identity(conf_name: str) -> tuple[str, str | None] | None:
     conf = resolve_conf(conf_name)
     wsha: str | None = None
     try:
-        from wildnav.features.weights import find_weights, weights_sha256
+        from wildnav.features.weights import find_weights, weights_key_for, weights_sha256
 
-        key = {"aliked": conf.get("variant"), "disk": "disk-depth", "superpoint": "superpoint"}.get(conf["model"])
-        if conf["model"] == "sift":
+        key = weights_key_for(conf)
+        if key is None:
             wsha = ""
         elif key is not None and (p := find_weights(key)) is not None and p.is_file():
             wsha = weights_sha256(p)

@@ -163,16 +163,6 @@ class Extractor(ABC):
         yi = np.clip(kps[:, 1].astype(int), 0, mask.shape[0] - 1)
         return valid[yi, xi]
 
-    def describe(self) -> dict[str, Any]:
-        """Identity of this extractor as stored in caches and map summaries."""
-        return {
-            "extractor": self.name,
-            "model": self.conf["model"],
-            "config_hash": self.config_hash,
-            "weights_sha256": self.weights_sha256,
-            "conf": self.conf,
-        }
-
 
 def _build(name: str, conf: dict[str, Any], device: str, weights: str | Path | None) -> Extractor:
     model = conf["model"]
@@ -195,9 +185,9 @@ def _build(name: str, conf: dict[str, Any], device: str, weights: str | Path | N
 
 def _weights_key(conf: dict[str, Any], weights: str | Path | None) -> str:
     """The weight file a configuration would load now (explicit, env variable, user cache, bundled)."""
-    from wildnav.features.weights import find_weights
+    from wildnav.features.weights import find_weights, weights_key_for
 
-    key = {"aliked": conf.get("variant"), "disk": "disk-depth", "superpoint": "superpoint"}.get(conf["model"])
+    key = weights_key_for(conf)
     path = find_weights(key, weights) if key else (Path(weights) if weights else None)
     return str(path.expanduser().resolve()) if path is not None else ""
 

@@ -71,6 +71,11 @@ WEIGHTS: dict[str, WeightSpec] = {
 }
 
 
+def weights_key_for(conf: dict) -> str | None:
+    """The WEIGHTS key a resolved configuration loads (None for SIFT)."""
+    return {"aliked": conf.get("variant"), "disk": "disk-depth", "superpoint": "superpoint"}.get(conf["model"])
+
+
 def user_model_dir() -> Path:
     """The user cache for downloaded weights: ``$WILDNAV_MODEL_DIR`` or ``$XDG_CACHE_HOME/wildnav/models``."""
     if env := os.environ.get("WILDNAV_MODEL_DIR"):
