@@ -41,6 +41,11 @@ class Row:
     tiles: int
     seconds: float
     startup_s: float = 0.0
+    cpu_s: float = 0.0  # CPU seconds of every process that took part (this one, pool or cluster workers)
+
+    @property
+    def cpu_per_tile(self) -> float:
+        return self.cpu_s / self.tiles if self.tiles else float("nan")
 
     @property
     def tps(self) -> float:
@@ -73,20 +78,40 @@ def tile_hashes(map_dir: Path) -> dict[str, str]:
     return {t.id: t.sha256 for t in MapFolder(map_dir).load().tiles}
 
 
+def cpu_seconds(pids: list[int]) -> float:
+    """CPU time (user + system) of this process, its reaped children (a finished process pool) and ``pids``."""
+    import resource
+
+    import psutil
+
+    total = time.process_time()
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    total += kids.ru_utime + kids.ru_stime
+    for pid in pids:
+        t = psutil.Process(pid).cpu_times()
+        total += t.user + t.system
+    return total
+
+
 def run_build(
     raster: Path, out: Path, features: str, *, workers: int = 1, executor: object = None
-) -> tuple[int, float]:
+) -> tuple[int, float, float]:
+    """Build the map; return (tiles written, wall seconds, CPU seconds of all processes taking part)."""
     from tilegen.build import build_map
 
     kwargs: dict[str, object] = {"tile_size": TILE, "overlap": OVERLAP, "features": features, "workers": workers}
+    pids: list[int] = []
     if executor is not None:
         kwargs["executor"] = executor
+        pids = list(executor.worker_pids().values())  # type: ignore[attr-defined]
+    cpu0 = cpu_seconds(pids)
     t0 = time.perf_counter()
     report = build_map([str(raster)], out, **kwargs)  # type: ignore[arg-type]
     seconds = time.perf_counter() - t0
+    cpu = cpu_seconds(pids) - cpu0
     if not report.complete:
         raise SystemExit(f"build into {out} is incomplete: {report.missing}")
-    return report.tiles_written, seconds
+    return report.tiles_written, seconds, cpu
 
 
 def projection(rows: list[Row], features: str, area_km2: float, cores: int) -> list[str]:
@@ -110,11 +135,14 @@ def projection(rows: list[Row], features: str, area_km2: float, cores: int) -> l
     one_core_h = n_tiles * s_per_tile / 3600
     measured_min = one_core_h * 60 / (cores * efficiency)
     ideal_min = one_core_h * 60 / cores
+    cpu_min = n_tiles * cluster.cpu_per_tile / cores / 60
     return [
         f"- features={features}: {area_km2:g} km² at {GSD} m/px = {cols} x {nrows} = {n_tiles} tiles "
-        f"({TILE[0]}x{TILE[1]} px, overlap {OVERLAP}) x {s_per_tile:.2f} s/tile (1 process here) = "
-        f"{one_core_h:.1f} core-hours; on {cores} cores at the measured 2-worker LocalCluster efficiency "
-        f"{efficiency:.0%}: {measured_min:.0f} min (at 100%: {ideal_min:.0f} min)",
+        f"({TILE[0]}x{TILE[1]} px, overlap {OVERLAP}). Wall-clock basis: {s_per_tile:.2f} s/tile (1 process here) "
+        f"= {one_core_h:.1f} core-hours; on {cores} cores at the measured 2-worker LocalCluster efficiency "
+        f"{efficiency:.0%}: {measured_min:.0f} min (at 100%: {ideal_min:.0f} min). CPU basis (immune to the other "
+        f"jobs on this machine): {cluster.cpu_per_tile:.2f} CPU s/tile in cluster mode (workers + scheduler + "
+        f"client) on {cores} dedicated cores: {cpu_min:.1f} min.",
     ]
 
 
@@ -162,8 +190,8 @@ def bench_features(features: str, cols: int, rows_: int, root: Path) -> list[Row
     reference: dict[str, str] = {}
     for mode, workers in (("1 process", 1), ("2 processes", 2)):
         out = root / f"{features}-{workers}"
-        n, s = run_build(raster, out, features, workers=workers)
-        rows.append(Row(mode, features, n, s))
+        n, s, cpu = run_build(raster, out, features, workers=workers)
+        rows.append(Row(mode, features, n, s, cpu_s=cpu))
         reference = reference or tile_hashes(out)
         if tile_hashes(out) != reference:
             raise SystemExit(f"{mode} tiles differ from the serial build")
@@ -174,10 +202,10 @@ def bench_features(features: str, cols: int, rows_: int, root: Path) -> list[Row
         executor.client.run(_warm, warm)
         startup = time.perf_counter() - t0
         out = root / f"{features}-cluster"
-        n, s = run_build(raster, out, features, executor=executor)
+        n, s, cpu = run_build(raster, out, features, executor=executor)
         if features == "none":
             OVERHEAD.update(task_overhead(executor))
-    rows.append(Row("LocalCluster 2 workers", features, n, s, startup))
+    rows.append(Row("LocalCluster 2 workers", features, n, s, startup, cpu))
     if tile_hashes(out) != reference:
         raise SystemExit("cluster tiles differ from the serial build")
     print(f"  {'LocalCluster 2 workers':24s} features={features:8s} {n} tiles {s:7.2f} s", file=sys.stderr)
@@ -195,8 +223,9 @@ def report(rows: list[Row], grids: dict[str, tuple[int, int]], load: tuple[float
         f"Load average (1 min) before/after: {load[0]:.1f} / {load[1]:.1f} (the machine is shared: with a load "
         "above its 2 cores, the speed-ups below are what the other jobs left, not the code's scaling).",
         "",
-        "| mode | features | tiles | build s | tiles/s | s/tile | speed-up | efficiency | cluster start s |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| mode | features | tiles | build s | tiles/s | s/tile | speed-up | efficiency | CPU s/tile "
+        "| cluster start s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         base = next(b for b in rows if b.features == r.features and b.mode == "1 process")
@@ -205,14 +234,15 @@ def report(rows: list[Row], grids: dict[str, tuple[int, int]], load: tuple[float
         start = f"{r.startup_s:.1f}" if r.startup_s else ""
         lines.append(
             f"| {r.mode} | {r.features} | {r.tiles} | {r.seconds:.2f} | {r.tps:.3f} | {1 / r.tps:.2f} | "
-            f"{speedup:.2f}x | {speedup / workers:.0%} | {start} |"
+            f"{speedup:.2f}x | {speedup / workers:.0%} | {r.cpu_per_tile:.2f} | {start} |"
         )
     if OVERHEAD:
+        need = ", ".join(f"{64 / (1 / r.tps):.0f}/s for features={r.features}" for r in rows if r.mode == "1 process")
         lines += [
             "",
             f"Scheduling cost: {OVERHEAD['tasks']:.0f} no-op tasks through the same ClusterExecutor path ran at "
-            f"{OVERHEAD['tasks_per_s']:.0f} tasks/s ({OVERHEAD['ms_per_task']:.1f} ms each, 2 workers); "
-            "64 workers at the s/tile above need only a few tasks per second.",
+            f"{OVERHEAD['tasks_per_s']:.0f} tasks/s here ({OVERHEAD['ms_per_task']:.1f} ms each; client, scheduler "
+            f"and 2 workers sharing these cores). 64 busy workers need 64 / (s/tile) tasks/s: {need}.",
         ]
     lines += [
         "",
