@@ -14,7 +14,7 @@ import typer
 
 from wildnav.cli.app import app
 from wildnav.cli.common import cli_errors
-from wildnav.errors import InvalidInputError
+from wildnav.errors import CacheMismatchError, InvalidInputError, MapMismatchError
 
 log = logging.getLogger(__name__)
 
@@ -102,8 +102,15 @@ def run_demo(
     map_dir = out / "maps" / MAP_NAME
     echo(f"[2/4] map: tilegen build {world.name} -> {map_dir} ({tile_size[0]}x{tile_size[1]} tiles, "
          f"{extractor} caches) ...")
-    report = build_map([str(world)], map_dir, crs=DEFAULT_CRS, gsd=0.15, tile_size=tile_size, features=extractor,
-                       offline=True, progress=progress, resume=True)
+    def build(overwrite: bool) -> Any:
+        return build_map([str(world)], map_dir, crs=DEFAULT_CRS, gsd=0.15, tile_size=tile_size, features=extractor,
+                         offline=True, progress=progress, resume=not overwrite, overwrite=overwrite)
+
+    try:
+        report = build(False)
+    except MapMismatchError as exc:  # the demo owns its folder: a map from other settings is rebuilt
+        echo(f"      {exc}; rebuilding it")
+        report = build(True)
     timings["map"] = time.perf_counter() - t0
 
     # 3. flight
@@ -117,7 +124,14 @@ def run_demo(
     # 4. localize (the `wildnav run` code path, with truth)
     t0 = time.perf_counter()
     echo("[4/4] localize: wildnav run against the map's cached features ...")
-    localizer = Localizer(map_dir, extractor)
+    try:
+        localizer = Localizer(map_dir, extractor)
+    except CacheMismatchError as exc:  # caches from an older extractor configuration
+        echo(f"      {exc}; rebuilding the map")
+        t1 = time.perf_counter()
+        report = build(True)
+        timings["map"] += time.perf_counter() - t1
+        localizer = Localizer(map_dir, extractor)
     truth = read_truth(flight / TRUTH_NAME)
     paths = order_by_capture_time(sorted(flight.glob("DJI_*.JPG")))
     results = []
