@@ -147,12 +147,23 @@ def table(rows: list[dict], what: str, threads: int, load: str) -> str:
     return "\n".join(lines)
 
 
+NOTE = (
+    "Reading the table: `aliked` and `disk` (model input 800 px) match the warped tile as well as at 1024 px "
+    "(same inliers within a few %, centre error < 1 px both) for ~30 % (ALIKED) to ~37 % (DISK) less CPU, which "
+    "is why the registry uses 800. float16 descriptors (the cache format) give exactly the same matches, inliers "
+    "and centre error as float32 in every row, at half the cache size. LightGlue costs several CPU seconds per "
+    "2048x2048 pair on this CPU and roughly half with each side's 1024 strongest keypoints, still with hundreds "
+    "of inliers and sub-pixel centre error: a localizer matching a photo against several tiles should cap the "
+    "keypoints it feeds LightGlue (features are sorted by score, so `keypoints[:n]` is the top n)."
+)
+
+
 def record(text: str) -> None:
     """Replace the "features" section of bench/RESULTS.md (created when missing)."""
     path = ROOT / "bench" / "RESULTS.md"
     head = "## features"
     when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    body = f"{head}\n\n`.venv/bin/python bench/bench_features.py` ({when})\n\n{text}\n"
+    body = f"{head}\n\n`.venv/bin/python bench/bench_features.py` ({when})\n\n{text}\n\n{NOTE}\n"
     old = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmark results\n"
     if head in old:
         start = old.index(head)
