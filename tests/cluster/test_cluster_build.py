@@ -20,6 +20,7 @@ from typer.testing import CliRunner
 from tilegen.build import build_map, plan_build
 from tilegen.cli import app
 from tilegen.cluster import ClusterError, ClusterExecutor, semaphore_name, uninstall_cluster_limiters
+from tilegen.inspect import verify_map
 from wildnav.atomic import is_partial
 from wildnav.geo import LngLatBbox
 from wildnav.mapfolder import MapFolder, sha256_file
@@ -53,6 +54,8 @@ def records(map_dir: Path) -> list[dict[str, object]]:
 
 def assert_verified(map_dir: Path, expected: Path) -> None:
     """Complete manifest, every tile's checksum right, no temp file left, same bytes and records as ``expected``."""
+    _, problems = verify_map(map_dir)  # what `tilegen verify` checks (tiles, georeferencing, caches, leftovers)
+    assert problems == []
     manifest = MapFolder(map_dir).load()
     assert manifest.complete and manifest.missing == []
     for rec in manifest.tiles:
