@@ -14,13 +14,13 @@ def textured_image(width: int, height: int, seed: int = 0) -> np.ndarray:
     """An aerial-looking RGB texture: multi-scale noise fields, parcels, roads and roofs (HxWx3 uint8)."""
     rng = np.random.default_rng(seed)
     img = np.zeros((height, width, 3), np.float32)
-    for cell, amp in ((64, 60.0), (16, 30.0), (4, 14.0)):  # value noise at three scales
+    for cell, amp in ((64, 60.0), (16, 30.0), (4, 18.0), (2, 10.0)):  # value noise at four scales
         small = rng.random((height // cell + 2, width // cell + 2, 3)).astype(np.float32)
         img += amp * cv2.resize(small, (width + 2 * cell, height + 2 * cell), interpolation=cv2.INTER_CUBIC)[
             cell : cell + height, cell : cell + width
         ]
     img += 60.0
-    n = max(8, width * height // 6000)
+    n = max(8, width * height // 2500)
     for _ in range(n):  # parcels and roofs
         cx, cy = rng.integers(0, width), rng.integers(0, height)
         w, h = rng.integers(8, 60, size=2)
