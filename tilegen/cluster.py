@@ -463,6 +463,23 @@ def portable_tasks(tasks: Sequence[TileTask]) -> list[TileTask]:
     return out
 
 
+def run_tile_task_shared(task: TileTask) -> TileResult:
+    """Run a tile task that writes into the shared map folder, after checking this worker really sees that folder
+    (a worker that joined after the start-up check, on a machine without the mount, would otherwise write its
+    tiles into a local folder of the same name)."""
+    from tilegen.build import run_tile_task
+    from wildnav.mapfolder import MANIFEST_NAME
+
+    if not (Path(task.map_dir) / MANIFEST_NAME).is_file():
+        import socket
+
+        raise ClusterError(
+            f"dask worker on {socket.gethostname()} cannot see the map folder {task.map_dir} (no {MANIFEST_NAME} "
+            "there): mount the shared filesystem at the same path on every worker, or use --cluster-write client"
+        )
+    return run_tile_task(task)
+
+
 @dataclasses.dataclass
 class ShippedTile:
     """A tile task's result plus the bytes of the files it wrote (relative path -> bytes), for the client to write."""
@@ -566,7 +583,7 @@ def cluster_results(
             executor.check_workers(map_dir if write == "workers" else None, inputs)
             logger.info("building %d tiles on %d dask worker threads", len(portable), executor.nthreads())
         if write == "workers":
-            yield from run_on_executor(portable, executor, max_in_flight=max_in_flight)
+            yield from run_on_executor(portable, executor, run_tile_task_shared, max_in_flight=max_in_flight)
             sweep_partials(map_dir)  # temp files of tasks whose worker was killed mid-write
         else:
             for shipped in run_on_executor(portable, executor, run_tile_task_shipped, max_in_flight=max_in_flight):
@@ -587,6 +604,7 @@ __all__ = [
     "install_cluster_limiters",
     "portable_tasks",
     "run_on_executor",
+    "run_tile_task_shared",
     "run_tile_task_shipped",
     "semaphore_name",
     "sweep_partials",

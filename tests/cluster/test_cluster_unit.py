@@ -138,3 +138,14 @@ def test_without_dask_the_scheduler_option_is_one_clear_error(tmp_path, monkeypa
     )
     assert result.exit_code == 1
     assert "error: --scheduler needs dask.distributed" in result.output
+
+
+def test_shared_mode_task_refuses_a_map_folder_it_cannot_see(tmp_path, small_raster) -> None:
+    """A worker without the shared mount must not write tiles into a local look-alike folder."""
+    from tilegen.build import plan_build
+    from tilegen.cluster import ClusterError, run_tile_task_shared
+
+    plan = plan_build([str(small_raster)], tmp_path / "m", tile_size=(256, 200))
+    with pytest.raises(ClusterError, match="cannot see the map folder"):
+        run_tile_task_shared(plan.tasks[0])
+    assert not (tmp_path / "m").exists()
