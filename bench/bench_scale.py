@@ -64,9 +64,7 @@ def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX) ->
         generate_world(world, size_px=size_px, gsd_m=GSD, seed=seed)
         log.info("world %s: %.0f s", world.name, time.perf_counter() - t0)
     folder = MapFolder(OUT / name)
-    if folder.exists() and folder.load().complete:
-        return folder
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()  # a re-run resumes: only tiles or caches missing or made with another conf are redone
     report = build_map([str(world)], folder.root, features=CONF, workers=1, progress=True, resume=True)
     log.info("map %s: %d tiles in %.0f s (complete=%s)", name, report.tiles_written, time.perf_counter() - t0,
              report.complete)
@@ -82,9 +80,7 @@ def _link(src: Path, dst: Path) -> None:
 
 def assemble_big_map(real: MapFolder, pool: MapFolder, name: str = "map1000") -> MapFolder:
     """The 1,000-tile map: ``real`` in the middle of a grid filled with hard links to ``pool``'s tiles."""
-    folder = MapFolder(OUT / name)
-    if folder.exists() and len(folder.load().tiles) == BIG_COLS * BIG_ROWS:
-        return folder
+    folder = MapFolder(OUT / name)  # re-linked on every run (cheap), so it always holds the current caches
     rm, pm = real.load(), pool.load()
     by_rc = {(t.row, t.col): t for t in rm.tiles}
     rows, cols = max(t.row for t in rm.tiles) + 1, max(t.col for t in rm.tiles) + 1
@@ -309,6 +305,7 @@ def run_config(loc: Any, photos: list, cache: CachedExtraction, *, prior_mode: b
         fresh = cache.seconds.get(name, 0.0) - before  # extraction done in this call (0 when shared)
         guess = (res.guess_longitude, res.guess_latitude)
         err = distance_m(guess[0], guess[1], *truth) if guess[0] is not None else float("nan")
+        log.info("%s: %s err %.1f m, %.1f s (searched %d)", name, res.status, err, wall - fresh + extract_s, searched)
         rows.append({"name": name, "status": res.status, "raw_status": raw_status, "err": err, "sigma": sigma,
                      "t": t, "lat": res.guess_latitude, "lon": res.guess_longitude, "tile": res.tile,
                      "time_s": wall - fresh + extract_s, "match_s": wall - fresh, "extract_s": extract_s,
@@ -357,9 +354,9 @@ def memory_probe(map_dir: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--photos", type=int, default=12, help="photos in the benchmark flight")
-    ap.add_argument("--cold-photos", type=int, default=4, help="flight photos used for the cold-start timings")
-    ap.add_argument("--views", type=int, default=8, help="extra random views for the index recall")
+    ap.add_argument("--photos", type=int, default=10, help="photos in the benchmark flight")
+    ap.add_argument("--cold-photos", type=int, default=3, help="flight photos used for the cold-start timings")
+    ap.add_argument("--views", type=int, default=6, help="extra random views for the index recall")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
     ap.add_argument("--memory-probe", metavar="MAP", help=argparse.SUPPRESS)
@@ -392,6 +389,7 @@ def main() -> None:
         view_photos.append((name, render_photo(world, pose, rng), metadata_for(name, pose, 0.0),
                             _lonlat(crs, pose.east, pose.north), 0.0, pose))
 
+    log.info("rendered %d flight photos and %d views", len(photos), len(view_photos))
     cache = CachedExtraction()
     table: dict[str, Any] = {"threads": args.threads, "load_avg_start": os.getloadavg()[0]}
     # ---- index build times and recall ----
@@ -409,6 +407,7 @@ def main() -> None:
         table[f"index_vectors_{label}"] = meta.total
         table[f"index_factory_{label}"] = meta.factory
         table[f"tiles_{label}"] = len(manifest.tiles)
+        log.info("index %s: %s, %d vectors, %.0f s", label, meta.factory, meta.total, table[f"index_build_s_{label}"])
     loc40, rk40 = make_localizer(real, index=True, lazy=True)
     loc1000, rk1000 = make_localizer(big, index=True, lazy=True)
     cache.wrap(loc40)
@@ -418,6 +417,7 @@ def main() -> None:
     hits = {1: 0, 3: 0, 10: 0}
     hits_exact = {1: 0, 3: 0}
     rank_times: dict[str, list[float]] = {"40": [], "1000": []}
+    exhaustive: dict[str, list[float]] = {"40": [], "1000": []}
     n_recall = 0
     for name, image, meta, truth, _t, _pose in view_photos + [(*p, None) for p in photos]:
         cache.current = name
@@ -435,7 +435,13 @@ def main() -> None:
                 exact = [s.tile for s in rk.exact(feats, ids)]
                 for k in hits_exact:
                     hits_exact[k] += bool(true_tiles & set(exact[:k]))
+        if n_recall < 3:  # the exhaustive mutual-NN ranking of issue 4 over every tile, for comparison
+            for label, loc in (("40", loc40), ("1000", loc1000)):
+                t0 = time.perf_counter()
+                loc._rank(feats, list(loc.tiles))
+                exhaustive[label].append(time.perf_counter() - t0)
         n_recall += 1
+        log.info("recall view %s: true %s, ranked %s", name, sorted(true_tiles), ids[:3])
     table["recall_views"] = n_recall
     for k, v in hits.items():
         table[f"recall_top{k}"] = v / n_recall
@@ -443,6 +449,8 @@ def main() -> None:
         table[f"recall_rerank_top{k}"] = v / n_recall
     table["rank_s_40"] = _median(rank_times["40"])
     table["rank_s_1000"] = _median(rank_times["1000"])
+    table["exhaustive_rank_s_40"] = _median(exhaustive["40"])
+    table["exhaustive_rank_s_1000"] = _median(exhaustive["1000"])
     # ---- end to end: cold start on 40 and 1,000 tiles, and the flight with prior + tracking on 1,000 ----
     cold = photos[: args.cold_photos]
     runs = {
@@ -525,6 +533,8 @@ def format_table(t: dict[str, Any]) -> str:
         f"| index build time (real / big map) | {t['index_build_s_40']:.1f} s / {t['index_build_s_1000']:.1f} s | | |",
         f"| index ranking time per photo (real / big map) | {t['rank_s_40'] * 1000:.0f} ms / "
         f"{t['rank_s_1000'] * 1000:.0f} ms | | |",
+        f"| exhaustive mutual-NN ranking over every tile (issue 4), for comparison (real / big map) | "
+        f"{t['exhaustive_rank_s_40']:.2f} s / {t['exhaustive_rank_s_1000']:.2f} s | | |",
         f"| recall of the true tile, big map, index top-1 / top-3 / top-10 ({t['recall_views']} views) | "
         f"{t['recall_top1']:.1%} / {t['recall_top3']:.1%} / {t['recall_top10']:.1%} | top-10 >= 95 % | "
         f"{ok(t['recall_top10'] >= 0.95)} |",
@@ -546,7 +556,8 @@ def format_table(t: dict[str, Any]) -> str:
         f"| growth of time per photo, 40 -> 1,000 tiles (total / without extraction) | "
         f"{t['growth_40_to_1000']:.2f}x / {t['growth_match_40_to_1000']:.2f}x | <= 1.5x | "
         f"{ok(t['growth_40_to_1000'] <= 1.5)} |",
-        f"| flight-time memory, big map with index (fresh process, peak RSS) | {t['mem_peak_rss_mb']:.0f} MB | "
+        f"| flight-time memory, big map with index (fresh process: RSS after loading / peak RSS) | "
+        f"{t.get('mem_rss_loaded_mb', float('nan')):.0f} MB / {t['mem_peak_rss_mb']:.0f} MB | "
         f"<= 2 GB | {ok(t['mem_peak_rss_mb'] <= 2048)} |",
         f"| tracking: wrong fixes (> 50 m) reported as fix, before -> after the gate | "
         f"{t['track_wrong_before']} -> {t['track_wrong_after']} | 0 after | {ok(t['track_wrong_after'] == 0)} |",

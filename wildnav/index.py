@@ -407,7 +407,7 @@ def set_threads(n: int | None) -> None:
 class LazyTileFeatures(Mapping[str, Features]):
     """Tile id -> validated cached features, read on first use and kept in a bounded LRU (flight-time memory)."""
 
-    def __init__(self, folder: MapFolder, manifest: MapManifest, extractor: Any, cache_tiles: int = 256) -> None:
+    def __init__(self, folder: MapFolder, manifest: MapManifest, extractor: Any, cache_tiles: int = 64) -> None:
         from collections import OrderedDict
 
         self.folder, self.extractor, self.cache_tiles = folder, extractor, cache_tiles
