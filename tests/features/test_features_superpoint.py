@@ -93,3 +93,31 @@ def test_descriptor_sampling_is_bilinear_and_normalised_no_accuracy_tested():
     assert torch.allclose(d[0], torch.tensor([1.0, 0, 0, 0]))
     assert torch.allclose(d[1], torch.tensor([0.5, 0.5, 0, 0]) / np.sqrt(0.5), atol=1e-6)
     assert torch.allclose(d.norm(dim=1), torch.ones(2))
+
+
+def test_lightglue_superpoint_weights_are_used_when_present_no_accuracy_tested(random_checkpoint, texture, tmp_path,
+                                                                               monkeypatch):
+    """A random LightGlue checkpoint in the original (pre-rename) key layout is found in the user cache and loaded."""
+    from kornia.feature import LightGlue
+
+    from wildnav.features.matchers import LightGlueMatcher
+
+    conf = {k: v for k, v in LightGlue.features["superpoint"].items() if k != "weights"}
+    state = LightGlue(features=None, **conf).state_dict()
+    old = {}
+    for k, v in state.items():
+        for part in ("self_attn", "cross_attn"):
+            if k.startswith("transformers.") and f".{part}." in k:
+                i = k.split(".")[1]
+                k = k.replace(f"transformers.{i}.{part}", f"{part}.{i}")
+        old[k] = v
+    monkeypatch.setenv("WILDNAV_MODEL_DIR", str(tmp_path))
+    torch.save(old, tmp_path / "superpoint_lightglue.pth")
+    overrides = {"max_keypoints": 256, "detection_threshold": 0.0001}
+    ext = get_extractor("superpoint", weights=random_checkpoint, overrides=overrides)
+    matcher = ext.matcher()
+    assert isinstance(matcher, LightGlueMatcher) and not matcher.model.training
+    f = ext.extract(texture)
+    assert len(f) == 256
+    m = matcher.match(f, f)
+    assert m.indices.ndim == 2 and m.indices.shape[1] == 2 and len(m.scores) == len(m)
