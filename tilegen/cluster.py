@@ -331,37 +331,35 @@ class ClusterExecutor(cf.Executor):
         with self._pending_lock:
             self._pending.add(dask_future)
 
-        def deliver(done: Any) -> None:  # runs in dask's callback thread
+        async def deliver() -> None:  # on the client's event loop: results are fetched concurrently
             try:
-                if done.status == "cancelled":
+                outcome = await dask_future._result(raiseit=False)
+                if dask_future.status == "cancelled":
                     future.cancel()
                     future.set_running_or_notify_cancel()  # wakes wait()/as_completed() on it
-                    return
-                if not future.set_running_or_notify_cancel():
-                    return  # cancelled by the caller meanwhile; from here on it can no longer be
-                if done.status == "finished":
-                    try:
-                        result = done.result()
-                    except BaseException as exc:  # the result could not be fetched
-                        future.set_exception(exc)
-                        return
-                    if isinstance(result, _Raised):
-                        future.set_exception(result.error)
+                elif not future.set_running_or_notify_cancel():
+                    pass  # cancelled by the caller meanwhile; from here on it can no longer be
+                elif dask_future.status == "finished":
+                    if isinstance(outcome, _Raised):
+                        future.set_exception(outcome.error)
                     else:
-                        future.set_result(result)
+                        future.set_result(outcome)
                 else:
-                    future.set_exception(_explain(done.exception()))
+                    future.set_exception(_explain(outcome[1]))  # (type, exception, traceback)
+            except BaseException as exc:  # the result could not be fetched
+                if not future.done() and (future.running() or future.set_running_or_notify_cancel()):
+                    future.set_exception(exc)
             finally:
                 with self._pending_lock:
-                    self._pending.discard(done)
-                done.release()
+                    self._pending.discard(dask_future)
+                dask_future.release()
 
         def cancel_dask(f: cf.Future[Any]) -> None:
             if f.cancelled():
                 dask_future.cancel()
 
         future.add_done_callback(cancel_dask)
-        dask_future.add_done_callback(deliver)
+        self.client.loop.add_callback(deliver)
         return future
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:

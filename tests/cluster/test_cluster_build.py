@@ -246,3 +246,17 @@ def test_cancelled_on_the_cluster_wakes_the_waiter(executor: ClusterExecutor) ->
     executor.client.cancel(dask_futures)
     done, _ = cf.wait([future], timeout=20)
     assert future in done and future.cancelled()
+
+
+def test_task_errors_come_back_with_their_type(executor: ClusterExecutor) -> None:
+    """A tilegen error comes back at once (not retried); any other error after the retries."""
+    import operator
+
+    from tilegen.sources import parse_source
+    from wildnav.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match="is not a file, folder, glob"):
+        executor.submit(parse_source, "/no/such/raster.tif").result(timeout=60)
+    with pytest.raises(ZeroDivisionError):
+        executor.submit(operator.truediv, 1, 0).result(timeout=60)
+    assert executor.submit(operator.add, 2, 3).result(timeout=60) == 5
