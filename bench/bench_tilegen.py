@@ -15,7 +15,9 @@ Cases (each in its own Python process, so each peak RSS is its own):
 * ``xyz-warm``: the same build again into a new folder, every source tile from the disk cache;
 * ``plan-5km``: planning a 5x5 km map at 0.15 m (tasks and source-tile count), no fetching.
 
-Peak RSS is the process's ``ru_maxrss`` (the builder; the default is one worker process).
+Peak RSS is the process's ``ru_maxrss`` (the builder; the default is one worker process). CPU s is the
+builder process's user+system time (the loopback server runs in the parent and is not counted): a fairer
+number than wall time on a shared machine.
 """
 
 from __future__ import annotations
@@ -145,7 +147,9 @@ else:
     res = {"tiles": rep.planned, "written": rep.tiles_written, "complete": rep.complete,
            "fetched": rep.fetched, "from_cache": rep.from_cache}
 res["seconds"] = time.perf_counter() - t0
-res["rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+ru, ruc = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+res["cpu_s"] = ru.ru_utime + ru.ru_stime + ruc.ru_utime + ruc.ru_stime
+res["rss_mb"] = ru.ru_maxrss / 1024
 res["children_rss_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
 print("RESULT " + json.dumps(res))
 """
@@ -220,15 +224,17 @@ def main() -> int:
 
     print()
     print(f"tilegen build benchmark ({os.cpu_count()} CPUs, workers={args.workers}, 1400x1200 px tiles, overlap 0.25)")
-    print("| case | what | output tiles | source tiles fetched | seconds | tiles/s | peak RSS MB |")
-    print("|---|---|---:|---:|---:|---:|---:|")
+    print("| case | what | output tiles | source tiles fetched | seconds | tiles/s | CPU s | tiles/CPU-s | peak RSS MB |")  # noqa: E501
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for name, what, r in rows:
         secs = float(r["seconds"])  # type: ignore[arg-type]
         written = int(r.get("written", 0))  # type: ignore[arg-type]
         tps = f"{written / secs:.2f}" if written else "-"
         fetched = r.get("requests", r.get("source_tiles", "-"))
         rss = max(float(r["rss_mb"]), float(r["children_rss_mb"]))  # type: ignore[arg-type]
-        print(f"| {name} | {what} | {r['tiles']} | {fetched} | {secs:.1f} | {tps} | {rss:.0f} |")
+        cpu = float(r.get("cpu_s", 0.0))  # type: ignore[arg-type]
+        tpc = f"{written / cpu:.2f}" if written and cpu else "-"
+        print(f"| {name} | {what} | {r['tiles']} | {fetched} | {secs:.1f} | {tps} | {cpu:.1f} | {tpc} | {rss:.0f} |")
     random.seed(0)
     return 0
 
