@@ -91,8 +91,9 @@ def make_photos(world: Path, n: int, seed: int = 3) -> list[tuple[Path, tuple[fl
 
 def main() -> int:
     ap = argparse.ArgumentParser(description="localization benchmark")
-    ap.add_argument("--photos", type=int, default=12)
-    ap.add_argument("--baseline", type=int, default=2, help="photos measured with the original algorithm")
+    ap.add_argument("--photos", type=int, default=8)
+    ap.add_argument("--baseline", type=int, default=1, help="photos measured with the original algorithm")
+    ap.add_argument("--growth", type=int, default=3, help="photos used for the growth-with-tiles table")
     args = ap.parse_args()
 
     from wildnav.baseline import BaselineLocalizer
@@ -115,10 +116,11 @@ def main() -> int:
             return None
         return distance_m(r.longitude, r.latitude, truth[0], truth[1])
 
-    times, errors, fixes = [], [], 0
-    work_sizes = []
+    times, cpu, errors, fixes = [], [], [], 0
     for path, truth in photos:
+        c0 = time.process_time()
         r = localize_file(loc, path)
+        cpu.append(time.process_time() - c0)
         times.append(r.time_s)
         e = err(r, truth)
         fixes += r.is_fix
@@ -135,6 +137,7 @@ def main() -> int:
         ("photo working size (px)", f"{work_sizes[0]}x{work_sizes[1]} (from 4056x3040)"),
         ("ours: median s/photo (end to end)", f"{statistics.median(times):.2f}"),
         ("ours: p90 s/photo", f"{np.percentile(times, 90):.2f}"),
+        ("ours: median CPU s/photo (process time, all threads)", f"{statistics.median(cpu):.2f}"),
         ("ours: fixes", f"{fixes}/{len(photos)}"),
         (
             "ours: median / max error of fixes, m",
@@ -144,9 +147,11 @@ def main() -> int:
 
     if args.baseline > 0:
         base = BaselineLocalizer(loc)
-        b_times, o_times, b_err = [], [], []
+        b_times, o_times, b_err, b_cpu = [], [], [], []
         for path, truth in photos[: args.baseline]:
+            c0 = time.process_time()
             rb = base.localize(path)
+            b_cpu.append(time.process_time() - c0)
             b_times.append(rb.time_s)
             o_times.append(localize_file(loc, path).time_s)
             eb = err(rb, truth)
@@ -155,6 +160,7 @@ def main() -> int:
         speed = statistics.median(b_times) / statistics.median(o_times)
         rows += [
             (f"baseline: median s/photo ({len(b_times)} photos)", f"{statistics.median(b_times):.1f}"),
+            ("baseline: median CPU s/photo", f"{statistics.median(b_cpu):.1f}"),
             ("ours on the same photos, median s", f"{statistics.median(o_times):.2f}"),
             ("speed-up (median baseline / median ours)", f"{speed:.0f}x"),
             ("baseline errors, m", ", ".join("-" if e is None else f"{e:.1f}" for e in b_err)),
@@ -168,8 +174,8 @@ def main() -> int:
         left, bottom, right, top = t.bounds()
         centres[tid] = ((left + right) / 2, (bottom + top) / 2)
     growth = []
-    sub = photos[: min(6, len(photos))]
-    for k in (5, 10, 20, len(loc.tiles)):
+    sub = photos[: min(args.growth, len(photos))]
+    for k in (5, 10, 20):
         ts, es, fx = [], [], 0
         for path, truth in sub:
             x, y = from_lonlat(loc.manifest.crs, truth[0], truth[1])
@@ -198,6 +204,10 @@ def main() -> int:
         rank_rows.append((n_tiles, time.perf_counter() - t0))
         del stack
 
+    import os
+
+    load = os.getloadavg()[0]
+    rows.append(("machine load average (1 min) at the end", f"{load:.1f} on {os.cpu_count()} cores"))
     lines = ["| measure | value |", "|---|---|", *[f"| {a} | {b} |" for a, b in rows]]
     lines += ["", "| candidate tiles | median s/photo | fixes | median error m |", "|---|---|---|---|"]
     lines += [f"| {k} | {t:.2f} | {f}/{n} | {e:.2f} |" for k, t, f, n, e in growth]

@@ -25,6 +25,10 @@ sys.path.insert(0, str(ROOT / "tests" / "localize"))
 OUT = ROOT / "bench" / "out" / "confidence"
 
 
+TILE = (320, 256)
+PHOTO = (480, 360)
+
+
 def build(extractor: str, out: Path) -> tuple[Path, Path]:
     from localize_synth import Raster
 
@@ -34,7 +38,7 @@ def build(extractor: str, out: Path) -> tuple[Path, Path]:
 
     world = out / "world.tif"
     if not world.exists():
-        generate_world(world, size_px=(2400, 1600), gsd_m=0.5, seed=21, overviews=False)
+        generate_world(world, size_px=(1800, 1200), gsd_m=0.5, seed=21, overviews=False)
     r = Raster.open(world)
     h, w = r.rgb.shape[:2]
     t = r.transform
@@ -44,9 +48,9 @@ def build(extractor: str, out: Path) -> tuple[Path, Path]:
     bbox = LngLatBbox(
         float(np.max(lon[[0, 2]])), float(np.max(lat[[0, 1]])), float(np.min(lon[[1, 3]])), float(np.min(lat[[2, 3]]))
     )
-    m = out / f"map_{extractor}"
+    m = out / f"map_{extractor}_{TILE[0]}x{TILE[1]}"
     if not (m / "map.json").exists():
-        build_map([str(world)], m, bbox=bbox, gsd=0.5, tile_size=(640, 512), features=extractor, crs=r.crs)
+        build_map([str(world)], m, bbox=bbox, gsd=0.5, tile_size=TILE, features=extractor, crs=r.crs)
     return world, m
 
 
@@ -64,8 +68,8 @@ def collect(extractor: str, n_views: int, seed: int = 5) -> list[dict]:
     world, map_dir = build(extractor, OUT)
     raster = Raster.open(world)
     loc = Localizer(map_dir, extractor)
-    cam = CameraModel.from_diagonal_fov(640, 480, 80.0)
-    f35 = cam.fx / np.hypot(640, 480) * np.hypot(36, 24)
+    cam = CameraModel.from_diagonal_fov(PHOTO[0], PHOTO[1], 80.0)
+    f35 = cam.fx / np.hypot(*PHOTO) * np.hypot(36, 24)
     rng = np.random.default_rng(seed)
     rows = []
     for i in range(n_views):
@@ -74,7 +78,7 @@ def collect(extractor: str, n_views: int, seed: int = 5) -> list[dict]:
         fy = rng.uniform(0.1, 0.9)
         e, n = raster.xy(fx, fy)
         heading = rng.uniform(0, 360)
-        pose = CameraPose(e, n, rng.uniform(60, 160), heading, -90 + rng.uniform(-10, 10), rng.uniform(-6, 6))
+        pose = CameraPose(e, n, rng.uniform(50, 120), heading, -90 + rng.uniform(-10, 10), rng.uniform(-6, 6))
         photo = {
             "brightness": rng.uniform(0.7, 1.3),
             "contrast": rng.uniform(0.6, 1.2),
@@ -88,8 +92,8 @@ def collect(extractor: str, n_views: int, seed: int = 5) -> list[dict]:
         alt_err = rng.uniform(0.9, 1.1) if rng.random() < 0.85 else rng.uniform(0.5, 1.8)
         meta = PhotoMetadata(
             f"v{i:04d}.jpg",
-            640,
-            480,
+            PHOTO[0],
+            PHOTO[1],
             focal_35mm=f35,
             relative_altitude_m=pose.altitude_m * alt_err,
             gimbal_yaw_deg=heading + heading_err,
@@ -102,6 +106,7 @@ def collect(extractor: str, n_views: int, seed: int = 5) -> list[dict]:
         lon, lat = truth_lonlat(raster, pose)
         err = distance_m(r.guess_longitude, r.guess_latitude, lon, lat) if r.guess_latitude is not None else None
         row = {
+            "seed": seed,
             "view": i,
             "inside": bool(inside),
             "status": r.status,
@@ -118,7 +123,7 @@ def collect(extractor: str, n_views: int, seed: int = 5) -> list[dict]:
         }
         rows.append(row)
         print(json.dumps(row), flush=True)
-    with open(OUT / f"devset_{extractor}.jsonl", "w") as fh:
+    with open(OUT / f"devset_{extractor}_{seed}.jsonl", "w") as fh:
         fh.writelines(json.dumps(r) + "\n" for r in rows)
     return rows
 
@@ -172,13 +177,20 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--views", type=int, default=160)
     ap.add_argument("--extractor", default="aliked")
-    ap.add_argument("--reuse", action="store_true")
+    ap.add_argument("--seed", type=int, default=5, help="view seed (run several seeds in parallel, then --reuse)")
+    ap.add_argument("--reuse", action="store_true", help="refit the rows saved by earlier runs (all seeds)")
+    ap.add_argument("--build-only", action="store_true")
     args = ap.parse_args()
-    saved = OUT / f"devset_{args.extractor}.jsonl"
-    if args.reuse and saved.exists():
-        rows = [json.loads(line) for line in saved.read_text().splitlines() if line.strip()]
+    if args.build_only:
+        OUT.mkdir(parents=True, exist_ok=True)
+        build(args.extractor, OUT)
+        return 0
+    if args.reuse:
+        rows = []
+        for saved in sorted(OUT.glob(f"devset_{args.extractor}_*.jsonl")):
+            rows += [json.loads(line) for line in saved.read_text().splitlines() if line.strip()]
     else:
-        rows = collect(args.extractor, args.views)
+        rows = collect(args.extractor, args.views, args.seed)
     fit(rows)
     return 0
 

@@ -38,7 +38,7 @@ from wildnav.geo import GEOD, from_lonlat, pixel_to_lonlat
 from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
-from wildnav.ranking import DescriptorIndex, TileScore, rank_tiles
+from wildnav.ranking import DescriptorIndex, TileScore, coarse_window, rank_tiles
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +74,8 @@ class LocalizerConfig:
     rank_tile_keypoints: int = 1024  # strongest cached descriptors per tile used for ranking
     rank_photo_keypoints: int = 1024
     rank_min_similarity: float = 0.5
+    coarse_window: bool = True  # full matcher only on the tile keypoints near the photo (ranking.coarse_window)
+    coarse_window_min_keypoints: int = 600  # ... for tiles with more cached keypoints than this
     gsd_factor: float = 1.0  # working photo GSD = tile-feature GSD x gsd_factor (see Localizer.feature_gsd_m)
     max_work_side: int = 1024  # cap on the working photo's long side (px)
     unknown_scale_fractions: tuple[float, ...] = (0.35, 0.7)  # working long side / tile long side
@@ -273,17 +275,26 @@ class Localizer:
         self.extractor = load_extractor(extractor, device) if isinstance(extractor, str) else extractor
         self.matcher = self.extractor.matcher()
         t0 = time.perf_counter()
-        self.tile_features = tile_features or load_tile_features(self.folder, self.manifest, self.extractor)
+        given = tile_features is not None
+        self.tile_features = tile_features if given else load_tile_features(self.folder, self.manifest, self.extractor)
         self.tiles = {t.id: t for t in self.manifest.tiles if t.id in self.tile_features}
-        self.index = DescriptorIndex(
-            {tid: self.tile_features[tid] for tid in self.tiles}, max_keypoints=self.config.rank_tile_keypoints
-        )
+        self._index: DescriptorIndex | None = None
+        if not given:  # features given by the caller (possibly lazy): build the dense index on first use
+            _ = self.index
         self.load_time_s = time.perf_counter() - t0
         self.rotation_invariant = bool(getattr(self.extractor, "conf", {}).get("rotation_invariant", False)) or str(
             self.extractor.name
         ).startswith("sift")
         self.ranker: Callable[[Features, Sequence[str]], list[TileScore]] = self._rank
         log.info("map %s: %d tiles, caches loaded in %.2f s", map_dir, len(self.tiles), self.load_time_s)
+
+    @property
+    def index(self) -> DescriptorIndex:
+        """The dense descriptor stack used by the default ranker (built once)."""
+        if self._index is None:
+            feats = {tid: self.tile_features[tid] for tid in self.tiles}
+            self._index = DescriptorIndex(feats, max_keypoints=self.config.rank_tile_keypoints)
+        return self._index
 
     @property
     def feature_gsd_m(self) -> float:
@@ -345,6 +356,7 @@ class Localizer:
         cam = self._camera(meta, w0, h0)
         alt = meta.altitude_m if meta is not None else None
         map_gsd = self.feature_gsd_m
+        tile_px_per_feature_px = map_gsd / self.manifest.gsd_m  # tile keypoints are in full tile pixels
         scales: list[tuple[float, float, bool]] = []  # (scale, expected tile px per work px, known)
         if cam is not None and alt is not None:
             pose = CameraPose(
@@ -358,12 +370,12 @@ class Localizer:
                 ground_gsd = cam.nadir_gsd_m(alt)
             s = ground_gsd / (map_gsd * cfg.gsd_factor)
             s_used = min(s, cfg.max_work_side / max(w0, h0))
-            scales.append((s_used, cfg.gsd_factor * s / s_used, True))
+            scales.append((s_used, tile_px_per_feature_px * cfg.gsd_factor * s / s_used, True))
         else:
             long_tile = max(self.manifest.tile_width, self.manifest.tile_height)
             for frac in cfg.unknown_scale_fractions:
-                s = min(frac * long_tile, cfg.max_work_side) / max(w0, h0)
-                scales.append((s, 1.0, False))
+                s = min(frac * long_tile / tile_px_per_feature_px, cfg.max_work_side) / max(w0, h0)
+                scales.append((s, tile_px_per_feature_px, False))
         return [
             make_view(image, rot, s, expected_scale=exp, scale_known=known)
             for rot in rotations
@@ -396,6 +408,17 @@ class Localizer:
         f1 = self.tile_features[tile.id]
         if f0 is None or len(f0) < 4 or len(f1) < 4:
             return hyp
+        sub = None
+        if self.config.coarse_window and len(f1) > self.config.coarse_window_min_keypoints:
+            keep = coarse_window(
+                f0,
+                f1,
+                max_photo_keypoints=self.config.rank_photo_keypoints,
+                min_similarity=self.config.rank_min_similarity,
+            )
+            if keep is not None and not keep.all():
+                sub = np.flatnonzero(keep)
+                f1 = Features(f1.keypoints[sub], f1.scores[sub], f1.descriptors[sub], f1.image_size)
         m = self.matcher.match(f0, f1)
         hyp.matches = len(m)
         if len(m) < 4:

@@ -8,11 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
-from localize_synth import GSD, MAP_FRACTION, TILE, WORLD_SIZE, Raster
-
-from wildnav.geo import LngLatBbox, to_lonlat
+from localize_synth import GSD, TILE, WORLD_SIZE, Raster, map_bbox
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -37,19 +34,6 @@ def world(loc_dir) -> Path:
 @pytest.fixture(scope="session")
 def raster(world) -> Raster:
     return Raster.open(world)
-
-
-def map_bbox(raster: Raster, fraction: float = MAP_FRACTION) -> LngLatBbox:
-    """WGS84 bbox of the western ``fraction`` of the raster (inset by 2 px)."""
-    h, w = raster.rgb.shape[:2]
-    t = raster.transform
-    xs = np.array([t.c + 2 * t.a, t.c + t.a * w * fraction])
-    ys = np.array([t.f + t.e * (h - 2), t.f + 2 * t.e])
-    lon, lat = to_lonlat(raster.crs, np.array([xs[0], xs[1], xs[0], xs[1]]), np.array([ys[0], ys[0], ys[1], ys[1]]))
-    # inner box so that the map never asks for pixels outside the raster
-    return LngLatBbox(
-        float(np.max(lon[[0, 2]])), float(np.max(lat[[0, 1]])), float(np.min(lon[[1, 3]])), float(np.min(lat[[2, 3]]))
-    )
 
 
 def _build(world: Path, out: Path, features: str, raster: Raster) -> Path:

@@ -16,7 +16,7 @@ import rasterio
 from affine import Affine
 
 from wildnav.camera import CameraModel, CameraPose, homography_ground_to_image
-from wildnav.geo import to_lonlat
+from wildnav.geo import LngLatBbox, to_lonlat
 
 # the test world and its maps (see conftest.py)
 WORLD_SIZE = (1000, 700)
@@ -47,6 +47,19 @@ class Raster:
         h, w = self.rgb.shape[:2]
         t = self.transform
         return t.c + t.a * w * fx, t.f + t.e * h * fy
+
+
+def map_bbox(raster: Raster, fraction: float = MAP_FRACTION) -> LngLatBbox:
+    """WGS84 bbox of the western ``fraction`` of the raster (inset by 2 px)."""
+    h, w = raster.rgb.shape[:2]
+    t = raster.transform
+    xs = np.array([t.c + 2 * t.a, t.c + t.a * w * fraction])
+    ys = np.array([t.f + t.e * (h - 2), t.f + 2 * t.e])
+    lon, lat = to_lonlat(raster.crs, np.array([xs[0], xs[1], xs[0], xs[1]]), np.array([ys[0], ys[0], ys[1], ys[1]]))
+    # inner box so that the map never asks for pixels outside the raster
+    return LngLatBbox(
+        float(np.max(lon[[0, 2]])), float(np.max(lat[[0, 1]])), float(np.min(lon[[1, 3]])), float(np.min(lat[[2, 3]]))
+    )
 
 
 def render_view(

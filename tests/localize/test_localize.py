@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from localize_synth import GSD, Raster, render_view, truth_lonlat
+from localize_synth import GSD, Raster, map_bbox, render_view, truth_lonlat
 
 from wildnav.camera import CameraModel, CameraPose
 from wildnav.geo import GEOD, distance_m, to_lonlat
@@ -164,3 +164,37 @@ def test_unreadable_input_is_no_fix(sift_localizer: Localizer, tmp_path):
     bad.write_bytes(b"\xff\xd8\xff\xe0 truncated")
     r = sift_localizer.localize(bad)
     assert r.status == "no_fix:unreadable_image" and "broken.jpg" in r.message
+
+
+@pytest.mark.shared_data
+def test_real_orthophoto_in_a_national_grid(shared_rasters, tmp_path_factory):
+    """A real orthophoto in the Dutch grid (EPSG:28992), mapped by tilegen into UTM; views from the source."""
+    src = next((p for p in shared_rasters if p.name == "test_tiled.tif"), None)
+    if src is None:
+        pytest.skip("test_tiled.tif absent")
+    from tilegen.build import build_map
+
+    raster = Raster.open(src)
+    out = tmp_path_factory.mktemp("real") / "map"
+    bbox = map_bbox(raster, fraction=0.995)
+    report = build_map([str(src)], out, bbox=bbox, gsd=0.5, tile_size=(320, 256), features="sift")
+    assert report.complete
+    loc = Localizer(out, "sift")
+    assert loc.manifest.crs != raster.crs  # reprojected by tilegen
+    cam = CameraModel.from_diagonal_fov(480, 360, 80.0)
+    rng = np.random.default_rng(4)
+    for _ in range(2):
+        pose = pose_at(raster, rng.uniform(0.35, 0.65), rng.uniform(0.35, 0.65), 70.0, rng.uniform(0, 360))
+        img = render_view(raster, cam, pose, gamma=0.9)
+        meta = PhotoMetadata(
+            "real.jpg",
+            480,
+            360,
+            focal_35mm=cam.fx / np.hypot(480, 360) * np.hypot(36, 24),
+            relative_altitude_m=70.0,
+            gimbal_yaw_deg=pose.heading_deg,
+        )
+        r = loc.localize(img, meta)
+        tlon, tlat = truth_lonlat(raster, pose)
+        assert r.is_fix, r
+        assert distance_m(r.longitude, r.latitude, tlon, tlat) <= 2 * 0.5
