@@ -26,6 +26,11 @@ instance (``plan_views``, ``extract_view``, ``ranker``, ``matcher.match``) witho
 original algorithm (``wildnav.baseline.BaselineLocalizer``: every tile re-extracted and matched for every
 photo, same extractor and matcher) runs on the first ``--baseline-photos`` photos of the ``mild`` flight in
 the same run; the ratio is its median time over ours on those same photos.
+
+Each map's numbers are saved in ``bench/out/accuracy/<map>/results.json`` as soon as it is done, and the
+table (printed and written to bench/RESULTS.md after every map) merges the maps measured by earlier runs,
+each marked with when it was measured (``--no-merge``: only this run's maps), so ``--maps NAME`` re-measures
+one map without losing the others.
 """
 
 from __future__ import annotations
@@ -348,6 +353,44 @@ def record(text: str, note: str) -> None:
     write_text_atomic(path, new)
 
 
+def specs_run(specs: list[MapSpec], args: argparse.Namespace) -> list[MapSpec]:
+    """The maps this run measures (``--maps`` filter)."""
+    if not args.maps:
+        return specs
+    wanted = {m.strip() for m in args.maps.split(",")}
+    return [s for s in specs if s.name in wanted]
+
+
+def save_results(spec: MapSpec, build: BuildInfo, rows: list[Row], speed: dict[str, Any], when: str) -> None:
+    from wildnav.atomic import write_json_atomic
+
+    write_json_atomic(OUT / spec.name / "results.json", {
+        "when": when, "spec": {"tile_size": list(spec.tile_size), "altitude_m": spec.altitude_m,
+                               "width": spec.width, "photos": spec.photos},
+        "build": {k: v for k, v in build.__dict__.items() if k != "cached"},
+        "rows": [r.__dict__ | {"within": {str(k): v for k, v in r.within.items()}} for r in rows], "speed": speed,
+    })
+
+
+def load_results(spec: MapSpec) -> tuple[BuildInfo, list[Row], dict[str, Any], str] | None:
+    path = OUT / spec.name / "results.json"
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    rows = [Row(**{**r, "within": {int(k): v for k, v in r["within"].items()}}) for r in d["rows"]]
+    return BuildInfo(**d["build"], cached=True), rows, d["speed"], d["when"] + " (earlier run)"
+
+
+def record_note(args: argparse.Namespace) -> str:
+    return (f"`.venv/bin/python -m bench accuracy` (2 shared CPU cores, heavily loaded by other jobs while "
+            f"measured; {args.extractor}). See bench/bench_accuracy.py for how maps, photos and conditions are "
+            "made. Fix rate and the <=N m shares are of all photos; wrong fixes are fixes (confident by "
+            "definition) more than 50 m off. The shared rasters are smaller than one 1400x1200 tile, so they use "
+            "small tiles and low-altitude photos (tile size in the table). Maps measured by earlier runs are "
+            "merged in (see Measured).")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--extractor", default="aliked")
@@ -362,6 +405,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--no-merge", dest="merge", action="store_false",
+                    help="report only the maps of this run (default: also maps measured by earlier runs)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     log.setLevel(logging.INFO)
@@ -387,40 +432,48 @@ def main(argv: list[str] | None = None) -> int:
             spec = raster_spec(p, args.raster_photos)
             if spec is not None:
                 specs.append(spec)
-    if args.maps:
-        wanted = {m.strip() for m in args.maps.split(",")}
-        specs = [s for s in specs if s.name in wanted]
     builds: dict[str, BuildInfo] = {}
     rows: list[Row] = []
     speeds: dict[str, dict[str, Any]] = {}
+    when: dict[str, str] = {}
     failed: list[str] = []
     t_all = time.perf_counter()
-    for spec in specs:
+    all_specs = list(specs)
+    if args.merge:  # maps measured by earlier (or concurrent) runs with the same settings
+        for spec in all_specs:
+            cached = load_results(spec)
+            if cached is not None and spec.name not in [s.name for s in specs_run(specs, args)]:
+                builds[spec.name], r, speeds[spec.name], when[spec.name] = cached
+                rows += r
+
+    def report(final: bool) -> str:
+        shown = [s for s in all_specs if s.name in speeds]
+        text = tables(shown, builds, [r for r in rows if r.map in speeds], speeds, args.extractor)
+        stamps = sorted({f"{k}: {v}" for k, v in when.items()})
+        text += "\n\nMeasured: " + "; ".join(stamps)
+        if failed:
+            text += "\n\nFailed maps: " + "; ".join(failed)
+        if not args.no_record:
+            record(text, record_note(args))
+        return text
+
+    for spec in specs_run(specs, args):
         try:
             log.info("map %s: tiles %s, altitude %.2f m, photos %d px wide", spec.name, spec.tile_size,
                      spec.altitude_m, spec.width)
             builds[spec.name] = build_map_measured(spec, args.extractor, args.rebuild)
             r, sp = evaluate(spec, args.extractor, args.baseline_photos, conditions, args.seed)
-            rows += r
+            rows = [x for x in rows if x.map != spec.name] + r
             speeds[spec.name] = sp
+            when[spec.name] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+            save_results(spec, builds[spec.name], r, sp, when[spec.name])
+            report(final=False)
         except Exception as exc:  # keep going: one broken map must not hide the others
             log.exception("map %s failed: %s", spec.name, exc)
             failed.append(f"{spec.name}: {exc}")
-            builds.pop(spec.name, None)
-    specs = [s for s in specs if s.name in builds]
-    text = tables(specs, builds, rows, speeds, args.extractor)
-    if failed:
-        text += "\n\nFailed maps: " + "; ".join(failed)
+    text = report(final=True)
     print(text)
     print(f"\n(total {time.perf_counter() - t_all:.0f} s)")
-    if not args.no_record:
-        note = (f"`.venv/bin/python -m bench accuracy{' -- --quick' if args.quick else ''}` "
-                f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, 2 shared CPU cores, {args.extractor}). "
-                "See bench/bench_accuracy.py for how maps, photos and conditions are made. Fix rate and the "
-                "<=N m shares are of all photos; wrong fixes are fixes (confident by definition) more than 50 m "
-                "off. The shared rasters are smaller than one 1400x1200 tile, so they use small tiles and "
-                "low-altitude photos (tile size in the table).")
-        record(text, note)
     return 1 if failed else 0
 
 
