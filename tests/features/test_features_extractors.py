@@ -75,15 +75,22 @@ def test_bad_images_are_clear_errors(sift):
 
 
 @pytest.mark.shared_data
-@pytest.mark.parametrize("name", ["aliked", "disk"])
-def test_real_orthophoto_warped_copy(name, request, shared_data):
-    path = shared_data / "rasters" / "5b90f92da0d7280005fab355_4310.tif"
+@pytest.mark.parametrize(("name", "raster"), [
+    ("aliked", "5b90f92da0d7280005fab355_4310.tif"),  # town, EPSG:3395
+    ("aliked", "OSBS_029.tif"),  # forest, UTM 17N
+    ("aliked", "australia.tif"),  # woodland, UTM 53S
+    ("disk", "5b90f92da0d7280005fab355_4310.tif"),
+])
+def test_real_orthophoto_warped_copy(name, raster, request, shared_data):
+    path = shared_data / "rasters" / raster
     if not path.is_file():
         pytest.skip(f"{path} not present")
     with rasterio.open(path) as ds:
-        image = np.ascontiguousarray(np.transpose(ds.read([1, 2, 3], window=Window(600, 700, 480, 400)), (1, 2, 0)))
+        w, h = min(480, ds.width), min(400, ds.height)
+        window = Window((ds.width - w) // 2, (ds.height - h) // 2, w, h)
+        image = np.ascontiguousarray(np.transpose(ds.read([1, 2, 3], window=window), (1, 2, 0)))
     ext = request.getfixturevalue(name)
-    true_h = warp_homography(480, 400, angle_deg=-30.0, scale=0.9, perspective=1.5e-4)
+    true_h = warp_homography(w, h, angle_deg=-30.0, scale=0.9, perspective=1.5e-4)
     f0, f1 = ext.extract(image), ext.extract(warped_copy(image, true_h, gain=0.85, bias=-5.0))
     check = check_homography(f0, f1, ext.matcher().match(f0, f1), true_h)
     assert check.inliers >= 30 and check.centre_error_px < 2.0, check
