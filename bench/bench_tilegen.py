@@ -15,7 +15,8 @@ Cases (each in its own Python process, so each peak RSS is its own):
 * ``xyz-warm``: the same build again into a new folder, every source tile from the disk cache;
 * ``plan-5km``: planning a 5x5 km map at 0.15 m (tasks and source-tile count), no fetching.
 
-Peak RSS is the process's ``ru_maxrss`` (the builder; the default is one worker process). CPU s is the
+Peak RSS is the builder process's own high-water mark (``VmHWM``; worker processes, if any, via
+``ru_maxrss`` of its children). CPU s is the
 builder process's user+system time (the loopback server runs in the parent and is not counted): a fairer
 number than wall time on a shared machine.
 """
@@ -149,7 +150,11 @@ else:
 res["seconds"] = time.perf_counter() - t0
 ru, ruc = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
 res["cpu_s"] = ru.ru_utime + ru.ru_stime + ruc.ru_utime + ruc.ru_stime
-res["rss_mb"] = ru.ru_maxrss / 1024
+try:  # VmHWM: this process's own peak (ru_maxrss survives exec and would include the forking parent's)
+    hwm = next(ln for ln in open("/proc/self/status") if ln.startswith("VmHWM:"))
+    res["rss_mb"] = int(hwm.split()[1]) / 1024
+except (OSError, StopIteration):
+    res["rss_mb"] = ru.ru_maxrss / 1024
 res["children_rss_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
 print("RESULT " + json.dumps(res))
 """
