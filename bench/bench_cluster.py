@@ -136,14 +136,18 @@ def projection(rows: list[Row], features: str, area_km2: float, cores: int) -> l
     measured_min = one_core_h * 60 / (cores * efficiency)
     ideal_min = one_core_h * 60 / cores
     cpu_min = n_tiles * cluster.cpu_per_tile / cores / 60
-    return [
-        f"- features={features}: {area_km2:g} km² at {GSD} m/px = {cols} x {nrows} = {n_tiles} tiles "
-        f"({TILE[0]}x{TILE[1]} px, overlap {OVERLAP}). Wall-clock basis: {s_per_tile:.2f} s/tile (1 process here) "
-        f"= {one_core_h:.1f} core-hours; on {cores} cores at the measured 2-worker LocalCluster efficiency "
-        f"{efficiency:.0%}: {measured_min:.0f} min (at 100%: {ideal_min:.0f} min). CPU basis (immune to the other "
-        f"jobs on this machine): {cluster.cpu_per_tile:.2f} CPU s/tile in cluster mode (workers + scheduler + "
-        f"client) on {cores} dedicated cores: {cpu_min:.1f} min.",
+    parts = [
+        f"- features={features}: {area_km2:g} km² at {GSD} m/px = {cols} x {nrows} = {n_tiles} tiles",
+        f"({TILE[0]}x{TILE[1]} px, overlap {OVERLAP}).",
+        f"Wall-clock basis: {s_per_tile:.2f} s/tile (1 process here) = {one_core_h:.1f} core-hours;",
+        f"on {cores} cores at the measured 2-worker LocalCluster efficiency {efficiency:.0%}:",
+        f"{measured_min:.0f} min (at 100%: {ideal_min:.0f} min).",
+        "CPU basis (far less sensitive to the other jobs on this machine; it includes dask's background work",
+        "per wall-clock second, which a slow wall clock inflates):",
+        f"{cluster.cpu_per_tile:.2f} CPU s/tile in cluster mode (workers + scheduler + client)",
+        f"on {cores} dedicated cores: {cpu_min:.1f} min.",
     ]
+    return [" ".join(parts)]
 
 
 def _warm(task: object) -> None:
