@@ -94,7 +94,7 @@ def render_raster(
         mask = data[3] > 0
         colour = data[:3]
         if colour.dtype != np.uint8:
-            colour = _to_uint8(colour, mask)
+            colour = _to_uint8(colour, f.stretch or (0.0, 255.0))
         if rgb is None or valid is None:
             rgb, valid = np.ascontiguousarray(colour), mask
         else:
@@ -109,11 +109,8 @@ def render_raster(
     return rgb, valid
 
 
-def _to_uint8(data: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Scale a non-8-bit image to 0..255 with a 2-98 percentile stretch of its valid pixels."""
-    if not mask.any():
-        return np.zeros(data.shape, np.uint8)
-    vals = data[:, mask].astype(np.float64)
-    lo, hi = np.percentile(vals, 2), np.percentile(vals, 98)
+def _to_uint8(data: np.ndarray, stretch: tuple[float, float]) -> np.ndarray:
+    """Map a non-8-bit image to 0..255 linearly from the raster's (low, high) stretch (same for every tile)."""
+    lo, hi = stretch
     scale = 255.0 / (hi - lo) if hi > lo else 1.0
-    return np.clip((data.astype(np.float64) - lo) * scale, 0, 255).astype(np.uint8)
+    return np.clip((data.astype(np.float32) - lo) * scale, 0, 255).astype(np.uint8)

@@ -39,6 +39,7 @@ class RasterFile:
     width: int
     height: int
     res: tuple[float, float]
+    stretch: tuple[float, float] | None = None  # (low, high) mapped to 0..255 for non-8-bit rasters
 
 
 @dataclass(frozen=True)
@@ -110,9 +111,24 @@ def inspect_raster(path: str | Path) -> RasterFile:
                 width=ds.width,
                 height=ds.height,
                 res=(abs(ds.transform.a), abs(ds.transform.e)),
+                stretch=None if ds.dtypes[0] == "uint8" else _stretch(ds),
             )
     except RasterioError as exc:
         raise SourceError(f"cannot read raster {p}: {exc}") from exc
+
+
+def _stretch(ds: rasterio.io.DatasetReader, max_side: int = 512) -> tuple[float, float]:
+    """2nd and 98th percentile of a decimated read of the valid pixels: one stretch for every tile."""
+    import numpy as np
+
+    scale = max(1.0, max(ds.width, ds.height) / max_side)
+    shape = (max(1, int(ds.height / scale)), max(1, int(ds.width / scale)))
+    data = ds.read(out_shape=(ds.count, *shape), masked=True)
+    vals = data.compressed().astype(float) if np.ma.isMaskedArray(data) else data.ravel().astype(float)
+    if vals.size == 0:
+        return 0.0, 255.0
+    lo, hi = float(np.percentile(vals, 2)), float(np.percentile(vals, 98))
+    return (lo, hi) if hi > lo else (lo, lo + 1.0)
 
 
 def _expand_local(text: str) -> list[str]:

@@ -300,3 +300,20 @@ def test_no_sources_is_an_error(tmp_path: Path) -> None:
 def test_lonlat_helpers_consistent() -> None:
     lon, lat = to_lonlat("EPSG:32635", 500000.0, 6700000.0)
     assert abs(float(lon) - 27.0) < 1e-9 and 60 < float(lat) < 61
+
+
+def test_grey_16bit_raster_one_stretch_for_all_tiles(tmp_path: Path) -> None:
+    src = tmp_path / "grey16.tif"
+    data = (np.arange(300 * 200).reshape(1, 200, 300) % 4000).astype(np.uint16)
+    data[:, :, 150:] += 20000  # the right half is much brighter: a per-tile stretch would differ
+    with rasterio.open(src, "w", driver="GTiff", width=300, height=200, count=1, dtype="uint16", crs="EPSG:32635",
+                       transform=rasterio.Affine(1, 0, 500000, 0, -1, 6700000)) as dst:  # fmt: skip
+        dst.write(data)
+    build_map([str(src)], tmp_path / "map", tile_size=SMALL)
+    with rasterio.open(tmp_path / "map/tiles/r0000_c0000.tif") as a, rasterio.open(
+        tmp_path / "map/tiles/r0000_c0001.tif"
+    ) as b:
+        left, right = a.read(), b.read()
+    assert (left[0] == left[1]).all() and (left[1] == left[2]).all()  # grey -> R = G = B
+    # the overlap (source columns 192..255) has the same values in both tiles
+    assert np.array_equal(left[:, :, 192:256], right[:, :, 0:64])
