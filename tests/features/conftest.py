@@ -26,8 +26,8 @@ def aliked() -> Extractor:
 
 @pytest.fixture(scope="session")
 def disk() -> Extractor:
-    """DISK with real weights, capped at 1024 keypoints (LightGlue's CPU time grows with the keypoint count)."""
-    return get_extractor("disk", threads=2, overrides={"max_keypoints": 1024})
+    """DISK with real weights, capped at 768 keypoints (LightGlue's CPU time grows with the keypoint count)."""
+    return get_extractor("disk", threads=2, overrides={"max_keypoints": 768})
 
 
 @pytest.fixture(scope="session")

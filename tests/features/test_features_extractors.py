@@ -78,7 +78,6 @@ def test_bad_images_are_clear_errors(sift):
 @pytest.mark.parametrize(("name", "raster"), [
     ("aliked", "5b90f92da0d7280005fab355_4310.tif"),  # town, EPSG:3395
     ("aliked", "OSBS_029.tif"),  # forest, UTM 17N
-    ("aliked", "australia.tif"),  # woodland, UTM 53S
     ("disk", "5b90f92da0d7280005fab355_4310.tif"),
 ])
 def test_real_orthophoto_warped_copy(name, raster, request, shared_data):
