@@ -34,7 +34,9 @@ from wildnav.errors import SourceError
 
 log = logging.getLogger(__name__)
 
-DEFAULT_CACHE_DIR = Path("~/.cache/tilegen").expanduser()
+DEFAULT_CACHE_DIR = Path(
+    os.environ.get("TILEGEN_CACHE_DIR") or Path(os.environ.get("XDG_CACHE_HOME") or "~/.cache") / "tilegen"
+).expanduser()
 RETRY_STATUSES = {429, 500, 502, 503, 504}
 HOLE_STATUSES = {404, 204}
 FATAL_STATUSES = {401, 403}
