@@ -113,7 +113,7 @@ def test_real_orthophotos(tmp_path: Path, name: str) -> None:
     m = MapFolder(out).load()
     if black_edges:
         assert m.grid["empty"] and min(t.valid_fraction for t in m.tiles) < 0.5
-    assert (m.complete and m.tiles and m.crs.startswith("EPSG:326")) or m.crs.startswith("EPSG:327")
+    assert m.complete and m.tiles and m.crs.startswith(("EPSG:326", "EPSG:327"))
     with rasterio.open(src) as ds:
         native = min(abs(ds.transform.a), abs(ds.transform.e))
     assert m.gsd_m == pytest.approx(native, rel=0.15)  # native ground resolution (Mercator scale aside)
