@@ -21,7 +21,6 @@ import os
 import random
 import threading
 import time
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -41,7 +40,6 @@ DEFAULT_CACHE_DIR = Path(
 RETRY_STATUSES = {429, 500, 502, 503, 504}
 HOLE_STATUSES = {404, 204}
 FATAL_STATUSES = {401, 403}
-MEMO_TILES = 192  # decoded source tiles kept per client (about 50 MB of 256 px RGBA)
 
 
 class Limiter(Protocol):
@@ -244,9 +242,6 @@ class TileClient:
         self.session = session or session_for(config.user_agent, pool=max(2, self.cap))
         self.placeholders = set(placeholder_sha256)
         self.requests_made = 0
-        # decoded tiles shared by neighbouring output tiles (overlap): a small LRU, MEMO_TILES x 256 KB at most
-        self._memo: OrderedDict[tuple[int, int, int], Fetched] = OrderedDict()
-        self._memo_lock = threading.Lock()
 
     @property
     def limiter(self) -> Any:
@@ -254,21 +249,7 @@ class TileClient:
         return self._limiter if self._limiter is not None else host_limiter(self.host, self.cap)
 
     def get(self, url: str, z: int, x: int, y: int) -> Fetched:
-        """The tile ``z/x/y`` from memory or the disk cache, else from ``url``."""
-        key = (z, x, y)
-        with self._memo_lock:
-            hit = self._memo.get(key)
-            if hit is not None:
-                self._memo.move_to_end(key)
-                return Fetched(hit.status, hit.image, True)
-        fetched = self._get(url, z, x, y)
-        with self._memo_lock:
-            self._memo[key] = fetched
-            while len(self._memo) > MEMO_TILES:
-                self._memo.popitem(last=False)
-        return fetched
-
-    def _get(self, url: str, z: int, x: int, y: int) -> Fetched:
+        """The tile ``z/x/y`` from the cache, else from ``url``."""
         if self.cache is not None:
             cached = self.cache.get(z, x, y)
             if cached == "hole":

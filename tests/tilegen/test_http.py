@@ -130,9 +130,7 @@ def test_offline_and_user_agent(tile_server: TileServer, tmp_path: Path) -> None
     with pytest.raises(TileFetchError, match="offline"):
         offline.get(_url(tile_server, 6, 1, 2), 6, 1, 2)
     assert len(tile_server.requests) == n
-    # a corrupt cache entry is dropped and refetched (by a new client: the old one holds it decoded in memory)
+    # a corrupt cache entry is dropped and refetched
     (tmp_path / "cache" / "loop" / "6" / "1" / "1").write_bytes(b"\x89PNG broken")
-    assert client.get(_url(tile_server, 6, 1, 1), 6, 1, 1).from_cache and len(tile_server.requests) == n
-    client = _client(tile_server, tmp_path, user_agent="tilegen-test/1 (+mailto:ops@example.org)")
     assert client.get(_url(tile_server, 6, 1, 1), 6, 1, 1).status == "ok" and len(tile_server.requests) == n + 1
     assert tilegen.USER_AGENT.startswith("tilegen/") and "+http" in tilegen.USER_AGENT
