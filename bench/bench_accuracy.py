@@ -236,6 +236,7 @@ def evaluate(spec: MapSpec, extractor: str, baseline_photos: int, conditions: li
     from wildnav.localize import Localizer
     from wildnav.results import read_truth, score, truth_for
     from wildnav.simulate import TRUTH_NAME, simulate_flight
+    from wildnav.simulate import read_truth as read_sim_truth
 
     map_dir = OUT / spec.name / "map"
     loc = Localizer(map_dir, extractor)
@@ -246,10 +247,12 @@ def evaluate(spec: MapSpec, extractor: str, baseline_photos: int, conditions: li
                              "baseline_n": 0}
     for cond in conditions:
         flight = OUT / spec.name / f"flight_{cond.replace('+', '_')}"
+        for stale in flight.glob("DJI_*.JPG"):  # photos of an earlier run with another --photos
+            stale.unlink()
         simulate_flight(spec.source, flight, count=spec.photos, altitude_m=spec.altitude_m, width=spec.width,
                         path="random", seed=seed, tilt_noise_deg=2.5, heading_noise_deg=5.0, **CONDITIONS[cond])
         truth = read_truth(flight / TRUTH_NAME)
-        photos = sorted(flight.glob("DJI_*.JPG"))
+        photos = [flight / name for name in sorted(read_sim_truth(flight / TRUTH_NAME))]
         row = Row(spec.name, cond, len(photos), 0, {10: 0, 25: 0, 50: 0}, None, None, 0,
                   stages={s: [] for s in STAGES})
         errs = []
