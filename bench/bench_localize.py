@@ -76,14 +76,16 @@ def make_photos(world: Path, n: int, seed: int = 3) -> list[tuple[Path, tuple[fl
     folder.mkdir(exist_ok=True)
     out = []
     for i in range(n):
+        # every random draw happens whether or not the photo file exists (same poses on every run)
         e, nn = raster.xy(rng.uniform(0.1, 0.9), rng.uniform(0.12, 0.88))
         heading = rng.uniform(0, 360)
         pose = CameraPose(e, nn, rng.uniform(100, 140), heading, -90 + rng.uniform(-5, 5), rng.uniform(-3, 3))
+        brightness, gamma, heading_noise = rng.uniform(0.85, 1.15), rng.uniform(0.85, 1.15), rng.normal(0, 3)
         path = folder / f"DJI_{i:04d}.JPG"
         truth = truth_lonlat(raster, pose)
         if not path.exists():
-            img = render_view(raster, cam, pose, brightness=rng.uniform(0.85, 1.15), gamma=rng.uniform(0.85, 1.15))
-            noisy = CameraPose(e, nn, pose.altitude_m, heading + rng.normal(0, 3), pose.pitch_deg, pose.roll_deg)
+            img = render_view(raster, cam, pose, brightness=brightness, gamma=gamma)
+            noisy = CameraPose(e, nn, pose.altitude_m, heading + heading_noise, pose.pitch_deg, pose.roll_deg)
             write_dji_jpeg(path, img, cam, noisy, when=f"2024:05:01 10:{i // 60:02d}:{i % 60:02d}")
         out.append((path, truth))
     return out
@@ -93,7 +95,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description="localization benchmark")
     ap.add_argument("--photos", type=int, default=8)
     ap.add_argument("--baseline", type=int, default=1, help="photos measured with the original algorithm")
-    ap.add_argument("--growth", type=int, default=3, help="photos used for the growth-with-tiles table")
+    ap.add_argument("--growth", type=int, default=3, help="photos used for the growth-with-tiles table (0: none)")
+    ap.add_argument("--tag", default="all", help="suffix of the results file (runs in parallel)")
     args = ap.parse_args()
 
     from wildnav.baseline import BaselineLocalizer
@@ -166,6 +169,11 @@ def main() -> int:
             ("baseline errors, m", ", ".join("-" if e is None else f"{e:.1f}" for e in b_err)),
         ]
 
+    if args.growth <= 0:
+        lines = ["| measure | value |", "|---|---|", *[f"| {a} | {b} |" for a, b in rows]]
+        print("\n".join(lines))
+        (OUT / f"results_{args.tag}.md").write_text("\n".join(lines) + "\n")
+        return 0
     # growth with the number of candidate tiles: the nearest k tiles to the truth
     from wildnav.geo import from_lonlat
 
@@ -196,7 +204,7 @@ def main() -> int:
     rng = np.random.default_rng(0)
     photo_desc = rng.normal(size=(1024, 128)).astype(np.float32)
     photo_desc /= np.linalg.norm(photo_desc, axis=1, keepdims=True)
-    for n_tiles in (40, 200, 1000, 2000):
+    for n_tiles in (40, 200, 1000):
         stack = rng.normal(size=(n_tiles, 1024, 128)).astype(np.float32)
         stack /= np.linalg.norm(stack, axis=2, keepdims=True)
         t0 = time.perf_counter()
@@ -215,7 +223,7 @@ def main() -> int:
     lines += [f"| {n} | {t:.3f} |" for n, t in rank_rows]
     text = "\n".join(lines)
     print(text)
-    (OUT / "results.md").write_text(text + "\n")
+    (OUT / f"results_{args.tag}.md").write_text(text + "\n")
     return 0
 
 

@@ -128,23 +128,16 @@ def collect(extractor: str, n_views: int, seed: int = 5) -> list[dict]:
     return rows
 
 
-def fit(rows: list[dict]) -> None:
-    from wildnav.confidence import (
-        COEFFICIENTS,
-        FEATURE_NAMES,
-        INTERCEPT,
-        confidence_features,
-        conservative_intercept,
-        fit_logistic,
-    )
+def fit(rows: list[dict], matcher_type: str) -> None:
+    from wildnav.confidence import FEATURE_NAMES, confidence_features, conservative_intercept, fit_logistic, model_for
+
+    COEFFICIENTS, INTERCEPT = model_for(matcher_type)
 
     usable = [r for r in rows if r["guess_error_m"] is not None and r["inliers"] > 0]
     checks_ok = np.array([r["status"] in ("fix", "no_fix:low_confidence") for r in usable])
     x = np.array(
         [
-            confidence_features(
-                r["inliers"], r["inlier_ratio"], r["second_ratio"], r["scale_error"] or float("nan"), r["rank_score"]
-            )
+            confidence_features(r["inliers"], r["inlier_ratio"], r["second_ratio"], r["scale_error"] or float("nan"))
             for r in usable
         ]
     )
@@ -169,8 +162,8 @@ def fit(rows: list[dict]) -> None:
     wh, bh = fit_logistic(x[half], ~wrong[half], l2=1.0)
     bh2 = conservative_intercept(x[half & checks_ok], wrong[half & checks_ok], wh, bh)
     print(report("held-out half (fit on the other half)", wh, bh2, ~half & checks_ok))
-    print("COEFFICIENTS =", tuple(round(float(v), 3) for v in w), " # ", FEATURE_NAMES)
-    print("INTERCEPT =", round(float(b2), 3), f" (unadjusted {b:.3f})")
+    print(f'MODELS["{matcher_type}"] = ({tuple(round(float(v), 3) for v in w)}, {round(float(b2), 3)})', FEATURE_NAMES)
+    print(f"(intercept before the conservative shift: {b:.3f})")
 
 
 def main() -> int:
@@ -191,7 +184,9 @@ def main() -> int:
             rows += [json.loads(line) for line in saved.read_text().splitlines() if line.strip()]
     else:
         rows = collect(args.extractor, args.views, args.seed)
-    fit(rows)
+    from wildnav.features import resolve_conf
+
+    fit(rows, resolve_conf(args.extractor)["matcher"]["type"])
     return 0
 
 

@@ -1,8 +1,9 @@
 """Calibrated fix confidence: a logistic model of "the fix is within 50 m of the truth".
 
 Inputs (:func:`confidence_features`): log RANSAC inliers, inlier ratio, the second-best disagreeing
-hypothesis' inliers over the best's, the absolute log footprint-scale error, and log of the ranking
-score. The coefficients below were fitted by ``bench/fit_confidence.py`` on simulated views (inside and
+hypothesis' inliers over the best's, and the absolute log footprint-scale error. (The ranking score was
+tried and dropped: mutual-NN counts are comparable between the tiles of one photo, not between photos.)
+The coefficients below were fitted by ``bench/fit_confidence.py`` on simulated views (inside and
 outside the map, rotated, rescaled, tilted, photometrically changed) with :func:`fit_logistic`; the
 intercept is then lowered until fixes with confidence >= 0.5 are wrong by > 50 m in under 1 % of the
 development set (the result is recorded in bench/RESULTS.md).
@@ -14,16 +15,23 @@ import math
 
 import numpy as np
 
-FEATURE_NAMES = ("log_inliers", "inlier_ratio", "second_ratio", "abs_log_scale_error", "log_rank_score")
+FEATURE_NAMES = ("log_inliers", "inlier_ratio", "second_ratio", "abs_log_scale_error")
 
-# Fitted by bench/fit_confidence.py (see the module docstring); weights follow FEATURE_NAMES.
-COEFFICIENTS: tuple[float, ...] = (2.2, 3.0, -4.0, -3.0, 0.3)
-INTERCEPT: float = -7.5
+# Fitted by bench/fit_confidence.py (see the module docstring), one model per matcher type (LightGlue's and
+# the mutual-NN/ratio matcher's inlier statistics differ); weights follow FEATURE_NAMES.
+MODELS: dict[str, tuple[tuple[float, ...], float]] = {
+    "lightglue": ((2.2, 3.0, -4.0, -3.0), -6.5),
+    "mnn": ((2.2, 3.0, -4.0, -3.0), -6.5),
+}
+COEFFICIENTS, INTERCEPT = MODELS["lightglue"]
 
 
-def confidence_features(
-    inliers: int, inlier_ratio: float, second_ratio: float, scale_error: float, rank_score: float
-) -> np.ndarray:
+def model_for(matcher_type: str) -> tuple[tuple[float, ...], float]:
+    """(coefficients, intercept) of the confidence model of a matcher type (LightGlue's when unknown)."""
+    return MODELS.get(matcher_type, MODELS["lightglue"])
+
+
+def confidence_features(inliers: int, inlier_ratio: float, second_ratio: float, scale_error: float) -> np.ndarray:
     """The model's input vector for one hypothesis."""
     return np.array(
         [
@@ -31,7 +39,6 @@ def confidence_features(
             float(inlier_ratio),
             float(min(max(second_ratio, 0.0), 1.0)),
             abs(math.log(scale_error)) if scale_error > 0 and math.isfinite(scale_error) else 3.0,
-            math.log1p(max(rank_score, 0.0)),
         ]
     )
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from wildnav.acceptance import AcceptanceConfig, check_geometry, footprint_scale, project
 from wildnav.camera import CameraModel, CameraPose, footprint, nadir_pixel
-from wildnav.confidence import confidence, confidence_features
+from wildnav.confidence import confidence, confidence_features, model_for
 from wildnav.errors import ImageReadError, InvalidInputError, MapFormatError
 from wildnav.features.base import Features
 from wildnav.geo import GEOD, from_lonlat, pixel_to_lonlat
@@ -285,6 +285,7 @@ class Localizer:
         self.rotation_invariant = bool(getattr(self.extractor, "conf", {}).get("rotation_invariant", False)) or str(
             self.extractor.name
         ).startswith("sift")
+        self.matcher_type = str(getattr(self.extractor, "conf", {}).get("matcher", {}).get("type", "lightglue"))
         self.ranker: Callable[[Features, Sequence[str]], list[TileScore]] = self._rank
         log.info("map %s: %d tiles, caches loaded in %.2f s", map_dir, len(self.tiles), self.load_time_s)
 
@@ -544,7 +545,9 @@ class Localizer:
             hh, ww = best.view.image.shape[:2]
             scale_err = footprint_scale(best.h, ww, hh) / best.view.expected_scale
         ratio = best.inliers / best.matches if best.matches else 0.0
-        conf = confidence(confidence_features(best.inliers, ratio, second_ratio, scale_err, best.rank_score))
+        coefs, intercept = model_for(self.matcher_type)
+        feats = confidence_features(best.inliers, ratio, second_ratio, scale_err)
+        conf = confidence(feats, coefs, intercept)
         reason = best.reason
         if reason is None and second_ratio > cfg.acceptance.max_second_ratio:
             reason = "ambiguous"

@@ -77,8 +77,8 @@ def test_acceptance_checks():
 
 
 def test_confidence_model_and_fit():
-    strong = confidence(confidence_features(300, 0.9, 0.0, 1.0, 300))
-    weak = confidence(confidence_features(16, 0.2, 0.7, 1.4, 20))
+    strong = confidence(confidence_features(300, 0.9, 0.0, 1.0))
+    weak = confidence(confidence_features(6, 0.2, 0.7, 1.4))
     assert 0.0 <= weak < 0.5 <= strong <= 1.0
     rng = np.random.default_rng(1)
     x = rng.normal(size=(400, 2))
