@@ -31,7 +31,7 @@ from tilegen.providers import Provider, load_providers
 from tilegen.render import render_raster
 from tilegen.sources import SourceSpec, native_ground_gsd, parse_source, raster_bounds_in
 from tilegen.tiffio import write_tile_tiff
-from tilegen.xyz import output_tile_xyz, render_remote
+from tilegen.xyz import expand_env, output_tile_xyz, render_remote
 from wildnav.atomic import is_partial, write_text_atomic
 from wildnav.errors import InvalidInputError, MapMismatchError, SourceError, WildnavError
 from wildnav.geo import LngLatBbox, utm_crs_for, validate_bbox, xyz_ground_gsd, zoom_for_gsd
@@ -230,6 +230,8 @@ def plan_build(
     )
     rasters = [s for s in specs if s.kind == "raster"]
     remote = [s for s in specs if s.is_remote]
+    for s in remote:
+        expand_env(s.url)  # a missing {env:NAME} variable is an error now, not at the first request
     from_rasters = bbox is None
     if bbox is None:
         if remote:

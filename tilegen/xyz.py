@@ -8,6 +8,8 @@ output grid with an alpha band, so holes stay masked.
 from __future__ import annotations
 
 import math
+import os
+import re
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from typing import Any
@@ -22,17 +24,34 @@ from rasterio.warp import reproject, transform_bounds
 from tilegen.http import FetchConfig, Fetched, TileClient
 from tilegen.render import RESAMPLING
 from tilegen.sources import SourceSpec
+from wildnav.errors import InvalidInputError
 
 MAX_LAT = 85.0511287798066
 WEB_MERCATOR = CRS.from_epsg(3857)
 
 
+_ENV_TOKEN = re.compile(r"\{env:([A-Za-z_][A-Za-z0-9_]*)\}")
+
+
+def expand_env(url: str) -> str:
+    """Replace ``{env:NAME}`` by the environment variable NAME (API keys stay out of files and manifests)."""
+
+    def sub(m: re.Match[str]) -> str:
+        value = os.environ.get(m.group(1))
+        if value is None:
+            raise InvalidInputError(f"the source URL needs the environment variable {m.group(1)}, which is not set")
+        return value
+
+    return _ENV_TOKEN.sub(sub, url)
+
+
 def tile_url(spec: SourceSpec, z: int, x: int, y: int) -> str:
     """The request URL of source tile ``z/x/y`` (XYZ row order) for ``spec``."""
+    base = expand_env(spec.url)
     if spec.kind == "wms":
-        return wms_url(spec.url, mercantile.xy_bounds(x, y, z))
+        return wms_url(base, mercantile.xy_bounds(x, y, z))
     y_tms = (1 << z) - 1 - y
-    url = spec.url.replace("{z}", str(z)).replace("{x}", str(x)).replace("{-y}", str(y_tms))
+    url = base.replace("{z}", str(z)).replace("{x}", str(x)).replace("{-y}", str(y_tms))
     return url.replace("{y}", str(y_tms if spec.tms else y))
 
 

@@ -103,3 +103,16 @@ def test_tile_url_templates() -> None:
     assert tile_url(s, 3, 1, 2) == "http://h/3/1/5.png"
     s = SourceSpec(kind="xyz", text="", url="http://h/tile/{z}/{y}/{x}")
     assert tile_url(s, 3, 1, 2) == "http://h/tile/3/2/1"
+
+
+def test_env_token_in_url(monkeypatch) -> None:
+    import pytest
+
+    from wildnav.errors import InvalidInputError
+
+    s = SourceSpec(kind="xyz", text="", url="http://h/{z}/{x}/{y}.png?key={env:TILEGEN_TEST_KEY}")
+    monkeypatch.setenv("TILEGEN_TEST_KEY", "s3cret")
+    assert tile_url(s, 3, 1, 2) == "http://h/3/1/2.png?key=s3cret"
+    monkeypatch.delenv("TILEGEN_TEST_KEY")
+    with pytest.raises(InvalidInputError, match="TILEGEN_TEST_KEY"):
+        tile_url(s, 3, 1, 2)
