@@ -149,19 +149,26 @@ def _handler(ts: TileServer) -> type[BaseHTTPRequestHandler]:
             self.send_header("Content-Length", str(len(body) if length is None else length))
             for k, v in (headers or {}).items():
                 self.send_header(k, v)
+            self._leave()  # before the client can have the whole response (and start its next request)
             self.end_headers()
             if body:
                 self.wfile.write(body)
+
+        def _leave(self) -> None:
+            if getattr(self, "_counted", False):
+                self._counted = False
+                with ts.lock:
+                    ts.in_flight -= 1
 
         def do_GET(self) -> None:
             with ts.lock:
                 ts.in_flight += 1
                 ts.max_in_flight = max(ts.max_in_flight, ts.in_flight)
+            self._counted = True
             try:
                 self._serve()
             finally:
-                with ts.lock:
-                    ts.in_flight -= 1
+                self._leave()
 
         def _serve(self) -> None:
             parts = self.path.split("?")[0].strip("/").split("/")
