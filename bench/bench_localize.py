@@ -96,6 +96,7 @@ def main() -> int:
     ap.add_argument("--photos", type=int, default=8)
     ap.add_argument("--baseline", type=int, default=1, help="photos measured with the original algorithm")
     ap.add_argument("--growth", type=int, default=3, help="photos used for the growth-with-tiles table (0: none)")
+    ap.add_argument("--baseline-tiles", type=int, default=0, help="measure the baseline on this many tiles (0: all)")
     ap.add_argument("--tag", default="all", help="suffix of the results file (runs in parallel)")
     args = ap.parse_args()
 
@@ -149,23 +150,44 @@ def main() -> int:
     ]
 
     if args.baseline > 0:
-        base = BaselineLocalizer(loc)
-        b_times, o_times, b_err, b_cpu = [], [], [], []
+        from wildnav.geo import from_lonlat as _fl
+
+        b_times, o_times, b_err, b_cpu, o_cpu = [], [], [], [], []
+        n_all = len(loc.tiles)
         for path, truth in photos[: args.baseline]:
+            subset = None
+            if 0 < args.baseline_tiles < n_all:  # the truth's tile and its nearest neighbours
+                x, y = _fl(loc.manifest.crs, truth[0], truth[1])
+
+                def dist(tid: str, x: float = float(x), y: float = float(y)) -> float:
+                    left, bottom, right, top = loc.tiles[tid].bounds()
+                    return ((left + right) / 2 - x) ** 2 + ((bottom + top) / 2 - y) ** 2
+
+                subset = sorted(loc.tiles, key=dist)[: args.baseline_tiles]
+            base = BaselineLocalizer(loc, subset)
             c0 = time.process_time()
             rb = base.localize(path)
-            b_cpu.append(time.process_time() - c0)
+            scale = n_all / rb.extra["tiles_processed"]  # the baseline's cost is per tile: extrapolate
+            rb.time_s *= scale
+            b_cpu.append((time.process_time() - c0) * scale)
             b_times.append(rb.time_s)
+            c0 = time.process_time()
             o_times.append(localize_file(loc, path).time_s)
+            o_cpu.append(time.process_time() - c0)
             eb = err(rb, truth)
             b_err.append(eb)
             print(f"  baseline {path.name}: {rb.status} err={eb} {rb.time_s:.1f} s", flush=True)
         speed = statistics.median(b_times) / statistics.median(o_times)
         rows += [
-            (f"baseline: median s/photo ({len(b_times)} photos)", f"{statistics.median(b_times):.1f}"),
+            (
+                f"baseline: median s/photo ({len(b_times)} photos; measured on {args.baseline_tiles or n_all} "
+                f"tiles, x {n_all / (args.baseline_tiles or n_all):.1f} for {n_all})",
+                f"{statistics.median(b_times):.1f}",
+            ),
             ("baseline: median CPU s/photo", f"{statistics.median(b_cpu):.1f}"),
             ("ours on the same photos, median s", f"{statistics.median(o_times):.2f}"),
-            ("speed-up (median baseline / median ours)", f"{speed:.0f}x"),
+            ("speed-up (median baseline / median ours), wall", f"{speed:.0f}x"),
+            ("speed-up, CPU seconds", f"{statistics.median(b_cpu) / statistics.median(o_cpu):.0f}x"),
             ("baseline errors, m", ", ".join("-" if e is None else f"{e:.1f}" for e in b_err)),
         ]
 

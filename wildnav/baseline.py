@@ -30,9 +30,11 @@ log = logging.getLogger(__name__)
 class BaselineLocalizer:
     """The per-photo, per-tile re-extraction loop of the original wildnav (Gurgu et al. 2022)."""
 
-    def __init__(self, localizer: Localizer) -> None:
+    def __init__(self, localizer: Localizer, tiles: list[str] | None = None) -> None:
+        """``tiles``: only these tile ids (a benchmark measuring the per-tile cost on a subset); default all."""
         # reuse the localizer's map, extractor and view preparation; never its caches
         self.loc = localizer
+        self.tile_ids = tiles
         self.extractor = localizer.extractor
         self.matcher = localizer.matcher
 
@@ -53,7 +55,8 @@ class BaselineLocalizer:
         view = views[0]
         photo = self.loc.extract_view(view)
         best: tuple[int, Any, Any, Any] | None = None
-        for tile in self.loc.manifest.tiles:
+        tiles = [t for t in self.loc.manifest.tiles if self.tile_ids is None or t.id in self.tile_ids]
+        for tile in tiles:
             rgb, valid = read_tile_image(self.loc.folder, tile)
             feats = self.extractor.extract(rgb, mask=None if valid.all() else valid)
             m = self.matcher.match(photo, feats)
@@ -84,4 +87,5 @@ class BaselineLocalizer:
             res.guess_longitude, res.guess_latitude = res.longitude, res.latitude
             res.confidence = 1.0
         res.time_s = time.perf_counter() - t0
+        res.extra["tiles_processed"] = len(tiles)
         return res

@@ -20,8 +20,10 @@ FEATURE_NAMES = ("log_inliers", "inlier_ratio", "second_ratio", "abs_log_scale_e
 # Fitted by bench/fit_confidence.py (see the module docstring), one model per matcher type (LightGlue's and
 # the mutual-NN/ratio matcher's inlier statistics differ); weights follow FEATURE_NAMES.
 MODELS: dict[str, tuple[tuple[float, ...], float]] = {
-    "lightglue": ((2.2, 3.0, -4.0, -3.0), -6.5),
-    "mnn": ((2.2, 3.0, -4.0, -3.0), -6.5),
+    # ALIKED + LightGlue, 54 dev views (seeds 5, 6): 25 pass the checks, all confident, 0 wrong by > 50 m
+    "lightglue": ((1.426, 1.058, -0.517, -0.545), -3.585),
+    # SIFT + mutual NN, 150 dev views (seed 7): 88 pass the checks, all confident, 0 wrong by > 50 m
+    "mnn": ((1.798, 0.341, -0.452, -1.049), -3.136),
 }
 COEFFICIENTS, INTERCEPT = MODELS["lightglue"]
 

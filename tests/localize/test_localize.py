@@ -198,3 +198,16 @@ def test_real_orthophoto_in_a_national_grid(shared_rasters, tmp_path_factory):
         tlon, tlat = truth_lonlat(raster, pose)
         assert r.is_fix, r
         assert distance_m(r.longitude, r.latitude, tlon, tlat) <= 2 * 0.5
+
+
+def test_baseline_reextracts_every_tile_and_agrees(sift_localizer: Localizer, raster: Raster):
+    from wildnav.baseline import BaselineLocalizer
+
+    pose = pose_at(raster, 0.3, 0.45, 100.0, 60.0)
+    img = render_view(raster, CAM, pose)
+    base = BaselineLocalizer(sift_localizer).localize(img, meta_for(pose))
+    ours = sift_localizer.localize(img, meta_for(pose))
+    lon, lat = truth_lonlat(raster, pose)
+    assert base.is_fix and ours.is_fix
+    assert base.extra["tiles_processed"] == len(sift_localizer.tiles)
+    assert distance_m(base.longitude, base.latitude, lon, lat) <= 2 * GSD
