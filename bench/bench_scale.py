@@ -328,6 +328,13 @@ def track_filter(rows: list[dict[str, Any]]) -> list[bool]:
 
 
 def peak_rss_mb() -> float:
+    """This process's peak RSS: VmHWM (Linux; ru_maxrss would carry over the parent's peak across fork+exec)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
@@ -360,6 +367,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
     ap.add_argument("--memory-probe", metavar="MAP", help=argparse.SUPPRESS)
+    ap.add_argument("--memory-only", action="store_true",
+                    help="re-measure only the memory of the last run (bench/out/scale/scale_results.json)")
     args = ap.parse_args()
     os.environ["WILDNAV_NUM_THREADS"] = str(args.threads)
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
@@ -372,6 +381,13 @@ def main() -> None:
     set_threads(args.threads)
     if args.memory_probe:
         memory_probe(Path(args.memory_probe))
+        return
+    if args.memory_only:
+        saved = json.loads((OUT / "scale_results.json").read_text())
+        table = saved["table"]
+        table.update({f"mem_{k}": v for k, v in measure_memory(OUT / "map1000", args.threads).items()})
+        (OUT / "scale_results.json").write_text(json.dumps({**saved, "table": table}, indent=1, default=str))
+        finish(table, args.no_record)
         return
     real, big = build_all()
     world = OUT / "world_map40.tif"
@@ -419,11 +435,13 @@ def main() -> None:
     rank_times: dict[str, list[float]] = {"40": [], "1000": []}
     exhaustive: dict[str, list[float]] = {"40": [], "1000": []}
     n_recall = 0
+    featureless = 0
     for name, image, meta, truth, _t, _pose in view_photos + [(*p, None) for p in photos]:
         cache.current = name
         view = loc1000.plan_views(image, meta)[0]
         feats = loc1000.extract_view(view)
         true_tiles = _tiles_containing(big_manifest, *truth)
+        featureless += len(feats) < 8
         for label, rk in (("40", rk40), ("1000", rk1000)):
             t0 = time.perf_counter()
             ranked = rk.index.rank(feats, top_k=10)
@@ -443,6 +461,7 @@ def main() -> None:
         n_recall += 1
         log.info("recall view %s: true %s, ranked %s", name, sorted(true_tiles), ids[:3])
     table["recall_views"] = n_recall
+    table["recall_featureless"] = featureless
     for k, v in hits.items():
         table[f"recall_top{k}"] = v / n_recall
     for k, v in hits_exact.items():
@@ -498,21 +517,29 @@ def main() -> None:
     table["sigma_within_2"] = float(np.mean([r["err"] <= 2 * r["sigma"] for r in fixes])) if fixes else float("nan")
     table["sigma_median_m"] = _median([r["sigma"] for r in fixes])
     # ---- memory: a fresh process with the 1,000-tile map at flight time ----
-    out = subprocess.run([sys.executable, __file__, "--memory-probe", str(big.root),
-                          "--threads", str(args.threads)], capture_output=True, text=True, check=False)
-    try:
-        mem = json.loads(out.stdout.strip().splitlines()[-1])
-    except (IndexError, json.JSONDecodeError):
-        mem = {"peak_rss_mb": float("nan")}
-        log.warning("memory probe failed: %s", out.stderr[-2000:])
-    table.update({f"mem_{k}": v for k, v in mem.items()})
+    table.update({f"mem_{k}": v for k, v in measure_memory(big.root, args.threads).items()})
     table["load_avg_end"] = os.getloadavg()[0]
     (OUT / "scale_results.json").write_text(json.dumps({"table": table, "runs": runs}, indent=1, default=str))
+    finish(table, args.no_record)
+
+
+def measure_memory(map_dir: Path, threads: int) -> dict[str, Any]:
+    """Run the memory probe in a fresh process."""
+    out = subprocess.run([sys.executable, __file__, "--memory-probe", str(map_dir), "--threads", str(threads)],
+                         capture_output=True, text=True, check=False)
+    try:
+        return json.loads(out.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        log.warning("memory probe failed: %s", out.stderr[-2000:])
+        return {"peak_rss_mb": float("nan")}
+
+
+def finish(table: dict[str, Any], no_record: bool) -> None:
     text = format_table(table)
     print(text)
-    note = map_note(len(real.load().tiles), len(MapFolder(OUT / "pool").load().tiles), len(big.load().tiles))
+    note = map_note(table["tiles_40"], len(MapFolder(OUT / "pool").load().tiles), table["tiles_1000"])
     print(note)
-    if not args.no_record:
+    if not no_record:
         record(text, note)
 
 
@@ -535,7 +562,8 @@ def format_table(t: dict[str, Any]) -> str:
         f"{t['rank_s_1000'] * 1000:.0f} ms | | |",
         f"| exhaustive mutual-NN ranking over every tile (issue 4), for comparison (real / big map) | "
         f"{t['exhaustive_rank_s_40']:.2f} s / {t['exhaustive_rank_s_1000']:.2f} s | | |",
-        f"| recall of the true tile, big map, index top-1 / top-3 / top-10 ({t['recall_views']} views) | "
+        f"| recall of the true tile, big map, index top-1 / top-3 / top-10 ({t['recall_views']} views, "
+        f"{t.get('recall_featureless', 'n/a')} of them with < 8 keypoints) | "
         f"{t['recall_top1']:.1%} / {t['recall_top3']:.1%} / {t['recall_top10']:.1%} | top-10 >= 95 % | "
         f"{ok(t['recall_top10'] >= 0.95)} |",
         f"| recall after exact re-ranking of the top-10, top-1 / top-3 (top-3 go to LightGlue) | "
