@@ -21,13 +21,14 @@ runner = CliRunner()
 
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory, raster: Raster) -> tuple[Path, Path, dict[str, tuple[float, float]]]:
-    """Four photos (three over the map, one outside it) with EXIF time and DJI XMP, a corrupt file, a truth CSV."""
+    """Four photos (three over the map, one outside it; 30 s apart, plausible speeds) with EXIF time and DJI XMP,
+    a corrupt file, a truth CSV."""
     folder = tmp_path_factory.mktemp("flight")
     poses = {
-        "p3.jpg": (0.22, 0.40, 100.0, 20.0, "2024:05:01 10:00:03"),
-        "p1.jpg": (0.30, 0.55, 90.0, 300.0, "2024:05:01 10:00:01"),
-        "p2.jpg": (0.40, 0.45, 110.0, 150.0, "2024:05:01 10:00:02"),
-        "p4.jpg": (0.88, 0.50, 100.0, 90.0, "2024:05:01 10:00:04"),
+        "p3.jpg": (0.22, 0.40, 100.0, 20.0, "2024:05:01 10:01:00"),
+        "p1.jpg": (0.30, 0.55, 90.0, 300.0, "2024:05:01 10:00:00"),
+        "p2.jpg": (0.40, 0.45, 110.0, 150.0, "2024:05:01 10:00:30"),
+        "p4.jpg": (0.88, 0.50, 100.0, 90.0, "2024:05:01 10:01:30"),
     }
     truth: dict[str, tuple[float, float]] = {}
     for name, (fx, fy, alt, heading, when) in poses.items():
