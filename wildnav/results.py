@@ -33,6 +33,10 @@ RESULT_COLUMNS = (
     "true_latitude",
     "true_longitude",
     "time_s",
+    # issue 6 (appended; the columns above keep their order)
+    "speed_mps",
+    "course_deg",
+    "sigma_m",
 )
 # The original wildnav's results/calculated_coordinates.csv header.
 WILDNAV_COLUMNS = (
@@ -140,6 +144,9 @@ def result_row(r: LocalizationResult) -> list[str]:
         _f(r.true_latitude, 8),
         _f(r.true_longitude, 8),
         _f(r.time_s, 3),
+        _f(r.extra.get("speed_mps"), 2),
+        _f(r.extra.get("course_deg"), 1),
+        _f(r.extra.get("sigma_m"), 2),
     ]
 
 

@@ -16,19 +16,6 @@ from wildnav.mapfolder import load_map
 from wildnav.prior import SearchDisc, tiles_in_disc
 
 
-@pytest.fixture(scope="module")
-def sift_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from wildnav.world import generate_world
-
-    root = tmp_path_factory.mktemp("scale_cli")
-    world = generate_world(root / "world.tif", size_px=(1100, 900), gsd_m=0.5, seed=4, overviews=False)
-    out = root / "map"
-    res = CliRunner().invoke(tilegen_app, ["-q", "build", "--source", str(world), "--out", str(out),
-                                           "--tile-size", "320x240", "--features", "sift", "--workers", "1"])
-    assert res.exit_code == 0, res.output
-    return out
-
-
 def test_tilegen_index_builds_then_is_up_to_date_then_rebuilds_stale(sift_map: Path):
     folder, manifest = load_map(sift_map)
     faiss_path, meta_path = index_paths(folder, "sift")

@@ -20,7 +20,7 @@ def run(
     ctx: typer.Context,
     map_dir: Path = typer.Option(..., "--map", help="Map folder (made by `tilegen build`)."),
     photos: list[Path] = typer.Option(
-        ..., "--photos", help="Photo files or folders (JPEG/MPO, PNG, TIFF): --photos A B C or repeated."
+        [], "--photos", help="Photo files or folders (JPEG/MPO, PNG, TIFF): --photos A B C or repeated."
     ),
     out: Path = typer.Option(..., "--out", help="Results CSV (written atomically, updated after every photo)."),
     extractor: str = typer.Option("aliked", "--extractor", help="Feature configuration of the map's caches."),
@@ -39,9 +39,20 @@ def run(
     top_k: int = typer.Option(3, "--top-k", help="Tiles passed to the full matcher per photo."),
     threads: int | None = typer.Option(None, "--threads", help="CPU threads for torch/OpenCV."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    follow: Path | None = typer.Option(None, "--follow", help="Localize photos as a camera writes them into this "
+                                       "folder (taken once complete), printing one line per photo."),
+    follow_timeout: float | None = typer.Option(None, "--follow-timeout", help="With --follow: stop after this many "
+                                                "seconds without a new photo (default: until Ctrl-C)."),
+    use_index: bool | None = typer.Option(None, "--index/--no-index", help="Cold-start ranking through the map's "
+                                          "tile index (`tilegen index`; --index builds it when missing or stale). "
+                                          "Default: use it when the map has an up-to-date one."),
+    track: bool | None = typer.Option(None, "--track/--no-track", help="The photos are a flight (capture times): "
+                                      "search near the last fix and reject fixes the constant-velocity track rules "
+                                      "out. Default: on with --follow, off otherwise."),
+    max_speed: float = typer.Option(25.0, "--max-speed", help="Maximum ground speed in m/s (search disc, track)."),
 ) -> None:
     """Localize drone photos against a map's cached features; write one CSV row per photo and a summary."""
-    from wildnav.localize import Localizer, Prior, localize_file
+    from wildnav.localize import Prior, localize_file
     from wildnav.photos import find_photos, order_by_capture_time
     from wildnav.results import (
         FORMATS,
@@ -64,19 +75,39 @@ def run(
         raise InvalidInputError(f"--min-confidence must be in [0, 1], got {min_confidence}")
     search = Prior.parse(prior) if prior else None
     truth_table = read_truth(truth) if truth else {}
-    paths = order_by_capture_time(find_photos([*photos, *(Path(a) for a in extra)]))
-    if not paths:
+    given = [*photos, *(Path(a) for a in extra)]
+    paths = order_by_capture_time(find_photos(given)) if given or follow is None else []
+    if follow is not None and not follow.is_dir():
+        raise InvalidInputError(f"--follow {follow}: not a folder")
+    if not paths and follow is None:
         raise InvalidInputError("no photos found (JPEG, MPO, PNG or TIFF files or folders of them)")
     if threads is not None:
         from wildnav.features import configure_threads
 
         configure_threads(threads)
-    localizer = Localizer(map_dir, extractor, device, min_confidence=min_confidence, top_k=top_k)
+    from wildnav.follow import follow_folder, photo_line
+    from wildnav.index import indexed_localizer
+    from wildnav.prior import SearchDisc
+    from wildnav.tracking import FlightTracker, capture_seconds, prior_disc
+
+    localizer, ranking_note = indexed_localizer(
+        map_dir, extractor, device, use_index, min_confidence=min_confidence, top_k=top_k
+    )
     typer.echo(
         f"map {localizer.manifest.name}: {len(localizer.tiles)} tiles ({extractor} caches loaded in "
-        f"{localizer.load_time_s:.2f} s); {len(paths)} photos",
+        f"{localizer.load_time_s:.2f} s); {len(paths)} photos" + (f", following {follow}" if follow else ""),
         err=True,
     )
+    typer.echo(ranking_note, err=True)
+    track = follow is not None if track is None else track
+    tracker = FlightTracker(
+        localizer.manifest.gsd_m, track=track, max_speed_mps=max_speed,
+        prior=SearchDisc(search.latitude, search.longitude, search.radius_m) if search else None,
+    )  # fmt: skip
+    stream = follow_folder(follow, idle_timeout_s=follow_timeout) if follow is not None else paths
+    if follow is not None:
+        progress = False  # one line per photo instead
+    done_paths = []
     results = []
     missing_truth = []
     bar = None
@@ -85,8 +116,12 @@ def run(
 
         bar = tqdm(total=len(paths), unit="photo", desc="localizing")
     try:
-        for path in paths:
-            result = localize_file(localizer, path, heading_offset_deg=heading_offset, prior=search)
+        for path in stream:
+            t = capture_seconds(path) if track else None
+            result = localize_file(localizer, path, heading_offset_deg=heading_offset,
+                                   prior=prior_disc(tracker, t, search) if track else search)
+            tracker.process(result, t)
+            done_paths.append(path)
             meta_truth = None
             lat, lon = result.extra.get("exif_latitude"), result.extra.get("exif_longitude")
             if lat is not None and lon is not None:
@@ -99,9 +134,15 @@ def run(
                 typer.echo(f"warning: {result.message}", err=True)
             results.append(result)
             write_results_csv(out, results, fmt, corrected=bool(heading_offset))
+            if follow is not None:
+                typer.echo(photo_line(result))
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix_str(f"{path.name}: {result.status}")
+    except KeyboardInterrupt:
+        if follow is None:
+            raise
+        typer.echo("stopped following (Ctrl-C)", err=True)
     finally:
         if bar is not None:
             bar.close()
@@ -115,7 +156,7 @@ def run(
     if plots:
         from wildnav.plots import make_plots
 
-        written = make_plots(plots, results, localizer, paths)
+        written = make_plots(plots, results, localizer, done_paths)
         typer.echo(f"wrote {len(written)} figure(s) to {plots}", err=True)
     for line in summarize(results).lines():
         typer.echo(line)
