@@ -343,7 +343,7 @@ def record(text: str, note: str) -> None:
     """Replace the "accuracy" section of bench/RESULTS.md (created when missing)."""
     path = ROOT / "bench" / "RESULTS.md"
     head = "## accuracy"
-    body = f"{head}\n\n{note}\n\n{text}\n"
+    body = f"{head}\n\n{note}\n\n{text}\n\n"
     old = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmark results\n"
     if head in old:
         start = old.index(head)
