@@ -76,6 +76,7 @@ class LocalizerConfig:
     rank_min_similarity: float = 0.5
     coarse_window: bool = True  # full matcher only on the tile keypoints near the photo (ranking.coarse_window)
     coarse_window_min_keypoints: int = 600  # ... for tiles with more cached keypoints than this
+    match_tile_keypoints: int = 0  # cap on the tile keypoints given to the full matcher (strongest first; 0: all)
     gsd_factor: float = 1.0  # working photo GSD = tile-feature GSD x gsd_factor (see Localizer.feature_gsd_m)
     max_work_side: int = 1024  # cap on the working photo's long side (px)
     unknown_scale_fractions: tuple[float, ...] = (0.35, 0.7)  # working long side / tile long side
@@ -419,7 +420,11 @@ class Localizer:
             )
             if keep is not None and not keep.all():
                 sub = np.flatnonzero(keep)
-                f1 = Features(f1.keypoints[sub], f1.scores[sub], f1.descriptors[sub], f1.image_size)
+        cap = self.config.match_tile_keypoints
+        if cap and (len(f1) if sub is None else len(sub)) > cap:  # the strongest ones (features are score-sorted)
+            sub = (np.arange(len(f1)) if sub is None else sub)[:cap]
+        if sub is not None:
+            f1 = Features(f1.keypoints[sub], f1.scores[sub], f1.descriptors[sub], f1.image_size)
         m = self.matcher.match(f0, f1)
         hyp.matches = len(m)
         if len(m) < 4:
