@@ -499,7 +499,7 @@ def main() -> None:
     irng = np.random.default_rng(5)
     injected = 0
     for i, r in enumerate(inj):
-        if r["status"] == "fix" and i > 0 and i % 5 == 0:  # every 5th fix replaced by a confident wrong one
+        if r["status"] == "fix" and i > 0 and i % 4 == 0:  # every 4th fix replaced by a confident wrong one
             from wildnav.geo import GEOD
 
             lon, lat, _ = GEOD.fwd(r["lon"], r["lat"], irng.uniform(0, 360), irng.uniform(80, 1500))
