@@ -542,6 +542,9 @@ def indexed_localizer(
     lazy = LazyTileFeatures(folder, manifest, ext)
     loc = Localizer(map_dir, ext, device, tile_features=lazy, **conf)
     cfg = loc.config
+    similarity = getattr(loc, "rank_min_similarity", None)  # the localizer's resolved floor, when it has one
+    if similarity is None:
+        similarity = cfg.rank_min_similarity if cfg.rank_min_similarity is not None else 0.5
     loc.ranker = IndexRanker(index, lazy, shortlist=max(10, cfg.top_k), max_tile_keypoints=cfg.rank_tile_keypoints,
-                             max_photo_keypoints=cfg.rank_photo_keypoints, min_similarity=cfg.rank_min_similarity)
+                             max_photo_keypoints=cfg.rank_photo_keypoints, min_similarity=float(similarity))
     return loc, note
