@@ -264,20 +264,10 @@ def report(rows: list[Row], grids: dict[str, tuple[int, int]], load: tuple[float
 
 def record(text: str) -> None:
     """Replace the "cluster" section of bench/RESULTS.md (created when missing)."""
-    from wildnav.atomic import write_text_atomic
+    from bench.results_md import record_section
 
-    path = Path(__file__).resolve().parent / "RESULTS.md"
-    head = "## cluster"
     when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    body = f"{head}\n\n`.venv/bin/python bench/bench_cluster.py` ({when})\n\n{text}\n"
-    old = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmark results\n"
-    if head in old:
-        start = old.index(head)
-        nxt = old.find("\n## ", start + len(head))
-        new = old[:start] + body + (old[nxt + 1 :] if nxt >= 0 else "")
-    else:
-        new = old.rstrip("\n") + "\n\n" + body
-    write_text_atomic(path, new)
+    record_section("cluster", f"`.venv/bin/python bench/bench_cluster.py` ({when})\n\n{text}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -160,20 +160,10 @@ NOTE = (
 
 def record(text: str) -> None:
     """Replace the "features" section of bench/RESULTS.md (created when missing)."""
-    path = ROOT / "bench" / "RESULTS.md"
-    head = "## features"
-    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    body = f"{head}\n\n`.venv/bin/python bench/bench_features.py` ({when})\n\n{text}\n\n{NOTE}\n"
-    old = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmark results\n"
-    if head in old:
-        start = old.index(head)
-        nxt = old.find("\n## ", start + len(head))
-        new = old[:start] + body + (old[nxt + 1 :] if nxt >= 0 else "")
-    else:
-        new = old.rstrip("\n") + "\n\n" + body
-    from wildnav.atomic import write_text_atomic
+    from bench.results_md import record_section
 
-    write_text_atomic(path, new)
+    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    record_section("features", f"`.venv/bin/python bench/bench_features.py` ({when})\n\n{text}\n\n{NOTE}")
 
 
 def main(argv: list[str] | None = None) -> int:

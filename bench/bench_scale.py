@@ -602,19 +602,9 @@ def format_table(t: dict[str, Any]) -> str:
 
 def record(text: str, note: str) -> None:
     """Replace the "scale" section of bench/RESULTS.md (created when missing)."""
-    path = Path(__file__).resolve().parent / "RESULTS.md"
-    head = "## scale"
-    body = f"{head}\n\n{note}\n\n{text}\n"
-    old = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmark results\n"
-    if head in old:
-        start = old.index(head)
-        nxt = old.find("\n## ", start + len(head))
-        new = old[:start] + body + (old[nxt + 1 :] if nxt >= 0 else "")
-    else:
-        new = old.rstrip("\n") + "\n\n" + body
-    from wildnav.atomic import write_text_atomic
+    from bench.results_md import record_section
 
-    write_text_atomic(path, new)
+    record_section("scale", f"{note}\n\n{text}")
 
 
 def map_note(n_real: int, n_pool: int, n_big: int) -> str:
