@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, replace
@@ -28,6 +29,11 @@ from typing import Any
 
 import cv2
 import numpy as np
+
+# OpenMP threads that sleep instead of spinning while they wait: on a shared or loaded CPU, spinning made every
+# torch call (ALIKED, LightGlue) take 2-3x the CPU time and wall time (bench/RESULTS.md "localize"). Only
+# effective when set before torch is first imported; an explicit OMP_WAIT_POLICY in the environment wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from wildnav.acceptance import AcceptanceConfig, check_geometry, footprint_scale, project
 from wildnav.camera import CameraModel, CameraPose, footprint, nadir_pixel
@@ -43,6 +49,12 @@ from wildnav.ranking import DescriptorIndex, TileScore, coarse_window, rank_tile
 log = logging.getLogger(__name__)
 
 FIX = "fix"
+# Ranking similarity floor per extractor model (``rank_min_similarity=None``). Measured on the 40-tile bench
+# map (bench/RESULTS.md "localize"): with ALIKED at 0.5 unrelated tiles score ~70 % of the true tile (chance
+# mutual neighbours) and the true tile came 3rd; at 0.7 the true tile is first on every photo and unrelated
+# tiles score ~0-15 %, which is what lets the early stop skip LightGlue on them.
+RANK_MIN_SIMILARITY = {"aliked": 0.7}
+DEFAULT_RANK_MIN_SIMILARITY = 0.5
 
 
 @dataclass(frozen=True)
@@ -73,7 +85,8 @@ class LocalizerConfig:
     top_k: int = 3  # tiles passed to the full matcher (per photo; a rotation search adds a few)
     rank_tile_keypoints: int = 1024  # strongest cached descriptors per tile used for ranking
     rank_photo_keypoints: int = 1024
-    rank_min_similarity: float = 0.5
+    rank_min_similarity: float | None = None  # mutual-NN similarity floor for ranking (None: per extractor)
+    window_min_similarity: float = 0.5  # ... for the coarse window of the full matcher
     coarse_window: bool = True  # full matcher only on the tile keypoints near the photo (ranking.coarse_window)
     coarse_window_min_keypoints: int = 600  # ... for tiles with more cached keypoints than this
     match_tile_keypoints: int = 0  # cap on the tile keypoints given to the full matcher (strongest first; 0: all)
@@ -85,6 +98,9 @@ class LocalizerConfig:
     ransac_iterations: int = 2000
     border_px: int = 4  # drop keypoints this close to the rotated photo's border
     min_confidence: float = 0.5
+    early_stop: bool = True  # stop verifying once the best-ranked hypotheses settle it (Localizer._skippable)
+    early_stop_rank_ratio: float = 0.5  # skip a tile ranked below this x the accepted tile's score (see docs)
+    warm_up: bool = True  # run the extractor and matcher once at construction (first calls are slow)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
 
     @classmethod
@@ -288,7 +304,27 @@ class Localizer:
         ).startswith("sift")
         self.matcher_type = str(getattr(self.extractor, "conf", {}).get("matcher", {}).get("type", "lightglue"))
         self.ranker: Callable[[Features, Sequence[str]], list[TileScore]] = self._rank
+        model = str(getattr(self.extractor, "conf", {}).get("model", self.extractor.name))
+        self.rank_min_similarity = (
+            self.config.rank_min_similarity
+            if self.config.rank_min_similarity is not None
+            else RANK_MIN_SIMILARITY.get(model, DEFAULT_RANK_MIN_SIMILARITY)
+        )
+        if self.config.warm_up:
+            self.warm_up()
         log.info("map %s: %d tiles, caches loaded in %.2f s", map_dir, len(self.tiles), self.load_time_s)
+
+    def warm_up(self) -> None:
+        """Run the extractor and the matcher once on a small textured image: the first calls of a torch model
+        allocate and pick kernels (seconds), which must not land on the first photo of a flight."""
+        rng = np.random.default_rng(0)
+        img = cv2.GaussianBlur(rng.integers(0, 256, (256, 256, 3), dtype=np.uint8), (3, 3), 0)
+        try:
+            f = self.extractor.extract(img)
+            if len(f) >= 4:
+                self.matcher.match(f, f)
+        except Exception as exc:  # warm-up is an optimisation only; a real problem shows on the first photo
+            log.debug("warm-up failed: %s", exc)
 
     @property
     def index(self) -> DescriptorIndex:
@@ -339,7 +375,7 @@ class Localizer:
             candidates,
             self.index,
             max_photo_keypoints=self.config.rank_photo_keypoints,
-            min_similarity=self.config.rank_min_similarity,
+            min_similarity=self.rank_min_similarity,
         )
 
     # -- views -----------------------------------------------------------------------------------------------
@@ -416,7 +452,7 @@ class Localizer:
                 f0,
                 f1,
                 max_photo_keypoints=self.config.rank_photo_keypoints,
-                min_similarity=self.config.rank_min_similarity,
+                min_similarity=self.config.window_min_similarity,
             )
             if keep is not None and not keep.all():
                 sub = np.flatnonzero(keep)
@@ -528,15 +564,60 @@ class Localizer:
         picked = [vs for vs in ranked if vs[1].score > 0][:budget]
         if not picked:
             return LocalizationResult(name, "no_fix:few_matches", message="no tile shares descriptors with the photo")
-        hyps = [self.verify(v, self.tiles[s.tile], s.score, nadir) for v, s in picked]
-        return self._decide(name, hyps)
+        hyps: list[Hypothesis] = []
+        skipped: list[tuple[TileScore, float | None]] = []  # (tile, proxy second ratio; None: agrees)
+        for i, (v, s) in enumerate(picked):
+            hyps.append(self.verify(v, self.tiles[s.tile], s.score, nadir))
+            if cfg.early_stop and (rest := self._skippable(hyps, picked[i + 1 :])) is not None:
+                skipped = rest
+                break
+        result = self._decide(name, hyps, skipped)
+        result.extra["verified_tiles"] = len(hyps)
+        return result
 
-    def _decide(self, name: str, hyps: list[Hypothesis]) -> LocalizationResult:
+    def _skippable(
+        self, hyps: list[Hypothesis], rest: Sequence[tuple[View, TileScore]]
+    ) -> list[tuple[TileScore, float | None]] | None:
+        """Whether the remaining candidates can be left unverified, given the hypotheses verified so far.
+
+        Only after an accepted hypothesis ``A``, and only when every remaining tile is either (a) a tile whose
+        footprint contains A's ground point (an overlapping tile shows the same ground: its hypothesis would
+        agree, and agreeing hypotheses never enter the ambiguity check), or (b) ranked at most
+        ``early_stop_rank_ratio`` x A's ranking score: it then counts in the ambiguity check and the confidence
+        as a disagreeing hypothesis with ``rank score / A's rank score`` x A's inliers. That proxy is
+        conservative: a tile sharing few descriptors with the photo gets far fewer LightGlue inliers still.
+        Returns the skipped tiles with their proxy second ratio (``None`` for (a)), or ``None``: verify on.
+        """
+        accepted = [h for h in hyps if h.reason is None and h.lonlat is not None]
+        if not accepted or not rest:
+            return [] if accepted else None
+        best = max(accepted, key=lambda h: (h.inliers, h.rank_score))
+        if best.rank_score <= 0:
+            return None
+        x, y = from_lonlat(self.manifest.crs, best.lonlat[0], best.lonlat[1])
+        out: list[tuple[TileScore, float | None]] = []
+        for _, s in rest:
+            left, bottom, right, top = self.tiles[s.tile].bounds()
+            if left <= x <= right and bottom <= y <= top:
+                out.append((s, None))
+            elif s.score <= self.config.early_stop_rank_ratio * best.rank_score:
+                out.append((s, s.score / best.rank_score))
+            else:
+                return None
+        return out
+
+    def _decide(
+        self, name: str, hyps: list[Hypothesis], skipped: Sequence[tuple[TileScore, float | None]] = ()
+    ) -> LocalizationResult:
         cfg = self.config
         accepted = [h for h in hyps if h.reason is None]
         pool = accepted or [h for h in hyps if h.lonlat is not None] or hyps
         best = max(pool, key=lambda h: (h.inliers, h.rank_score))
-        second = 0
+        second: float = 0
+        if best.lonlat is not None and best.reason is None:  # unverified tiles (early stop): conservative proxy
+            for _, proxy in skipped:
+                if proxy is not None:
+                    second = max(second, proxy * best.inliers)
         if best.lonlat is not None:
             for h in hyps:
                 if h is best or h.lonlat is None or h.reason == "degenerate_homography":

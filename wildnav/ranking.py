@@ -54,25 +54,32 @@ def mutual_nn_counts(
     min_similarity: float = 0.5,
     chunk_elements: int = 24_000_000,
 ) -> np.ndarray:
-    """Mutual-nearest-neighbour counts between (N, D) photo descriptors and each tile of a (T, K, D) stack."""
+    """Mutual-nearest-neighbour counts between (N, D) photo descriptors and each tile of a (T, K, D) stack.
+
+    One matrix product per chunk of tiles (torch: multi-threaded GEMM and reductions along contiguous axes;
+    the numpy version of the same reductions took ~0.7 CPU s for 40 tiles x 1024 descriptors).
+    """
+    import torch
+
     n_tiles, k, dim = stack.shape
     out = np.zeros(n_tiles, np.int64)
     if photo_descriptors.shape[0] == 0 or n_tiles == 0:
         return out
-    p = np.ascontiguousarray(photo_descriptors, np.float32)
+    p = torch.from_numpy(np.ascontiguousarray(photo_descriptors, np.float32))
+    s = torch.from_numpy(np.ascontiguousarray(stack, np.float32))
     n = p.shape[0]
     step = max(1, chunk_elements // max(1, n * k))
-    rows = np.arange(n)
-    for start in range(0, n_tiles, step):
-        block = stack[start : start + step]
-        c = block.shape[0]
-        sim = (p @ block.reshape(c * k, dim).T).reshape(n, c, k)
-        nn_photo = sim.argmax(axis=2)  # (N, c): best tile keypoint for each photo keypoint
-        nn_tile = sim.argmax(axis=0)  # (c, K): best photo keypoint for each tile keypoint
-        best = np.take_along_axis(sim, nn_photo[:, :, None], axis=2)[:, :, 0]
-        back = np.take_along_axis(nn_tile.T, nn_photo, axis=0)  # (N, c): nn_tile[t, nn_photo[i, t]]
-        mutual = (back == rows[:, None]) & (best > min_similarity)
-        out[start : start + c] = mutual.sum(axis=0)
+    rows = torch.arange(n)[:, None]
+    with torch.inference_mode():
+        for start in range(0, n_tiles, step):
+            block = s[start : start + step]
+            c = block.shape[0]
+            sim = (p @ block.reshape(c * k, dim).T).view(n, c, k)
+            best, nn_photo = sim.max(dim=2)  # (N, c): best tile keypoint for each photo keypoint
+            nn_tile = sim.argmax(dim=0)  # (c, K): best photo keypoint for each tile keypoint
+            back = torch.gather(nn_tile.T, 0, nn_photo)  # (N, c): nn_tile[t, nn_photo[i, t]]
+            mutual = (back == rows) & (best > min_similarity)
+            out[start : start + c] = mutual.sum(dim=0).numpy()
     return out
 
 
