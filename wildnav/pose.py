@@ -1,0 +1,56 @@
+"""Camera pose from a photo-to-ground homography (flat ground, known intrinsics).
+
+The homography from ground coordinates to pixels is ``K [r1 r2 t]`` up to scale (see
+:func:`wildnav.camera.homography_ground_to_image`). Given the intrinsics, its decomposition gives the
+camera's centre above the ground and its attitude, so the point straight below the camera comes from the
+image itself rather than from the gimbal angles the photo recorded (a 2.5 degree tilt that the metadata
+does not report moves the nadir by ~5 m at 120 m).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from wildnav.camera import CameraModel
+
+
+@dataclass(frozen=True)
+class PlanePose:
+    """A camera above a plane, in the plane's frame (x, y on the plane, z up, same units as the homography)."""
+
+    x: float
+    y: float
+    height: float
+    tilt_deg: float  # angle between the optical axis and straight down
+    rotation: np.ndarray  # 3x3, plane frame -> camera frame
+
+
+def pose_from_homography(h_image_to_plane: np.ndarray, camera: CameraModel) -> PlanePose | None:
+    """Decompose ``h_image_to_plane`` (pixels -> plane x, y) into the camera's pose; None when degenerate.
+
+    The plane coordinates should be local (near zero over the footprint) for good conditioning.
+    """
+    h = np.asarray(h_image_to_plane, float)
+    if h.shape != (3, 3) or not np.all(np.isfinite(h)) or abs(np.linalg.det(h)) < 1e-300:
+        return None
+    g = np.linalg.inv(camera.K) @ np.linalg.inv(h)  # plane -> normalised camera rays, ~ [r1 r2 t]
+    n1, n2 = np.linalg.norm(g[:, 0]), np.linalg.norm(g[:, 1])
+    if not (n1 > 0 and n2 > 0):
+        return None
+    g = g / math.sqrt(n1 * n2)
+    if g[2, 2] < 0:  # the plane's origin must lie in front of the camera
+        g = -g
+    r1, r2, t = g[:, 0], g[:, 1], g[:, 2]
+    u, _, vt = np.linalg.svd(np.column_stack([r1, r2, np.cross(r1, r2)]))
+    rot = u @ vt
+    if np.linalg.det(rot) < 0:
+        return None
+    centre = -rot.T @ t
+    if not np.all(np.isfinite(centre)) or centre[2] <= 0:
+        return None
+    axis = rot.T @ np.array([0.0, 0.0, 1.0])  # optical axis in the plane frame
+    tilt = math.degrees(math.acos(float(np.clip(-axis[2], -1.0, 1.0))))
+    return PlanePose(float(centre[0]), float(centre[1]), float(centre[2]), tilt, rot)
