@@ -33,6 +33,7 @@ OUT = ROOT / "bench" / "out" / "localize"
 GSD = 0.3
 TILE = (1400, 1200)
 GRID = (8, 5)  # cols x rows of output tiles
+LOAD0 = 0.0
 
 
 def build_map_once() -> tuple[Path, Path]:
@@ -117,17 +118,22 @@ def main() -> int:
     loc = Localizer(map_dir, "aliked")
     load_s = time.perf_counter() - t0
     localize_file(loc, photos[0][0])  # warm-up (first LightGlue call builds its graph)
+    global LOAD0
+    LOAD0 = os.getloadavg()[0]
 
     def err(r, truth) -> float | None:
         if not r.is_fix:
             return None
         return distance_m(r.longitude, r.latitude, truth[0], truth[1])
 
-    times, cpu, errors, fixes = [], [], [], 0
+    times, cpu, errors, fixes, stages, verified = [], [], [], 0, [], []
     for path, truth in photos:
         c0 = time.process_time()
         r = localize_file(loc, path)
         cpu.append(time.process_time() - c0)
+        if "stage_s" in r.extra:
+            stages.append(r.extra["stage_s"])
+            verified.append(r.extra.get("verified_tiles", 0))
         times.append(r.time_s)
         e = err(r, truth)
         fixes += r.is_fix
@@ -151,6 +157,12 @@ def main() -> int:
             f"{statistics.median(errors):.2f} / {max(errors):.2f}" if errors else "-",
         ),
     ]
+    if stages:
+        parts = ", ".join(f"{k} {statistics.median(s[k] for s in stages):.2f}" for k in stages[0])
+        rows.append(("ours: median wall s per stage (photos with features)", parts))
+        rows.append(("ours: tiles verified with LightGlue per photo", ", ".join(map(str, verified))))
+    rows.append(("OMP_WAIT_POLICY", os.environ.get("OMP_WAIT_POLICY", "(unset)")))
+    rows.append(("machine load average (1 min) at the start of timing", f"{LOAD0:.1f} on {os.cpu_count()} cores"))
 
     if args.baseline > 0:
         from wildnav.geo import from_lonlat as _fl
@@ -195,6 +207,7 @@ def main() -> int:
         ]
 
     if args.growth <= 0:
+        rows.append(("machine load average (1 min) at the end", f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"))
         lines = ["| measure | value |", "|---|---|", *[f"| {a} | {b} |" for a, b in rows]]
         print("\n".join(lines))
         (OUT / f"results_{args.tag}.md").write_text("\n".join(lines) + "\n")
@@ -236,8 +249,6 @@ def main() -> int:
         mutual_nn_counts(photo_desc, stack)
         rank_rows.append((n_tiles, time.perf_counter() - t0))
         del stack
-
-    import os
 
     load = os.getloadavg()[0]
     rows.append(("machine load average (1 min) at the end", f"{load:.1f} on {os.cpu_count()} cores"))

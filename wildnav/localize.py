@@ -550,13 +550,20 @@ class Localizer:
                 return LocalizationResult(name, "no_fix:nadir_not_in_view", message=str(exc))
         else:
             nadir = (w0 / 2.0, h0 / 2.0)
+        stages = {"views": 0.0, "extract": 0.0, "rank": 0.0, "verify": 0.0}  # wall s per stage
+        t = time.perf_counter()
         views = self.plan_views(image, meta)
+        stages["views"] = time.perf_counter() - t
         ranked: list[tuple[View, TileScore]] = []
         for view in views:
+            t = time.perf_counter()
             feats = self.extract_view(view)
+            stages["extract"] += time.perf_counter() - t
             if len(feats) < 4:
                 continue
+            t = time.perf_counter()
             ranked.extend((view, s) for s in self.ranker(feats, candidates))
+            stages["rank"] += time.perf_counter() - t
         if not ranked:
             return LocalizationResult(name, "no_fix:few_features", message="no usable keypoints in the photo")
         ranked.sort(key=lambda vs: -vs[1].score)
@@ -566,13 +573,16 @@ class Localizer:
             return LocalizationResult(name, "no_fix:few_matches", message="no tile shares descriptors with the photo")
         hyps: list[Hypothesis] = []
         skipped: list[tuple[TileScore, float | None]] = []  # (tile, proxy second ratio; None: agrees)
+        t = time.perf_counter()
         for i, (v, s) in enumerate(picked):
             hyps.append(self.verify(v, self.tiles[s.tile], s.score, nadir))
             if cfg.early_stop and (rest := self._skippable(hyps, picked[i + 1 :])) is not None:
                 skipped = rest
                 break
+        stages["verify"] = time.perf_counter() - t
         result = self._decide(name, hyps, skipped)
         result.extra["verified_tiles"] = len(hyps)
+        result.extra["stage_s"] = stages
         return result
 
     def _skippable(
