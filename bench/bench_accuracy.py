@@ -341,19 +341,9 @@ def tables(specs: list[MapSpec], builds: dict[str, BuildInfo], rows: list[Row], 
 
 def record(text: str, note: str) -> None:
     """Replace the "accuracy" section of bench/RESULTS.md (created when missing)."""
-    path = ROOT / "bench" / "RESULTS.md"
-    head = "## accuracy"
-    body = f"{head}\n\n{note}\n\n{text}\n\n"
-    old = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmark results\n"
-    if head in old:
-        start = old.index(head)
-        nxt = old.find("\n## ", start + len(head))
-        new = old[:start] + body + (old[nxt + 1:] if nxt >= 0 else "")
-    else:
-        new = old.rstrip("\n") + "\n\n" + body
-    from wildnav.atomic import write_text_atomic
+    from bench.results_md import record_section
 
-    write_text_atomic(path, new)
+    record_section("accuracy", f"{note}\n\n{text}")
 
 
 def specs_run(specs: list[MapSpec], args: argparse.Namespace) -> list[MapSpec]:
