@@ -86,6 +86,8 @@ class LocalizerConfig:
     rank_tile_keypoints: int = 1024  # strongest cached descriptors per tile used for ranking
     rank_photo_keypoints: int = 1024
     rank_min_similarity: float | None = None  # mutual-NN similarity floor for ranking (None: per extractor)
+    rank_low_similarity: float = 0.5  # weak mutual neighbours also count, x rank_low_weight (ranking.rank_tiles)
+    rank_low_weight: float = 0.3
     window_min_similarity: float = 0.5  # ... for the coarse window of the full matcher
     coarse_window: bool = True  # full matcher only on the tile keypoints near the photo (ranking.coarse_window)
     coarse_window_min_keypoints: int = 600  # ... for tiles with more cached keypoints than this
@@ -376,6 +378,8 @@ class Localizer:
             self.index,
             max_photo_keypoints=self.config.rank_photo_keypoints,
             min_similarity=self.rank_min_similarity,
+            low_similarity=self.config.rank_low_similarity,
+            low_weight=self.config.rank_low_weight,
         )
 
     # -- views -----------------------------------------------------------------------------------------------

@@ -54,7 +54,17 @@ def mutual_nn_counts(
     min_similarity: float = 0.5,
     chunk_elements: int = 24_000_000,
 ) -> np.ndarray:
-    """Mutual-nearest-neighbour counts between (N, D) photo descriptors and each tile of a (T, K, D) stack.
+    """Mutual-nearest-neighbour counts between (N, D) photo descriptors and each tile of a (T, K, D) stack."""
+    return mutual_nn_counts_at(photo_descriptors, stack, (min_similarity,), chunk_elements)[0]
+
+
+def mutual_nn_counts_at(
+    photo_descriptors: np.ndarray,
+    stack: np.ndarray,
+    thresholds: Sequence[float],
+    chunk_elements: int = 24_000_000,
+) -> np.ndarray:
+    """(len(thresholds), T) mutual-NN counts, a neighbour counting where its similarity exceeds each threshold.
 
     One matrix product per chunk of tiles (torch: multi-threaded GEMM and reductions along contiguous axes;
     the numpy version of the same reductions took ~0.7 CPU s for 40 tiles x 1024 descriptors).
@@ -62,7 +72,7 @@ def mutual_nn_counts(
     import torch
 
     n_tiles, k, dim = stack.shape
-    out = np.zeros(n_tiles, np.int64)
+    out = np.zeros((len(thresholds), n_tiles), np.int64)
     if photo_descriptors.shape[0] == 0 or n_tiles == 0:
         return out
     p = torch.from_numpy(np.ascontiguousarray(photo_descriptors, np.float32))
@@ -78,8 +88,9 @@ def mutual_nn_counts(
             best, nn_photo = sim.max(dim=2)  # (N, c): best tile keypoint for each photo keypoint
             nn_tile = sim.argmax(dim=0)  # (c, K): best photo keypoint for each tile keypoint
             back = torch.gather(nn_tile.T, 0, nn_photo)  # (N, c): nn_tile[t, nn_photo[i, t]]
-            mutual = (back == rows) & (best > min_similarity)
-            out[start : start + c] = mutual.sum(dim=0).numpy()
+            mutual = back == rows
+            for j, th in enumerate(thresholds):
+                out[j, start : start + c] = (mutual & (best > th)).sum(dim=0).numpy()
     return out
 
 
@@ -90,14 +101,25 @@ def rank_tiles(
     *,
     max_photo_keypoints: int = 1024,
     min_similarity: float = 0.5,
+    low_similarity: float | None = None,
+    low_weight: float = 0.1,
 ) -> list[TileScore]:
-    """Score the ``candidates`` tiles for ``photo``; best first. Unknown ids are ignored."""
+    """Score the ``candidates`` tiles for ``photo``; best first. Unknown ids are ignored.
+
+    Score = mutual neighbours above ``min_similarity``, plus ``low_weight`` x those above ``low_similarity``
+    (when given): the strict count separates the true tile from chance neighbours; the weak term still ranks
+    tiles when a hard photo (blur, noise) has almost no strong neighbour anywhere.
+    """
     if len(photo) == 0 or not candidates:
         return [TileScore(t, 0.0) for t in candidates]
     order = np.argsort(-np.asarray(photo.scores, np.float32), kind="stable")[:max_photo_keypoints]
     desc = np.asarray(photo.descriptors[order], np.float32)
     pos = [index.position[t] for t in candidates if t in index.position]
-    counts = mutual_nn_counts(desc, index.stack[pos], min_similarity=min_similarity)
+    if low_similarity is None or low_similarity >= min_similarity or low_weight <= 0:
+        counts = mutual_nn_counts(desc, index.stack[pos], min_similarity=min_similarity).astype(np.float64)
+    else:
+        both = mutual_nn_counts_at(desc, index.stack[pos], (min_similarity, low_similarity))
+        counts = both[0] + low_weight * both[1]
     scores = [TileScore(index.tile_ids[i], float(c)) for i, c in zip(pos, counts, strict=True)]
     return sorted(scores, key=lambda s: -s.score)
 
