@@ -40,10 +40,11 @@ from wildnav.camera import CameraModel, CameraPose, footprint, nadir_pixel
 from wildnav.confidence import confidence, confidence_features, model_for
 from wildnav.errors import ImageReadError, InvalidInputError, MapFormatError
 from wildnav.features.base import Features
-from wildnav.geo import GEOD, from_lonlat, pixel_to_lonlat
+from wildnav.geo import GEOD, from_lonlat, map_to_pixel, pixel_to_lonlat
 from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
+from wildnav.pose import pose_from_homography
 from wildnav.ranking import DescriptorIndex, TileScore, coarse_window, rank_tiles
 
 log = logging.getLogger(__name__)
@@ -103,6 +104,9 @@ class LocalizerConfig:
     early_stop: bool = True  # stop verifying once the best-ranked hypotheses settle it (Localizer._skippable)
     early_stop_rank_ratio: float = 0.5  # skip a tile ranked below this x the accepted tile's score (see docs)
     warm_up: bool = True  # run the extractor and matcher once at construction (first calls are slow)
+    pose_from_homography: bool = True  # ground point under the camera from the homography (needs the focal length)
+    pose_max_tilt_deg: float = 20.0  # ... used only when the recovered tilt from nadir is at most this
+    pose_height_ratio: tuple[float, float] = (0.6, 1.6)  # ... and its height / the recorded altitude lies in this
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
 
     @classmethod
@@ -443,8 +447,22 @@ class Localizer:
         return view.features
 
     # -- one hypothesis --------------------------------------------------------------------------------------
-    def verify(self, view: View, tile: TileRecord, rank_score: float, nadir_orig: tuple[float, float]) -> Hypothesis:
-        """Full matcher + robust homography between a view and a tile; position and acceptance checks."""
+    def verify(
+        self,
+        view: View,
+        tile: TileRecord,
+        rank_score: float,
+        nadir_orig: tuple[float, float],
+        *,
+        camera: CameraModel | None = None,
+        altitude_m: float | None = None,
+    ) -> Hypothesis:
+        """Full matcher + robust homography between a view and a tile; position and acceptance checks.
+
+        With ``camera`` (intrinsics of the original photo), the ground point under the camera comes from the
+        homography's camera pose (:func:`wildnav.pose.pose_from_homography`) when that pose is plausible, so a
+        tilt the metadata does not record does not move the fix; else from ``nadir_orig`` (recorded attitude).
+        """
         hyp = Hypothesis(view, tile, rank_score)
         f0 = view.features
         f1 = self.tile_features[tile.id]
@@ -482,6 +500,8 @@ class Localizer:
         hyp.pts_work, hyp.pts_tile = p0, p1
         nadir_work = project(view.affine, np.array([nadir_orig]))[0]
         nt = project(h, np.array([nadir_work]))[0]
+        if camera is not None and self.config.pose_from_homography:
+            nt = self._nadir_from_pose(h @ view.affine, tile, camera, altitude_m, fallback=nt)
         hyp.nadir_tile_px = (float(nt[0]), float(nt[1]))
         if np.all(np.isfinite(nt)):
             lon, lat = pixel_to_lonlat(tile.affine, self.manifest.crs, nt[0], nt[1])
@@ -506,6 +526,30 @@ class Localizer:
             tile_size=(tile.width, tile.height),
         )
         return hyp
+
+    def _nadir_from_pose(
+        self,
+        h_orig_to_tile: np.ndarray,
+        tile: TileRecord,
+        camera: CameraModel,
+        altitude_m: float | None,
+        *,
+        fallback: np.ndarray,
+    ) -> np.ndarray:
+        """Tile pixel under the camera from the homography's pose; ``fallback`` when that pose is implausible."""
+        t = tile.affine
+        cx, cy = t.c + t.a * tile.width / 2.0, t.f + t.e * tile.height / 2.0  # local origin: the tile centre
+        to_local = np.array([[t.a, t.b, t.c - cx], [t.d, t.e, t.f - cy], [0.0, 0.0, 1.0]])
+        pose = pose_from_homography(to_local @ h_orig_to_tile, camera)
+        if pose is None or pose.tilt_deg > self.config.pose_max_tilt_deg:
+            return fallback
+        if altitude_m:
+            lo, hi = self.config.pose_height_ratio
+            unit_m = self.manifest.gsd_m / math.hypot(t.a, t.d)  # metres per map unit along the ground
+            if not lo <= pose.height * unit_m / altitude_m <= hi:
+                return fallback
+        px, py = map_to_pixel(t, pose.x + cx, pose.y + cy)
+        return np.array([float(px), float(py)])
 
     # -- one photo -------------------------------------------------------------------------------------------
     def localize(
@@ -579,7 +623,11 @@ class Localizer:
         skipped: list[tuple[TileScore, float | None]] = []  # (tile, proxy second ratio; None: agrees)
         t = time.perf_counter()
         for i, (v, s) in enumerate(picked):
-            hyps.append(self.verify(v, self.tiles[s.tile], s.score, nadir))
+            hyps.append(
+                self.verify(
+                    v, self.tiles[s.tile], s.score, nadir, camera=cam, altitude_m=meta.altitude_m if meta else None
+                )
+            )
             if cfg.early_stop and (rest := self._skippable(hyps, picked[i + 1 :])) is not None:
                 skipped = rest
                 break

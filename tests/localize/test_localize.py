@@ -211,3 +211,22 @@ def test_baseline_reextracts_every_tile_and_agrees(sift_localizer: Localizer, ra
     assert base.is_fix and ours.is_fix
     assert base.extra["tiles_processed"] == len(sift_localizer.tiles)
     assert distance_m(base.longitude, base.latitude, lon, lat) <= 2 * GSD
+
+
+def test_unrecorded_tilt_is_recovered_from_the_homography(aliked_localizer: Localizer, raster: Raster, monkeypatch):
+    """The photo says nadir but the camera was tilted 6 deg: the fix must still be within 2 GSD-metres."""
+    import dataclasses
+
+    pose = pose_at(raster, 0.30, 0.50, 110.0, 64.0, pitch=-84.0, roll=2.5)
+    img = render_view(raster, CAM, pose)
+    recorded = dataclasses.replace(pose, pitch_deg=-90.0, roll_deg=0.0)
+    lon, lat = truth_lonlat(raster, pose)
+    r = aliked_localizer.localize(img, meta_for(recorded))
+    assert r.status == "fix", r
+    assert distance_m(r.longitude, r.latitude, lon, lat) <= 2 * GSD
+    # the recorded-attitude fallback is what the pose replaces: ~ altitude x tan(tilt) off
+    monkeypatch.setattr(
+        aliked_localizer, "config", dataclasses.replace(aliked_localizer.config, pose_from_homography=False)
+    )
+    r0 = aliked_localizer.localize(img, meta_for(recorded))
+    assert distance_m(r0.longitude, r0.latitude, lon, lat) > 5.0
