@@ -11,7 +11,7 @@ from wildnav.pose import pose_from_homography
 CAM = CameraModel.from_diagonal_fov(1024, 768, 82.9)
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(
     st.floats(-300, 300),
     st.floats(-300, 300),

@@ -41,15 +41,21 @@ def pose_from_homography(h_image_to_plane: np.ndarray, camera: CameraModel) -> P
     if not (n1 > 0 and n2 > 0):
         return None
     g = g / math.sqrt(n1 * n2)
-    if g[2, 2] < 0:  # the plane's origin must lie in front of the camera
-        g = -g
-    r1, r2, t = g[:, 0], g[:, 1], g[:, 2]
-    u, _, vt = np.linalg.svd(np.column_stack([r1, r2, np.cross(r1, r2)]))
-    rot = u @ vt
-    if np.linalg.det(rot) < 0:
+    for sign in (1.0, -1.0):  # the scale's sign: the one that puts the camera above the plane
+        r1, r2, t = sign * g[:, 0], sign * g[:, 1], sign * g[:, 2]
+        u, _, vt = np.linalg.svd(np.column_stack([r1, r2, np.cross(r1, r2)]))
+        rot = u @ vt
+        centre = -rot.T @ t
+        if np.linalg.det(rot) > 0 and np.all(np.isfinite(centre)) and centre[2] > 0:
+            break
+    else:
         return None
-    centre = -rot.T @ t
-    if not np.all(np.isfinite(centre)) or centre[2] <= 0:
+    # the plane point seen at the principal point must lie in front of the camera (rejects mirror images)
+    seen = h @ np.array([camera.cx, camera.cy, 1.0])
+    if not abs(seen[2]) > 0:
+        return None
+    depth = (rot @ np.array([seen[0] / seen[2], seen[1] / seen[2], 0.0]) + t)[2]
+    if not depth > 0:
         return None
     axis = rot.T @ np.array([0.0, 0.0, 1.0])  # optical axis in the plane frame
     tilt = math.degrees(math.acos(float(np.clip(-axis[2], -1.0, 1.0))))
