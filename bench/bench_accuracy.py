@@ -341,7 +341,10 @@ def tables(specs: list[MapSpec], builds: dict[str, BuildInfo], rows: list[Row], 
 
 def record(text: str, note: str) -> None:
     """Replace the "accuracy" section of bench/RESULTS.md (created when missing)."""
-    from bench.results_md import record_section
+    try:
+        from bench.results_md import record_section
+    except ModuleNotFoundError:  # run as a script: bench/ itself is on sys.path
+        from results_md import record_section
 
     record_section("accuracy", f"{note}\n\n{text}")
 

@@ -264,7 +264,10 @@ def report(rows: list[Row], grids: dict[str, tuple[int, int]], load: tuple[float
 
 def record(text: str) -> None:
     """Replace the "cluster" section of bench/RESULTS.md (created when missing)."""
-    from bench.results_md import record_section
+    try:
+        from bench.results_md import record_section
+    except ModuleNotFoundError:  # run as a script: bench/ itself is on sys.path
+        from results_md import record_section
 
     when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     record_section("cluster", f"`.venv/bin/python bench/bench_cluster.py` ({when})\n\n{text}")

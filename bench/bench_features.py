@@ -160,7 +160,10 @@ NOTE = (
 
 def record(text: str) -> None:
     """Replace the "features" section of bench/RESULTS.md (created when missing)."""
-    from bench.results_md import record_section
+    try:
+        from bench.results_md import record_section
+    except ModuleNotFoundError:  # run as a script: bench/ itself is on sys.path
+        from results_md import record_section
 
     when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     record_section("features", f"`.venv/bin/python bench/bench_features.py` ({when})\n\n{text}\n\n{NOTE}")

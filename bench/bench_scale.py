@@ -602,7 +602,10 @@ def format_table(t: dict[str, Any]) -> str:
 
 def record(text: str, note: str) -> None:
     """Replace the "scale" section of bench/RESULTS.md (created when missing)."""
-    from bench.results_md import record_section
+    try:
+        from bench.results_md import record_section
+    except ModuleNotFoundError:  # run as a script: bench/ itself is on sys.path
+        from results_md import record_section
 
     record_section("scale", f"{note}\n\n{text}")
 

@@ -107,6 +107,7 @@ class LocalizerConfig:
     pose_from_homography: bool = True  # ground point under the camera from the homography (needs the focal length)
     pose_max_tilt_deg: float = 20.0  # ... used only when the recovered tilt from nadir is at most this
     pose_height_ratio: tuple[float, float] = (0.6, 1.6)  # ... and its height / the recorded altitude lies in this
+    pose_min_shift_deg: float = 0.5  # ... and it moves the nadir by more than height x tan(this) (else: recorded)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
 
     @classmethod
@@ -543,13 +544,20 @@ class Localizer:
         pose = pose_from_homography(to_local @ h_orig_to_tile, camera)
         if pose is None or pose.tilt_deg > self.config.pose_max_tilt_deg:
             return fallback
+        unit_m = self.manifest.gsd_m / math.hypot(t.a, t.d)  # metres per map unit along the ground
         if altitude_m:
             lo, hi = self.config.pose_height_ratio
-            unit_m = self.manifest.gsd_m / math.hypot(t.a, t.d)  # metres per map unit along the ground
             if not lo <= pose.height * unit_m / altitude_m <= hi:
                 return fallback
         px, py = map_to_pixel(t, pose.x + cx, pose.y + cy)
-        return np.array([float(px), float(py)])
+        nadir = np.array([float(px), float(py)])
+        # where the recorded attitude agrees with the image (within the pose's own noise), keep it
+        shift_m = float(np.hypot(*(nadir - fallback))) * self.manifest.gsd_m
+        if np.all(np.isfinite(fallback)) and shift_m <= pose.height * unit_m * math.tan(
+            math.radians(self.config.pose_min_shift_deg)
+        ):
+            return fallback
+        return nadir
 
     # -- one photo -------------------------------------------------------------------------------------------
     def localize(
