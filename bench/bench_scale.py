@@ -152,7 +152,8 @@ def render_photo(world: Path, pose: Any, rng: np.random.Generator) -> np.ndarray
         win = np.moveaxis(src.read([1, 2, 3], window=Window(x0, y0, x1 - x0, y1 - y0)), 0, -1)
     a = tr * Affine.translation(x0, y0)
     ground_from_px = np.array([[a.a, a.b, a.c], [a.d, a.e, a.f], [0, 0, 1.0]])
-    h = homography_ground_to_image(cam, pose) @ ground_from_px
+    half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])  # corner-origin pixel frames -> OpenCV's centre indices
+    h = np.linalg.inv(half) @ homography_ground_to_image(cam, pose) @ ground_from_px @ half
     img = cv2.warpPerspective(np.ascontiguousarray(win), h, (cam.width, cam.height), flags=cv2.INTER_AREA,
                               borderMode=cv2.BORDER_REFLECT)
     # photometric change: gain, gamma, a colour cast, blur and sensor noise
@@ -291,7 +292,7 @@ def run_config(loc: Any, photos: list, cache: CachedExtraction, *, prior_mode: b
         if prior_mode:
             disc = tracker.prior_for(t)
             if disc is not None:
-                prior = Prior(disc.lat, disc.lon, disc.radius_m)
+                prior = Prior(disc.lat, disc.lon, disc.radius_m, predicted=tracker.prediction(t))
                 searched = len(tiles_in_disc(loc.manifest, disc))
         before = cache.seconds.get(name, 0.0)
         t0 = time.perf_counter()

@@ -111,4 +111,9 @@ def result_sigma_m(result: Any, gsd_m: float, **kwargs: Any) -> float | None:
     nadir = np.linalg.solve(h, np.array([*detail.nadir_tile_px, 1.0]))
     if abs(nadir[2]) < 1e-12:
         return None
+    work_scale = float(getattr(detail, "work_px_tile_px", float("nan")))
+    if "floor_px" not in kwargs and math.isfinite(work_scale) and work_scale > 1.0:
+        # keypoints are located to ~0.5 px of the image they were detected in: when the working photo is
+        # coarser than the tile, that is 0.5 working px (bench/RESULTS.md "scale": sigma coverage)
+        kwargs["floor_px"] = 0.5 * work_scale
     return fix_sigma_m(h, src, dst, (float(nadir[0] / nadir[2]), float(nadir[1] / nadir[2])), gsd_m, **kwargs)

@@ -45,7 +45,7 @@ from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
 from wildnav.pose import pose_from_homography
-from wildnav.ranking import DescriptorIndex, TileScore, coarse_window, rank_tiles
+from wildnav.ranking import DescriptorIndex, TileScore, coarse_windows, rank_tiles
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +65,9 @@ class Prior:
     latitude: float
     longitude: float
     radius_m: float
+    # the track's predicted position (lat, lon) and its 1-sigma (m), when a flight track gives one: a fix that
+    # lands inside its gate needs no competing tile verified (LocalizerConfig.early_stop_track_sigmas)
+    predicted: tuple[float, float, float] | None = None
 
     @classmethod
     def parse(cls, text: str) -> Prior:
@@ -84,7 +87,7 @@ class LocalizerConfig:
     """Tunable parameters of the localizer (all documented in the README)."""
 
     top_k: int = 3  # tiles passed to the full matcher (per photo; a rotation search adds a few)
-    rank_tile_keypoints: int = 1024  # strongest cached descriptors per tile used for ranking
+    rank_tile_keypoints: int = 512  # strongest cached descriptors per tile used for ranking
     rank_photo_keypoints: int = 1024
     rank_min_similarity: float | None = None  # mutual-NN similarity floor for ranking (None: per extractor)
     rank_low_similarity: float = 0.5  # weak mutual neighbours also count, x rank_low_weight (ranking.rank_tiles)
@@ -92,9 +95,12 @@ class LocalizerConfig:
     window_min_similarity: float = 0.5  # ... for the coarse window of the full matcher
     coarse_window: bool = True  # full matcher only on the tile keypoints near the photo (ranking.coarse_window)
     coarse_window_min_keypoints: int = 600  # ... for tiles with more cached keypoints than this
-    match_tile_keypoints: int = 0  # cap on the tile keypoints given to the full matcher (strongest first; 0: all)
+    match_tile_keypoints: int = 1024  # cap on the tile keypoints given to the full matcher (strongest first; 0: all)
+    photo_window: bool = True  # ... and only the photo keypoints the coarse window maps onto the tile
+    match_photo_keypoints: int = 0  # cap on the photo keypoints given to the full matcher (strongest first; 0: all)
     gsd_factor: float = 1.0  # working photo GSD = tile-feature GSD x gsd_factor (see Localizer.feature_gsd_m)
     max_work_side: int = 1024  # cap on the working photo's long side (px)
+    max_work_pixels: int = 160_000  # cap on the rotated working canvas (px, black corners included; 0: none)
     unknown_scale_fractions: tuple[float, ...] = (0.35, 0.7)  # working long side / tile long side
     rotation_step_deg: float = 45.0  # rotation search step when the heading is unknown
     ransac_px: float = 4.0
@@ -103,6 +109,8 @@ class LocalizerConfig:
     min_confidence: float = 0.5
     early_stop: bool = True  # stop verifying once the best-ranked hypotheses settle it (Localizer._skippable)
     early_stop_rank_ratio: float = 0.5  # skip a tile ranked below this x the accepted tile's score (see docs)
+    early_stop_track_sigmas: float = 3.0  # ... skip all once a fix lies this many sigmas from the track's prediction
+    early_stop_track_max_m: float = 25.0  # ... and at most this far from it (0: never stop on the track)
     warm_up: bool = True  # run the extractor and matcher once at construction (first calls are slow)
     pose_from_homography: bool = True  # ground point under the camera from the homography (needs the focal length)
     pose_max_tilt_deg: float = 20.0  # ... used only when the recovered tilt from nadir is at most this
@@ -134,6 +142,7 @@ class MatchDetail:
     footprint_tile_px: np.ndarray  # (4, 2) photo corners TL, TR, BR, BL projected into the tile
     nadir_tile_px: tuple[float, float]
     rotation_deg: float
+    work_px_tile_px: float = float("nan")  # tile pixels per working-photo pixel (the homography's mean scale)
 
 
 @dataclass
@@ -232,13 +241,26 @@ def make_view(
     if abs(rotation_deg % 360.0) < 1e-9:
         work, valid = small, np.full(small.shape[:2], 255, np.uint8)
     else:
-        work = cv2.warpAffine(small, m_rot[:2], (out_w, out_h), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
-        valid = cv2.warpAffine(
-            np.full(small.shape[:2], 255, np.uint8), m_rot[:2], (out_w, out_h), flags=cv2.INTER_NEAREST
-        )
+        # m_rot works in the corner-origin frame of the keypoints (pixel i spans [i, i+1)); OpenCV's warps
+        # address pixel centres at integers: conjugate by the half-pixel shift, else the view is off by up to
+        # 0.7 working px (0.3 m at 0.4 m/px), a bias no per-fix sigma explains
+        half = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
+        m_cv = (np.linalg.inv(half) @ m_rot @ half)[:2]
+        work = cv2.warpAffine(small, m_cv, (out_w, out_h), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
+        valid = cv2.warpAffine(np.full(small.shape[:2], 255, np.uint8), m_cv, (out_w, out_h), flags=cv2.INTER_NEAREST)
     return View(
         rotation_deg, scale, m_rot @ m_scale, np.ascontiguousarray(work), valid, expected_scale, scale_known, (w0, h0)
     )
+
+
+def _canvas_scale_cap(width: int, height: int, rotation_deg: float, max_pixels: int) -> float:
+    """The largest scale at which a ``width`` x ``height`` photo rotated by ``rotation_deg`` fits a canvas of
+    ``max_pixels`` (the extractor's cost grows with the canvas, black corners included); inf when no cap."""
+    if max_pixels <= 0:
+        return math.inf
+    t = math.radians(rotation_deg)
+    c, s = abs(math.cos(t)), abs(math.sin(t))
+    return math.sqrt(max_pixels / ((width * c + height * s) * (width * s + height * c)))
 
 
 def _filter_border(features: Features, valid: np.ndarray, border_px: int) -> Features:
@@ -423,11 +445,12 @@ class Localizer:
             for frac in cfg.unknown_scale_fractions:
                 s = min(frac * long_tile / tile_px_per_feature_px, cfg.max_work_side) / max(w0, h0)
                 scales.append((s, tile_px_per_feature_px, False))
-        return [
-            make_view(image, rot, s, expected_scale=exp, scale_known=known)
-            for rot in rotations
-            for s, exp, known in scales
-        ]
+        views = []
+        for rot in rotations:
+            for s, exp, known in scales:
+                s_used = min(s, _canvas_scale_cap(w0, h0, rot, cfg.max_work_pixels))
+                views.append(make_view(image, rot, s_used, expected_scale=exp * s / s_used, scale_known=known))
+        return views
 
     @staticmethod
     def _camera(meta: PhotoMetadata | None, w0: int, h0: int) -> CameraModel | None:
@@ -470,20 +493,30 @@ class Localizer:
         if f0 is None or len(f0) < 4 or len(f1) < 4:
             return hyp
         sub = None
+        photo_sub = None
         if self.config.coarse_window and len(f1) > self.config.coarse_window_min_keypoints:
-            keep = coarse_window(
+            both = coarse_windows(
                 f0,
                 f1,
                 max_photo_keypoints=self.config.rank_photo_keypoints,
                 min_similarity=self.config.window_min_similarity,
             )
-            if keep is not None and not keep.all():
-                sub = np.flatnonzero(keep)
+            if both is not None:
+                photo_keep, keep = both
+                if not keep.all():
+                    sub = np.flatnonzero(keep)
+                if self.config.photo_window and not photo_keep.all():
+                    photo_sub = np.flatnonzero(photo_keep)
         cap = self.config.match_tile_keypoints
         if cap and (len(f1) if sub is None else len(sub)) > cap:  # the strongest ones (features are score-sorted)
             sub = (np.arange(len(f1)) if sub is None else sub)[:cap]
         if sub is not None:
             f1 = Features(f1.keypoints[sub], f1.scores[sub], f1.descriptors[sub], f1.image_size)
+        cap = self.config.match_photo_keypoints
+        if cap and (len(f0) if photo_sub is None else len(photo_sub)) > cap:
+            photo_sub = (np.arange(len(f0)) if photo_sub is None else photo_sub)[:cap]
+        if photo_sub is not None:
+            f0 = Features(f0.keypoints[photo_sub], f0.scores[photo_sub], f0.descriptors[photo_sub], f0.image_size)
         m = self.matcher.match(f0, f1)
         hyp.matches = len(m)
         if len(m) < 4:
@@ -573,7 +606,7 @@ class Localizer:
         name = filename or (Path(image_or_path).name if isinstance(image_or_path, (str, Path)) else "photo")
         try:
             if isinstance(image_or_path, (str, Path)):
-                image, file_meta = load_photo(image_or_path)
+                image, file_meta = load_photo(image_or_path, min_long_side=self.decode_long_side)
                 metadata = metadata or file_meta
             else:
                 image = np.asarray(image_or_path)
@@ -587,8 +620,19 @@ class Localizer:
                 name, "no_fix:unreadable_image", message=str(exc), time_s=time.perf_counter() - t0
             )
         result = self._localize_image(image, metadata, prior, name)
+        if metadata is not None and metadata.width and image.shape[1] != metadata.width:  # decoded at reduced size
+            _to_photo_pixels(result, metadata.width / image.shape[1])
         result.time_s = time.perf_counter() - t0
         return result
+
+    @property
+    def decode_long_side(self) -> int:
+        """The smallest long side a photo may be decoded at (JPEG DCT scaling): 1.5 x the longest working side
+        the caps allow, so that the working image is still an area-averaged downscale."""
+        side = float(self.config.max_work_side)
+        if self.config.max_work_pixels > 0:
+            side = min(side, math.sqrt(self.config.max_work_pixels * 16.0 / 9.0))  # widest common aspect, 0 deg
+        return math.ceil(1.5 * side)
 
     def _localize_image(
         self, image: np.ndarray, meta: PhotoMetadata | None, prior: Prior | None, name: str
@@ -636,7 +680,7 @@ class Localizer:
                     v, self.tiles[s.tile], s.score, nadir, camera=cam, altitude_m=meta.altitude_m if meta else None
                 )
             )
-            if cfg.early_stop and (rest := self._skippable(hyps, picked[i + 1 :])) is not None:
+            if cfg.early_stop and (rest := self._skippable(hyps, picked[i + 1 :], prior)) is not None:
                 skipped = rest
                 break
         stages["verify"] = time.perf_counter() - t
@@ -646,7 +690,7 @@ class Localizer:
         return result
 
     def _skippable(
-        self, hyps: list[Hypothesis], rest: Sequence[tuple[View, TileScore]]
+        self, hyps: list[Hypothesis], rest: Sequence[tuple[View, TileScore]], prior: Prior | None = None
     ) -> list[tuple[TileScore, float | None]] | None:
         """Whether the remaining candidates can be left unverified, given the hypotheses verified so far.
 
@@ -656,6 +700,9 @@ class Localizer:
         ``early_stop_rank_ratio`` x A's ranking score: it then counts in the ambiguity check and the confidence
         as a disagreeing hypothesis with ``rank score / A's rank score`` x A's inliers. That proxy is
         conservative: a tile sharing few descriptors with the photo gets far fewer LightGlue inliers still.
+        Along a tracked flight (``prior.predicted``), every remaining tile is skipped as agreeing once A lies
+        within ``early_stop_track_sigmas`` x the prediction's sigma (and ``early_stop_track_max_m``) of the
+        predicted position: the track gate would accept A, and a wrong match landing there by chance is rare.
         Returns the skipped tiles with their proxy second ratio (``None`` for (a)), or ``None``: verify on.
         """
         accepted = [h for h in hyps if h.reason is None and h.lonlat is not None]
@@ -664,6 +711,11 @@ class Localizer:
         best = max(accepted, key=lambda h: (h.inliers, h.rank_score))
         if best.rank_score <= 0:
             return None
+        if prior is not None and prior.predicted is not None and self.config.early_stop_track_max_m > 0:
+            plat, plon, psigma = prior.predicted
+            d = GEOD.inv(best.lonlat[0], best.lonlat[1], plon, plat)[2]
+            if d <= min(self.config.early_stop_track_sigmas * psigma, self.config.early_stop_track_max_m):
+                return [(s, None) for _, s in rest]
         x, y = from_lonlat(self.manifest.crs, best.lonlat[0], best.lonlat[1])
         out: list[tuple[TileScore, float | None]] = []
         for _, s in rest:
@@ -748,6 +800,7 @@ class Localizer:
         w0, h0 = h.view.original_size
         corners = np.array([[0, 0], [w0, 0], [w0, h0], [0, h0]], float)
         fp = project(h.h @ h.view.affine, corners)
+        work_h, work_w = h.view.image.shape[:2]
         return MatchDetail(
             h.tile.id,
             photo_pts,
@@ -755,7 +808,14 @@ class Localizer:
             fp,
             h.nadir_tile_px or (float("nan"), float("nan")),
             h.view.rotation_deg,
+            footprint_scale(h.h, work_w, work_h),
         )
+
+
+def _to_photo_pixels(result: LocalizationResult, factor: float) -> None:
+    """Express a result's photo-side points in full-size photo pixels (the photo was decoded ``1/factor``)."""
+    if result.detail is not None:
+        result.detail.photo_points = result.detail.photo_points * factor
 
 
 def localize_file(
@@ -764,7 +824,7 @@ def localize_file(
     """One photo file: read it and its metadata, apply the heading offset, localize. Never raises for the photo."""
     t0 = time.perf_counter()
     try:
-        image, meta = load_photo(path)
+        image, meta = load_photo(path, min_long_side=localizer.decode_long_side)
     except ImageReadError as exc:
         return LocalizationResult(Path(path).name, "no_fix:unreadable_image", message=str(exc))
     if heading_offset_deg:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Iterable
 from datetime import datetime
 from pathlib import Path
@@ -56,15 +57,20 @@ def order_by_capture_time(paths: Iterable[Path]) -> list[Path]:
     return [p for _, p in timed + untimed]
 
 
-def load_photo(path: str | Path) -> tuple[np.ndarray, PhotoMetadata]:
+def load_photo(path: str | Path, *, min_long_side: int | None = None) -> tuple[np.ndarray, PhotoMetadata]:
     """Decode a photo (JPEG, DJI MPO -> first frame, PNG, TIFF) to HxWx3 uint8 RGB, with its metadata.
 
-    Raises :class:`ImageReadError` for a missing, corrupt or truncated file.
+    ``min_long_side``: a JPEG may be decoded at 1/2, 1/4 or 1/8 size (libjpeg's DCT scaling, Pillow's
+    ``draft``) as long as its long side stays at least this; the metadata (``width``/``height``) still
+    describes the full-size photo. Raises :class:`ImageReadError` for a missing, corrupt or truncated file.
     """
     try:
         with Image.open(path) as image:
             meta = metadata_from_image(image, path)
             image.seek(0)
+            if min_long_side and image.format in ("JPEG", "MPO") and max(image.size) > min_long_side:
+                k = min_long_side / max(image.size)
+                image.draft("RGB", (max(1, math.ceil(image.size[0] * k)), max(1, math.ceil(image.size[1] * k))))
             if image.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
                 arr = np.asarray(image, dtype=np.float64)
                 lo, hi = np.nanpercentile(arr, [1, 99]) if arr.size else (0, 1)

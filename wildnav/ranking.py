@@ -141,6 +141,29 @@ def coarse_window(
     over the tile's keypoints: the full matcher then only sees the tile's keypoints near the photo, which
     makes it several times faster on a 1400 x 1200 tile and loses no true match.
     """
+    both = coarse_windows(
+        photo, tile, max_photo_keypoints=max_photo_keypoints, min_similarity=min_similarity,
+        min_inliers=min_inliers, grow=grow,
+    )
+    return None if both is None else both[1]
+
+
+def coarse_windows(
+    photo: Features,
+    tile: Features,
+    *,
+    max_photo_keypoints: int = 1024,
+    min_similarity: float = 0.5,
+    min_inliers: int = 8,
+    grow: float = 0.35,
+    photo_margin: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`coarse_window` on both sides: ``(photo_keep, tile_keep)`` boolean masks, or ``None``.
+
+    ``photo_keep`` marks the photo keypoints that the coarse similarity transform maps inside the tile's
+    image, grown by ``photo_margin`` of its size on each side: where a photo only partly overlaps a tile
+    (photos about as large as tiles overlap several), its keypoints off the tile cannot match there.
+    """
     import cv2
 
     if len(photo) < min_inliers or len(tile) < min_inliers:
@@ -168,5 +191,11 @@ def coarse_window(
         return None
     lo, hi = lo - grow * size, hi + grow * size
     kp = tile.keypoints
-    keep = (kp[:, 0] >= lo[0]) & (kp[:, 0] <= hi[0]) & (kp[:, 1] >= lo[1]) & (kp[:, 1] <= hi[1])
-    return keep if keep.sum() >= min_inliers else None
+    tile_keep = (kp[:, 0] >= lo[0]) & (kp[:, 0] <= hi[0]) & (kp[:, 1] >= lo[1]) & (kp[:, 1] <= hi[1])
+    tw, th = tile.image_size
+    mx, my = photo_margin * tw, photo_margin * th
+    pq = photo.keypoints.astype(np.float64) @ m[:, :2].T + m[:, 2]
+    photo_keep = (pq[:, 0] >= -mx) & (pq[:, 0] <= tw + mx) & (pq[:, 1] >= -my) & (pq[:, 1] <= th + my)
+    if tile_keep.sum() < min_inliers or photo_keep.sum() < min_inliers:
+        return None
+    return photo_keep, tile_keep

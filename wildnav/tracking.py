@@ -92,6 +92,16 @@ class Track:
         x, p = self._predict(t)
         return x[:2], p[:2, :2]
 
+    def predicted_lonlat(self, t: float) -> tuple[float, float, float] | None:
+        """``(lat, lon, sigma_m)`` predicted at ``t`` once a velocity is known (two fixes); else None. The sigma
+        is that of the gate's innovation (the prediction's larger axis and the fix floor ``sigma_floor_m``)."""
+        if self._x is None or self._n < 2 or self._proj is None:
+            return None
+        x, p = self._predict(t)
+        lon, lat = self._proj.transform(x[0], x[1], direction="INVERSE")
+        var = max(float(np.linalg.eigvalsh(p[:2, :2])[-1]), 0.0) + self.sigma_floor_m**2  # as the gate's S
+        return float(lat), float(lon), math.sqrt(var)
+
     def _velocity(self) -> tuple[float | None, float | None]:
         if self._x is None or self._n < 2:
             return None, None
@@ -168,6 +178,14 @@ class FlightTracker:
             return self.prior
         return self._planner.region(t)
 
+    def prediction(self, t: float | None) -> tuple[float, float, float] | None:
+        """The track's predicted ``(lat, lon, sigma_m)`` at ``t`` (1-sigma: the larger axis of the predicted
+        position's covariance), once the track knows a velocity (two accepted fixes); else None."""
+        assert self._track is not None
+        if t is None or not self.track or not self.use_fixes_as_prior:
+            return None
+        return self._track.predicted_lonlat(t)
+
     def process(self, result: Any, t: float | None) -> Any:
         from wildnav.accuracy import result_sigma_m
 
@@ -210,7 +228,8 @@ def capture_seconds(path: str | Path) -> float | None:
 
 
 def prior_disc(tracker: FlightTracker | None, t: float | None, fallback: Any = None) -> Any:
-    """The localizer's ``Prior`` for the next photo: the tracker's search disc, else ``fallback``."""
+    """The localizer's ``Prior`` for the next photo: the tracker's search disc (with the track's prediction
+    when it has one), else ``fallback``."""
     if tracker is None or t is None:
         return fallback
     disc = tracker.prior_for(t)
@@ -218,4 +237,4 @@ def prior_disc(tracker: FlightTracker | None, t: float | None, fallback: Any = N
         return None
     from wildnav.localize import Prior
 
-    return Prior(disc.lat, disc.lon, disc.radius_m)
+    return Prior(disc.lat, disc.lon, disc.radius_m, predicted=tracker.prediction(t))

@@ -77,7 +77,8 @@ def render_view(
     """The RGB photo a camera at ``pose`` (east/north in the raster CRS) takes of the raster."""
     t = raster.transform
     a = np.array([[t.a, t.b, t.c], [t.d, t.e, t.f], [0, 0, 1]], float)
-    h = homography_ground_to_image(camera, pose) @ a
+    half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]], float)  # OpenCV indexes pixel centres at integers
+    h = np.linalg.inv(half) @ homography_ground_to_image(camera, pose) @ a @ half
     img = cv2.warpPerspective(
         raster.rgb, h, (camera.width, camera.height), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_CONSTANT
     )
