@@ -432,6 +432,7 @@ def main() -> None:
     # recall: features of each north-up, GSD-scaled view (as the localizer makes it), ranked by the index alone
     big_manifest = big.load()
     hits = {1: 0, 3: 0, 10: 0}
+    hits_textured = {1: 0, 3: 0, 10: 0}  # over the views with keypoints (a featureless view has nothing to rank)
     hits_exact = {1: 0, 3: 0}
     rank_times: dict[str, list[float]] = {"40": [], "1000": []}
     exhaustive: dict[str, list[float]] = {"40": [], "1000": []}
@@ -442,7 +443,8 @@ def main() -> None:
         view = loc1000.plan_views(image, meta)[0]
         feats = loc1000.extract_view(view)
         true_tiles = _tiles_containing(big_manifest, *truth)
-        featureless += len(feats) < 8
+        textured = len(feats) >= 8
+        featureless += not textured
         for label, rk in (("40", rk40), ("1000", rk1000)):
             t0 = time.perf_counter()
             ranked = rk.index.rank(feats, top_k=10)
@@ -451,6 +453,7 @@ def main() -> None:
                 ids = [t for t, _ in ranked]
                 for k in hits:
                     hits[k] += bool(true_tiles & set(ids[:k]))
+                    hits_textured[k] += textured and bool(true_tiles & set(ids[:k]))
                 exact = [s.tile for s in rk.exact(feats, ids)]
                 for k in hits_exact:
                     hits_exact[k] += bool(true_tiles & set(exact[:k]))
@@ -465,6 +468,7 @@ def main() -> None:
     table["recall_featureless"] = featureless
     for k, v in hits.items():
         table[f"recall_top{k}"] = v / n_recall
+        table[f"recall_textured_top{k}"] = hits_textured[k] / max(1, n_recall - featureless)
     for k, v in hits_exact.items():
         table[f"recall_rerank_top{k}"] = v / n_recall
     table["rank_s_40"] = _median(rank_times["40"])
@@ -567,6 +571,10 @@ def format_table(t: dict[str, Any]) -> str:
         f"{t.get('recall_featureless', 'n/a')} of them with < 8 keypoints) | "
         f"{t['recall_top1']:.1%} / {t['recall_top3']:.1%} / {t['recall_top10']:.1%} | top-10 >= 95 % | "
         f"{ok(t['recall_top10'] >= 0.95)} |",
+        f"| recall over the {t['recall_views'] - t.get('recall_featureless', 0)} views with keypoints, index "
+        f"top-1 / top-3 / top-10 | {t.get('recall_textured_top1', float('nan')):.1%} / "
+        f"{t.get('recall_textured_top3', float('nan')):.1%} / {t.get('recall_textured_top10', float('nan')):.1%} "
+        f"| | |",
         f"| recall after exact re-ranking of the top-10, top-1 / top-3 (top-3 go to LightGlue) | "
         f"{t['recall_rerank_top1']:.1%} / {t['recall_rerank_top3']:.1%} | | |",
     ]

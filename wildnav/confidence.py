@@ -20,8 +20,9 @@ FEATURE_NAMES = ("log_inliers", "inlier_ratio", "second_ratio", "abs_log_scale_e
 # Fitted by bench/fit_confidence.py (see the module docstring), one model per matcher type (LightGlue's and
 # the mutual-NN/ratio matcher's inlier statistics differ); weights follow FEATURE_NAMES.
 MODELS: dict[str, tuple[tuple[float, ...], float]] = {
-    # ALIKED + LightGlue, 54 dev views (seeds 5, 6): 25 pass the checks, all confident, 0 wrong by > 50 m
-    "lightglue": ((1.426, 1.058, -0.517, -0.545), -3.585),
+    # ALIKED + LightGlue, 534 dev views (seeds 5, 6, 8, 9, 10): 248 pass the checks, 247 confident, 0 of them
+    # wrong by > 50 m (the previous model, fitted on 54 views: 248 confident, 1 wrong); held-out half: 1/124
+    "lightglue": ((2.174, 3.382, -1.512, -0.997), -6.874),
     # SIFT + mutual NN, 150 dev views (seed 7): 88 pass the checks, all confident, 0 wrong by > 50 m
     "mnn": ((1.798, 0.341, -0.452, -1.049), -3.136),
 }

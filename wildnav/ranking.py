@@ -52,7 +52,7 @@ def mutual_nn_counts(
     photo_descriptors: np.ndarray,
     stack: np.ndarray,
     min_similarity: float = 0.5,
-    chunk_elements: int = 24_000_000,
+    chunk_elements: int = 4_000_000,
 ) -> np.ndarray:
     """Mutual-nearest-neighbour counts between (N, D) photo descriptors and each tile of a (T, K, D) stack."""
     return mutual_nn_counts_at(photo_descriptors, stack, (min_similarity,), chunk_elements)[0]
@@ -62,12 +62,14 @@ def mutual_nn_counts_at(
     photo_descriptors: np.ndarray,
     stack: np.ndarray,
     thresholds: Sequence[float],
-    chunk_elements: int = 24_000_000,
+    chunk_elements: int = 4_000_000,
 ) -> np.ndarray:
     """(len(thresholds), T) mutual-NN counts, a neighbour counting where its similarity exceeds each threshold.
 
     One matrix product per chunk of tiles (torch: multi-threaded GEMM and reductions along contiguous axes;
-    the numpy version of the same reductions took ~0.7 CPU s for 40 tiles x 1024 descriptors).
+    the numpy version of the same reductions took ~0.7 CPU s for 40 tiles x 1024 descriptors). Chunks of
+    ~4M similarities (16 MB) keep the reduction over photo keypoints in cache: 0.09 s instead of 0.18 s for
+    700 photo x 40 tiles x 512 descriptors in one 57 MB block (bench/RESULTS.md "localize").
     """
     import torch
 
