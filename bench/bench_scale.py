@@ -408,7 +408,8 @@ def main() -> None:
 
     log.info("rendered %d flight photos and %d views", len(photos), len(view_photos))
     cache = CachedExtraction()
-    table: dict[str, Any] = {"threads": args.threads, "load_avg_start": os.getloadavg()[0]}
+    table: dict[str, Any] = {"threads": args.threads, "load_avg_start": os.getloadavg()[0],
+                             "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     # ---- index build times and recall ----
     from wildnav.features import get_extractor
     from wildnav.features.cache import read_tile_features
@@ -556,7 +557,7 @@ def format_table(t: dict[str, Any]) -> str:
         f"Measured with `.venv/bin/python bench/bench_scale.py --photos {t['track_1000_n']} "
         f"--cold-photos {t['cold_40_n']} --views {t['recall_views'] - t['track_1000_n']}` "
         f"({t['threads']} CPU threads; load average {t['load_avg_start']:.1f} at start, {t['load_avg_end']:.1f} at "
-        "end, on a machine shared with other jobs). Medians per photo.",
+        f"end, on 2 cores; {t.get('when', 'date not recorded')}). Medians per photo.",
         "",
         "| measure | value | goal | met |",
         "|---|---|---|---|",
@@ -574,7 +575,8 @@ def format_table(t: dict[str, Any]) -> str:
         f"| recall over the {t['recall_views'] - t.get('recall_featureless', 0)} views with keypoints, index "
         f"top-1 / top-3 / top-10 | {t.get('recall_textured_top1', float('nan')):.1%} / "
         f"{t.get('recall_textured_top3', float('nan')):.1%} / {t.get('recall_textured_top10', float('nan')):.1%} "
-        f"| | |",
+        f"| top-10 >= 95 % | {ok(t.get('recall_textured_top10', 0.0) >= 0.95)} (a view without keypoints has "
+        f"nothing to rank: it is `no_fix:few_features`) |",
         f"| recall after exact re-ranking of the top-10, top-1 / top-3 (top-3 go to LightGlue) | "
         f"{t['recall_rerank_top1']:.1%} / {t['recall_rerank_top3']:.1%} | | |",
     ]
