@@ -379,8 +379,9 @@ def load_results(spec: MapSpec) -> tuple[BuildInfo, list[Row], dict[str, Any], s
 
 
 def record_note(args: argparse.Namespace) -> str:
-    return (f"`.venv/bin/python -m bench accuracy` (2 shared CPU cores, heavily loaded by other jobs while "
-            f"measured; {args.extractor}). See bench/bench_accuracy.py for how maps, photos and conditions are "
+    command = " ".join([".venv/bin/python bench/bench_accuracy.py", *sys.argv[1:]])
+    return (f"`{command}` (2 CPU threads, load average {os.getloadavg()[0]:.1f} on 2 cores when recorded; "
+            f"{args.extractor}). See bench/bench_accuracy.py for how maps, photos and conditions are "
             "made. Fix rate and the <=N m shares are of all photos; wrong fixes are fixes (confident by "
             "definition) more than 50 m off. The shared rasters are smaller than one 1400x1200 tile, so they use "
             "small tiles and low-altitude photos (tile size in the table). Maps measured by earlier runs are "
