@@ -42,18 +42,28 @@ def _overview(ax: Any, localizer: Any, max_px: int = 160) -> None:
     import rasterio
 
     tiles = localizer.manifest.tiles
+    if tiles:  # the whole map in view (imshow alone would leave the axes at the last tile's extent)
+        b = np.array([t.bounds() for t in tiles])
+        ax.set_xlim(b[:, 0].min(), b[:, 2].max())
+        ax.set_ylim(b[:, 1].min(), b[:, 3].max())
+        ax.autoscale(False)
     step = max(1, int(np.ceil(len(tiles) / MAX_OVERVIEW_TILES)))
     for t in tiles[::step]:
         path = localizer.folder.tile_path(t)
         try:
             with rasterio.open(path) as ds:
                 f = max(1, int(np.ceil(max(ds.width, ds.height) / max_px)))
-                img = ds.read([1, 2, 3], out_shape=(3, max(1, ds.height // f), max(1, ds.width // f)))
+                shape = (max(1, ds.height // f), max(1, ds.width // f))
+                img = ds.read([1, 2, 3], out_shape=(3, *shape))
+                mask = ds.dataset_mask(out_shape=shape)
         except (rasterio.RasterioIOError, OSError) as exc:
             log.warning("overview: cannot read tile %s: %s", path, exc)
             continue
-        left, bottom, right, top = t.bounds()
-        ax.imshow(np.moveaxis(img, 0, -1), extent=(left, right, bottom, top), interpolation="bilinear")
+        if img.dtype != np.uint8:
+            img = np.clip(img.astype(np.float64) * (255.0 / max(float(img.max()), 1e-9)), 0, 255).astype(np.uint8)
+        rgba = np.concatenate([np.moveaxis(img, 0, -1), (mask > 0).astype(np.uint8)[..., None] * 255], axis=2)
+        left, bottom, right, top = t.bounds()  # nodata is transparent, not black
+        ax.imshow(rgba, extent=(left, right, bottom, top), interpolation="nearest")
 
 
 def plot_track(path: Path, results: Sequence[LocalizationResult], localizer: Any) -> Path:
@@ -90,7 +100,8 @@ def plot_track(path: Path, results: Sequence[LocalizationResult], localizer: Any
     ax.set_xlabel(f"easting ({crs})")
     ax.set_ylabel("northing")
     ax.set_aspect("equal")
-    ax.legend(loc="best", fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=8)
     return _save(fig, path)
 
 
@@ -162,7 +173,11 @@ def match_picture(photo: np.ndarray, tile: np.ndarray, result: LocalizationResul
     label = f"{result.filename}  {result.status}  conf {result.confidence:.2f}  inliers {result.inliers}"
     if result.error_m is not None:
         label += f"  error {result.error_m:.1f} m"
-    cv2.putText(canvas, label, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
+    # a dark box behind the label (a thicker black copy of the text would not line up: Hershey glyphs advance
+    # further with thickness)
+    (tw, th), base = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.6, 1)
+    box = canvas[24 - th - 6 : 24 + base + 4, 2 : 14 + tw]
+    box[:] = (box * 0.35).astype(canvas.dtype)
     cv2.putText(canvas, label, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
     return canvas
 
