@@ -93,7 +93,7 @@ class LocalizerConfig:
     rank_low_similarity: float = 0.5  # weak mutual neighbours also count, x rank_low_weight (ranking.rank_tiles)
     rank_low_weight: float = 0.3
     window_min_similarity: float = 0.5  # ... for the coarse window of the full matcher
-    coarse_window: bool = True  # full matcher only on the tile keypoints near the photo (ranking.coarse_window)
+    coarse_window: bool = True  # full matcher only on the tile keypoints near the photo (ranking.coarse_windows)
     coarse_window_min_keypoints: int = 600  # ... for tiles with more cached keypoints than this
     match_tile_keypoints: int = 1024  # cap on the tile keypoints given to the full matcher (strongest first; 0: all)
     photo_window: bool = True  # ... and only the photo keypoints the coarse window maps onto the tile
@@ -263,6 +263,14 @@ def _canvas_scale_cap(width: int, height: int, rotation_deg: float, max_pixels: 
     return math.sqrt(max_pixels / ((width * c + height * s) * (width * s + height * c)))
 
 
+def _strongest(index: np.ndarray | None, n: int, cap: int) -> np.ndarray | None:
+    """The first ``cap`` of ``index`` (all ``n`` when None): features are score-sorted, so the strongest ones;
+    ``index`` itself when it is within the cap (``cap`` 0: no cap)."""
+    if not cap or (n if index is None else len(index)) <= cap:
+        return index
+    return (np.arange(n) if index is None else index)[:cap]
+
+
 def _filter_border(features: Features, valid: np.ndarray, border_px: int) -> Features:
     if len(features) == 0:
         return features
@@ -279,7 +287,7 @@ def _filter_border(features: Features, valid: np.ndarray, border_px: int) -> Fea
     keep = mask[xy[:, 1], xy[:, 0]] > 0
     if keep.all():
         return features
-    return Features(features.keypoints[keep], features.scores[keep], features.descriptors[keep], features.image_size)
+    return features.subset(keep)
 
 
 def load_extractor(name: str, device: str = "cpu") -> Any:
@@ -507,16 +515,12 @@ class Localizer:
                     sub = np.flatnonzero(keep)
                 if self.config.photo_window and not photo_keep.all():
                     photo_sub = np.flatnonzero(photo_keep)
-        cap = self.config.match_tile_keypoints
-        if cap and (len(f1) if sub is None else len(sub)) > cap:  # the strongest ones (features are score-sorted)
-            sub = (np.arange(len(f1)) if sub is None else sub)[:cap]
+        sub = _strongest(sub, len(f1), self.config.match_tile_keypoints)
+        photo_sub = _strongest(photo_sub, len(f0), self.config.match_photo_keypoints)
         if sub is not None:
-            f1 = Features(f1.keypoints[sub], f1.scores[sub], f1.descriptors[sub], f1.image_size)
-        cap = self.config.match_photo_keypoints
-        if cap and (len(f0) if photo_sub is None else len(photo_sub)) > cap:
-            photo_sub = (np.arange(len(f0)) if photo_sub is None else photo_sub)[:cap]
+            f1 = f1.subset(sub)
         if photo_sub is not None:
-            f0 = Features(f0.keypoints[photo_sub], f0.scores[photo_sub], f0.descriptors[photo_sub], f0.image_size)
+            f0 = f0.subset(photo_sub)
         m = self.matcher.match(f0, f1)
         hyp.matches = len(m)
         if len(m) < 4:

@@ -126,30 +126,6 @@ def rank_tiles(
     return sorted(scores, key=lambda s: -s.score)
 
 
-def coarse_window(
-    photo: Features,
-    tile: Features,
-    *,
-    max_photo_keypoints: int = 1024,
-    min_similarity: float = 0.5,
-    min_inliers: int = 8,
-    grow: float = 0.35,
-) -> np.ndarray | None:
-    """Where in ``tile`` the photo probably lies, from descriptors alone; ``None`` when it cannot tell.
-
-    Mutual nearest neighbours between the photo's strongest descriptors and ALL of the tile's cached
-    descriptors, a RANSAC similarity transform on them (``cv2.estimateAffinePartial2D``), and the photo's
-    bounding box mapped into the tile, grown by ``grow`` of its size on each side. Returns a boolean mask
-    over the tile's keypoints: the full matcher then only sees the tile's keypoints near the photo, which
-    makes it several times faster on a 1400 x 1200 tile and loses no true match.
-    """
-    both = coarse_windows(
-        photo, tile, max_photo_keypoints=max_photo_keypoints, min_similarity=min_similarity,
-        min_inliers=min_inliers, grow=grow,
-    )
-    return None if both is None else both[1]
-
-
 def coarse_windows(
     photo: Features,
     tile: Features,
@@ -160,11 +136,16 @@ def coarse_windows(
     grow: float = 0.35,
     photo_margin: float = 0.1,
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """:func:`coarse_window` on both sides: ``(photo_keep, tile_keep)`` boolean masks, or ``None``.
+    """Where in ``tile`` the photo probably lies, from descriptors alone: ``(photo_keep, tile_keep)`` boolean
+    masks over the photo's and the tile's keypoints, or ``None`` when it cannot tell.
 
-    ``photo_keep`` marks the photo keypoints that the coarse similarity transform maps inside the tile's
-    image, grown by ``photo_margin`` of its size on each side: where a photo only partly overlaps a tile
-    (photos about as large as tiles overlap several), its keypoints off the tile cannot match there.
+    Mutual nearest neighbours between the photo's strongest descriptors and ALL of the tile's cached
+    descriptors, and a RANSAC similarity transform on them (``cv2.estimateAffinePartial2D``). ``tile_keep``:
+    the tile keypoints inside the photo's bounding box mapped into the tile, grown by ``grow`` of its size on
+    each side (the full matcher then only sees the tile's keypoints near the photo: several times faster on a
+    1400 x 1200 tile, and no true match lost). ``photo_keep``: the photo keypoints that the transform maps
+    inside the tile's image, grown by ``photo_margin`` of its size on each side (where a photo about as large
+    as a tile overlaps several, its keypoints off this tile cannot match here).
     """
     import cv2
 

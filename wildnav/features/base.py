@@ -25,6 +25,10 @@ class Features:
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])
 
+    def subset(self, index: np.ndarray) -> Features:
+        """The features at ``index`` (integer indices or a boolean mask), same image."""
+        return Features(self.keypoints[index], self.scores[index], self.descriptors[index], self.image_size)
+
     @classmethod
     def empty(cls, image_size: tuple[int, int], dim: int) -> Features:
         """A valid feature set with no keypoints (a uniform field, water)."""
