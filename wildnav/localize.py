@@ -107,6 +107,8 @@ class LocalizerConfig:
     ransac_iterations: int = 2000
     border_px: int = 4  # drop keypoints this close to the rotated photo's border
     min_confidence: float = 0.5
+    fast_verify: bool = True  # try a homography on the coarse window's mutual neighbours before the full matcher
+    fast_min_inliers: int = 60  # ... accepted (no full matcher) only with this many inliers and every check passed
     early_stop: bool = True  # stop verifying once the best-ranked hypotheses settle it (Localizer._skippable)
     early_stop_rank_ratio: float = 0.5  # skip a tile ranked below this x the accepted tile's score (see docs)
     early_stop_track_sigmas: float = 3.0  # ... skip all once a fix lies this many sigmas from the track's prediction
@@ -213,6 +215,7 @@ class Hypothesis:
     lonlat: tuple[float, float] | None = None
     heading_deg: float | None = None
     reason: str | None = "few_matches"
+    fast: bool = False  # from the coarse window's mutual neighbours, without the full matcher
 
 
 def make_view(
@@ -502,19 +505,28 @@ class Localizer:
             return hyp
         sub = None
         photo_sub = None
-        if self.config.coarse_window and len(f1) > self.config.coarse_window_min_keypoints:
+        window = self.config.coarse_window and len(f1) > self.config.coarse_window_min_keypoints
+        both = None
+        if window or self.config.fast_verify:
             both = coarse_windows(
                 f0,
                 f1,
                 max_photo_keypoints=self.config.rank_photo_keypoints,
                 min_similarity=self.config.window_min_similarity,
             )
-            if both is not None:
-                photo_keep, keep = both
-                if not keep.all():
-                    sub = np.flatnonzero(keep)
-                if self.config.photo_window and not photo_keep.all():
-                    photo_sub = np.flatnonzero(photo_keep)
+        if both is not None and self.config.fast_verify and len(both.photo_idx) >= self.config.fast_min_inliers:
+            fast = self._fit(
+                Hypothesis(view, tile, rank_score), view, tile, f0.keypoints[both.photo_idx],
+                f1.keypoints[both.tile_idx], nadir_orig, camera, altitude_m,
+            )
+            if fast.reason is None and fast.inliers >= self.config.fast_min_inliers:
+                fast.fast = True
+                return fast
+        if both is not None and window:
+            if not both.tile_keep.all():
+                sub = np.flatnonzero(both.tile_keep)
+            if self.config.photo_window and not both.photo_keep.all():
+                photo_sub = np.flatnonzero(both.photo_keep)
         sub = _strongest(sub, len(f1), self.config.match_tile_keypoints)
         photo_sub = _strongest(photo_sub, len(f0), self.config.match_photo_keypoints)
         if sub is not None:
@@ -522,11 +534,28 @@ class Localizer:
         if photo_sub is not None:
             f0 = f0.subset(photo_sub)
         m = self.matcher.match(f0, f1)
-        hyp.matches = len(m)
-        if len(m) < 4:
+        return self._fit(
+            hyp, view, tile, f0.keypoints[m.indices[:, 0]], f1.keypoints[m.indices[:, 1]], nadir_orig, camera,
+            altitude_m,
+        )
+
+    def _fit(
+        self,
+        hyp: Hypothesis,
+        view: View,
+        tile: TileRecord,
+        p0: np.ndarray,
+        p1: np.ndarray,
+        nadir_orig: tuple[float, float],
+        camera: CameraModel | None,
+        altitude_m: float | None,
+    ) -> Hypothesis:
+        """Robust homography on tentative matches ``p0`` (working px) -> ``p1`` (tile px), position, checks."""
+        hyp.matches = len(p0)
+        if len(p0) < 4:
             return hyp
-        p0 = f0.keypoints[m.indices[:, 0]].astype(np.float64)
-        p1 = f1.keypoints[m.indices[:, 1]].astype(np.float64)
+        p0 = np.asarray(p0, np.float64)
+        p1 = np.asarray(p1, np.float64)
         h, mask = cv2.findHomography(
             p0, p1, cv2.USAC_MAGSAC, self.config.ransac_px, maxIters=self.config.ransac_iterations, confidence=0.999
         )

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -126,6 +127,15 @@ def rank_tiles(
     return sorted(scores, key=lambda s: -s.score)
 
 
+class CoarseWindow(NamedTuple):
+    """What :func:`coarse_windows` found: keypoint masks, and the mutual neighbours it was fitted on."""
+
+    photo_keep: np.ndarray  # (N,) bool over the photo's keypoints
+    tile_keep: np.ndarray  # (M,) bool over the tile's keypoints
+    photo_idx: np.ndarray  # (K,) indices of mutual nearest neighbours (similarity above the floor)
+    tile_idx: np.ndarray  # (K,)
+
+
 def coarse_windows(
     photo: Features,
     tile: Features,
@@ -135,9 +145,9 @@ def coarse_windows(
     min_inliers: int = 8,
     grow: float = 0.35,
     photo_margin: float = 0.1,
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """Where in ``tile`` the photo probably lies, from descriptors alone: ``(photo_keep, tile_keep)`` boolean
-    masks over the photo's and the tile's keypoints, or ``None`` when it cannot tell.
+) -> CoarseWindow | None:
+    """Where in ``tile`` the photo probably lies, from descriptors alone: a :class:`CoarseWindow` (boolean
+    masks over the photo's and the tile's keypoints, and the mutual neighbours), or ``None`` when it cannot tell.
 
     Mutual nearest neighbours between the photo's strongest descriptors and ALL of the tile's cached
     descriptors, and a RANSAC similarity transform on them (``cv2.estimateAffinePartial2D``). ``tile_keep``:
@@ -181,4 +191,4 @@ def coarse_windows(
     photo_keep = (pq[:, 0] >= -mx) & (pq[:, 0] <= tw + mx) & (pq[:, 1] >= -my) & (pq[:, 1] <= th + my)
     if tile_keep.sum() < min_inliers or photo_keep.sum() < min_inliers:
         return None
-    return photo_keep, tile_keep
+    return CoarseWindow(photo_keep, tile_keep, order[mutual], nn_p[mutual])

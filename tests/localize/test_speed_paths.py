@@ -78,7 +78,9 @@ def test_coarse_windows_keep_only_photo_keypoints_that_land_on_the_tile():
     photo = Features(photo_xy, np.linspace(1, 0, m).astype(np.float32), photo_desc, (400, 500))
     both = coarse_windows(photo, tile, photo_margin=0.05)
     assert both is not None
-    photo_keep, tile_keep = both
+    photo_keep, tile_keep = both.photo_keep, both.tile_keep
+    assert len(both.photo_idx) == len(both.tile_idx) >= 8
+    assert np.allclose(photo_xy[both.photo_idx] * 2 + [600, 0], tile_xy[both.tile_idx], atol=1e-3)  # true pairs
     n_in = int(inside.sum())
     assert photo_keep[:n_in].all()  # every photo keypoint over the tile is kept
     mapped_x = photo_xy[n_in:, 0] * 2 + 600

@@ -39,13 +39,16 @@ class AlikedExtractor(Extractor):
             nms_radius=int(conf["nms_radius"]),
         )
         load_into(model, load_checkpoint(path), path, allowed_missing=("dkd.hw_grid",))
-        self.model = model.eval().to(torch.device(device))
+        # channels-last convolutions: the same keypoints and descriptors (to float16 rounding), 1.5x faster on
+        # the CPU (bench/RESULTS.md "localize")
+        self.model = model.eval().to(torch.device(device), memory_format=torch.channels_last)
 
     def _detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         import torch
 
         with torch.inference_mode():
-            out = self.model(image_tensor(image, self.device, bool(self.conf["grayscale"])))[0]
+            x = image_tensor(image, self.device, bool(self.conf["grayscale"]))
+            out = self.model(x.contiguous(memory_format=torch.channels_last))[0]
         kps, scores = out.keypoints.cpu().numpy(), out.keypoint_scores.float().cpu().numpy()
         desc = out.descriptors.float().cpu().numpy()
         threshold = float(self.conf["detection_threshold"])

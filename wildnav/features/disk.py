@@ -31,14 +31,16 @@ class DiskExtractor(Extractor):
         state = state.get("extractor", state)
         model = DISK()
         load_into(model, state, path)
-        self.model = model.eval().to(torch.device(device))
+        self.model = model.eval().to(torch.device(device), memory_format=torch.channels_last)  # see aliked.py
 
     def _detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         import torch
 
         with torch.inference_mode():
             out = self.model(
-                image_tensor(image, self.device, bool(self.conf["grayscale"])),
+                image_tensor(image, self.device, bool(self.conf["grayscale"])).contiguous(
+                    memory_format=torch.channels_last
+                ),
                 n=int(self.conf["max_keypoints"]) or None,
                 window_size=2 * int(self.conf["nms_radius"]) + 1,
                 score_threshold=float(self.conf["detection_threshold"]),
