@@ -133,7 +133,7 @@ def main() -> int:
         cpu.append(time.process_time() - c0)
         if "stage_s" in r.extra:
             stages.append(r.extra["stage_s"])
-            verified.append(r.extra.get("verified_tiles", 0))
+            verified.append(f"{r.extra.get('verified_tiles', 0)} ({r.extra.get('full_matcher_tiles', 0)} LightGlue)")
         times.append(r.time_s)
         e = err(r, truth)
         fixes += r.is_fix
@@ -160,7 +160,8 @@ def main() -> int:
     if stages:
         parts = ", ".join(f"{k} {statistics.median(s[k] for s in stages):.2f}" for k in stages[0])
         rows.append(("ours: median wall s per stage (photos with features)", parts))
-        rows.append(("ours: tiles verified with LightGlue per photo", ", ".join(map(str, verified))))
+        rows.append(("ours: tiles verified per photo (of them with LightGlue; the rest by the fast path)",
+                     ", ".join(map(str, verified))))
     rows.append(("OMP_WAIT_POLICY", os.environ.get("OMP_WAIT_POLICY", "(unset)")))
     rows.append(("machine load average (1 min) at the start of timing", f"{LOAD0:.1f} on {os.cpu_count()} cores"))
 

@@ -215,7 +215,7 @@ class Hypothesis:
     lonlat: tuple[float, float] | None = None
     heading_deg: float | None = None
     reason: str | None = "few_matches"
-    fast: bool = False  # from the coarse window's mutual neighbours, without the full matcher
+    method: str | None = None  # "fast": the coarse window's mutual neighbours; "full": the full matcher
 
 
 def make_view(
@@ -520,7 +520,7 @@ class Localizer:
                 f1.keypoints[both.tile_idx], nadir_orig, camera, altitude_m,
             )
             if fast.reason is None and fast.inliers >= self.config.fast_min_inliers:
-                fast.fast = True
+                fast.method = "fast"
                 return fast
         if both is not None and window:
             if not both.tile_keep.all():
@@ -534,6 +534,7 @@ class Localizer:
         if photo_sub is not None:
             f0 = f0.subset(photo_sub)
         m = self.matcher.match(f0, f1)
+        hyp.method = "full"
         return self._fit(
             hyp, view, tile, f0.keypoints[m.indices[:, 0]], f1.keypoints[m.indices[:, 1]], nadir_orig, camera,
             altitude_m,
@@ -719,6 +720,7 @@ class Localizer:
         stages["verify"] = time.perf_counter() - t
         result = self._decide(name, hyps, skipped)
         result.extra["verified_tiles"] = len(hyps)
+        result.extra["full_matcher_tiles"] = sum(h.method == "full" for h in hyps)
         result.extra["stage_s"] = stages
         return result
 

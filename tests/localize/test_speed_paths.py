@@ -173,3 +173,26 @@ def test_prior_disc_carries_the_track_prediction():
     assert p is not None and p.predicted is not None
     lon_t, lat_t, _ = GEOD.fwd(22.3, 60.4, 0.0, 72.0)
     assert distance_m(p.predicted[1], p.predicted[0], lon_t, lat_t) < 2.0
+
+
+def test_fast_verification_agrees_with_the_full_matcher(aliked_localizer: Localizer, raster: Raster):
+    from dataclasses import replace
+
+    e, n = raster.xy(0.4, 0.45)
+    pose = CameraPose(e, n, 105.0, 130.0, -87.0, 2.0)
+    img = render_view(raster, CAM, pose, brightness=1.1, gamma=0.9, noise=0.01)
+    lon, lat = truth_lonlat(raster, pose)
+    base = aliked_localizer.config
+    try:
+        fast = aliked_localizer.localize(img, _meta(pose))
+        aliked_localizer.config = replace(base, fast_min_inliers=10**6)  # the fast path can never pass
+        full = aliked_localizer.localize(img, _meta(pose))
+    finally:
+        aliked_localizer.config = base
+    assert fast.status == full.status == "fix"
+    assert fast.extra["full_matcher_tiles"] < fast.extra["verified_tiles"]  # at least one tile without LightGlue
+    assert full.extra["full_matcher_tiles"] == full.extra["verified_tiles"]
+    for r in (fast, full):
+        assert distance_m(r.longitude, r.latitude, lon, lat) <= 2 * GSD
+        assert r.confidence >= 0.5
+    assert distance_m(fast.longitude, fast.latitude, full.longitude, full.latitude) <= GSD
