@@ -126,9 +126,9 @@ def table(rows: list[dict], what: str, threads: int, load: str) -> str:
             "fp16: matches / inliers / err px | top-1024 kp: match s (wall; CPU) / inliers / err px |")
     lines = [
         f"Tile: 1400x1200 {what}; warped copy: rot 20 deg, scale 0.85, perspective 1.5e-4, brightness x1.15 +12. "
-        f"CPU threads: {threads}; load average at start: {load} on a shared 2-core machine, so wall times are upper "
-        "bounds; CPU = process CPU seconds (all threads), a load-independent measure: on an idle machine the wall "
-        "time lies between CPU/threads and CPU.",
+        f"CPU threads: {threads}; load average at start: {load} on 2 cores (above ~2 the wall times are "
+        "upper bounds); CPU = process CPU seconds (all threads), a load-independent measure: on an idle machine "
+        "the wall time lies between CPU/threads and CPU.",
         "",
         head,
         "|" + "---|" * (head.count("|") - 1),
@@ -149,7 +149,7 @@ def table(rows: list[dict], what: str, threads: int, load: str) -> str:
 
 NOTE = (
     "Reading the table: `aliked` and `disk` (model input 800 px) match the warped tile as well as at 1024 px "
-    "(same inliers within a few %, centre error < 1 px both) for ~30 % (ALIKED) to ~37 % (DISK) less CPU, which "
+    "(same inliers within a few %, centre error < 1 px both) for ~35-40 % less CPU, which "
     "is why the registry uses 800. float16 descriptors (the cache format) give exactly the same matches, inliers "
     "and centre error as float32 in every row, at half the cache size. LightGlue costs several CPU seconds per "
     "2048x2048 pair on this CPU and roughly half with each side's 1024 strongest keypoints, still with hundreds "
