@@ -19,8 +19,10 @@ from wildnav.errors import InvalidInputError
 from wildnav.geo import LngLatBbox
 from wildnav.mapfolder import tile_id
 
-# pixel edges closer than this fraction of a pixel to a grid line are treated as on it (float noise)
-_SNAP_EPS = 1e-3
+# pixel edges closer than this fraction of a pixel to a grid line are treated as on it (float noise: a double
+# carries ~1e-9 px at 1e7 px from the origin). 1e-3 was too coarse: a bbox edge 5.6e-4 px past a grid line
+# was left uncovered by 0.17 mm at 0.3 m/px (found by the hypothesis test of the tile math)
+_SNAP_EPS = 1e-6
 
 
 def crs_string(crs: CRS) -> str:
