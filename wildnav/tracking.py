@@ -179,8 +179,8 @@ class FlightTracker:
         return self._planner.region(t)
 
     def prediction(self, t: float | None) -> tuple[float, float, float] | None:
-        """The track's predicted ``(lat, lon, sigma_m)`` at ``t`` (1-sigma: the larger axis of the predicted
-        position's covariance), once the track knows a velocity (two accepted fixes); else None."""
+        """The track's predicted ``(lat, lon, sigma_m)`` at ``t`` (:meth:`Track.predicted_lonlat`), once the track
+        knows a velocity (two accepted fixes); else None."""
         assert self._track is not None
         if t is None or not self.track or not self.use_fixes_as_prior:
             return None
