@@ -224,8 +224,8 @@ def report(rows: list[Row], grids: dict[str, tuple[int, int]], load: tuple[float
         + f". {os.cpu_count()} CPU cores, one thread per process (OMP_NUM_THREADS=1). Each mode builds the same "
         "map into a fresh folder after a warm-up tile (imports, GDAL/PROJ, weights) in every process; the builds "
         "are checked byte-identical. 'cluster start s' = LocalCluster start + warm-up, paid once per build. "
-        f"Load average (1 min) before/after: {load[0]:.1f} / {load[1]:.1f} (the machine is shared: with a load "
-        "above its 2 cores, the speed-ups below are what the other jobs left, not the code's scaling).",
+        f"Load average (1 min) before/after: {load[0]:.1f} / {load[1]:.1f} (with a load above the 2 cores, the "
+        "speed-ups below are what other jobs left, not the code's scaling).",
         "",
         "| mode | features | tiles | build s | tiles/s | s/tile | speed-up | efficiency | CPU s/tile "
         "| cluster start s |",
