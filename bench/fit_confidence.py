@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -57,6 +58,7 @@ def build(extractor: str, out: Path) -> tuple[Path, Path]:
 def collect(extractor: str, n_views: int, seed: int = 5) -> list[dict]:
     from localize_synth import Raster, render_view, truth_lonlat
 
+    from wildnav.accuracy import result_sigma_m
     from wildnav.camera import CameraModel, CameraPose
     from wildnav.features import configure_threads
     from wildnav.geo import distance_m
@@ -67,7 +69,7 @@ def collect(extractor: str, n_views: int, seed: int = 5) -> list[dict]:
     OUT.mkdir(parents=True, exist_ok=True)
     world, map_dir = build(extractor, OUT)
     raster = Raster.open(world)
-    loc = Localizer(map_dir, extractor)
+    loc = Localizer(map_dir, extractor, **json.loads(os.environ.get("WILDNAV_LOCALIZER_CONF", "{}")))
     cam = CameraModel.from_diagonal_fov(PHOTO[0], PHOTO[1], 80.0)
     f35 = cam.fx / np.hypot(*PHOTO) * np.hypot(36, 24)
     rng = np.random.default_rng(seed)
@@ -120,6 +122,7 @@ def collect(extractor: str, n_views: int, seed: int = 5) -> list[dict]:
             "heading_error_deg": float(heading_err),
             "altitude_error": float(alt_err),
             "time_s": dt,
+            "sigma_m": result_sigma_m(r, loc.manifest.gsd_m, inflation=1.0),  # per-fix 1-sigma, uninflated
         }
         rows.append(row)
         print(json.dumps(row), flush=True)

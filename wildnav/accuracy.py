@@ -116,4 +116,9 @@ def result_sigma_m(result: Any, gsd_m: float, **kwargs: Any) -> float | None:
         # keypoints are located to ~0.5 px of the image they were detected in: when the working photo is
         # coarser than the tile, that is 0.5 working px (bench/RESULTS.md "scale": sigma coverage)
         kwargs["floor_px"] = 0.5 * work_scale
-    return fix_sigma_m(h, src, dst, (float(nadir[0] / nadir[2]), float(nadir[1] / nadir[2])), gsd_m, **kwargs)
+    sigma = fix_sigma_m(h, src, dst, (float(nadir[0] / nadir[2]), float(nadir[1] / nadir[2])), gsd_m, **kwargs)
+    pose_px = float(getattr(detail, "nadir_sigma_px", 0.0) or 0.0)
+    if sigma is not None and math.isfinite(pose_px) and pose_px > 0:
+        # the homography pose placed the nadir: its own noise (half-sampled, wildnav.localize) adds in quadrature
+        sigma = math.hypot(sigma, kwargs.get("inflation", 1.0) * pose_px * gsd_m)
+    return sigma

@@ -118,6 +118,8 @@ class LocalizerConfig:
     pose_max_tilt_deg: float = 20.0  # ... used only when the recovered tilt from nadir is at most this
     pose_height_ratio: tuple[float, float] = (0.6, 1.6)  # ... and its height / the recorded altitude lies in this
     pose_min_shift_deg: float = 0.5  # ... and it moves the nadir by more than height x tan(this) (else: recorded)
+    pose_min_sigmas: float = 3.0  # ... and by more than this many of its own sigmas (half-sampled inliers)
+    pose_bootstrap: int = 8  # half-samples for that sigma (0: no such test)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
 
     @classmethod
@@ -145,6 +147,7 @@ class MatchDetail:
     nadir_tile_px: tuple[float, float]
     rotation_deg: float
     work_px_tile_px: float = float("nan")  # tile pixels per working-photo pixel (the homography's mean scale)
+    nadir_sigma_px: float = 0.0  # 1-sigma of the homography pose's nadir when it placed the fix (tile px)
 
 
 @dataclass
@@ -212,6 +215,7 @@ class Hypothesis:
     pts_work: np.ndarray | None = None
     pts_tile: np.ndarray | None = None
     nadir_tile_px: tuple[float, float] | None = None
+    nadir_sigma_px: float = 0.0  # 1-sigma of the pose's nadir when the homography pose placed it (tile px)
     lonlat: tuple[float, float] | None = None
     heading_deg: float | None = None
     reason: str | None = "few_matches"
@@ -569,7 +573,11 @@ class Localizer:
         nadir_work = project(view.affine, np.array([nadir_orig]))[0]
         nt = project(h, np.array([nadir_work]))[0]
         if camera is not None and self.config.pose_from_homography:
-            nt = self._nadir_from_pose(h @ view.affine, tile, camera, altitude_m, fallback=nt)
+            inv = np.linalg.inv(view.affine)
+            nt, hyp.nadir_sigma_px = self._nadir_from_pose(
+                h @ view.affine, tile, camera, altitude_m, fallback=nt,
+                inliers=(project(inv, p0[inl]), p1[inl]),
+            )
         hyp.nadir_tile_px = (float(nt[0]), float(nt[1]))
         if np.all(np.isfinite(nt)):
             lon, lat = pixel_to_lonlat(tile.affine, self.manifest.crs, nt[0], nt[1])
@@ -603,28 +611,75 @@ class Localizer:
         altitude_m: float | None,
         *,
         fallback: np.ndarray,
-    ) -> np.ndarray:
-        """Tile pixel under the camera from the homography's pose; ``fallback`` when that pose is implausible."""
+        inliers: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> tuple[np.ndarray, float]:
+        """Tile pixel under the camera from the homography's pose, and that pose's nadir 1-sigma (tile px; NaN
+        when not measured); ``(fallback, 0)`` when the pose is implausible, or when it agrees with ``fallback``
+        (the recorded attitude) within the pose's own noise.
+
+        That noise is measured by half-sampling ``inliers`` (original photo px, tile px): the homography is
+        refitted on ``pose_bootstrap`` random halves, and the RMS distance of their nadirs from the full one is
+        the nadir's 1-sigma (a half-sample estimate deviates from the full one by about the full one's own
+        error). The pose is used only when it moves the nadir by more than ``pose_min_sigmas`` x that sigma
+        and by more than height x tan(``pose_min_shift_deg``).
+        """
         t = tile.affine
         cx, cy = t.c + t.a * tile.width / 2.0, t.f + t.e * tile.height / 2.0  # local origin: the tile centre
         to_local = np.array([[t.a, t.b, t.c - cx], [t.d, t.e, t.f - cy], [0.0, 0.0, 1.0]])
-        pose = pose_from_homography(to_local @ h_orig_to_tile, camera)
-        if pose is None or pose.tilt_deg > self.config.pose_max_tilt_deg:
-            return fallback
         unit_m = self.manifest.gsd_m / math.hypot(t.a, t.d)  # metres per map unit along the ground
-        if altitude_m:
-            lo, hi = self.config.pose_height_ratio
-            if not lo <= pose.height * unit_m / altitude_m <= hi:
-                return fallback
-        px, py = map_to_pixel(t, pose.x + cx, pose.y + cy)
-        nadir = np.array([float(px), float(py)])
+
+        def nadir_of(h_local: np.ndarray) -> tuple[np.ndarray, Any] | None:
+            pose = pose_from_homography(h_local, camera)
+            if pose is None or pose.tilt_deg > self.config.pose_max_tilt_deg:
+                return None
+            if altitude_m:
+                lo, hi = self.config.pose_height_ratio
+                if not lo <= pose.height * unit_m / altitude_m <= hi:
+                    return None
+            px, py = map_to_pixel(t, pose.x + cx, pose.y + cy)
+            return np.array([float(px), float(py)]), pose
+
+        full = nadir_of(to_local @ h_orig_to_tile)
+        if full is None:
+            return fallback, 0.0
+        nadir, pose = full
+        sigma: float | None = float("nan")
+        if inliers is not None and self.config.pose_bootstrap > 0:
+            sigma = self._pose_nadir_sigma_px(inliers, to_local, nadir_of, nadir)
+        if not np.all(np.isfinite(fallback)):
+            return nadir, float("nan") if sigma is None else sigma
+        shift_px = float(np.hypot(*(nadir - fallback)))
         # where the recorded attitude agrees with the image (within the pose's own noise), keep it
-        shift_m = float(np.hypot(*(nadir - fallback))) * self.manifest.gsd_m
-        if np.all(np.isfinite(fallback)) and shift_m <= pose.height * unit_m * math.tan(
+        if shift_px * self.manifest.gsd_m <= pose.height * unit_m * math.tan(
             math.radians(self.config.pose_min_shift_deg)
         ):
-            return fallback
-        return nadir
+            return fallback, 0.0
+        if sigma is None or shift_px <= self.config.pose_min_sigmas * sigma:
+            return fallback, 0.0
+        return nadir, sigma
+
+    def _pose_nadir_sigma_px(
+        self,
+        inliers: tuple[np.ndarray, np.ndarray],
+        to_local: np.ndarray,
+        nadir_of: Callable[[np.ndarray], tuple[np.ndarray, Any] | None],
+        nadir: np.ndarray,
+    ) -> float | None:
+        """1-sigma (tile px) of the pose's nadir by half-sampling the inliers; None when it cannot tell."""
+        src, dst = (np.asarray(a, np.float64) for a in inliers)
+        n = len(src)
+        if n < 16:
+            return None
+        rng = np.random.default_rng(n)  # deterministic per hypothesis
+        dev = []
+        for _ in range(self.config.pose_bootstrap):
+            pick = rng.choice(n, n // 2, replace=False)
+            h_b, _ = cv2.findHomography(src[pick], dst[pick], 0)
+            got = nadir_of(to_local @ h_b) if h_b is not None else None
+            if got is None:
+                return None  # a half of the inliers already gives an implausible pose: not trustworthy
+            dev.append(float(np.sum((got[0] - nadir) ** 2)))
+        return math.sqrt(float(np.mean(dev)))
 
     # -- one photo -------------------------------------------------------------------------------------------
     def localize(
@@ -844,6 +899,7 @@ class Localizer:
             h.nadir_tile_px or (float("nan"), float("nan")),
             h.view.rotation_deg,
             footprint_scale(h.h, work_w, work_h),
+            h.nadir_sigma_px,
         )
 
 

@@ -10,6 +10,7 @@ from localize_synth import GSD, Raster, render_view, truth_lonlat
 from PIL import Image
 
 from wildnav.acceptance import project
+from wildnav.accuracy import result_sigma_m
 from wildnav.camera import CameraModel, CameraPose
 from wildnav.features.base import Features
 from wildnav.geo import GEOD, distance_m
@@ -196,3 +197,37 @@ def test_fast_verification_agrees_with_the_full_matcher(aliked_localizer: Locali
         assert distance_m(r.longitude, r.latitude, lon, lat) <= 2 * GSD
         assert r.confidence >= 0.5
     assert distance_m(fast.longitude, fast.latitude, full.longitude, full.latitude) <= GSD
+
+
+# (x, y, altitude, heading, pitch, roll, blur, noise, contrast): attitude recorded exactly. In the first case
+# the homography pose alone put the fix 3.8 m off (7.5 GSD): its own noise, which the half-sampling test sees
+RECORDED_CASES = [
+    (0.143, 0.316, 106.1, 209.6, -98.1, -0.8, 1.0, 0.01, 0.70),
+    (0.35, 0.55, 95.0, 75.0, -84.0, 3.0, 0.8, 0.02, 1.0),
+    (0.45, 0.40, 80.0, 300.0, -93.0, -5.0, 0.0, 0.0, 1.0),
+]
+
+
+@pytest.mark.parametrize("case", RECORDED_CASES, ids=["noisy-pose", "tilted", "tilted-sharp"])
+def test_recorded_attitude_is_kept_when_the_pose_only_adds_noise(aliked_localizer: Localizer, raster: Raster, case):
+    from dataclasses import replace
+
+    fx, fy, alt, heading, pitch, roll, blur, noise, contrast = case
+    e, n = raster.xy(fx, fy)
+    pose = CameraPose(e, n, alt, heading, pitch, roll)
+    img = render_view(raster, CAM, pose, blur=blur, noise=noise, contrast=contrast)
+    lon, lat = truth_lonlat(raster, pose)
+    base = aliked_localizer.config
+    try:
+        default = aliked_localizer.localize(img, _meta(pose))
+        aliked_localizer.config = replace(base, pose_from_homography=False)
+        recorded = aliked_localizer.localize(img, _meta(pose))
+    finally:
+        aliked_localizer.config = base
+    assert default.status == recorded.status == "fix"
+    err_default = distance_m(default.longitude, default.latitude, lon, lat)
+    err_recorded = distance_m(recorded.longitude, recorded.latitude, lon, lat)
+    assert err_default <= 2 * GSD
+    assert err_default <= err_recorded + 0.5 * GSD  # the pose is used only where it is significant
+    sigma = result_sigma_m(default, GSD)
+    assert sigma is not None and err_default <= 3 * sigma + GSD
