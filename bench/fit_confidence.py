@@ -8,6 +8,7 @@ wrong by > 50 m in under 1 %. Prints the coefficients for ``wildnav/confidence.p
 result (also on a held-out half). Rows are saved to ``bench/out/confidence/devset.jsonl``.
 
 Options: ``--views N`` (default 160), ``--extractor NAME`` (default aliked), ``--reuse`` (refit saved rows).
+``WILDNAV_LOCALIZER_CONF='{"pose_from_homography": false}'`` (JSON) passes localizer options, for A/B runs.
 """
 
 from __future__ import annotations
