@@ -6,6 +6,7 @@ The index reads caches through a loader; these tests write plain ``.npz`` files 
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -61,3 +62,12 @@ def write_cache(folder: MapFolder, tid: str, desc: np.ndarray, rng: np.random.Ge
 def read_cache(folder: MapFolder, tid: str) -> Features:
     with np.load(folder.cache_path("fake", tid), allow_pickle=False) as z:
         return Features(z["keypoints"], z["scores"], z["descriptors"].astype(np.float32), tuple(z["image_size"]))
+
+
+def write_in_two_halves(path: Path, data: bytes, pause_s: float) -> None:
+    """Write ``data`` to ``path`` as a camera might: half of it, a pause, the rest (a file seen mid-write)."""
+    with open(path, "wb") as fh:
+        fh.write(data[: len(data) // 2])
+        fh.flush()
+        time.sleep(pause_s)
+        fh.write(data[len(data) // 2 :])

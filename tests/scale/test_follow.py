@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 from PIL import Image
+from scalekit import write_in_two_halves
 
 from wildnav.follow import follow_folder, has_end_marker
 
@@ -25,11 +26,7 @@ def test_photo_written_while_following_is_yielded_complete(tmp_path):
 
     def camera():
         time.sleep(0.4)
-        with open(tmp_path / "b_new.jpg", "wb") as fh:  # written in two halves, 0.6 s apart
-            fh.write(data[: len(data) // 2])
-            fh.flush()
-            time.sleep(0.6)
-            fh.write(data[len(data) // 2 :])
+        write_in_two_halves(tmp_path / "b_new.jpg", data, 0.6)
 
     writer = threading.Thread(target=camera)
     writer.start()

@@ -7,6 +7,7 @@ import shutil
 import threading
 import time
 
+from scalekit import write_in_two_halves
 from typer.testing import CliRunner
 
 from wildnav.cli import app as wildnav_app
@@ -22,11 +23,7 @@ def test_follow_processes_a_photo_written_while_running(sift_map, sift_flight, t
     def camera():  # the second photo arrives while `wildnav run --follow` is already running, written slowly
         time.sleep(2.0)
         data = shots[1].read_bytes()
-        with open(inbox / shots[1].name, "wb") as fh:
-            fh.write(data[: len(data) // 2])
-            fh.flush()
-            time.sleep(0.7)
-            fh.write(data[len(data) // 2 :])
+        write_in_two_halves(inbox / shots[1].name, data, 0.7)
 
     writer = threading.Thread(target=camera)
     writer.start()
