@@ -643,10 +643,14 @@ class Localizer:
         if full is None:
             return fallback, 0.0
         nadir, pose = full
-        sigma: float | None = float("nan")
-        if inliers is not None and self.config.pose_bootstrap > 0:
-            sigma = self._pose_nadir_sigma_px(inliers, to_local, nadir_of, nadir)
+
+        def own_sigma() -> float | None:  # half-sampling costs 8 refits: only when the answer depends on it
+            if inliers is None or self.config.pose_bootstrap <= 0:
+                return float("nan")
+            return self._pose_nadir_sigma_px(inliers, to_local, nadir_of, nadir)
+
         if not np.all(np.isfinite(fallback)):
+            sigma = own_sigma()
             return nadir, float("nan") if sigma is None else sigma
         shift_px = float(np.hypot(*(nadir - fallback)))
         # where the recorded attitude agrees with the image (within the pose's own noise), keep it
@@ -654,6 +658,7 @@ class Localizer:
             math.radians(self.config.pose_min_shift_deg)
         ):
             return fallback, 0.0
+        sigma = own_sigma()
         if sigma is None or shift_px <= self.config.pose_min_sigmas * sigma:
             return fallback, 0.0
         return nadir, sigma
