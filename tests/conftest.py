@@ -5,14 +5,21 @@ from __future__ import annotations
 import ipaddress
 import os
 import socket
+import time
+import uuid
 from pathlib import Path
 
+import psutil
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("WILDNAV_SHARED_DATA", ROOT.parent / "shared" / "data"))
 
 _real_connect = socket.socket.connect
+
+#: Every process started by this test session inherits this environment variable, orphans included.
+SESSION_ENV = "WILDNAV_TEST_SESSION"
+LEAK_GRACE_S = 10.0
 
 
 def _is_loopback(address: object) -> bool:
@@ -39,6 +46,40 @@ def _loopback_only():
     socket.socket.connect = _guarded_connect  # type: ignore[method-assign]
     yield
     socket.socket.connect = _real_connect  # type: ignore[method-assign]
+
+
+def _session_processes(marker: str) -> list[psutil.Process]:
+    """Live processes (not this one, not zombies) whose environment carries this session's marker."""
+    found = []
+    for proc in psutil.process_iter():
+        if proc.pid == os.getpid():
+            continue
+        try:
+            if proc.status() != psutil.STATUS_ZOMBIE and proc.environ().get(SESSION_ENV) == marker:
+                found.append(proc)
+        except (psutil.Error, OSError):
+            continue
+    return found
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _no_leaked_processes():
+    """After the suite, no process a test started (worker pools, servers, CLI subprocesses) is alive."""
+    marker = uuid.uuid4().hex
+    os.environ[SESSION_ENV] = marker
+    yield
+    deadline = time.monotonic() + LEAK_GRACE_S
+    while (left := _session_processes(marker)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    for proc in left:
+        proc.kill()
+    described = []
+    for p in left:
+        try:
+            described.append(f"{p.pid} {' '.join(p.cmdline())[:160]}")
+        except psutil.Error:
+            described.append(str(p.pid))
+    assert not left, "processes started by the tests are still alive: " + "; ".join(described)
 
 
 @pytest.fixture(scope="session")

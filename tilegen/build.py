@@ -9,7 +9,6 @@ already complete, runs the tasks (in-process or in a process pool) and is the on
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import os
 import shutil
 import time
@@ -44,6 +43,7 @@ from wildnav.mapfolder import (
     sha256_file,
     tile_id,
 )
+from wildnav.procs import THREADS_ENV, die_with_parent, pool_context, threads_per_worker
 
 log = logging.getLogger(__name__)
 
@@ -559,7 +559,10 @@ def _run_serial(tasks: list[TileTask]) -> Iterator[TileResult]:
         yield run_tile_task(task)
 
 
-def _pool_init(limits: dict[str, Any]) -> None:
+def _pool_init(limits: dict[str, Any], parent_pid: int, threads: int) -> None:
+    """Pool worker start: exit with the parent, share its HTTP caps, use ``threads`` CPU threads for torch."""
+    die_with_parent(parent_pid)
+    os.environ.setdefault(THREADS_ENV, str(threads))
     install_process_limiters(limits)
 
 
@@ -586,15 +589,20 @@ def _run_executor(tasks: list[TileTask], ex: Any, window: int) -> Iterator[TileR
 
 
 def _run_pool(tasks: list[TileTask], workers: int) -> Iterator[TileResult]:
-    """Run tasks in a local process pool; the per-host HTTP caps are shared by every worker process."""
-    ctx = multiprocessing.get_context("spawn" if os.name != "posix" else "fork")
+    """Run tasks in a local process pool; the per-host HTTP caps are shared by every worker process.
+
+    The workers are spawned (never forked: the parent may have run torch already, see :mod:`wildnav.procs`),
+    exit when this process dies, and split the CPU cores between them.
+    """
+    ctx = pool_context()
     hosts: dict[str, int] = {}
     for t in tasks[:1]:
         for s in t.sources:
             if s.is_remote:
                 hosts[s.host] = t.fetch.max_connections or s.max_connections
     limits = {h: ctx.BoundedSemaphore(n) for h, n in hosts.items()}
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_pool_init, initargs=(limits,)) as ex:
+    init = (limits, os.getpid(), threads_per_worker(workers))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_pool_init, initargs=init) as ex:
         yield from _run_executor(tasks, ex, 2 * workers)
 
 

@@ -16,10 +16,10 @@ import numpy as np
 from wildnav.errors import InvalidInputError
 from wildnav.features.base import Features, Matches
 from wildnav.features.registry import config_hash, resolve_conf
+from wildnav.procs import THREADS_ENV
 
 log = logging.getLogger(__name__)
 
-THREADS_ENV = "WILDNAV_NUM_THREADS"
 _LOCK = threading.RLock()
 _EXTRACTORS: dict[tuple[str, str, str, str], Extractor] = {}
 
