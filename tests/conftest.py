@@ -49,14 +49,18 @@ def _loopback_only():
 
 
 def _session_processes(marker: str) -> list[psutil.Process]:
-    """Live processes (not this one, not zombies) whose environment carries this session's marker."""
+    """Live processes whose environment carries this session's marker: not this one, not zombies, and not this
+    process's own multiprocessing resource tracker (it exits when this process does: it reads a pipe we hold)."""
     found = []
     for proc in psutil.process_iter():
         if proc.pid == os.getpid():
             continue
         try:
-            if proc.status() != psutil.STATUS_ZOMBIE and proc.environ().get(SESSION_ENV) == marker:
-                found.append(proc)
+            if proc.status() == psutil.STATUS_ZOMBIE or proc.environ().get(SESSION_ENV) != marker:
+                continue
+            if proc.ppid() == os.getpid() and "multiprocessing.resource_tracker" in " ".join(proc.cmdline()):
+                continue
+            found.append(proc)
         except (psutil.Error, OSError):
             continue
     return found

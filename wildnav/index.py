@@ -443,7 +443,7 @@ class IndexRanker:
     """A drop-in ``Localizer.ranker``: ``(photo_features, candidate_ids) -> list[TileScore]``, best first.
 
     Over the whole map (cold start) the FAISS index shortlists ``shortlist`` tiles, which are then re-scored
-    exactly by mutual nearest neighbours (:func:`wildnav.ranking.mutual_nn_counts`). A small candidate set
+    exactly, as the exhaustive ranking does (:func:`wildnav.ranking.tile_scores`). A small candidate set
     (a prior disc, tracking: at most ``exact_below`` tiles) skips the index and is scored exactly.
     """
 
@@ -457,8 +457,12 @@ class IndexRanker:
         max_tile_keypoints: int = 1024,
         max_photo_keypoints: int = 1024,
         min_similarity: float = 0.5,
+        low_similarity: float | None = None,
+        low_weight: float = 0.1,
+        fallback_ratio: float | None = None,
     ) -> None:
         self.index, self.tile_features = index, tile_features
+        self.low_similarity, self.low_weight, self.fallback_ratio = low_similarity, low_weight, fallback_ratio
         self.shortlist, self.exact_below = shortlist, exact_below
         self.max_tile_keypoints, self.max_photo_keypoints = max_tile_keypoints, max_photo_keypoints
         self.min_similarity = min_similarity
@@ -476,8 +480,8 @@ class IndexRanker:
         return d
 
     def exact(self, photo: Features, tiles: Collection[str]) -> list[Any]:
-        """Mutual-nearest-neighbour counts against ``tiles``, best first."""
-        from wildnav.ranking import TileScore, mutual_nn_counts
+        """Scores against ``tiles`` (:func:`wildnav.ranking.tile_scores`, as the exhaustive ranking), best first."""
+        from wildnav.ranking import TileScore, tile_scores
 
         tiles = [t for t in tiles if t in self.tile_features]
         if not tiles or len(photo) == 0:
@@ -488,7 +492,10 @@ class IndexRanker:
         stack = np.zeros((len(tiles), k, q.shape[1]), np.float32)
         for i, d in enumerate(descs):
             stack[i, : len(d)] = d
-        counts = mutual_nn_counts(q, stack, min_similarity=self.min_similarity)
+        counts = tile_scores(
+            q, stack, min_similarity=self.min_similarity, low_similarity=self.low_similarity,
+            low_weight=self.low_weight, fallback_ratio=self.fallback_ratio,
+        )  # fmt: skip
         return sorted((TileScore(t, float(c)) for t, c in zip(tiles, counts, strict=True)), key=lambda s: -s.score)
 
     def __call__(self, photo: Features, candidates: Collection[str]) -> list[Any]:
@@ -546,5 +553,7 @@ def indexed_localizer(
     if similarity is None:
         similarity = cfg.rank_min_similarity if cfg.rank_min_similarity is not None else 0.5
     loc.ranker = IndexRanker(index, lazy, shortlist=max(10, cfg.top_k), max_tile_keypoints=cfg.rank_tile_keypoints,
-                             max_photo_keypoints=cfg.rank_photo_keypoints, min_similarity=float(similarity))
+                             max_photo_keypoints=cfg.rank_photo_keypoints, min_similarity=float(similarity),
+                             low_similarity=cfg.rank_low_similarity, low_weight=cfg.rank_low_weight,
+                             fallback_ratio=cfg.rank_fallback_ratio)
     return loc, note

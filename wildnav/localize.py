@@ -92,6 +92,7 @@ class LocalizerConfig:
     rank_min_similarity: float | None = None  # mutual-NN similarity floor for ranking (None: per extractor)
     rank_low_similarity: float = 0.5  # weak mutual neighbours also count, x rank_low_weight (ranking.rank_tiles)
     rank_low_weight: float = 0.3
+    rank_fallback_ratio: float | None = 0.9  # when no tile passes the floors: Lowe-ratio mutual neighbours (None: off)
     window_min_similarity: float = 0.5  # ... for the coarse window of the full matcher
     coarse_window: bool = True  # full matcher only on the tile keypoints near the photo (ranking.coarse_windows)
     coarse_window_min_keypoints: int = 600  # ... for tiles with more cached keypoints than this
@@ -422,6 +423,7 @@ class Localizer:
             min_similarity=self.rank_min_similarity,
             low_similarity=self.config.rank_low_similarity,
             low_weight=self.config.rank_low_weight,
+            fallback_ratio=self.config.rank_fallback_ratio,
         )
 
     # -- views -----------------------------------------------------------------------------------------------

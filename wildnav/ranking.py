@@ -16,6 +16,11 @@ import numpy as np
 
 from wildnav.features.base import Features
 
+#: Lowe ratio of the fallback ranking (:func:`tile_scores`), and the weight of its counts (below any count that
+#: passes the similarity floors). See bench/RESULTS.md "real".
+FALLBACK_RATIO = 0.9
+FALLBACK_WEIGHT = 0.01
+
 
 @dataclass(frozen=True)
 class TileScore:
@@ -64,8 +69,14 @@ def mutual_nn_counts_at(
     stack: np.ndarray,
     thresholds: Sequence[float],
     chunk_elements: int = 4_000_000,
+    *,
+    ratio: float | None = None,
 ) -> np.ndarray:
     """(len(thresholds), T) mutual-NN counts, a neighbour counting where its similarity exceeds each threshold.
+
+    With ``ratio``, a neighbour also has to pass Lowe's ratio test inside its tile: descriptor distance to the
+    nearest tile descriptor < ``ratio`` x the distance to the second nearest (a test relative to the photo's
+    own descriptor statistics, not an absolute similarity level).
 
     One matrix product per chunk of tiles (torch: multi-threaded GEMM and reductions along contiguous axes;
     the numpy version of the same reductions took ~0.7 CPU s for 40 tiles x 1024 descriptors). Chunks of
@@ -88,13 +99,55 @@ def mutual_nn_counts_at(
             block = s[start : start + step]
             c = block.shape[0]
             sim = (p @ block.reshape(c * k, dim).T).view(n, c, k)
-            best, nn_photo = sim.max(dim=2)  # (N, c): best tile keypoint for each photo keypoint
+            if ratio is None:
+                best, nn_photo = sim.max(dim=2)  # (N, c): best tile keypoint for each photo keypoint
+            else:
+                top2, idx2 = sim.topk(min(2, k), dim=2)
+                best, nn_photo = top2[..., 0], idx2[..., 0]
             nn_tile = sim.argmax(dim=0)  # (c, K): best photo keypoint for each tile keypoint
             back = torch.gather(nn_tile.T, 0, nn_photo)  # (N, c): nn_tile[t, nn_photo[i, t]]
             mutual = back == rows
+            if ratio is not None and k >= 2:  # unit descriptors: distance^2 = 2 - 2 similarity
+                d1 = (2.0 - 2.0 * top2[..., 0]).clamp_min(0.0)
+                d2 = (2.0 - 2.0 * top2[..., 1]).clamp_min(0.0)
+                mutual &= d1 < (ratio * ratio) * d2
             for j, th in enumerate(thresholds):
                 out[j, start : start + c] = (mutual & (best > th)).sum(dim=0).numpy()
     return out
+
+
+def tile_scores(
+    photo_descriptors: np.ndarray,
+    stack: np.ndarray,
+    *,
+    min_similarity: float = 0.5,
+    low_similarity: float | None = None,
+    low_weight: float = 0.1,
+    fallback_ratio: float | None = FALLBACK_RATIO,
+) -> np.ndarray:
+    """(T,) ranking scores of the tiles of a (T, K, D) stack for (N, D) unit photo descriptors.
+
+    Score = mutual neighbours above ``min_similarity``, plus ``low_weight`` x those above ``low_similarity``
+    (when given): the strict count separates the true tile from chance neighbours; the weak term still ranks
+    tiles when a hard photo (blur, noise) has almost no strong neighbour anywhere. When NO tile scores above
+    zero (a photo seen at another scale or season than the map, whose true neighbours all lie below the
+    floors), the floors give way to Lowe's ratio test (``fallback_ratio``): the score is then
+    ``FALLBACK_WEIGHT`` x the mutual neighbours that pass it, so an empty ranking never hides tiles that do
+    share distinctive neighbours with the photo. Plain mutual neighbours without a floor would not do: chance
+    ones reach 60 % of the true tile's count on random descriptors, ratio-tested ones under 2 % (tested). The
+    weight puts a fallback neighbour 130x below a strict one (1 + ``low_weight``), so where several views of
+    one photo are pooled, a view that passes the floors outranks one that needs the fallback.
+    """
+    if low_similarity is None or low_similarity >= min_similarity or low_weight <= 0:
+        scores = mutual_nn_counts(photo_descriptors, stack, min_similarity=min_similarity).astype(np.float64)
+    else:
+        both = mutual_nn_counts_at(photo_descriptors, stack, (min_similarity, low_similarity))
+        scores = both[0] + low_weight * both[1]
+    if fallback_ratio is not None and len(scores) and not scores.any():
+        scores = FALLBACK_WEIGHT * mutual_nn_counts_at(
+            photo_descriptors, stack, (-2.0,), ratio=fallback_ratio
+        )[0].astype(np.float64)
+    return scores
 
 
 def rank_tiles(
@@ -106,23 +159,18 @@ def rank_tiles(
     min_similarity: float = 0.5,
     low_similarity: float | None = None,
     low_weight: float = 0.1,
+    fallback_ratio: float | None = FALLBACK_RATIO,
 ) -> list[TileScore]:
-    """Score the ``candidates`` tiles for ``photo``; best first. Unknown ids are ignored.
-
-    Score = mutual neighbours above ``min_similarity``, plus ``low_weight`` x those above ``low_similarity``
-    (when given): the strict count separates the true tile from chance neighbours; the weak term still ranks
-    tiles when a hard photo (blur, noise) has almost no strong neighbour anywhere.
-    """
+    """Score the ``candidates`` tiles for ``photo`` (:func:`tile_scores`); best first. Unknown ids are ignored."""
     if len(photo) == 0 or not candidates:
         return [TileScore(t, 0.0) for t in candidates]
     order = np.argsort(-np.asarray(photo.scores, np.float32), kind="stable")[:max_photo_keypoints]
     desc = np.asarray(photo.descriptors[order], np.float32)
     pos = [index.position[t] for t in candidates if t in index.position]
-    if low_similarity is None or low_similarity >= min_similarity or low_weight <= 0:
-        counts = mutual_nn_counts(desc, index.stack[pos], min_similarity=min_similarity).astype(np.float64)
-    else:
-        both = mutual_nn_counts_at(desc, index.stack[pos], (min_similarity, low_similarity))
-        counts = both[0] + low_weight * both[1]
+    counts = tile_scores(
+        desc, index.stack[pos], min_similarity=min_similarity, low_similarity=low_similarity,
+        low_weight=low_weight, fallback_ratio=fallback_ratio,
+    )  # fmt: skip
     scores = [TileScore(index.tile_ids[i], float(c)) for i, c in zip(pos, counts, strict=True)]
     return sorted(scores, key=lambda s: -s.score)
 

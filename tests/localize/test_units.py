@@ -18,7 +18,7 @@ from wildnav.confidence import (
 )
 from wildnav.features.base import Features
 from wildnav.localize import LocalizationResult, LocalizerConfig
-from wildnav.ranking import DescriptorIndex, mutual_nn_counts, rank_tiles
+from wildnav.ranking import FALLBACK_WEIGHT, DescriptorIndex, mutual_nn_counts, rank_tiles, tile_scores
 from wildnav.results import RESULT_COLUMNS, Truth, geojson, results_csv_text, score, summarize
 
 
@@ -47,6 +47,32 @@ def test_mutual_nn_ranks_the_tile_that_shares_descriptors():
     b = mutual_nn_counts(photo.descriptors, index.stack)
     assert np.array_equal(a, b)
     assert rank_tiles(Features.empty((10, 10), 32), ["t1"], index)[0].score == 0
+
+
+def _noisy_copy(rng, desc, noise):
+    x = desc + noise * _unit(rng, len(desc), desc.shape[1])
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def test_ranking_without_an_absolute_floor():
+    """A photo whose true neighbours all lie below the similarity floors (another scale, another season) still
+    ranks its tile first: the floors give way to the ratio test."""
+    rng = np.random.default_rng(1)
+    tiles = {f"t{i}": _feats(_unit(rng, 200, 128)) for i in range(6)}
+    photo = _feats(_noisy_copy(rng, tiles["t2"].descriptors[:120], 3.0))  # cosine ~0.3 with their originals
+    assert np.median((photo.descriptors * tiles["t2"].descriptors[:120]).sum(1)) < 0.4
+    index = DescriptorIndex(tiles, max_keypoints=200)
+    strict = rank_tiles(photo, list(tiles), index, min_similarity=0.7, low_similarity=0.5, fallback_ratio=None)
+    assert max(s.score for s in strict) == 0  # nothing passes the floors: the landed ranking was empty
+    ranked = rank_tiles(photo, list(tiles), index, min_similarity=0.7, low_similarity=0.5)
+    assert ranked[0].tile == "t2" and ranked[0].score >= 20 * FALLBACK_WEIGHT
+    assert ranked[1].score <= 0.1 * ranked[0].score
+    # plain mutual neighbours without any floor would not separate the tiles: chance ones are everywhere
+    plain = mutual_nn_counts(photo.descriptors, index.stack, min_similarity=-2.0)
+    assert np.sort(plain)[-2] > 0.3 * plain.max()
+    # with one tile passing the floors, the fallback stays off: the scores are the floor counts
+    got = tile_scores(tiles["t4"].descriptors[:50], index.stack, min_similarity=0.7, low_similarity=0.5, low_weight=0.3)
+    assert got[index.position["t4"]] == pytest.approx(50 * 1.3) and got.sum() == pytest.approx(50 * 1.3)
 
 
 def test_acceptance_checks():
