@@ -44,7 +44,7 @@ from wildnav.geo import GEOD, from_lonlat, map_to_pixel, pixel_to_lonlat
 from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
-from wildnav.pose import pose_from_homography
+from wildnav.pose import focal_from_homography, pose_from_homography
 from wildnav.ranking import DescriptorIndex, TileScore, coarse_windows, rank_tiles
 
 log = logging.getLogger(__name__)
@@ -121,6 +121,14 @@ class LocalizerConfig:
     pose_min_shift_deg: float = 0.5  # ... and it moves the nadir by more than height x tan(this) (else: recorded)
     pose_min_sigmas: float = 3.0  # ... and by more than this many of its own sigmas (half-sampled inliers)
     pose_bootstrap: int = 8  # half-samples for that sigma (0: no such test)
+    # photos that record no attitude (PhotoMetadata.attitude_recorded): the tilt is an uncertainty, not zero
+    assumed_tilt_deg: float = 5.0  # 1-sigma tilt from nadir of such a camera (docs "wildnav run": why 5)
+    pose_max_tilt_unknown_deg: float = 45.0  # pose_max_tilt_deg for them (an oblique photo is not implausible)
+    self_calibrate: bool = True  # no focal length: estimate it from the homography (pose.focal_from_homography)
+    # relative 1-sigma of the focal length the pose uses, recorded / self-calibrated: the pose's nadir moves by
+    # about that share of its offset from the principal point's ground point (h x tan(tilt)); see bench "real"
+    pose_focal_rel_sigma: tuple[float, float] = (0.05, 0.1)
+    assumed_hfov_deg: float = 70.0  # horizontal field of view assumed to guess the height when nothing gives it
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
 
     @classmethod
@@ -497,12 +505,14 @@ class Localizer:
         *,
         camera: CameraModel | None = None,
         altitude_m: float | None = None,
+        attitude_known: bool = True,
     ) -> Hypothesis:
         """Full matcher + robust homography between a view and a tile; position and acceptance checks.
 
         With ``camera`` (intrinsics of the original photo), the ground point under the camera comes from the
         homography's camera pose (:func:`wildnav.pose.pose_from_homography`) when that pose is plausible, so a
         tilt the metadata does not record does not move the fix; else from ``nadir_orig`` (recorded attitude).
+        Without ``attitude_known`` the tilt is an uncertainty (:meth:`_nadir_from_pose`).
         """
         hyp = Hypothesis(view, tile, rank_score)
         f0 = view.features
@@ -523,7 +533,7 @@ class Localizer:
         if both is not None and self.config.fast_verify and len(both.photo_idx) >= self.config.fast_min_inliers:
             fast = self._fit(
                 Hypothesis(view, tile, rank_score), view, tile, f0.keypoints[both.photo_idx],
-                f1.keypoints[both.tile_idx], nadir_orig, camera, altitude_m,
+                f1.keypoints[both.tile_idx], nadir_orig, camera, altitude_m, attitude_known,
             )
             if fast.reason is None and fast.inliers >= self.config.fast_min_inliers:
                 fast.method = "fast"
@@ -543,7 +553,7 @@ class Localizer:
         hyp.method = "full"
         return self._fit(
             hyp, view, tile, f0.keypoints[m.indices[:, 0]], f1.keypoints[m.indices[:, 1]], nadir_orig, camera,
-            altitude_m,
+            altitude_m, attitude_known,
         )
 
     def _fit(
@@ -556,6 +566,7 @@ class Localizer:
         nadir_orig: tuple[float, float],
         camera: CameraModel | None,
         altitude_m: float | None,
+        attitude_known: bool = True,
     ) -> Hypothesis:
         """Robust homography on tentative matches ``p0`` (working px) -> ``p1`` (tile px), position, checks."""
         hyp.matches = len(p0)
@@ -574,22 +585,29 @@ class Localizer:
         hyp.pts_work, hyp.pts_tile = p0, p1
         nadir_work = project(view.affine, np.array([nadir_orig]))[0]
         nt = project(h, np.array([nadir_work]))[0]
+        h_orig = h @ view.affine
+        focal_rel = self.config.pose_focal_rel_sigma[0]
+        if camera is None and self.config.pose_from_homography and self.config.self_calibrate:
+            camera = self._self_calibrated(h_orig, tile, view.original_size)
+            focal_rel = self.config.pose_focal_rel_sigma[1]
         if camera is not None and self.config.pose_from_homography:
             inv = np.linalg.inv(view.affine)
             nt, hyp.nadir_sigma_px = self._nadir_from_pose(
-                h @ view.affine, tile, camera, altitude_m, fallback=nt,
-                inliers=(project(inv, p0[inl]), p1[inl]),
+                h_orig, tile, camera, altitude_m, fallback=nt,
+                inliers=(project(inv, p0[inl]), p1[inl]), attitude_known=attitude_known, focal_rel_sigma=focal_rel,
             )
+        elif not attitude_known:
+            hyp.nadir_sigma_px = self._tilt_sigma_px(h_orig, view.original_size, None, altitude_m)
         hyp.nadir_tile_px = (float(nt[0]), float(nt[1]))
         if np.all(np.isfinite(nt)):
             lon, lat = pixel_to_lonlat(tile.affine, self.manifest.crs, nt[0], nt[1])
             hyp.lonlat = (float(lon), float(lat))
-            # heading: direction on the ground of the photo's "up" at the nadir pixel
-            up_orig = np.array([[nadir_orig[0], nadir_orig[1] - 0.1 * view.original_size[1]]])
-            up_tile = project(h @ view.affine, up_orig)[0]
-            if np.all(np.isfinite(up_tile)):
-                lon1, lat1 = pixel_to_lonlat(tile.affine, self.manifest.crs, up_tile[0], up_tile[1])
-                az, _, _ = GEOD.inv(float(lon), float(lat), float(lon1), float(lat1))
+            # heading: direction on the ground of the photo's "up" at the nadir pixel (both points through the
+            # homography: the pose may have moved the fix, not the photo's axes)
+            ends = project(h_orig, np.array([nadir_orig, [nadir_orig[0], nadir_orig[1] - 0.1 * view.original_size[1]]]))
+            if np.all(np.isfinite(ends)):
+                lon0, lat0 = pixel_to_lonlat(tile.affine, self.manifest.crs, ends[:, 0], ends[:, 1])
+                az, _, _ = GEOD.inv(float(lon0[0]), float(lat0[0]), float(lon0[1]), float(lat0[1]))
                 hyp.heading_deg = float(az % 360.0)
         work_h, work_w = view.image.shape[:2]
         hyp.reason = check_geometry(
@@ -614,6 +632,8 @@ class Localizer:
         *,
         fallback: np.ndarray,
         inliers: tuple[np.ndarray, np.ndarray] | None = None,
+        attitude_known: bool = True,
+        focal_rel_sigma: float = 0.0,
     ) -> tuple[np.ndarray, float]:
         """Tile pixel under the camera from the homography's pose, and that pose's nadir 1-sigma (tile px; NaN
         when not measured); ``(fallback, 0)`` when the pose is implausible, or when it agrees with ``fallback``
@@ -624,15 +644,25 @@ class Localizer:
         the nadir's 1-sigma (a half-sample estimate deviates from the full one by about the full one's own
         error). The pose is used only when it moves the nadir by more than ``pose_min_sigmas`` x that sigma
         and by more than height x tan(``pose_min_shift_deg``).
+
+        Where the photo records no attitude (``attitude_known`` False), ``fallback`` (the camera assumed
+        straight down) has a 1-sigma of height x tan(``assumed_tilt_deg``): the two estimates are fused by
+        inverse variance, and the fused 1-sigma is returned, unless they disagree by more than 3 combined sigmas
+        (an oblique camera: then the pose alone); without a plausible pose, ``fallback`` and that 1-sigma.
+
+        A pose's 1-sigma also holds ``focal_rel_sigma`` x its nadir's distance from the ground point of the
+        principal point (a focal length off by 5 % moves an oblique camera's nadir by ~5 % of h tan(tilt)).
         """
         t = tile.affine
         cx, cy = t.c + t.a * tile.width / 2.0, t.f + t.e * tile.height / 2.0  # local origin: the tile centre
         to_local = np.array([[t.a, t.b, t.c - cx], [t.d, t.e, t.f - cy], [0.0, 0.0, 1.0]])
         unit_m = self.manifest.gsd_m / math.hypot(t.a, t.d)  # metres per map unit along the ground
 
+        max_tilt = self.config.pose_max_tilt_deg if attitude_known else self.config.pose_max_tilt_unknown_deg
+
         def nadir_of(h_local: np.ndarray) -> tuple[np.ndarray, Any] | None:
             pose = pose_from_homography(h_local, camera)
-            if pose is None or pose.tilt_deg > self.config.pose_max_tilt_deg:
+            if pose is None or pose.tilt_deg > max_tilt:
                 return None
             if altitude_m:
                 lo, hi = self.config.pose_height_ratio
@@ -642,6 +672,24 @@ class Localizer:
             return np.array([float(px), float(py)]), pose
 
         full = nadir_of(to_local @ h_orig_to_tile)
+        principal = project(h_orig_to_tile, np.array([[camera.cx, camera.cy]]))[0]
+
+        def with_focal_error(nadir: np.ndarray, sigma: float) -> float:
+            return math.hypot(sigma, focal_rel_sigma * float(np.hypot(*(nadir - principal))))
+
+        if not attitude_known:
+            height_m = full[1].height * unit_m if full is not None else altitude_m
+            tau = self._tilt_sigma_px(h_orig_to_tile, (camera.width, camera.height), camera, height_m)
+            if full is None or not np.all(np.isfinite(fallback)):
+                return (fallback, tau) if full is None else (full[0], tau)
+            sigma = self._pose_nadir_sigma_px(inliers, to_local, nadir_of, full[0]) if inliers is not None else None
+            if sigma is None or not math.isfinite(sigma) or self.config.pose_bootstrap <= 0:
+                return fallback, tau
+            sigma = with_focal_error(full[0], sigma)
+            if float(np.hypot(*(full[0] - fallback))) > 3.0 * math.hypot(sigma, tau):
+                return full[0], sigma  # an oblique camera: the straight-down assumption does not hold here
+            wp, wf = 1.0 / max(sigma, 1e-6) ** 2, 1.0 / max(tau, 1e-6) ** 2
+            return (wp * full[0] + wf * fallback) / (wp + wf), 1.0 / math.sqrt(wp + wf)
         if full is None:
             return fallback, 0.0
         nadir, pose = full
@@ -653,7 +701,7 @@ class Localizer:
 
         if not np.all(np.isfinite(fallback)):
             sigma = own_sigma()
-            return nadir, float("nan") if sigma is None else sigma
+            return nadir, float("nan") if sigma is None else with_focal_error(nadir, sigma)
         shift_px = float(np.hypot(*(nadir - fallback)))
         # where the recorded attitude agrees with the image (within the pose's own noise), keep it
         if shift_px * self.manifest.gsd_m <= pose.height * unit_m * math.tan(
@@ -663,7 +711,7 @@ class Localizer:
         sigma = own_sigma()
         if sigma is None or shift_px <= self.config.pose_min_sigmas * sigma:
             return fallback, 0.0
-        return nadir, sigma
+        return nadir, with_focal_error(nadir, sigma)
 
     def _pose_nadir_sigma_px(
         self,
@@ -687,6 +735,34 @@ class Localizer:
                 return None  # a half of the inliers already gives an implausible pose: not trustworthy
             dev.append(float(np.sum((got[0] - nadir) ** 2)))
         return math.sqrt(float(np.mean(dev)))
+
+    def _self_calibrated(
+        self, h_orig_to_tile: np.ndarray, tile: TileRecord, size: tuple[int, int]
+    ) -> CameraModel | None:
+        """The photo's camera with the focal length the homography implies (square pixels, centred principal
+        point), or None where the view is too close to nadir to tell (then the tilt is small anyway)."""
+        t = tile.affine
+        to_map = np.array([[t.a, t.b, 0.0], [t.d, t.e, 0.0], [0.0, 0.0, 1.0]])  # metric, up to scale
+        f = focal_from_homography(to_map @ h_orig_to_tile, *size)
+        return None if f is None else CameraModel(size[0], size[1], f, f, size[0] / 2.0, size[1] / 2.0)
+
+    def _tilt_sigma_px(
+        self, h_orig_to_tile: np.ndarray, size: tuple[int, int], camera: CameraModel | None, height_m: float | None
+    ) -> float:
+        """1-sigma (tile px) of the nadir of a camera assumed straight down whose attitude is not recorded:
+        height x tan(``assumed_tilt_deg``). The height is the recorded one, else the focal length x the ground
+        size of a photo pixel, else the photo's ground width over 2 tan(``assumed_hfov_deg`` / 2)."""
+        w, h = size
+        centre = np.array([[w / 2.0, h / 2.0], [w / 2.0 + 1.0, h / 2.0], [w / 2.0, h / 2.0 + 1.0]])
+        q = project(h_orig_to_tile, centre)
+        px_m = math.sqrt(abs(float(np.cross(q[1] - q[0], q[2] - q[0])))) * self.manifest.gsd_m  # m per photo px
+        if not height_m or not math.isfinite(height_m):
+            if camera is not None:
+                height_m = camera.fx * px_m
+            else:
+                height_m = w * px_m / (2.0 * math.tan(math.radians(self.config.assumed_hfov_deg) / 2.0))
+        sigma_m = height_m * math.tan(math.radians(self.config.assumed_tilt_deg))
+        return sigma_m / self.manifest.gsd_m if math.isfinite(sigma_m) else 0.0
 
     # -- one photo -------------------------------------------------------------------------------------------
     def localize(
@@ -746,6 +822,7 @@ class Localizer:
                 return LocalizationResult(name, "no_fix:nadir_not_in_view", message=str(exc))
         else:
             nadir = (w0 / 2.0, h0 / 2.0)
+        attitude_known = meta is not None and meta.attitude_recorded
         stages = {"views": 0.0, "extract": 0.0, "rank": 0.0, "verify": 0.0}  # wall s per stage
         t = time.perf_counter()
         views = self.plan_views(image, meta)
@@ -773,7 +850,8 @@ class Localizer:
         for i, (v, s) in enumerate(picked):
             hyps.append(
                 self.verify(
-                    v, self.tiles[s.tile], s.score, nadir, camera=cam, altitude_m=meta.altitude_m if meta else None
+                    v, self.tiles[s.tile], s.score, nadir, camera=cam, altitude_m=meta.altitude_m if meta else None,
+                    attitude_known=attitude_known,
                 )
             )
             if cfg.early_stop and (rest := self._skippable(hyps, picked[i + 1 :], prior)) is not None:

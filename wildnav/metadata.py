@@ -143,6 +143,18 @@ class PhotoMetadata:
         return 0.0
 
     @property
+    def attitude_recorded(self) -> bool:
+        """Whether the file records the camera's measured pitch and roll.
+
+        Absent angles are not recorded, and neither is the nominal nadir pair (pitch exactly -90, roll exactly
+        0) that gimbals in a locked-nadir mode and many tools write whatever the true attitude: a measured
+        attitude almost never rounds to both (``LocalizerConfig.assumed_tilt_deg`` covers such photos).
+        """
+        if self.gimbal_pitch_deg is not None:
+            return not (self.gimbal_pitch_deg == -90.0 and (self.gimbal_roll_deg or 0.0) == 0.0)
+        return self.sensefly_pitch_deg is not None and self.sensefly_roll_deg is not None
+
+    @property
     def latitude(self) -> float | None:
         """Recorded latitude (EXIF GPS, else XMP), for scoring only."""
         return self.gps_latitude if self.gps_latitude is not None else self.xmp_latitude

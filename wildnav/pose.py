@@ -60,3 +60,40 @@ def pose_from_homography(h_image_to_plane: np.ndarray, camera: CameraModel) -> P
     axis = rot.T @ np.array([0.0, 0.0, 1.0])  # optical axis in the plane frame
     tilt = math.degrees(math.acos(float(np.clip(-axis[2], -1.0, 1.0))))
     return PlanePose(float(centre[0]), float(centre[1]), float(centre[2]), tilt, rot)
+
+
+def focal_from_homography(
+    h_image_to_plane: np.ndarray, width: int, height: int, *, max_residual: float = 0.1
+) -> float | None:
+    """Focal length (px) of a camera with square pixels and its principal point at the image centre, from one
+    image -> plane homography (Zhang's constraints: the plane's axes, seen through ``K^-1``, are orthogonal and
+    equally long); None where the view is too close to nadir to tell (the constraints vanish there) or they
+    disagree by more than ``max_residual`` (relative).
+
+    For photos without a focal length: with it, :func:`pose_from_homography` finds where the camera stood.
+    """
+    h = np.asarray(h_image_to_plane, float)
+    if h.shape != (3, 3) or not np.all(np.isfinite(h)) or abs(np.linalg.det(h)) < 1e-300:
+        return None
+    shift = np.array([[1.0, 0.0, -width / 2.0], [0.0, 1.0, -height / 2.0], [0.0, 0.0, 1.0]])
+    a = shift @ np.linalg.inv(h)  # plane -> centred pixels, ~ diag(f, f, 1) [r1 r2 t]
+    a = a / np.linalg.norm(a[:2, :2])
+    (a11, a12), (a21, a22), (a31, a32) = a[0, :2], a[1, :2], a[2, :2]
+    # w = 1/f^2 solves  w * b + c = 0  for both constraints
+    b = np.array([a11 * a12 + a21 * a22, a11**2 + a21**2 - a12**2 - a22**2])
+    c = np.array([a31 * a32, a31**2 - a32**2])
+    bb = float(b @ b)
+    if not bb > 0:
+        return None
+    w = -float(b @ c) / bb
+    if not w > 0:
+        return None
+    f = 1.0 / math.sqrt(w)
+    # the perspective part must be well above noise: tilt ~ atan(f * |(a31, a32)| / |a[:2,:2]| scale)
+    persp = f * math.hypot(a31, a32) / math.sqrt(0.5)
+    if persp < math.tan(math.radians(5.0)):
+        return None
+    residual = float(np.linalg.norm(w * b + c)) / max(float(np.linalg.norm(c)), 1e-300)
+    if residual > max_residual or not 0.2 * max(width, height) <= f <= 5.0 * max(width, height):
+        return None
+    return f
