@@ -21,9 +21,6 @@ from pathlib import Path
 from docskit import ROOT, read_blocks, shell_commands
 
 COMMAND_TIMEOUT_S = 120
-# Issue 11: a process-pool build with --features (the default --workers) can hang until the lead's fix lands.
-# Until then the docs' feature builds run here with --workers 1; set this to False once the pool is fixed.
-FEATURES_POOL_WORKAROUND = True
 # commands whose result does not depend on the sandbox: run once per session however often the docs show them
 _PURE = re.compile(r"^(?:(?:tilegen|wildnav)(?: [a-z][a-z-]*)* --help|wildnav version|\S*python -m bench --list)$")
 
@@ -84,15 +81,6 @@ def children_cpu_seconds() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def features_workaround(cmd: str) -> str:
-    """``tilegen build ... --features X`` -> ``tilegen build --workers 1 ...`` while FEATURES_POOL_WORKAROUND."""
-    m = re.search(r"--features[ =](\S+)", cmd)
-    pool_build = re.match(r"tilegen build\b", cmd) and m and m.group(1) != "none"
-    if FEATURES_POOL_WORKAROUND and pool_build and not re.search(r"--workers|-j\b", cmd):
-        return re.sub(r"^tilegen build\b", "tilegen build --workers 1", cmd, count=1)
-    return cmd
-
-
 class PureCache:
     """Results of sandbox-independent commands (``--help``, ``version``), shared by the pages (thread-safe)."""
 
@@ -117,7 +105,6 @@ def run_page(page: Path, sandbox: Path, env: dict[str, str], pure: PureCache) ->
             continue
         cwd = ROOT if b.marker and b.marker.kind == "repo" else sandbox
         for cmd in shell_commands(b.text):
-            cmd = features_workaround(cmd)
             bare = re.sub(r"\s+#.*$", "", cmd).strip()
             ran = pure.get(bare) if _PURE.match(bare) else None
             if ran is None:

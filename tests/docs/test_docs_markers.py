@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
-from blockrun import PureCache, features_workaround, run_page
+from blockrun import PureCache, run_page
 from docskit import MarkdownError, read_blocks, shell_commands, synopsis_options
 
 
@@ -53,10 +53,3 @@ def test_shell_commands_join_continuations_and_drop_comments() -> None:
     assert shell_commands(text) == ["tilegen build -s a.tif -o maps/x   # trailing", "wildnav --help"]
 
 
-def test_features_workaround_only_touches_feature_builds() -> None:
-    assert features_workaround("tilegen build -s a.tif -o m --features aliked") == \
-        "tilegen build --workers 1 -s a.tif -o m --features aliked"
-    for unchanged in ("tilegen build -s a.tif -o m", "tilegen build -s a -o m --features none",
-                      "tilegen build -s a -o m --features aliked --workers 2",
-                      "tilegen index --map m   # after tilegen build --features aliked"):  # fmt: skip
-        assert features_workaround(unchanged) == unchanged
