@@ -13,7 +13,10 @@ Cases (each in its own Python process, so each peak RSS is its own):
 * ``xyz-cold``: a loopback XYZ server (JPEG tiles, 127.0.0.1, default politeness: 2 connections) covering
   KM x KM km at 0.15 m (zoom 19 at 60 N), empty cache;
 * ``xyz-warm``: the same build again into a new folder, every source tile from the disk cache;
-* ``plan-5km``: planning a 5x5 km map at 0.15 m (tasks and source-tile count), no fetching.
+* ``plan-5km``: planning a 5x5 km map at 0.15 m (tasks and source-tile count), no fetching;
+* ``features-pool`` (``--features-pool``): the README's pre-flight step as a user runs it, ``tilegen build -s R
+  -o M --features aliked`` (default ``--workers``: the CPU count) on a 7700x4800 px raster (35 tiles), against
+  the same command with ``--workers 1``; each a CLI subprocess with a timeout (issue 11: the pool used to hang).
 
 Peak RSS is the builder process's own high-water mark (``VmHWM``; worker processes, if any, via
 ``ru_maxrss`` of its children). CPU s is the
@@ -42,35 +45,36 @@ GSD_RASTER = 0.1
 ORIGIN = (500_000.0, 6_700_000.0)  # UTM 35N, about 60.4 N 27.0 E
 
 
-def make_raster(size: int) -> Path:
-    """The big synthetic GeoTIFF (written once, strip by strip: bounded memory)."""
+def make_raster(size: int, height: int | None = None) -> Path:
+    """The big synthetic GeoTIFF, ``size`` x ``height`` (default square) px (written once, strip by strip)."""
     import numpy as np
     import rasterio
     from rasterio.transform import from_origin
     from rasterio.windows import Window
 
-    path = OUT / f"raster_{size}.tif"
+    width, height = size, height or size
+    path = OUT / (f"raster_{size}.tif" if width == height else f"raster_{width}x{height}.tif")
     if path.is_file():
         return path
     OUT.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".part.tif")
     profile = {
-        "driver": "GTiff", "width": size, "height": size, "count": 3, "dtype": "uint8", "crs": "EPSG:32635",
+        "driver": "GTiff", "width": width, "height": height, "count": 3, "dtype": "uint8", "crs": "EPSG:32635",
         "transform": from_origin(*ORIGIN, GSD_RASTER, GSD_RASTER), "tiled": True, "blockxsize": 512,
         "blockysize": 512, "compress": "deflate", "predictor": 2, "photometric": "RGB", "BIGTIFF": "IF_SAFER",
     }  # fmt: skip
     rng = np.random.default_rng(7)
     strip = 512
-    xx = np.arange(size, dtype=np.float32)[None, :]
+    xx = np.arange(width, dtype=np.float32)[None, :]
     with rasterio.open(tmp, "w", **profile) as dst:
-        for r0 in range(0, size, strip):
-            h = min(strip, size - r0)
+        for r0 in range(0, height, strip):
+            h = min(strip, height - r0)
             yy = np.arange(r0, r0 + h, dtype=np.float32)[:, None]
             base = 110 + 50 * np.sin(xx / 97.0) * np.cos(yy / 131.0) + 30 * np.sin((xx + yy) / 23.0)
-            noise = rng.integers(0, 24, (3, h, size), dtype=np.uint8)
+            noise = rng.integers(0, 24, (3, h, width), dtype=np.uint8)
             img = np.clip(base[None] + noise, 1, 255).astype(np.uint8)
             img[1] = np.clip(img[1].astype(np.int16) + 15, 0, 255).astype(np.uint8)
-            dst.write(img, window=Window(0, r0, size, h))
+            dst.write(img, window=Window(0, r0, width, h))
     tmp.replace(path)
     return path
 
@@ -171,6 +175,41 @@ def run_case(sources: list[str], out: Path, plan_only: bool = False, **kw: objec
     raise RuntimeError(f"case failed ({proc.returncode}): {proc.stderr[-2000:]}")
 
 
+def features_pool(timeout_s: float = 1800.0) -> list[tuple[str, str, dict[str, object]]]:
+    """``tilegen build --features aliked`` with the default workers vs ``--workers 1`` (CLI subprocesses)."""
+    import shutil
+
+    from wildnav.mapfolder import MapFolder, sha256_file
+
+    raster = make_raster(7700, 4800)
+    rows = []
+    maps = {}
+    tilegen = [sys.executable, "-m", "tilegen", "-q", "build", "-s", str(raster), "--features", "aliked"]
+    for label, extra in (("features-pool", []), ("features-serial", ["--workers", "1"])):
+        out = OUT / label
+        shutil.rmtree(out, ignore_errors=True)
+        t0 = time.perf_counter()
+        before = os.times()
+        proc = subprocess.run([*tilegen, "-o", str(out), *extra], capture_output=True, text=True, timeout=timeout_s,
+                              cwd=ROOT)  # fmt: skip
+        after = os.times()
+        if proc.returncode != 0:
+            raise RuntimeError(f"{label} failed ({proc.returncode}): {proc.stderr[-2000:]}")
+        manifest = MapFolder(out).load()
+        maps[label] = {t.id: sha256_file(out / t.file) for t in manifest.tiles}
+        workers = "default (" + str(os.cpu_count()) + ")" if not extra else "1"
+        rows.append((label, f"7700x4800 px, 0.1 m, --features aliked, --workers {workers}", {
+            "tiles": len(manifest.tiles), "written": len(manifest.tiles), "seconds": time.perf_counter() - t0,
+            "cpu_s": (after.children_user + after.children_system) - (before.children_user + before.children_system),
+            "rss_mb": 0.0, "children_rss_mb": 0.0, "complete": manifest.complete,
+        }))  # fmt: skip
+        print(rows[-1], flush=True)
+    same = maps["features-pool"] == maps["features-serial"]
+    speedup = float(rows[1][2]["seconds"]) / float(rows[0][2]["seconds"])  # type: ignore[arg-type]
+    print(f"features pool: same tiles as --workers 1: {same}; speed-up {speedup:.2f}x", flush=True)
+    return rows
+
+
 def _bbox_km(km: float, lon: float = 24.94, lat: float = 60.17) -> list[float]:
     import math
 
@@ -185,7 +224,11 @@ def main() -> int:
     ap.add_argument("--xyz-km", type=float, default=2.0, help="XYZ area side in km (default 2)")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--skip-warp", action="store_true", help="skip the reprojection case")
+    ap.add_argument("--features-pool", action="store_true", help="run only the features-pool case (CLI, 35 tiles)")
     args = ap.parse_args()
+    if args.features_pool:
+        _print_table(features_pool(), "default")
+        return 0
 
     rows: list[tuple[str, str, dict[str, object]]] = []
     t0 = time.perf_counter()
@@ -227,8 +270,13 @@ def main() -> int:
 
         shutil.rmtree(work, ignore_errors=True)
 
+    _print_table(rows, args.workers)
+    return 0
+
+
+def _print_table(rows: list[tuple[str, str, dict[str, object]]], workers: object) -> None:
     print()
-    print(f"tilegen build benchmark ({os.cpu_count()} CPUs, workers={args.workers}, 1400x1200 px tiles, overlap 0.25)")
+    print(f"tilegen build benchmark ({os.cpu_count()} CPUs, workers={workers}, 1400x1200 px tiles, overlap 0.25)")
     print("| case | what | output tiles | source tiles fetched | seconds | tiles/s | CPU s | tiles/CPU-s | peak RSS MB |")  # noqa: E501
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for name, what, r in rows:
@@ -239,9 +287,9 @@ def main() -> int:
         rss = max(float(r["rss_mb"]), float(r["children_rss_mb"]))  # type: ignore[arg-type]
         cpu = float(r.get("cpu_s", 0.0))  # type: ignore[arg-type]
         tpc = f"{written / cpu:.2f}" if written and cpu else "-"
-        print(f"| {name} | {what} | {r['tiles']} | {fetched} | {secs:.1f} | {tps} | {cpu:.1f} | {tpc} | {rss:.0f} |")
+        rss_txt = f"{rss:.0f}" if rss else "-"
+        print(f"| {name} | {what} | {r['tiles']} | {fetched} | {secs:.1f} | {tps} | {cpu:.1f} | {tpc} | {rss_txt} |")
     random.seed(0)
-    return 0
 
 
 if __name__ == "__main__":
