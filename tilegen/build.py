@@ -440,20 +440,30 @@ def run_tile_task(task: TileTask) -> TileResult:
     return TileResult(task.tile_id, "written", record=record, seconds=time.perf_counter() - t0, **stats)
 
 
+def _feature_levels(name: str) -> list[str]:
+    """The configurations ``--features name`` writes: the configuration and its coarser pyramid levels."""
+    from wildnav.features.registry import feature_levels
+
+    return feature_levels(name)
+
+
 def _write_features(folder: MapFolder, record: TileRecord, name: str, rgb: np.ndarray, valid: np.ndarray) -> None:
-    """Compute and cache the tile's features (sets ``record.keypoints``)."""
+    """Compute and cache the tile's features at every level of ``name`` (sets ``record.keypoints``)."""
     feat_mod, cache_mod = _features_api()
-    extractor = feat_mod.get_extractor(name)
     image = np.ascontiguousarray(rgb.transpose(1, 2, 0))
-    cache_mod.write_tile_features(folder, record, extractor, image, mask=valid)
+    for level in _feature_levels(name):
+        cache_mod.write_tile_features(folder, record, feat_mod.get_extractor(level), image, mask=valid)
 
 
 def _features_complete(folder: MapFolder, record: TileRecord, features: str) -> bool:
-    """Whether a tile's feature cache for ``features`` is present and valid for this tile and configuration."""
+    """Whether a tile's feature caches for ``features`` (every level) are present and valid for this tile."""
     if features == "none":
         return True
     feat_mod, cache_mod = _features_api()
-    return bool(cache_mod.cache_status(folder, record, feat_mod.get_extractor(features)) == "ok")
+    return all(
+        cache_mod.cache_status(folder, record, feat_mod.get_extractor(level)) == "ok"
+        for level in _feature_levels(features)
+    )
 
 
 # ----------------------------------------------------------------------------------------------- orchestration
@@ -544,8 +554,9 @@ def _manifest(plan: BuildPlan, records: dict[str, TileRecord], missing: list[str
     )
     if plan.features != "none":
         feat_mod, cache_mod = _features_api()
-        extractor = feat_mod.get_extractor(plan.features)
-        manifest.features[extractor.name] = cache_mod.features_summary(manifest, extractor)
+        for level in _feature_levels(plan.features):
+            extractor = feat_mod.get_extractor(level)
+            manifest.features[extractor.name] = cache_mod.features_summary(manifest, extractor)
     return manifest
 
 

@@ -512,24 +512,60 @@ class IndexRanker:
 AUTO_INDEX_MIN_TILES = 64  # with --index left to auto, smaller maps without an index rank exhaustively quietly
 
 
+#: Working sizes (tile widths) a photo of unknown footprint is tried at on a coarser pyramid level: together with
+#: the base level's (0.35, 0.7) they cover footprints of ~0.3 to 1.5 tile widths (docs "wildnav run").
+COARSE_UNKNOWN_SCALE_FRACTIONS = (1.0, 1.5)
+
+
 def indexed_localizer(
     map_dir: str | Path,
     extractor: str | Any = "aliked",
     device: str = "cpu",
     use_index: bool | None = None,
+    *,
+    levels: bool = True,
     **conf: Any,
 ) -> tuple[Any, str]:
     """A :class:`wildnav.localize.Localizer` whose cold-start ranking uses the map's tile index.
 
     ``use_index``: True: use the index, building it first when missing or stale; None (auto): use it when a
     fresh one is saved, else rank exhaustively; False: rank exhaustively. With the index, tile caches are
-    read lazily (bounded memory). Returns the localizer and a one-line note on the ranking used.
+    read lazily (bounded memory). Where the map holds coarser pyramid levels of the extractor (and
+    ``levels``), the result is a :class:`wildnav.levels.LevelledLocalizer` over all of them. Returns the
+    localizer and a one-line note on the ranking used.
     """
-    from wildnav.localize import Localizer, load_extractor
+    from wildnav.levels import LevelledLocalizer, level_names
+    from wildnav.localize import load_extractor
 
     folder = MapFolder(map_dir)
     manifest = folder.load()
     ext = load_extractor(extractor, device) if isinstance(extractor, str) else extractor
+    loc, note = _level_localizer(folder, manifest, ext, device, use_index, conf)
+    names = level_names(manifest, ext.name) if levels and isinstance(extractor, str) else [ext.name]
+    if len(names) == 1:
+        return loc, note
+    out = [loc]
+    for name in names[1:]:
+        level_conf = {"unknown_scale_fractions": COARSE_UNKNOWN_SCALE_FRACTIONS, **conf}
+        out.append(_level_localizer(folder, manifest, load_extractor(name, device), device, use_index, level_conf,
+                                    photo_extractor=ext)[0])  # fmt: skip
+    return LevelledLocalizer(out), f"{note}; pyramid levels {', '.join(names)}"
+
+
+def _level_localizer(
+    folder: MapFolder,
+    manifest: MapManifest,
+    ext: Any,
+    device: str,
+    use_index: bool | None,
+    conf: dict[str, Any],
+    photo_extractor: Any = None,
+) -> tuple[Any, str]:
+    """One level's localizer (see :func:`indexed_localizer`)."""
+    from wildnav.localize import Localizer
+
+    map_dir = folder.root
+    conf = {**conf, "photo_extractor": photo_extractor}
     if use_index is False:
         return Localizer(map_dir, ext, device, **conf), "ranking: exhaustive (--no-index)"
     try:

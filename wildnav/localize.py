@@ -335,8 +335,11 @@ class Localizer:
         device: str = "cpu",
         *,
         tile_features: dict[str, Features] | None = None,
+        photo_extractor: Any = None,
         **conf: Any,
     ) -> None:
+        """``photo_extractor`` (default: ``extractor``) describes the photos: the base configuration of a pyramid
+        level (``wildnav.levels``), whose smaller ``max_side`` must not shrink the pre-scaled working photo."""
         self.folder = MapFolder(map_dir)
         self.manifest = self.folder.load()
         if not self.manifest.tiles:
@@ -344,6 +347,7 @@ class Localizer:
         self.config = conf.pop("config", None) or LocalizerConfig.from_kwargs(**conf)
         self.extractor = load_extractor(extractor, device) if isinstance(extractor, str) else extractor
         self.matcher = self.extractor.matcher()
+        self.photo_extractor = photo_extractor or self.extractor
         t0 = time.perf_counter()
         given = tile_features is not None
         self.tile_features = tile_features if given else load_tile_features(self.folder, self.manifest, self.extractor)
@@ -373,7 +377,7 @@ class Localizer:
         rng = np.random.default_rng(0)
         img = cv2.GaussianBlur(rng.integers(0, 256, (256, 256, 3), dtype=np.uint8), (3, 3), 0)
         try:
-            f = self.extractor.extract(img)
+            f = self.photo_extractor.extract(img)
             if len(f) >= 4:
                 self.matcher.match(f, f)
         except Exception as exc:  # warm-up is an optimisation only; a real problem shows on the first photo
@@ -447,21 +451,11 @@ class Localizer:
         else:
             step = max(cfg.rotation_step_deg, 1.0)
             rotations = [float(r) for r in np.arange(0.0, 360.0 - 1e-9, step)]
-        cam = self._camera(meta, w0, h0)
-        alt = meta.altitude_m if meta is not None else None
         map_gsd = self.feature_gsd_m
         tile_px_per_feature_px = map_gsd / self.manifest.gsd_m  # tile keypoints are in full tile pixels
         scales: list[tuple[float, float, bool]] = []  # (scale, expected tile px per work px, known)
-        if cam is not None and alt is not None:
-            pose = CameraPose(
-                0.0, 0.0, alt, 0.0, meta.camera_pitch_deg if meta else -90.0, meta.camera_roll_deg if meta else 0.0
-            )
-            fp = footprint(cam, pose)
-            if np.all(np.isfinite(fp)):
-                area = 0.5 * abs(np.dot(fp[:, 0], np.roll(fp[:, 1], -1)) - np.dot(fp[:, 1], np.roll(fp[:, 0], -1)))
-                ground_gsd = math.sqrt(area / (w0 * h0))  # mean metres per original pixel
-            else:
-                ground_gsd = cam.nadir_gsd_m(alt)
+        ground_gsd = self.ground_gsd_m(w0, h0, meta)
+        if ground_gsd is not None:
             s = ground_gsd / (map_gsd * cfg.gsd_factor)
             s_used = min(s, cfg.max_work_side / max(w0, h0))
             scales.append((s_used, tile_px_per_feature_px * cfg.gsd_factor * s / s_used, True))
@@ -477,6 +471,19 @@ class Localizer:
                 views.append(make_view(image, rot, s_used, expected_scale=exp * s / s_used, scale_known=known))
         return views
 
+    def ground_gsd_m(self, w0: int, h0: int, meta: PhotoMetadata | None) -> float | None:
+        """Mean ground metres per pixel of a ``w0`` x ``h0`` photo (its footprint over its pixels, with the
+        recorded attitude), or None without a focal length and an altitude."""
+        cam = self._camera(meta, w0, h0)
+        alt = meta.altitude_m if meta is not None else None
+        if cam is None or alt is None or meta is None:
+            return None
+        fp = footprint(cam, CameraPose(0.0, 0.0, alt, 0.0, meta.camera_pitch_deg, meta.camera_roll_deg))
+        if not np.all(np.isfinite(fp)):
+            return cam.nadir_gsd_m(alt)
+        area = 0.5 * abs(np.dot(fp[:, 0], np.roll(fp[:, 1], -1)) - np.dot(fp[:, 1], np.roll(fp[:, 0], -1)))
+        return math.sqrt(area / (w0 * h0))
+
     @staticmethod
     def _camera(meta: PhotoMetadata | None, w0: int, h0: int) -> CameraModel | None:
         if meta is None:
@@ -491,7 +498,7 @@ class Localizer:
     def extract_view(self, view: View) -> Features:
         """Features of a view; keypoints near the rotated photo's border are dropped."""
         mask = None if view.valid.all() else view.valid > 0
-        feats = self.extractor.extract(view.image, mask=mask)
+        feats = self.photo_extractor.extract(view.image, mask=mask)
         view.features = _filter_border(feats, view.valid, self.config.border_px)
         return view.features
 

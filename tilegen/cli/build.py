@@ -161,8 +161,10 @@ def build(
         raise typer.Exit(EXIT_INCOMPLETE)
     if plan.features != "none" and report.complete:  # the global tile index over the caches (issue 6)
         from tilegen.cli.index import build_map_index
+        from wildnav.features.registry import feature_levels
 
-        typer.echo(build_map_index(out, plan.features, progress=not quiet), err=True)
+        for level in feature_levels(plan.features):
+            typer.echo(build_map_index(out, level, progress=not quiet), err=True)
 
 
 def _print_plan(s: dict[str, object], as_json: bool) -> None:

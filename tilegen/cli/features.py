@@ -34,22 +34,28 @@ def features(
     """
     from wildnav.features import get_extractor
     from wildnav.features.mapjob import compute_map_features
+    from wildnav.features.registry import feature_levels
     from wildnav.mapfolder import load_map
 
     folder, manifest = load_map(map_dir)
+    failed: dict[str, str] = {}
+    for level in feature_levels(extractor) if weights is None else [extractor]:  # + its coarser pyramid levels
+        ext = get_extractor(level, device=device, weights=weights, threads=threads)
+        report = compute_map_features(folder, manifest, ext, overwrite=overwrite,
+                                      progress=progress and sys.stderr.isatty())  # fmt: skip
+        failed.update(report.failed)
+        summary = manifest.features.get(ext.name, {})
+        typer.echo(
+            f"{ext.name}: {len(report.computed)} tile(s) computed ({report.tiles_per_second:.2f} tiles/s), "
+            f"{len(report.kept)} kept, {len(report.corrupt_recomputed)} corrupt recomputed, {len(report.failed)} "
+            f"failed; keypoints per tile min/mean/max {summary.get('keypoints_min', 0)}/"
+            f"{summary.get('keypoints_mean', 0)}/{summary.get('keypoints_max', 0)} -> {folder.features_dir(ext.name)}"
+        )
     ext = get_extractor(extractor, device=device, weights=weights, threads=threads)
-    report = compute_map_features(folder, manifest, ext, overwrite=overwrite, progress=progress and sys.stderr.isatty())
-    summary = manifest.features.get(ext.name, {})
-    typer.echo(
-        f"{ext.name}: {len(report.computed)} tile(s) computed ({report.tiles_per_second:.2f} tiles/s), "
-        f"{len(report.kept)} kept, {len(report.corrupt_recomputed)} corrupt recomputed, {len(report.failed)} failed; "
-        f"keypoints per tile min/mean/max {summary.get('keypoints_min', 0)}/{summary.get('keypoints_mean', 0)}/"
-        f"{summary.get('keypoints_max', 0)} -> {folder.features_dir(ext.name)}"
-    )
     if density is not None:
         from wildnav.features.density import keypoint_density_png
 
         typer.echo(f"density overview: {keypoint_density_png(folder, manifest, ext.name, density)}")
-    if report.failed:
-        first, why = next(iter(report.failed.items()))
-        raise ImageReadError(f"{len(report.failed)} tile(s) could not be read and were skipped (first: {first}: {why})")
+    if failed:
+        first, why = next(iter(failed.items()))
+        raise ImageReadError(f"{len(failed)} tile(s) could not be read and were skipped (first: {first}: {why})")

@@ -136,6 +136,30 @@ CONFS: dict[str, dict[str, Any]] = {
 }
 
 
+# Feature pyramid (bench/RESULTS.md "real"): a configuration's coarser levels are configurations of their own
+# (own cache folder, own hash), the same model seeing the tile at a smaller ``max_side``. ALIKED and DISK are not
+# scale-invariant: a photo whose ground footprint is large next to the canvas budget (a fine map, a wide lens,
+# a high flight) is seen much coarser than the base level's features, and matches a coarse level instead.
+# ``tilegen build --features NAME`` writes every level; ``wildnav run`` picks one per photo (wildnav.levels).
+LEVEL_SIDES: dict[str, tuple[int, ...]] = {"aliked": (400,), "disk": (400,), "superpoint": (512,)}
+for _base, _sides in LEVEL_SIDES.items():
+    for _side in _sides:
+        CONFS[f"{_base}-{_side}"] = {**copy.deepcopy(CONFS[_base]), "max_side": _side}
+
+
+def feature_levels(name: str) -> list[str]:
+    """The configurations a map built with ``--features name`` holds: ``name`` first, then its coarser levels."""
+    return [name, *(f"{name}-{side}" for side in LEVEL_SIDES.get(name, ()))]
+
+
+def level_base(name: str) -> str:
+    """The base configuration of a level (``aliked-400`` -> ``aliked``); a base configuration is its own."""
+    for base in LEVEL_SIDES:
+        if name in feature_levels(base):
+            return base
+    return name
+
+
 def _check_keys(given: dict[str, Any], allowed: dict[str, str], where: str) -> None:
     unknown = sorted(set(given) - set(allowed))
     if unknown:

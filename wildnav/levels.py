@@ -1,0 +1,94 @@
+"""The feature pyramid at flight time: each photo is matched against the cache level it can be seen at.
+
+A map built with ``--features aliked`` holds the base configuration and its coarser levels
+(:func:`wildnav.features.registry.feature_levels`: ``aliked`` sees a 1400 px tile at 800 px, ``aliked-400`` at
+400 px). ALIKED and DISK are not scale-invariant, and the working photo is seen at the features' ground scale
+only while its rotated canvas fits ``max_work_pixels``: beyond that (a fine map, a wide lens, a high flight)
+the canvas cap shows it coarser than the features, and the match fails. The rule (:meth:`LevelledLocalizer.
+level_for`): the finest level at which the photo's expected canvas needs at most a ``MAX_LEVEL_SHRINK``-fold
+shrink; else the coarsest. A photo whose footprint is unknown (no altitude or focal length) is tried at every
+level from the finest until one gives a fix.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wildnav.localize import LocalizationResult, Localizer, Prior, _canvas_scale_cap
+from wildnav.metadata import PhotoMetadata
+
+#: The largest shrink of the working photo below the features' ground scale that a level accepts before the
+#: next coarser one is used (bench/RESULTS.md "real": ALIKED + LightGlue still match across ~1.3x).
+MAX_LEVEL_SHRINK = 1.3
+
+
+class LevelledLocalizer:
+    """Several :class:`~wildnav.localize.Localizer` s over one map, one per cache level (finest first), used
+    as one: ``localize`` picks the level per photo; every other attribute is the finest level's."""
+
+    def __init__(self, levels: list[Localizer]) -> None:
+        if not levels:
+            raise ValueError("a LevelledLocalizer needs at least one level")
+        self.levels = levels
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.levels[0], name)
+
+    def level_for(self, image_shape: tuple[int, ...], meta: PhotoMetadata | None) -> Localizer | None:
+        """The level for a photo of ``image_shape`` (rows, cols, ...) with ``meta``; None when its ground
+        footprint is unknown (then every level may be needed)."""
+        base = self.levels[0]
+        h0, w0 = int(image_shape[0]), int(image_shape[1])
+        ground_gsd = base.ground_gsd_m(w0, h0, meta)
+        if ground_gsd is None:
+            return None
+        cfg = base.config
+        heading = meta.heading_deg if meta is not None else None
+        rotation = heading if heading is not None else 45.0  # unknown: the widest canvas of the search
+        cap = min(_canvas_scale_cap(w0, h0, rotation, cfg.max_work_pixels), cfg.max_work_side / max(w0, h0))
+        for level in self.levels:
+            wanted = ground_gsd / (level.feature_gsd_m * cfg.gsd_factor)
+            if wanted <= cap * MAX_LEVEL_SHRINK:
+                return level
+        return self.levels[-1]
+
+    def localize(
+        self,
+        image_or_path: np.ndarray | str | Path,
+        metadata: PhotoMetadata | None = None,
+        prior: Prior | None = None,
+        *,
+        filename: str | None = None,
+    ) -> LocalizationResult:
+        """:meth:`Localizer.localize` at the photo's level (every level from the finest while the footprint is
+        unknown and no fix is found); ``extra["level"]`` names the cache level used."""
+        if isinstance(image_or_path, (str, Path)):
+            from wildnav.photos import load_photo
+
+            image, file_meta = load_photo(image_or_path, min_long_side=self.levels[0].decode_long_side)
+            metadata = metadata or file_meta
+            filename = filename or Path(image_or_path).name
+        else:
+            image = np.asarray(image_or_path)
+        level = self.level_for(image.shape, metadata)
+        tried = [level] if level is not None else self.levels
+        best: LocalizationResult | None = None
+        for loc in tried:
+            result = loc.localize(image, metadata, prior, filename=filename)
+            result.extra["level"] = loc.extractor.name
+            if best is None or (result.is_fix, result.confidence) > (best.is_fix, best.confidence):
+                best = result
+            if result.is_fix:
+                break
+        assert best is not None
+        return best
+
+
+def level_names(manifest: Any, base: str) -> list[str]:
+    """The levels of ``base`` whose caches the map's manifest records, finest first (``base`` always first)."""
+    from wildnav.features.registry import feature_levels
+
+    return [name for i, name in enumerate(feature_levels(base)) if i == 0 or name in manifest.features]
