@@ -440,18 +440,18 @@ def run_tile_task(task: TileTask) -> TileResult:
     return TileResult(task.tile_id, "written", record=record, seconds=time.perf_counter() - t0, **stats)
 
 
-def _feature_levels(name: str) -> list[str]:
-    """The configurations ``--features name`` writes: the configuration and its coarser pyramid levels."""
+def _feature_levels(name: str, tile_side: int) -> list[str]:
+    """The configurations ``--features name`` writes for tiles of ``tile_side`` px: it and its coarser levels."""
     from wildnav.features.registry import feature_levels
 
-    return feature_levels(name)
+    return feature_levels(name, tile_side)
 
 
 def _write_features(folder: MapFolder, record: TileRecord, name: str, rgb: np.ndarray, valid: np.ndarray) -> None:
     """Compute and cache the tile's features at every level of ``name`` (sets ``record.keypoints``)."""
     feat_mod, cache_mod = _features_api()
     image = np.ascontiguousarray(rgb.transpose(1, 2, 0))
-    for level in _feature_levels(name):
+    for level in _feature_levels(name, max(record.width, record.height)):
         cache_mod.write_tile_features(folder, record, feat_mod.get_extractor(level), image, mask=valid)
 
 
@@ -462,7 +462,7 @@ def _features_complete(folder: MapFolder, record: TileRecord, features: str) -> 
     feat_mod, cache_mod = _features_api()
     return all(
         cache_mod.cache_status(folder, record, feat_mod.get_extractor(level)) == "ok"
-        for level in _feature_levels(features)
+        for level in _feature_levels(features, max(record.width, record.height))
     )
 
 
@@ -554,7 +554,7 @@ def _manifest(plan: BuildPlan, records: dict[str, TileRecord], missing: list[str
     )
     if plan.features != "none":
         feat_mod, cache_mod = _features_api()
-        for level in _feature_levels(plan.features):
+        for level in _feature_levels(plan.features, max(plan.grid.tile_width, plan.grid.tile_height)):
             extractor = feat_mod.get_extractor(level)
             manifest.features[extractor.name] = cache_mod.features_summary(manifest, extractor)
     return manifest

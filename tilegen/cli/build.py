@@ -163,7 +163,7 @@ def build(
         from tilegen.cli.index import build_map_index
         from wildnav.features.registry import feature_levels
 
-        for level in feature_levels(plan.features):
+        for level in feature_levels(plan.features, max(plan.grid.tile_width, plan.grid.tile_height)):
             typer.echo(build_map_index(out, level, progress=not quiet), err=True)
 
 

@@ -27,7 +27,8 @@ def features(
     density: Path | None = typer.Option(None, "--density", help="Also write a keypoint-density overview PNG here."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar (tiles/s)."),
 ) -> None:
-    """Compute EXTRACTOR's keypoint/descriptor caches for every tile of a map (resumable).
+    """Compute EXTRACTOR's keypoint/descriptor caches for every tile of a map (resumable), with its coarser
+    pyramid levels (e.g. aliked-400) where the tiles are large enough for them.
 
     Valid caches are kept; missing or corrupt ones are computed. Caches made with another configuration are
     refused unless --overwrite. An unreadable tile is reported and skipped; the rest is still cached (exit 1).
@@ -39,7 +40,8 @@ def features(
 
     folder, manifest = load_map(map_dir)
     failed: dict[str, str] = {}
-    for level in feature_levels(extractor) if weights is None else [extractor]:  # + its coarser pyramid levels
+    tile_side = max(manifest.tile_width, manifest.tile_height)
+    for level in feature_levels(extractor, tile_side) if weights is None else [extractor]:  # + coarser levels
         ext = get_extractor(level, device=device, weights=weights, threads=threads)
         report = compute_map_features(folder, manifest, ext, overwrite=overwrite,
                                       progress=progress and sys.stderr.isatty())  # fmt: skip

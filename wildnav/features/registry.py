@@ -147,9 +147,17 @@ for _base, _sides in LEVEL_SIDES.items():
         CONFS[f"{_base}-{_side}"] = {**copy.deepcopy(CONFS[_base]), "max_side": _side}
 
 
-def feature_levels(name: str) -> list[str]:
-    """The configurations a map built with ``--features name`` holds: ``name`` first, then its coarser levels."""
-    return [name, *(f"{name}-{side}" for side in LEVEL_SIDES.get(name, ()))]
+def feature_levels(name: str, tile_side: int | None = None) -> list[str]:
+    """The configurations a map built with ``--features name`` holds: ``name`` first, then its coarser levels.
+
+    With ``tile_side`` (the tiles' longer side, px), only the levels that see such a tile coarser than ``name``
+    does (a 320 px tile is seen at 320 px by both ``aliked`` and ``aliked-400``: no new level).
+    """
+    levels = [f"{name}-{side}" for side in LEVEL_SIDES.get(name, ())]
+    if tile_side is not None and name in CONFS:
+        base_side = min(tile_side, CONFS[name]["max_side"] or tile_side)
+        levels = [lv for lv in levels if CONFS[lv]["max_side"] < base_side]
+    return [name, *levels]
 
 
 def level_base(name: str) -> str:

@@ -1,0 +1,66 @@
+"""The feature pyramid: a photo whose footprint is large next to the canvas budget matches the coarse level."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from localize_synth import Raster, render_view, truth_lonlat
+from test_localize import CAM, meta_for, pose_at
+
+from wildnav.features.registry import feature_levels
+from wildnav.geo import distance_m
+from wildnav.index import indexed_localizer
+from wildnav.levels import LevelledLocalizer
+
+GSD = 0.25
+TILE = (1400, 1200)  # production tiles: ALIKED sees them at 800 px, its coarse level at 400 px
+
+
+@pytest.fixture(scope="module")
+def fine_world(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Raster]:
+    from wildnav.world import generate_world
+
+    path = generate_world(tmp_path_factory.mktemp("levels") / "world.tif", size_px=(1900, 1500), gsd_m=GSD, seed=5,
+                          overviews=False)  # fmt: skip
+    return path, Raster.open(path)
+
+
+@pytest.fixture(scope="module")
+def levelled_map(fine_world: tuple[Path, Raster], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from tilegen.build import build_map
+
+    world, raster = fine_world
+    out = tmp_path_factory.mktemp("levels") / "map"
+    report = build_map([str(world)], out, gsd=GSD, tile_size=TILE, features="aliked", crs=raster.crs)
+    assert report.complete
+    return out
+
+
+def test_build_writes_every_level_only_where_it_is_coarser(levelled_map: Path) -> None:
+    manifest = json.loads((levelled_map / "map.json").read_text())
+    assert set(manifest["features"]) == {"aliked", "aliked-400"}
+    for name in ("aliked", "aliked-400"):
+        caches = sorted((levelled_map / "features" / name).glob("*.npz"))
+        assert len(caches) == len(manifest["tiles"]) >= 1
+    assert feature_levels("aliked", 1400) == ["aliked", "aliked-400"]
+    assert feature_levels("aliked", 320) == ["aliked"]  # small tiles: the coarse level would see the same pixels
+    assert feature_levels("sift", 1400) == ["sift"]  # scale-invariant: no pyramid
+
+
+def test_large_footprint_uses_the_coarse_level_and_is_fixed(levelled_map: Path, fine_world) -> None:
+    _, raster = fine_world
+    loc, note = indexed_localizer(levelled_map, "aliked", use_index=False)
+    assert isinstance(loc, LevelledLocalizer) and "aliked-400" in note
+    # a ~250 m wide footprint on a 0.25 m map: a rotated canvas of ~470k px of base-level features, ~3x the budget
+    high = pose_at(raster, 0.5, 0.5, 190.0, 30.0)
+    low = pose_at(raster, 0.5, 0.5, 60.0, 30.0)
+    assert loc.level_for((CAM.height, CAM.width), meta_for(high)).extractor.name == "aliked-400"
+    assert loc.level_for((CAM.height, CAM.width), meta_for(low)).extractor.name == "aliked"
+    assert loc.level_for((CAM.height, CAM.width), meta_for(high, altitude=False)) is None  # footprint unknown
+    r = loc.localize(render_view(raster, CAM, high), meta_for(high))
+    assert r.is_fix, r
+    assert r.extra["level"] == "aliked-400"
+    lon, lat = truth_lonlat(raster, high)
+    assert distance_m(r.longitude, r.latitude, lon, lat) <= 4 * 0.875  # 4 px of the coarse level's features
