@@ -33,7 +33,8 @@ from wildnav.atomic import atomic_open, atomic_path
 from wildnav.errors import InvalidInputError, MapFormatError
 from wildnav.exif_writer import DroneTags, write_drone_jpeg
 from wildnav.geo import WGS84, distance_m, pixel_to_map, transformer
-from wildnav.mapfolder import MapFolder
+from wildnav.imagery import require_full_imagery
+from wildnav.mapfolder import MapFolder, open_map
 from wildnav.photometric import LEVELS, apply_photometric, draw_params
 from wildnav.simulate import CAMERA_IDENTITY, FLIGHT_START, GeoSource, ViewPose, render_view, resolve_camera
 
@@ -142,8 +143,9 @@ def run_forecast(
     out_tif = Path(out_tif)
     if out_tif.suffix.lower() not in (".tif", ".tiff"):
         raise InvalidInputError(f"--out must be a .tif file, got {out_tif}")
-    folder = MapFolder(map_dir)
+    folder = open_map(map_dir)
     manifest = folder.load()
+    require_full_imagery(folder, manifest, "wildnav forecast")
     if extractor is None:
         if not manifest.features:
             raise MapFormatError(f"map {map_dir} has no feature caches; build it with --features aliked")

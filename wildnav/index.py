@@ -34,7 +34,7 @@ import numpy as np
 from wildnav.atomic import atomic_path, write_json_atomic
 from wildnav.errors import CacheMismatchError, MapFormatError
 from wildnav.features.base import Features
-from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, sha256_file
+from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, open_map, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -255,11 +255,11 @@ def check_index(
     for t in meta.tiles:
         path = folder.cache_path(conf, t.id)
         try:
-            size, mtime = _cache_stat(path)
+            size, mtime = folder.file_stat(path)
         except OSError as exc:
             raise StaleIndexError(f"cache of tile {t.id} is missing ({exc.strerror}); {fix}") from exc
         changed = verify == "full" or size != t.cache_size or mtime != t.cache_mtime_ns
-        if changed and (size != t.cache_size or sha256_file(path) != t.cache_sha256):
+        if changed and (size != t.cache_size or folder.file_sha256(path) != t.cache_sha256):
             raise StaleIndexError(f"cache of tile {t.id} changed since the tile index was built; {fix}")
 
 
@@ -301,18 +301,22 @@ class TileIndex:
 
         faiss = _faiss()
         faiss_path, meta_path = index_paths(folder, conf)
-        if not meta_path.is_file() or not faiss_path.is_file():
+        if not folder.is_file(meta_path) or not folder.is_file(faiss_path):
             raise StaleIndexError(
                 f"{folder.root} has no {conf} tile index; "
                 f"build it: tilegen index --map {folder.root} --extractor {conf}"
             )
         try:
-            meta = IndexMeta.from_json(json.loads(meta_path.read_text(encoding="utf-8")))
+            meta = IndexMeta.from_json(json.loads(folder.read_bytes(meta_path).decode("utf-8")))
         except (OSError, ValueError) as exc:
             raise StaleIndexError(f"cannot read {meta_path}: {exc}") from exc
         check_index(meta, folder, manifest, conf, config_hash, verify=verify)
         try:
-            index = faiss.read_index(str(faiss_path))
+            if type(folder) is MapFolder:
+                index = faiss.read_index(str(faiss_path))
+            else:  # a bundle read in place: stream the member (checksummed as it is read) into FAISS
+                with folder.open_file(faiss_path) as fh:
+                    index = faiss.read_index(faiss.PyCallbackIOReader(fh.read))
         except RuntimeError as exc:
             raise StaleIndexError(f"cannot read {faiss_path}: {str(exc).splitlines()[0]}") from exc
         if index.ntotal != meta.total or index.d != meta.dim:
@@ -520,7 +524,7 @@ def indexed_localizer(
     """
     from wildnav.localize import Localizer, load_extractor
 
-    folder = MapFolder(map_dir)
+    folder = open_map(map_dir)
     manifest = folder.load()
     ext = load_extractor(extractor, device) if isinstance(extractor, str) else extractor
     if use_index is False:
@@ -535,6 +539,8 @@ def indexed_localizer(
             return Localizer(map_dir, ext, device, **conf), f"ranking: exhaustive (no usable tile index: {exc})"
         from wildnav.features.cache import read_tile_features
 
+        if folder.read_only:
+            raise StaleIndexError(f"{exc} (a bundle file is read-only: pack it from a map with a fresh index)") from exc
         log.warning("%s: building it now", exc)
         build_index(folder, manifest, ext.name, ext.config_hash, loader=lambda t: read_tile_features(folder, t, ext))
         index = TileIndex.load(folder, manifest, ext.name, ext.config_hash)

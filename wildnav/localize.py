@@ -41,7 +41,7 @@ from wildnav.confidence import confidence, confidence_features, model_for
 from wildnav.errors import ImageReadError, InvalidInputError, MapFormatError
 from wildnav.features.base import Features
 from wildnav.geo import GEOD, from_lonlat, map_to_pixel, pixel_to_lonlat
-from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
+from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, open_map
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
 from wildnav.pose import pose_from_homography
@@ -308,7 +308,7 @@ def load_tile_features(folder: MapFolder, manifest: MapManifest, extractor: Any)
     """All tiles' cached features (validated); a missing cache set is one clear error naming the fix."""
     from wildnav.features.cache import load_map_features, recompute_hint
 
-    if not folder.features_dir(extractor.name).is_dir():
+    if not folder.is_dir(folder.features_dir(extractor.name)):
         raise MapFormatError(
             f"map {folder.root} has no feature caches for extractor {extractor.name!r}; compute them with "
             f"{recompute_hint(folder, extractor.name, overwrite=False)}"
@@ -328,7 +328,7 @@ class Localizer:
         tile_features: dict[str, Features] | None = None,
         **conf: Any,
     ) -> None:
-        self.folder = MapFolder(map_dir)
+        self.folder = open_map(map_dir)
         self.manifest = self.folder.load()
         if not self.manifest.tiles:
             raise MapFormatError(f"map {map_dir} has no tiles")

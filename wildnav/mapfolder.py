@@ -18,9 +18,10 @@ import csv
 import hashlib
 import io
 import json
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 from affine import Affine
@@ -218,10 +219,44 @@ class MapManifest:
 
 
 class MapFolder:
-    """A map folder on disk: paths of its parts and its manifest."""
+    """A map folder on disk: paths of its parts and its manifest.
+
+    Readers go through the member methods (:meth:`open_file`, :meth:`read_bytes`, :meth:`file_stat`,
+    :meth:`is_file`, :meth:`is_dir`), so that a flight bundle read in place (:class:`wildnav.bundle.BundleFolder`)
+    serves the same code paths as a folder.
+    """
+
+    read_only = False  # True for a map that cannot be written to (a bundle file)
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
+
+    # -- member access (overridden by a bundle read in place) -----------------------------------------------
+    def open_file(self, path: Path) -> IO[bytes]:
+        """Open a file of the map (a path under :attr:`root`) for binary reading."""
+        return open(path, "rb")
+
+    def read_bytes(self, path: Path) -> bytes:
+        with self.open_file(path) as fh:
+            return fh.read()
+
+    def file_stat(self, path: Path) -> tuple[int, int]:
+        """(size in bytes, mtime in ns) of a file of the map; FileNotFoundError when absent."""
+        st = path.stat()
+        return st.st_size, st.st_mtime_ns
+
+    def file_sha256(self, path: Path) -> str:
+        return sha256_file(path)
+
+    def is_file(self, path: Path) -> bool:
+        return path.is_file()
+
+    def is_dir(self, path: Path) -> bool:
+        return path.is_dir()
+
+    def iter_files(self, folder: Path, pattern: str = "*") -> Iterator[Path]:
+        """The files directly in ``folder`` (under :attr:`root`) matching ``pattern``, sorted."""
+        return iter(sorted(p for p in folder.glob(pattern) if p.is_file())) if folder.is_dir() else iter(())
 
     @property
     def manifest_path(self) -> Path:
@@ -263,9 +298,20 @@ class MapFolder:
         write_text_atomic(self.root / CSV_NAME, map_csv_text(manifest))
 
 
+def open_map(root: str | Path) -> MapFolder:
+    """A map folder, or a flight bundle file (``.wnav``) read in place."""
+    path = Path(root)
+    if path.is_file():
+        from wildnav.bundle import BundleFolder, is_bundle_file
+
+        if is_bundle_file(path):
+            return BundleFolder(path)
+    return MapFolder(path)
+
+
 def load_map(root: str | Path) -> tuple[MapFolder, MapManifest]:
-    """Open a map folder and read its manifest."""
-    folder = MapFolder(root)
+    """Open a map folder (or a ``.wnav`` bundle file) and read its manifest."""
+    folder = open_map(root)
     return folder, folder.load()
 
 

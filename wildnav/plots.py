@@ -38,8 +38,8 @@ def _save(fig: Any, path: Path) -> Path:
 
 
 def _overview(ax: Any, localizer: Any, max_px: int = 160) -> None:
-    """Draw the map's tiles (downsampled) in map-CRS coordinates."""
-    import rasterio
+    """Draw the map's tiles (downsampled; a bundle's previews when it has no GeoTIFFs) in map-CRS coordinates."""
+    from wildnav.imagery import imagery_kind, no_imagery_message, read_tile_rgb
 
     tiles = localizer.manifest.tiles
     if tiles:  # the whole map in view (imshow alone would leave the axes at the last tile's extent)
@@ -47,21 +47,17 @@ def _overview(ax: Any, localizer: Any, max_px: int = 160) -> None:
         ax.set_xlim(b[:, 0].min(), b[:, 2].max())
         ax.set_ylim(b[:, 1].min(), b[:, 3].max())
         ax.autoscale(False)
+    if imagery_kind(localizer.folder, localizer.manifest) == "none":
+        log.warning("%s; the track is drawn without it", no_imagery_message(localizer.folder, "the map overview"))
+        return
     step = max(1, int(np.ceil(len(tiles) / MAX_OVERVIEW_TILES)))
     for t in tiles[::step]:
-        path = localizer.folder.tile_path(t)
         try:
-            with rasterio.open(path) as ds:
-                f = max(1, int(np.ceil(max(ds.width, ds.height) / max_px)))
-                shape = (max(1, ds.height // f), max(1, ds.width // f))
-                img = ds.read([1, 2, 3], out_shape=(3, *shape))
-                mask = ds.dataset_mask(out_shape=shape)
-        except (rasterio.RasterioIOError, OSError) as exc:
-            log.warning("overview: cannot read tile %s: %s", path, exc)
+            img, mask = read_tile_rgb(localizer.folder, t, max_side=max_px)
+        except (ImageReadError, OSError) as exc:
+            log.warning("overview: cannot read tile %s: %s", t.id, exc)
             continue
-        if img.dtype != np.uint8:
-            img = np.clip(img.astype(np.float64) * (255.0 / max(float(img.max()), 1e-9)), 0, 255).astype(np.uint8)
-        rgba = np.concatenate([np.moveaxis(img, 0, -1), (mask > 0).astype(np.uint8)[..., None] * 255], axis=2)
+        rgba = np.concatenate([img, mask.astype(np.uint8)[..., None] * 255], axis=2)
         left, bottom, right, top = t.bounds()  # nodata is transparent, not black
         ax.imshow(rgba, extent=(left, right, bottom, top), interpolation="nearest")
 
@@ -186,7 +182,7 @@ def make_plots(
     out_dir: str | Path, results: Sequence[LocalizationResult], localizer: Any, photo_paths: Sequence[Path]
 ) -> list[Path]:
     """Write every figure of a run into ``out_dir``; returns the files written."""
-    from wildnav.features.cache import read_tile_image
+    from wildnav.imagery import imagery_kind, no_imagery_message, read_tile_rgb
     from wildnav.photos import load_photo
 
     out = Path(out_dir)
@@ -197,12 +193,15 @@ def make_plots(
         written.append(plot_cdf(out / "error_cdf.png", results))
     by_name = {p.name: p for p in photo_paths}
     match_dir = out / "matches"
+    if imagery_kind(localizer.folder, localizer.manifest) == "none":
+        log.warning("%s: match pictures skipped", no_imagery_message(localizer.folder, "a match picture"))
+        return written
     for r in results:
         if r.detail is None or r.tile is None or r.filename not in by_name:
             continue
         try:
             photo, _ = load_photo(by_name[r.filename])
-            tile, _ = read_tile_image(localizer.folder, localizer.tiles[r.tile])
+            tile, _ = read_tile_rgb(localizer.folder, localizer.tiles[r.tile])
         except (ImageReadError, KeyError) as exc:
             log.warning("match picture of %s skipped: %s", r.filename, exc)
             continue

@@ -77,11 +77,21 @@ class GeoSource:
                 manifest = folder.load()
                 if not manifest.tiles:
                     raise MapFormatError(f"map {self.path} has no tiles")
+                from wildnav.imagery import require_full_imagery
+
+                require_full_imagery(folder, manifest, "rendering views from a map (simulate --map, forecast)")
                 self._datasets = [rasterio.open(folder.tile_path(t)) for t in manifest.tiles]
                 self.crs = CRS.from_user_input(manifest.crs)
             else:
                 if not self.path.is_file():
                     raise SourceError(f"raster {self.path} does not exist")
+                from wildnav.bundle import is_bundle_file
+
+                if is_bundle_file(self.path):
+                    raise MapFormatError(
+                        f"rendering views from a map (simulate --map, forecast) needs a map folder with its tile "
+                        f"imagery, not the bundle file {self.path}; use the full map folder, or unpack a bundle "
+                        "packed with --tiles full (tilegen unpack)")
                 self._datasets = [rasterio.open(self.path)]
                 if self._datasets[0].crs is None:
                     raise SourceError(f"raster {self.path} has no CRS")

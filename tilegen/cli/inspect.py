@@ -55,11 +55,31 @@ def info(
 @app.command()
 @cli_errors
 def verify(
-    map_dir: Path = typer.Argument(..., help="Map folder (holds map.json)."),
+    map_dir: Path = typer.Argument(..., help="Map folder (holds map.json), bundle file (NAME.wnav) or unpacked "
+                                   "bundle folder."),
     no_caches: bool = typer.Option(False, "--no-caches", help="Skip the feature-cache checks."),
     as_json: bool = typer.Option(False, "--json", help="Print the problems as JSON."),
 ) -> None:
-    """Re-check every tile's checksum and georeferencing (and the feature caches); exit 1 on any fault."""
+    """Re-check every tile's checksum and georeferencing (and the feature caches); exit 1 on any fault.
+
+    A bundle (file or unpacked folder): every member against SHA256SUMS, nothing missing or extra, the caches
+    and index it holds; the faulty member is named.
+    """
+    from wildnav.bundle import BUNDLE_MANIFEST, SUMS_NAME, verify_bundle
+
+    if map_dir.is_file() or (map_dir / SUMS_NAME).is_file() or (map_dir / BUNDLE_MANIFEST).is_file():
+        info, bproblems = verify_bundle(map_dir, check_caches=not no_caches)
+        if as_json:
+            typer.echo(json.dumps([p.__dict__ for p in bproblems], indent=2))
+        else:
+            for bp in bproblems:
+                typer.echo(f"{bp.kind:<12} {bp.member:<30} {bp.message}")
+        if bproblems:
+            typer.echo(f"error: {map_dir}: {len(bproblems)} problem(s); first: member {bproblems[0].member}", err=True)
+            raise typer.Exit(1)
+        if not as_json and info is not None:
+            typer.echo(f"{map_dir}: OK, bundle of {info.tile_count} tiles, {info.members} members verified")
+        return
     m, problems = verify_map(map_dir, check_caches=not no_caches)
     if as_json:
         typer.echo(json.dumps([p.__dict__ for p in problems], indent=2))

@@ -9,6 +9,7 @@ weight file sha256, the wildnav version and the tile's sha256. Caches are data: 
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import zipfile
@@ -115,10 +116,14 @@ def save_features(path: Path, features: Features, metadata: dict[str, Any], desc
     return path
 
 
-def load_cache_file(path: Path) -> tuple[Features, dict[str, Any]]:
-    """Read and structurally check one cache file; any fault is a :class:`CacheCorruptError`."""
+def load_cache_file(path: Path, folder: MapFolder | None = None) -> tuple[Features, dict[str, Any]]:
+    """Read and structurally check one cache file; any fault is a :class:`CacheCorruptError`.
+
+    ``folder``: read ``path`` through that map's member access (a bundle read in place); default the file system.
+    """
     try:
-        with np.load(path, allow_pickle=False) as z:
+        source: Any = path if folder is None else io.BytesIO(folder.read_bytes(path))
+        with np.load(source, allow_pickle=False) as z:
             missing = [k for k in ARRAY_KEYS if k not in z.files]
             if missing:
                 raise CacheCorruptError(f"feature cache {path} lacks {', '.join(missing)}")
@@ -204,7 +209,7 @@ def read_tile_features(folder: MapFolder, tile: TileRecord, extractor: Any) -> F
     """
     path = folder.cache_path(extractor.name, tile.id)
     try:
-        feats, meta = load_cache_file(path)
+        feats, meta = load_cache_file(path, folder)
     except FileNotFoundError:
         raise CacheMissingError(
             f"tile {tile.id} has no {extractor.name} feature cache ({path}); compute it with "
@@ -270,17 +275,23 @@ def cache_status(folder: MapFolder, tile: TileRecord, extractor: Any) -> str:
     return "ok"
 
 
-def verify_caches(folder: MapFolder, manifest: MapManifest) -> list[CacheProblem]:
+def verify_caches(
+    folder: MapFolder, manifest: MapManifest, confs: list[str] | None = None
+) -> list[CacheProblem]:
     """Check every feature cache of the map: readable, of its tile's checksum and of one configuration.
 
     A configuration folder listed in ``map.json`` ``features`` must hold a cache for every tile; caches of a
     registry configuration must match its current hash (and weights, where they are installed here).
+    ``confs``: check only these configurations, each required in full (a flight bundle holds a chosen few).
     """
     problems: list[CacheProblem] = []
     root = folder.root / "features"
-    names = set(manifest.features)
-    if root.is_dir():
-        names |= {p.name for p in root.iterdir() if p.is_dir()}
+    if confs is not None:
+        names = set(confs)
+    else:
+        names = set(manifest.features)
+        if root.is_dir():
+            names |= {p.name for p in root.iterdir() if p.is_dir()}
     tile_ids = {t.id for t in manifest.tiles}
     for name in sorted(names):
         summary = manifest.features.get(name, {})
@@ -291,12 +302,12 @@ def verify_caches(folder: MapFolder, manifest: MapManifest) -> list[CacheProblem
         hashes: set[str] = set()
         for tile in manifest.tiles:
             path = folder.cache_path(name, tile.id)
-            if not path.exists():
-                if name in manifest.features:
+            if not folder.is_file(path):
+                if name in manifest.features or confs is not None:
                     problems.append(CacheProblem(name, tile.id, "missing", f"{path} is missing; run {plain}"))
                 continue
             try:
-                feats, meta = load_cache_file(path)
+                feats, meta = load_cache_file(path, folder)
             except CacheCorruptError as exc:
                 problems.append(CacheProblem(name, tile.id, "corrupt", f"{exc}; run {plain}"))
                 continue
@@ -319,8 +330,8 @@ def verify_caches(folder: MapFolder, manifest: MapManifest) -> list[CacheProblem
             problems.append(CacheProblem(name, "*", "mismatch", f"caches in features/{name} were made with another "
                                          f"configuration than this wildnav's {name!r}; run {hint}"))
         conf_dir = folder.features_dir(name)
-        if conf_dir.is_dir():
-            for p in sorted(conf_dir.glob("*.npz")):
+        if folder.is_dir(conf_dir):
+            for p in folder.iter_files(conf_dir, "*.npz"):
                 if p.stem not in tile_ids and not p.name.startswith("."):
                     problems.append(CacheProblem(name, p.stem, "orphan", f"{p} belongs to no tile of the map"))
     return problems

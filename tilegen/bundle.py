@@ -1,0 +1,412 @@
+"""``tilegen pack`` / ``tilegen unpack``: flight bundles (format in :mod:`wildnav.bundle`).
+
+:func:`plan_bundle` lists what a bundle of a map holds (names, sizes, sha256, where each member's bytes come
+from) without writing anything; :func:`pack` writes it as one deterministic ZIP file (fixed mtimes and
+permissions, sorted members, caches stored, text deflated) and :func:`unpack` extracts it atomically, checking
+every member as it goes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+import zipfile
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from tilegen import __version__
+from wildnav.atomic import atomic_path
+from wildnav.bundle import (
+    BUNDLE_MANIFEST,
+    FIXED_MTIME,
+    FIXED_MTIME_NS,
+    PREVIEWS_DIR,
+    SUMS_NAME,
+    TILE_MODES,
+    BundleError,
+    BundleFolder,
+    BundleInfo,
+    is_bundle_file,
+    sums_text,
+)
+from wildnav.errors import InvalidInputError
+from wildnav.mapfolder import ATTRIBUTION_NAME, CSV_NAME, MANIFEST_NAME, MapFolder, MapManifest, sha256_file
+
+log = logging.getLogger(__name__)
+
+FIXED_DATE_TIME = (2000, 1, 1, 0, 0, 0)  # = FIXED_MTIME as a ZIP date (UTC)
+PREVIEW_MAX_SIDE = 350  # px, long side of a tile preview (1400x1200 tiles: 350x300, about 25 KB)
+PREVIEW_QUALITY = 80
+_COMPRESSED_SUFFIXES = (".json", ".csv", ".txt")
+_UNITS = {"": 1, "B": 1, "K": 10**3, "KB": 10**3, "M": 10**6, "MB": 10**6, "G": 10**9, "GB": 10**9,
+          "T": 10**12, "TB": 10**12, "KIB": 2**10, "MIB": 2**20, "GIB": 2**30, "TIB": 2**40}
+
+
+def parse_size(text: str) -> int:
+    """``2GB``, ``500 MB``, ``1.5GiB``, ``123456`` -> bytes; anything else is an :class:`InvalidInputError`."""
+    s = text.strip().upper().replace(" ", "")
+    num = s.rstrip("KMGTIB")
+    unit = s[len(num):]
+    try:
+        value = float(num)
+    except ValueError:
+        value = -1.0
+    if unit not in _UNITS or value <= 0:
+        raise InvalidInputError(f"--max-size: cannot read {text!r} as a size (e.g. 2GB, 500MB, 1.5GiB)")
+    return int(value * _UNITS[unit])
+
+
+def human(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if abs(n) < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} GB"
+
+
+@dataclass
+class Member:
+    """One member of a bundle: its name, size and sha256, and its bytes (a file of the map, or generated)."""
+
+    name: str
+    size: int
+    sha256: str
+    path: Path | None = None
+    data: bytes | None = None
+
+    @property
+    def compress(self) -> bool:
+        return self.name.endswith(_COMPRESSED_SUFFIXES)
+
+    def open(self) -> Any:
+        return open(self.path, "rb") if self.path is not None else io.BytesIO(self.data or b"")
+
+
+def _data_member(name: str, data: bytes) -> Member:
+    return Member(name, len(data), hashlib.sha256(data).hexdigest(), data=data)
+
+
+def _file_member(name: str, path: Path) -> Member:
+    return Member(name, path.stat().st_size, sha256_file(path), path=path)
+
+
+@dataclass
+class BundlePlan:
+    """What a bundle of a map holds, in archive order (``bundle.json`` and ``SHA256SUMS`` first)."""
+
+    map_dir: Path
+    manifest: MapManifest
+    info: BundleInfo
+    members: list[Member] = field(default_factory=list)
+
+    @property
+    def member_bytes(self) -> int:
+        return sum(m.size for m in self.members)
+
+    def estimated_size(self) -> int:
+        """An upper bound of the ZIP file's size (headers, zip64 records, every member stored)."""
+        total = 22 + 56 + 20
+        for m in self.members:
+            n = len(m.name.encode())
+            total += 30 + 46 + 2 * n + 2 * 28 + m.size + (m.size // 16_000 + 16 if m.compress else 0)
+        return total
+
+    def sums(self) -> dict[str, str]:
+        return {m.name: m.sha256 for m in self.members if m.name != SUMS_NAME}
+
+
+def _area_km2(manifest: MapManifest) -> float:
+    from tilegen.inspect import _area_km2 as area
+
+    return float(area(manifest))
+
+
+def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Iterable[str] | None) -> list[str]:
+    """The extractor confs to pack: the ones asked for, else ``aliked``, else the map's only one."""
+    have = sorted(set(manifest.features) | {p.name for p in (folder.root / "features").glob("*") if p.is_dir()})
+    wanted = sorted(set(extractors or []))
+    if not wanted:
+        if "aliked" in have:
+            wanted = ["aliked"]
+        elif len(have) == 1:
+            wanted = have
+        else:
+            raise InvalidInputError(f"map {folder.root} has caches of {', '.join(have) or 'no extractor'}; choose "
+                                    "with --extractor NAME (repeat it for several)")
+    for conf in wanted:
+        if conf not in have:
+            raise InvalidInputError(f"map {folder.root} has no {conf} feature caches; compute them with "
+                                    f"`tilegen features --map {folder.root} --extractor {conf}`")
+    return wanted
+
+
+def make_preview(folder: MapFolder, tile: Any, max_side: int = PREVIEW_MAX_SIDE) -> bytes:
+    """A small JPEG of a tile (nodata black), deterministic bytes (no metadata)."""
+    from PIL import Image
+
+    from wildnav.imagery import read_tile_rgb
+
+    rgb, valid = read_tile_rgb(folder, tile, max_side=max_side)
+    rgb = rgb.copy()
+    rgb[~valid] = 0
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=PREVIEW_QUALITY, optimize=False, progressive=False)
+    return buf.getvalue()
+
+
+def plan_bundle(
+    map_dir: str | Path,
+    extractors: Iterable[str] | None = None,
+    tiles: str = "none",
+    *,
+    preview_max_side: int = PREVIEW_MAX_SIDE,
+    check_caches: bool = True,
+    progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
+) -> BundlePlan:
+    """Everything a bundle of ``map_dir`` would hold; raise before anything is written when the map cannot be
+    packed (incomplete map, missing or bad caches, a stale index, a tile file that differs from ``map.json``)."""
+    from wildnav.features.cache import verify_caches
+    from wildnav.index import INDEX_META, IndexMeta, StaleIndexError, check_index, index_paths
+
+    if tiles not in TILE_MODES:
+        raise InvalidInputError(f"--tiles must be one of {', '.join(TILE_MODES)}, got {tiles!r}")
+    root = Path(map_dir)
+    if root.is_file():
+        raise InvalidInputError(f"{root} is a file: pack takes a map folder (maps/NAME)")
+    folder = MapFolder(root)
+    manifest = folder.load()
+    if not manifest.tiles:
+        raise InvalidInputError(f"map {root} has no tiles")
+    if manifest.missing or not manifest.complete:
+        raise InvalidInputError(f"map {root} is incomplete ({len(manifest.missing)} tile(s) missing): re-run the build "
+                                "before packing it")
+    confs = resolve_extractors(manifest, folder, extractors)
+    if check_caches:
+        bad = verify_caches(folder, manifest, confs=confs)
+        if bad:
+            raise BundleError(f"map {root}: {len(bad)} feature-cache problem(s), first: {bad[0]}")
+    walk: Callable[[Iterable[Any]], Iterable[Any]] = progress or (lambda xs: xs)
+    members: list[Member] = [_file_member(MANIFEST_NAME, folder.manifest_path), _file_member(CSV_NAME, root / CSV_NAME)]
+    if (root / ATTRIBUTION_NAME).is_file():
+        members.append(_file_member(ATTRIBUTION_NAME, root / ATTRIBUTION_NAME))
+    entries: dict[str, dict[str, Any]] = {}
+    for conf in confs:
+        chash = str(manifest.features.get(conf, {}).get("config_hash", ""))
+        for t in walk(manifest.tiles):
+            members.append(_file_member(f"features/{conf}/{t.id}.npz", folder.cache_path(conf, t.id)))
+        faiss_path, meta_path = index_paths(folder, conf)
+        has_index = faiss_path.is_file() and meta_path.is_file()
+        if has_index:
+            try:
+                meta = IndexMeta.from_json(json.loads(meta_path.read_text(encoding="utf-8")))
+                check_index(meta, folder, manifest, conf, chash or meta.config_hash)
+            except (StaleIndexError, ValueError) as exc:
+                raise BundleError(f"map {root}: {exc}") from exc
+            chash = chash or meta.config_hash
+            for t in meta.tiles:  # the unpacked caches carry the bundle's fixed mtime: no re-hash at flight time
+                t.cache_mtime_ns = FIXED_MTIME_NS
+            members.append(_file_member(f"features/{conf}/{faiss_path.name}", faiss_path))
+            members.append(_data_member(f"features/{conf}/{INDEX_META}",
+                                        (json.dumps(meta.to_json(), indent=2) + "\n").encode()))
+        elif len(manifest.tiles) >= 64:
+            log.warning("map %s has no %s tile index: `wildnav run` will rank every tile (slow on a large map); "
+                        "run `tilegen index --map %s --extractor %s` before packing", root, conf, root, conf)
+        entries[conf] = {"config_hash": chash, "caches": len(manifest.tiles), "index": has_index}
+    if tiles == "preview":
+        for t in walk(manifest.tiles):
+            members.append(_data_member(f"{PREVIEWS_DIR}/{t.id}.jpg", make_preview(folder, t, preview_max_side)))
+    elif tiles == "full":
+        for t in walk(manifest.tiles):
+            m = _file_member(t.file, folder.tile_path(t))
+            if m.sha256 != t.sha256:
+                raise BundleError(f"map {root}: {t.file} does not match its sha256 in map.json (run tilegen verify)")
+            members.append(m)
+    members.sort(key=lambda m: m.name)
+    info = BundleInfo(name=manifest.name, map_settings_hash=manifest.settings_hash, extractors=entries, tiles=tiles,
+                      tile_count=len(manifest.tiles), area_km2=round(_area_km2(manifest), 6),
+                      members=len(members) + 1, member_bytes=sum(m.size for m in members),
+                      tool_version=f"tilegen {__version__}",
+                      preview_max_side=preview_max_side if tiles == "preview" else None)
+    head = _data_member(BUNDLE_MANIFEST, (json.dumps(info.to_json(), indent=2) + "\n").encode())
+    members.insert(0, head)
+    sums = _data_member(SUMS_NAME, sums_text({m.name: m.sha256 for m in members}).encode())
+    members.insert(1, sums)
+    return BundlePlan(root, manifest, info, members)
+
+
+def _zipinfo(m: Member) -> zipfile.ZipInfo:
+    zi = zipfile.ZipInfo(m.name, date_time=FIXED_DATE_TIME)
+    zi.create_system = 3  # unix: the permission bits below are honoured by unzip
+    zi.external_attr = 0o644 << 16
+    zi.compress_type = zipfile.ZIP_DEFLATED if m.compress else zipfile.ZIP_STORED
+    if m.compress:
+        zi._compresslevel = 9  # type: ignore[attr-defined]  # zipfile's per-member level (Python < 3.13)
+        zi.compress_level = 9  # type: ignore[attr-defined]  # (Python >= 3.13)
+    return zi
+
+
+def write_bundle(plan: BundlePlan, out: Path, progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None) -> Path:
+    """Write ``plan`` as a ZIP file at ``out`` atomically (deterministic bytes)."""
+    walk: Callable[[Iterable[Any]], Iterable[Any]] = progress or (lambda xs: xs)
+    with atomic_path(out) as tmp, zipfile.ZipFile(tmp, "w", allowZip64=True) as zf:
+        for m in walk(plan.members):
+            digest = hashlib.sha256()
+            with m.open() as src, zf.open(_zipinfo(m), "w", force_zip64=m.size >= 2**31) as dst:
+                while block := src.read(1 << 20):
+                    digest.update(block)
+                    dst.write(block)
+            if digest.hexdigest() != m.sha256:
+                raise BundleError(f"{m.path or m.name} changed while it was being packed; pack again", m.name)
+    return out
+
+
+@dataclass
+class PackReport:
+    """What :func:`pack` wrote and measured."""
+
+    path: Path
+    info: BundleInfo
+    size_bytes: int
+    map_bytes: int
+    load_time_s: float | None
+    load_note: str = ""
+
+    @property
+    def per_km2(self) -> float:
+        return self.size_bytes / max(self.info.area_km2, 1e-12)
+
+    @property
+    def per_tile(self) -> float:
+        return self.size_bytes / max(self.info.tile_count, 1)
+
+    def lines(self) -> list[str]:
+        i = self.info
+        out = [f"{self.path}: {human(self.size_bytes)}, {i.members} members, {i.tile_count} tiles, "
+               f"{', '.join(i.extractors)} caches{' + index' if all(e['index'] for e in i.extractors.values()) else ''}"
+               f", tiles: {i.tiles}",
+               f"size       {human(self.per_km2)} per km² ({i.area_km2:.3f} km²), {human(self.per_tile)} per tile; "
+               f"{self.size_bytes / max(self.map_bytes, 1):.1%} of the map folder ({human(self.map_bytes)})"]
+        if self.load_time_s is not None:
+            out.append(f"load       `wildnav run --map {self.path.name}` loads it in {self.load_time_s:.2f} s "
+                       f"(model loading not included; {self.load_note})")
+        return out
+
+
+def folder_bytes(root: Path) -> int:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+
+
+def measure_load(bundle: Path, conf: str) -> tuple[float, str]:
+    """Seconds ``wildnav run`` takes to open ``bundle`` and load its ``conf`` caches/index (model not included)."""
+    from wildnav.index import indexed_localizer
+    from wildnav.localize import load_extractor
+
+    ext = load_extractor(conf)
+    t0 = time.perf_counter()
+    loc, note = indexed_localizer(bundle, ext, "cpu", None, warm_up=False)
+    dt = time.perf_counter() - t0
+    del loc
+    return dt, note.split(" (")[0]
+
+
+def pack(
+    map_dir: str | Path,
+    out: str | Path,
+    *,
+    extractors: Iterable[str] | None = None,
+    tiles: str = "none",
+    max_size: int | None = None,
+    measure: bool = True,
+    progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
+) -> PackReport:
+    """Pack ``map_dir`` into the bundle file ``out``; a bundle over ``max_size`` bytes is refused before writing."""
+    out = Path(out)
+    if out.suffix != ".wnav":
+        log.warning("%s: flight bundles are named *.wnav (wildnav run recognises them by content anyway)", out)
+    plan = plan_bundle(map_dir, extractors, tiles, progress=progress)
+    est = plan.estimated_size()
+    if max_size is not None and est > max_size:
+        raise BundleError(f"the bundle of {plan.map_dir} would be {human(est)} ({est} bytes), over --max-size "
+                          f"{human(max_size)}; nothing written (try --tiles none, or fewer --extractor)")
+    write_bundle(plan, out, progress=progress)
+    size = out.stat().st_size
+    load_s, note = measure_load(out, next(iter(plan.info.extractors))) if measure else (None, "")
+    return PackReport(out, plan.info, size, folder_bytes(plan.map_dir), load_s, note)
+
+
+def _safe_name(name: str) -> str:
+    p = PurePosixPath(name)
+    if p.is_absolute() or ".." in p.parts or not p.parts or "\\" in name:
+        raise BundleError(f"member {name!r} has an unsafe path", name)
+    return name
+
+
+def extract_member(bundle: BundleFolder, name: str, target: Path) -> None:
+    """Copy one member out of ``bundle`` into ``target`` (checked as it is read), with the bundle's fixed mtime."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with bundle.open_file(bundle.root / name) as src, open(target, "wb") as dst:
+        while block := src.read(1 << 20):
+            dst.write(block)
+        dst.flush()
+        os.fsync(dst.fileno())
+    os.utime(target, ns=(FIXED_MTIME_NS, FIXED_MTIME_NS))
+
+
+def unpack(bundle_path: str | Path, out: str | Path, progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None
+           ) -> Path:
+    """Extract a bundle into the new folder ``out``: complete and verified, or not there at all."""
+    src, out = Path(bundle_path), Path(out)
+    if not src.is_file():
+        raise InvalidInputError(f"{src} is not a file")
+    if not is_bundle_file(src):
+        raise BundleError(f"{src} is not a wildnav flight bundle (made by tilegen pack)")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InvalidInputError(f"{out} already exists: unpack into a new folder")
+    walk: Callable[[Iterable[Any]], Iterable[Any]] = progress or (lambda xs: xs)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with BundleFolder(src) as b:
+        names = set(b.names())
+        missing = sorted(set(b.sums) - names)
+        if missing:
+            raise BundleError(f"bundle {src}: member {missing[0]} is listed in {SUMS_NAME} but absent", missing[0])
+        extra = sorted(names - set(b.sums) - {SUMS_NAME})
+        if extra:
+            raise BundleError(f"bundle {src}: member {extra[0]} is not listed in {SUMS_NAME}", extra[0])
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".part", dir=out.parent))
+        try:
+            for name in walk(sorted(names)):
+                extract_member(b, _safe_name(name), tmp / name)
+            for d in sorted({p for p in tmp.rglob("*") if p.is_dir()}, reverse=True):
+                os.utime(d, ns=(FIXED_MTIME_NS, FIXED_MTIME_NS))
+            if out.exists():
+                out.rmdir()
+            tmp.rename(out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    _fsync_dir(out.parent)
+    return out
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+__all__ = ["FIXED_MTIME", "BundlePlan", "Member", "PackReport", "pack", "parse_size", "plan_bundle", "unpack"]

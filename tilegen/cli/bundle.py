@@ -1,0 +1,77 @@
+"""``tilegen pack``, ``tilegen unpack`` and ``tilegen push``: flight bundles for the drone (docs/bundle.md)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import typer
+
+from tilegen.cli.app import app
+from wildnav.cli.common import cli_errors
+
+
+def _bar(desc: str, unit: str):  # type: ignore[no-untyped-def]
+    from tqdm import tqdm
+
+    disable = not sys.stderr.isatty()
+    return lambda xs: tqdm(xs, desc=desc, unit=unit, disable=disable, leave=False)
+
+
+@app.command()
+@cli_errors
+def pack(
+    map_dir: Path = typer.Argument(..., help="Map folder to pack, e.g. maps/NAME."),
+    out: Path = typer.Option(..., "--out", "-o", help="Bundle file to write, e.g. NAME.wnav (written atomically)."),
+    extractor: list[str] = typer.Option([], "--extractor", "-e", help="Feature configuration(s) whose caches and "
+                                        "index to pack (repeatable; default aliked, or the map's only one)."),
+    tiles: str = typer.Option("none", "--tiles", help="Tile imagery to include: none (flight only), preview (small "
+                              "JPEGs for plots and match pictures) or full (the GeoTIFFs)."),
+    max_size: str | None = typer.Option(None, "--max-size", help="Refuse, before writing anything, a bundle larger "
+                                        "than this (e.g. 2GB, 500MB, 1.5GiB)."),
+    load_check: bool = typer.Option(True, "--load-check/--no-load-check", help="Time how long `wildnav run` takes "
+                                    "to load the bundle (loads the extractor once)."),
+) -> None:
+    """Pack what flight needs (manifest, caches, index; imagery as asked) into one checksummed, deterministic file."""
+    from tilegen.bundle import pack as do_pack
+    from tilegen.bundle import parse_size
+
+    limit = parse_size(max_size) if max_size else None
+    report = do_pack(map_dir, out, extractors=extractor, tiles=tiles, max_size=limit, measure=load_check,
+                     progress=_bar("pack", "member"))
+    for line in report.lines():
+        typer.echo(line)
+
+
+@app.command()
+@cli_errors
+def unpack(
+    bundle: Path = typer.Argument(..., help="Bundle file (NAME.wnav)."),
+    out: Path = typer.Option(..., "--out", "-o", help="New folder to create; it appears complete or not at all."),
+) -> None:
+    """Extract a bundle into a new folder, checking every member's sha256; a damaged member is named and refused."""
+    from tilegen.bundle import unpack as do_unpack
+
+    path = do_unpack(bundle, out, progress=_bar("unpack", "member"))
+    typer.echo(f"{path}: unpacked and verified")
+
+
+@app.command()
+@cli_errors
+def push(
+    source: Path = typer.Argument(..., help="Map folder (maps/NAME) or bundle file (NAME.wnav) to send."),
+    dest: str = typer.Argument(..., help="Map folder on the drone: a local or mounted path (an SD card), or "
+                               "[user@]host:path over ssh (the system's rsync and ssh)."),
+    extractor: list[str] = typer.Option([], "--extractor", "-e", help="As for pack (from a map folder)."),
+    tiles: str = typer.Option("none", "--tiles", help="As for pack: none, preview or full."),
+    ssh: str = typer.Option("ssh", "--ssh", help="ssh command for rsync over ssh, e.g. 'ssh -p 2222 -i key'."),
+) -> None:
+    """Send a map's flight bundle to the drone: resumable, only changed members travel, verified before the swap.
+
+    The old map on the drone stays usable if the push is cut; running the same push again resumes it.
+    """
+    from tilegen.push import push as do_push
+
+    r = do_push(source, dest, extractors=extractor, tiles=tiles, ssh=ssh, progress=_bar("push", "member"))
+    typer.echo(f"{r.dest}: {r.members} members verified; sent {r.sent} ({r.sent_bytes / 1e6:.1f} MB), "
+               f"{r.reused} unchanged, {r.resumed} resumed")
