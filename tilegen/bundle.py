@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 FIXED_DATE_TIME = (2000, 1, 1, 0, 0, 0)  # = FIXED_MTIME as a ZIP date (UTC)
 PREVIEW_MAX_SIDE = 350  # px, long side of a tile preview (1400x1200 tiles: 350x300, about 25 KB)
 PREVIEW_QUALITY = 80
-_COMPRESSED_SUFFIXES = (".json", ".csv", ".txt")
+_COMPRESSED_SUFFIXES = (".json", ".csv", ".txt", "SHA256SUMS")
 _UNITS = {"": 1, "B": 1, "K": 10**3, "KB": 10**3, "M": 10**6, "MB": 10**6, "G": 10**9, "GB": 10**9,
           "T": 10**12, "TB": 10**12, "KIB": 2**10, "MIB": 2**20, "GIB": 2**30, "TIB": 2**40}
 
@@ -248,8 +248,8 @@ def _zipinfo(m: Member) -> zipfile.ZipInfo:
     zi.external_attr = 0o644 << 16
     zi.compress_type = zipfile.ZIP_DEFLATED if m.compress else zipfile.ZIP_STORED
     if m.compress:
-        zi._compresslevel = 9  # type: ignore[attr-defined]  # zipfile's per-member level (Python < 3.13)
-        zi.compress_level = 9  # type: ignore[attr-defined]  # (Python >= 3.13)
+        attr = "compress_level" if hasattr(zi, "compress_level") else "_compresslevel"  # Python >= 3.13 | older
+        setattr(zi, attr, 9)
     return zi
 
 
@@ -382,6 +382,7 @@ def unpack(bundle_path: str | Path, out: str | Path, progress: Callable[[Iterabl
             raise BundleError(f"bundle {src}: member {extra[0]} is not listed in {SUMS_NAME}", extra[0])
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".part", dir=out.parent))
         try:
+            tmp.chmod(0o755)
             for name in walk(sorted(names)):
                 extract_member(b, _safe_name(name), tmp / name)
             for d in sorted({p for p in tmp.rglob("*") if p.is_dir()}, reverse=True):

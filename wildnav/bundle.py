@@ -24,6 +24,7 @@ import hashlib
 import json
 import struct
 import zipfile
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -172,7 +173,7 @@ class _CheckedReader:
     def read(self, n: int = -1) -> bytes:
         try:
             data = self._fh.read(n)
-        except zipfile.BadZipFile as exc:  # CRC-32 mismatch at the end of the member
+        except (zipfile.BadZipFile, zlib.error, EOFError) as exc:  # CRC-32 mismatch, or a damaged deflate stream
             raise BundleError(f"bundle {self._bundle}: member {self.name} is corrupted ({exc})", self.name) from exc
         self._digest.update(data)
         if not data or n < 0:
@@ -223,6 +224,10 @@ class BundleFolder(MapFolder):
         self._zip = _open_zip(self.root)
         self._names = {i.filename: i for i in self._zip.infolist()}
         if SUMS_NAME not in self._names or BUNDLE_MANIFEST not in self._names:
+            self._zip.close()
+            if is_bundle_file(self.root):  # the directory found is not the bundle's own (e.g. a cache's, once cut)
+                member, msg = truncation_report(self.root)
+                raise BundleError(f"bundle {self.root}: {msg}", member)
             raise BundleError(f"{self.root} is not a wildnav bundle (no {SUMS_NAME} or {BUNDLE_MANIFEST})")
         self.sums = parse_sums(self._read_member(SUMS_NAME, None).decode("utf-8", "replace"))
         try:

@@ -1,0 +1,137 @@
+"""tilegen pack / unpack / verify: determinism, round trip, budget, corruption and truncation."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import zipfile
+from pathlib import Path
+
+import pytest
+from bundlekit import flip_byte, tilegen
+
+from wildnav.bundle import BUNDLE_MANIFEST, FIXED_MTIME_NS, SUMS_NAME, BundleError, BundleFolder, verify_bundle
+
+
+def _pack(map_dir: Path, out: Path, *extra: str) -> Path:
+    res = tilegen("pack", map_dir, "--out", out, "--extractor", "sift", "--no-load-check", *extra)
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.fixture(scope="module")
+def bundle(built_map: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _pack(built_map, tmp_path_factory.mktemp("bundles") / "field.wnav")
+
+
+def test_pack_is_deterministic(built_map: Path, bundle: Path, tmp_path: Path) -> None:
+    again = _pack(built_map, tmp_path / "again.wnav")
+    assert again.read_bytes() == bundle.read_bytes()
+    copy = tmp_path / "copy"  # same content, new mtimes everywhere: still the same bytes
+    shutil.copytree(built_map, copy, copy_function=shutil.copyfile)
+    assert _pack(copy, tmp_path / "copy.wnav").read_bytes() == bundle.read_bytes()
+
+
+def test_bundle_layout_and_manifest(built_map: Path, bundle: Path) -> None:
+    with zipfile.ZipFile(bundle) as zf:
+        infos = zf.infolist()
+        names = [i.filename for i in infos]
+        sums = dict(ln.split("  ")[::-1] for ln in zf.read(SUMS_NAME).decode().splitlines())
+        info = json.loads(zf.read(BUNDLE_MANIFEST))
+        assert zf.read("map.json") == (built_map / "map.json").read_bytes()
+    assert names[:2] == [BUNDLE_MANIFEST, SUMS_NAME] and names[2:] == sorted(names[2:])
+    assert {i.date_time for i in infos} == {(2000, 1, 1, 0, 0, 0)}
+    assert not any(n.startswith("tiles/") for n in names)  # --tiles none: no imagery
+    manifest = json.loads((built_map / "map.json").read_text())
+    caches = [n for n in names if n.endswith(".npz")]
+    assert len(caches) == len(manifest["tiles"]) == info["tile_count"]
+    assert set(sums) == set(names) - {SUMS_NAME} and info["members"] == len(sums)
+    assert info["tiles"] == "none" and info["extractors"]["sift"]["index"] is True
+    assert all(zf_i.compress_type == zipfile.ZIP_STORED for zf_i in infos if zf_i.filename.endswith(".npz"))
+
+
+def test_round_trip_pack_unpack_verify(built_map: Path, bundle: Path, tmp_path: Path) -> None:
+    res = tilegen("verify", bundle)
+    assert res.exit_code == 0, res.output
+    out = tmp_path / "drone" / "field"
+    res = tilegen("unpack", bundle, "--out", out)
+    assert res.exit_code == 0, res.output
+    res = tilegen("verify", out)
+    assert res.exit_code == 0 and "OK" in res.output, res.output
+    for rel in ["map.json", "features/sift/r0000_c0000.npz", "features/sift/index.faiss"]:
+        assert (out / rel).read_bytes() == (built_map / rel).read_bytes()
+        assert (out / rel).stat().st_mtime_ns == FIXED_MTIME_NS
+    assert not (out / "tiles").exists()
+    res = tilegen("unpack", bundle, "--out", out)  # never over an existing folder
+    assert res.exit_code == 1 and "already exists" in res.output
+    (out / "features" / "sift" / "r0001_c0001.npz").write_bytes(b"x")  # unpacked copy damaged later
+    res = tilegen("verify", out)
+    assert res.exit_code == 1 and "features/sift/r0001_c0001.npz" in res.output
+
+
+@pytest.mark.parametrize("member", ["map.json", "features/sift/r0001_c0002.npz", "features/sift/index.faiss",
+                                    SUMS_NAME, BUNDLE_MANIFEST])
+def test_flipped_byte_is_refused_naming_the_member(bundle: Path, tmp_path: Path, member: str) -> None:
+    bad = tmp_path / "bad.wnav"
+    shutil.copyfile(bundle, bad)
+    flip_byte(bad, member)
+    res = tilegen("verify", bad)
+    assert res.exit_code == 1 and member in res.output, res.output
+    res = tilegen("unpack", bad, "--out", tmp_path / "out")
+    assert res.exit_code == 1 and member in res.output, res.output
+    assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out.*"))
+
+
+def test_corrupted_member_refused_at_read_time(bundle: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.wnav"
+    shutil.copyfile(bundle, bad)
+    flip_byte(bad, "features/sift/r0002_c0001.npz", at=0.9)
+    with BundleFolder(bad) as b:
+        b.load()  # the other members are fine
+        with pytest.raises(BundleError, match=r"r0002_c0001\.npz") as err:
+            b.read_bytes(b.root / "features/sift/r0002_c0001.npz")
+    assert err.value.member == "features/sift/r0002_c0001.npz"
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.999])
+def test_truncated_bundle_is_refused_naming_the_member(bundle: Path, tmp_path: Path, keep: float) -> None:
+    cut = tmp_path / "cut.wnav"
+    data = bundle.read_bytes()
+    cut.write_bytes(data[: int(len(data) * keep)])
+    info, problems = verify_bundle(cut)
+    assert info is None and problems and problems[0].kind == "truncated"
+    res = tilegen("verify", cut)
+    assert res.exit_code == 1 and ("truncated" in res.output or "cut off" in res.output), res.output
+    res = tilegen("unpack", cut, "--out", tmp_path / "out")
+    assert res.exit_code == 1 and not (tmp_path / "out").exists()
+    if keep == 0.5:  # the member the cut falls in is named
+        assert problems[0].member.startswith("features/sift/") and problems[0].member in res.output
+
+
+def test_max_size_refused_before_writing(built_map: Path, tmp_path: Path) -> None:
+    out = tmp_path / "big.wnav"
+    res = tilegen("pack", built_map, "--out", out, "--extractor", "sift", "--max-size", "100KB")
+    assert res.exit_code == 1 and "--max-size" in res.output and res.output.count("error:") == 1
+    assert not out.exists() and not list(tmp_path.iterdir())
+    res = tilegen("pack", built_map, "--out", out, "--extractor", "sift", "--max-size", "lots")
+    assert res.exit_code == 1 and "cannot read 'lots'" in res.output
+    res = tilegen("pack", built_map, "--out", out, "--extractor", "sift", "--max-size", "1GB")
+    assert res.exit_code == 0, res.output
+    assert "per km²" in res.output and "per tile" in res.output and "loads it in" in res.output
+
+
+def test_preview_and_full_tiles(built_map: Path, tmp_path: Path) -> None:
+    from PIL import Image
+
+    pv = _pack(built_map, tmp_path / "pv.wnav", "--tiles", "preview")
+    full = _pack(built_map, tmp_path / "full.wnav", "--tiles", "full")
+    with zipfile.ZipFile(pv) as zf:
+        jpgs = [n for n in zf.namelist() if n.startswith("previews/")]
+        with zf.open(jpgs[0]) as fh:
+            assert Image.open(fh).size == (320, 240)  # small tiles are kept at their size
+    with zipfile.ZipFile(full) as zf:
+        assert zf.read("tiles/r0000_c0000.tif") == (built_map / "tiles/r0000_c0000.tif").read_bytes()
+    n_tiles = len(json.loads((built_map / "map.json").read_text())["tiles"])
+    assert len(jpgs) == n_tiles
+    for b in (pv, full):
+        assert tilegen("verify", b).exit_code == 0
