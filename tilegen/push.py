@@ -25,8 +25,9 @@ import shlex
 import shutil
 import subprocess
 import tempfile
+import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +56,7 @@ class PushReport:
     reused: int  # unchanged members linked or copied on the far side
     resumed: int  # members already staged by an interrupted push
     verified: bool
+    sent_names: list[str] = field(default_factory=list)
 
 
 def parse_dest(dest: str) -> tuple[str | None, str]:
@@ -150,17 +152,20 @@ def push_local(members: list[Member], dest: Path, *, progress: Callable[[Iterabl
             live_sums = {}
     walk: Callable[[Iterable[Any]], Iterable[Any]] = progress or (lambda xs: xs)
     sent = sent_bytes = reused = resumed = 0
+    sent_names: list[str] = []
     for m in walk(members):
         target = stage / m.name
         if target.is_file() and target.stat().st_size == m.size and sha256_file(target) == m.sha256:
             resumed += 1
-        elif live_sums.get(m.name) == m.sha256 and (dest / m.name).is_file() and sha256_file(dest / m.name) == m.sha256:
+        elif (live_sums.get(m.name) == m.sha256 or m.name == SUMS_NAME) and (dest / m.name).is_file() \
+                and sha256_file(dest / m.name) == m.sha256:
             _reuse(dest / m.name, target)
             reused += 1
         else:
             _write_member(m, target)
             sent += 1
             sent_bytes += m.size
+            sent_names.append(m.name)
         if on_member is not None:
             on_member(m)
     wanted = {m.name for m in members}
@@ -178,7 +183,7 @@ def push_local(members: list[Member], dest: Path, *, progress: Callable[[Iterabl
         dest.rename(old)
     stage.rename(dest)
     shutil.rmtree(old, ignore_errors=True)
-    return PushReport(str(dest), len(members), sent, sent_bytes, reused, resumed, True)
+    return PushReport(str(dest), len(members), sent, sent_bytes, reused, resumed, True, sent_names)
 
 
 # -- over ssh ------------------------------------------------------------------------------------------------------
@@ -192,6 +197,47 @@ def _run(cmd: list[str], what: str, **kw: Any) -> subprocess.CompletedProcess[st
     return res
 
 
+class _SshSession:
+    """One ssh connection (an OpenSSH ControlMaster) shared by every command and the rsync of a push."""
+
+    def __init__(self, ssh: str, host: str) -> None:
+        self.host = host
+        self._dir = tempfile.mkdtemp(prefix="tilegen-ssh-")
+        self.base = [*shlex.split(ssh), "-o", "BatchMode=yes", "-o", f"ControlPath={self._dir}/cm"]
+        try:
+            self._master = subprocess.Popen([*self.base, "-o", "ControlMaster=yes", "-N", host],
+                                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        except FileNotFoundError as exc:
+            shutil.rmtree(self._dir, ignore_errors=True)
+            raise PushError(f"{self.base[0]} is not installed here (a push over ssh needs ssh and rsync)") from exc
+        sock = Path(self._dir) / "cm"
+        for _ in range(600):  # up to 60 s for a slow link
+            if sock.exists():
+                return
+            if self._master.poll() is not None:
+                err = (self._master.stderr.read() if self._master.stderr else b"").decode(errors="replace").strip()
+                self.close()
+                raise PushError(f"cannot connect to {host} over ssh: {err[-400:] or 'ssh exited'}")
+            time.sleep(0.1)
+        self.close()
+        raise PushError(f"cannot connect to {host} over ssh: no answer in 60 s")
+
+    def close(self) -> None:
+        if self._master.poll() is None:
+            self._master.terminate()
+            try:
+                self._master.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self._master.kill()
+        shutil.rmtree(self._dir, ignore_errors=True)
+
+    def __enter__(self) -> _SshSession:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def push_ssh(members: list[Member], host: str, path: str, *, ssh: str = "ssh",
              progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None) -> PushReport:
     """Push ``members`` to ``host:path`` with the system's rsync over ssh, then verify with sha256sum there."""
@@ -200,22 +246,21 @@ def push_ssh(members: list[Member], host: str, path: str, *, ssh: str = "ssh",
     parent = str(Path(dest).parent)
     stage, old = f"{parent}/.{name}.push", f"{parent}/.{name}.old"
     q = shlex.quote
-    ssh_cmd = [*shlex.split(ssh), "-o", "BatchMode=yes", host]
+    walk: Callable[[Iterable[Any]], Iterable[Any]] = progress or (lambda xs: xs)
+    with _SshSession(ssh, host) as session, tempfile.TemporaryDirectory(prefix="tilegen-push-") as tmpdir:
 
-    def remote(script: str, what: str) -> str:
-        res = _run([*ssh_cmd, f"sh -c {q(script)}"], what)
-        if res.returncode != 0:
-            why = (res.stderr or res.stdout).strip()[-400:]
-            raise PushError(f"{host}:{dest}: {what} failed ({res.returncode}): {why}; the previous map is untouched")
-        return res.stdout
+        def remote(script: str, what: str) -> str:
+            res = _run([*session.base, host, f"sh -c {q(script)}"], what)
+            if res.returncode != 0:
+                why = (res.stderr or res.stdout).strip()[-400:]
+                raise PushError(f"{host}:{dest}: {what} failed ({res.returncode}): {why}; the old map is untouched")
+            return res.stdout
 
-    state = remote(f"set -e; mkdir -p {q(parent)}; "
-                   f"if [ ! -e {q(dest)} ] && [ -d {q(old)} ]; then mv {q(old)} {q(dest)}; fi; "
-                   f"mkdir -p {q(stage)}; command -v rsync >/dev/null; command -v sha256sum >/dev/null; "
-                   f"if [ -d {q(dest)} ]; then echo live; fi", "preparing the far side (needs rsync and sha256sum)")
-    with tempfile.TemporaryDirectory(prefix="tilegen-push-") as tmpdir:
+        state = remote(f"set -e; mkdir -p {q(parent)}; "
+                       f"if [ ! -e {q(dest)} ] && [ -d {q(old)} ]; then mv {q(old)} {q(dest)}; fi; "
+                       f"mkdir -p {q(stage)}; command -v rsync >/dev/null; command -v sha256sum >/dev/null; "
+                       f"if [ -d {q(dest)} ]; then echo live; fi", "preparing the far side (needs rsync and sha256sum)")
         local = Path(tmpdir)
-        walk: Callable[[Iterable[Any]], Iterable[Any]] = progress or (lambda xs: xs)
         for m in walk(members):  # a local image of the bundle (hard links to the map's files where possible)
             target = local / m.name
             target.parent.mkdir(parents=True, exist_ok=True)
@@ -227,28 +272,28 @@ def push_ssh(members: list[Member], host: str, path: str, *, ssh: str = "ssh",
                     pass
             _write_member(m, target)
         cmd = ["rsync", "-r", "--checksum", "--delete", "--partial-dir=.rsync-partial", "--out-format=%n",
-               "-e", " ".join([*shlex.split(ssh), "-o", "BatchMode=yes"])]
+               "-e", " ".join(q(a) for a in session.base)]
         if "live" in state:
             cmd.append(f"--link-dest=../{name}")
         res = _run([*cmd, f"{local}/", f"{host}:{stage}/"], "rsync")
         if res.returncode != 0:
             raise PushError(f"{host}:{dest}: rsync failed ({res.returncode}): {res.stderr.strip()[-400:]}; "
                             "the previous map is untouched, push again to resume")
-    sent_names = [ln for ln in res.stdout.splitlines() if ln and not ln.endswith("/")]
-    by_name = {m.name: m for m in members}
-    listing = remote(f"set -e; cd {q(stage)}; find . -type f ! -path './.rsync-partial/*' -exec touch -m -d "
-                     f"@{FIXED_MTIME} {{}} +; find . -type f ! -path './.rsync-partial/*' | sort; "
-                     f"sha256sum -c --quiet {SUMS_NAME} >&2", "verifying the staged map (sha256sum -c)")
-    there = {ln[2:] for ln in listing.splitlines() if ln.startswith("./")}
-    if there != set(by_name):
-        odd = sorted(there ^ set(by_name))
-        raise PushError(f"{host}:{dest}: the staged map holds other members than the bundle (first: {odd[0]}); "
-                        "the previous map is untouched, push again")
-    remote(f"set -e; cd {q(parent)}; if [ -e {q(dest)} ]; then mv {q(dest)} {q(old)}; fi; "
-           f"mv {q(stage)} {q(dest)}; rm -rf {q(old)}", "swapping the new map in")
+        sent_names = list(dict.fromkeys(ln for ln in res.stdout.splitlines() if ln and not ln.endswith("/")))
+        by_name = {m.name: m for m in members}
+        listing = remote(f"set -e; cd {q(stage)}; find . -type f ! -path './.rsync-partial/*' -exec touch -m -d "
+                         f"@{FIXED_MTIME} {{}} +; find . -type f ! -path './.rsync-partial/*' | sort; "
+                         f"sha256sum -c --quiet {SUMS_NAME} >&2", "verifying the staged map (sha256sum -c)")
+        there = {ln[2:] for ln in listing.splitlines() if ln.startswith("./")}
+        if there != set(by_name):
+            odd = sorted(there ^ set(by_name))
+            raise PushError(f"{host}:{dest}: the staged map holds other members than the bundle (first: {odd[0]}); "
+                            "the previous map is untouched, push again")
+        remote(f"set -e; cd {q(parent)}; if [ -e {q(dest)} ]; then mv {q(dest)} {q(old)}; fi; "
+               f"mv {q(stage)} {q(dest)}; rm -rf {q(old)}", "swapping the new map in")
     return PushReport(f"{host}:{dest}", len(members), len(sent_names),
                       sum(by_name[n].size for n in sent_names if n in by_name), len(members) - len(sent_names), 0,
-                      True)
+                      True, sent_names)
 
 
 def push(source: str | Path, dest: str, *, extractors: Iterable[str] | None = None, tiles: str = "none",

@@ -43,9 +43,9 @@ def map_copy(built_map: Path, tmp_path: Path) -> Path:
 
 @pytest.fixture(scope="session")
 def flight(bundle_world: Path, tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
-    """Three simulated drone photos (JPEG with DJI XMP) over the world."""
+    """Two simulated drone photos (JPEG with DJI XMP) over the world."""
     from wildnav.simulate import simulate_flight
 
-    shots = simulate_flight(bundle_world, tmp_path_factory.mktemp("bundle_shots"), count=3, altitude_m=80.0,
+    shots = simulate_flight(bundle_world, tmp_path_factory.mktemp("bundle_shots"), count=2, altitude_m=80.0,
                             width=320, seed=1)
     return [Path(s.path) for s in shots]

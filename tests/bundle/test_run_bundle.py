@@ -37,18 +37,20 @@ def test_run_on_bundle_equals_run_on_full_map(built_map: Path, bundles: dict[str
     _run(built_map, flight, full)
     reference = results_without_time(full)
     assert reference.count("\n") == 1 + len(flight) and ",fix," in reference
+    logs = {}
     for kind in ("none", "unpacked"):
         out = tmp_path / f"{kind}.csv"
-        log = _run(bundles[kind], flight, out)
+        plots = ("--plots", tmp_path / "plots_none") if kind == "none" else ()
+        logs[kind] = log = _run(bundles[kind], flight, out, *plots)
         assert "ranking: tile index" in log  # the bundle's index is used as is, not rebuilt
         assert results_without_time(out) == reference, kind
-
-
-def test_plots_without_imagery_and_with_previews(bundles: dict[str, Path], flight: list[Path], tmp_path: Path) -> None:
-    log = _run(bundles["none"], flight, tmp_path / "a.csv", "--plots", tmp_path / "plots_none")
+    # no imagery: the track is drawn without it, match pictures are skipped, with one clear warning
     assert (tmp_path / "plots_none" / "track.png").is_file()
     assert not (tmp_path / "plots_none" / "matches").exists()
-    assert "needs the map's tile imagery" in log
+    assert "needs the map's tile imagery" in logs["none"]
+
+
+def test_plots_use_the_previews(bundles: dict[str, Path], flight: list[Path], tmp_path: Path) -> None:
     _run(bundles["preview"], flight, tmp_path / "b.csv", "--plots", tmp_path / "plots_pv")
     pics = sorted((tmp_path / "plots_pv" / "matches").glob("*_match.jpg"))
     assert len(pics) == len(flight)
