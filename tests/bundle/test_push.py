@@ -175,3 +175,16 @@ def test_push_over_ssh(built_map: Path, map_copy: Path, tmp_path: Path, sshd) ->
     _ok(dest)
     assert (dest / "ATTRIBUTION.txt").read_text() == "changed\n"
     assert not list(dest.parent.glob(".field.*"))
+
+
+@pytest.mark.parametrize(("dest", "host", "path"), [
+    ("pilot@drone.local:maps/field", "pilot@drone.local", "maps/field"),
+    ("drone:/media/sd/maps/field", "drone", "/media/sd/maps/field"),
+    ("/media/sd/maps/field", None, "/media/sd/maps/field"),
+    ("./maps/field", None, "./maps/field"),
+    ("maps/field", None, "maps/field"),
+])
+def test_parse_dest(dest: str, host: str | None, path: str) -> None:
+    from tilegen.push import parse_dest
+
+    assert parse_dest(dest) == (host, path)

@@ -18,7 +18,8 @@ log = logging.getLogger(__name__)
 @cli_errors
 def run(
     ctx: typer.Context,
-    map_dir: Path = typer.Option(..., "--map", help="Map folder (made by `tilegen build`)."),
+    map_dir: Path = typer.Option(..., "--map", help="Map folder (made by `tilegen build`), unpacked flight bundle, "
+                                 "or NAME.wnav bundle file (read in place, checked as it is read)."),
     photos: list[Path] = typer.Option(
         [], "--photos", help="Photo files or folders (JPEG/MPO, PNG, TIFF): --photos A B C or repeated."
     ),

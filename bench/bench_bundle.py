@@ -1,0 +1,190 @@
+"""Flight bundles (issue 12): bundle size vs the map folder, load time, and `wildnav run` on a bundle.
+
+Run: ``.venv/bin/python bench/bench_bundle.py [--photos 6] [--no-big]`` (or ``python -m bench bundle``). It prints
+a table and writes it into bench/RESULTS.md, section "bundle".
+
+Maps are the scale benchmark's (bench/bench_scale.py, cached in bench/out/scale/ and shared with it):
+``map40`` (40 real 1400x1200 tiles, 0.15 m/px, ALIKED caches) and ``map1000`` (1,000 tiles: map40 in the middle
+of a grid of hard links to a second real map's tiles and caches). Both get their tile index (``tilegen
+index``), then ``tilegen pack --tiles none`` (and ``--tiles preview`` for map40). The map folder's size counts
+every file at its own size (hard links included), i.e. what a real map of that many tiles occupies.
+
+`wildnav run` runs in a fresh process per measurement (``--photos`` simulated H20T photos at 1024x768 over the
+map40 area, which map1000 holds at the same place): its peak RSS (VmHWM) and the median ``time_s`` per photo,
+with ``--threads 1`` and ``--threads 2``. On map40 the results CSV of the bundle is compared with the one of the
+map folder (every column but ``time_s``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+OUT = ROOT / "bench" / "out" / "bundle"
+CONF = "aliked"
+
+
+def _folder_bytes(root: Path) -> int:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+
+
+def _flight_bytes(root: Path) -> int:
+    """What a flight needs of the map folder: manifest, attribution, the conf's caches and index."""
+    keep = [root / "map.json", root / "map.csv", root / "ATTRIBUTION.txt"]
+    return sum(p.stat().st_size for p in keep if p.is_file()) + _folder_bytes(root / "features" / CONF)
+
+
+def run_probe(map_path: str, photos: str, threads: int, out_csv: str) -> None:
+    """Child process: ``wildnav run`` in-process, then print peak RSS and timings as JSON."""
+    from wildnav.cli import app
+
+    t0 = time.perf_counter()
+    try:
+        app(["run", "--map", map_path, "--photos", photos, "--out", out_csv, "--threads", str(threads),
+             "--no-progress", "--truth", str(Path(photos) / "truth.csv")], standalone_mode=False)
+    except SystemExit as exc:
+        if exc.code not in (0, None):
+            raise
+    wall = time.perf_counter() - t0
+    hwm = next(int(ln.split()[1]) / 1024.0 for ln in Path("/proc/self/status").read_text().splitlines()
+               if ln.startswith("VmHWM:"))
+    rows = list(csv.DictReader(io.StringIO(Path(out_csv).read_text())))
+    times = [float(r["time_s"]) for r in rows]
+    print(json.dumps({"peak_rss_mb": hwm, "s_per_photo": statistics.median(times), "wall_s": wall,
+                      "fixes": sum(r["status"] == "fix" for r in rows), "photos": len(rows)}))
+
+
+def measure_run(map_path: Path, photos: Path, threads: int, tag: str) -> dict[str, Any]:
+    out_csv = OUT / f"run_{tag}_t{threads}.csv"
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "WILDNAV_NUM_THREADS": str(threads),
+           "PYTHONPATH": str(ROOT)}
+    res = subprocess.run([sys.executable, __file__, "--probe", str(map_path), str(photos), str(threads),
+                          str(out_csv)], capture_output=True, text=True, env=env, check=False)
+    if res.returncode != 0:
+        raise SystemExit(f"wildnav run on {map_path} failed:\n{res.stderr[-3000:]}")
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    out["csv"] = out_csv
+    return out
+
+
+def _without_time(path: Path) -> list[list[str]]:
+    rows = list(csv.reader(io.StringIO(path.read_text())))
+    i = rows[0].index("time_s")
+    return [r[:i] + r[i + 1:] for r in rows]
+
+
+def measure_map(label: str, map_dir: Path, photos: Path, *, previews: bool, compare: bool) -> dict[str, Any]:
+    from tilegen.bundle import measure_load, pack
+    from tilegen.cli.index import build_map_index
+
+    print(f"[{label}] index: {build_map_index(map_dir, CONF, progress=False)}", flush=True)
+    row: dict[str, Any] = {"map": label}
+    man = json.loads((map_dir / "map.json").read_text())
+    row["tiles"] = len(man["tiles"])
+    row["map_bytes"] = _folder_bytes(map_dir)
+    row["flight_bytes"] = _flight_bytes(map_dir)
+    bundle = OUT / f"{label}.wnav"
+    t0 = time.perf_counter()
+    rep = pack(map_dir, bundle, extractors=[CONF], tiles="none", measure=False)
+    row["pack_s"] = time.perf_counter() - t0
+    row["bundle_bytes"] = rep.size_bytes
+    row["per_km2"], row["per_tile"], row["area_km2"] = rep.per_km2, rep.per_tile, rep.info.area_km2
+    row["load_s"] = min(measure_load(bundle, CONF)[0] for _ in range(3))
+    print(f"[{label}] bundle {rep.size_bytes / 1e6:.1f} MB of {row['map_bytes'] / 1e6:.1f} MB, "
+          f"load {row['load_s']:.2f} s", flush=True)
+    if previews:
+        pv = pack(map_dir, OUT / f"{label}-preview.wnav", extractors=[CONF], tiles="preview", measure=False)
+        row["preview_bundle_bytes"] = pv.size_bytes
+    for threads in (1, 2):
+        r = measure_run(bundle, photos, threads, label)
+        row[f"rss_t{threads}"], row[f"spp_t{threads}"] = r["peak_rss_mb"], r["s_per_photo"]
+        row["fixes"], row["photos"] = r["fixes"], r["photos"]
+        print(f"[{label}] run, {threads} thread(s): {r}", flush=True)
+    if compare:
+        ref = measure_run(map_dir, photos, 2, f"{label}_folder")
+        row["rss_folder_t2"], row["spp_folder_t2"] = ref["peak_rss_mb"], ref["s_per_photo"]
+        row["same_results"] = _without_time(ref["csv"]) == _without_time(OUT / f"run_{label}_t2.csv")
+    return row
+
+
+def format_table(rows: list[dict[str, Any]], note: str) -> str:
+    mb = 1e6
+    lines = [
+        "| map | tiles | map folder | flight part of it | bundle (`--tiles none`) | bundle / folder | per tile | "
+        "per km² | pack | load | run, 1 thread: peak RSS, s/photo | run, 2 threads: peak RSS, s/photo | fixes |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['map']} | {r['tiles']} | {r['map_bytes'] / mb:.0f} MB | {r['flight_bytes'] / mb:.0f} MB | "
+            f"{r['bundle_bytes'] / mb:.1f} MB | **{r['bundle_bytes'] / r['map_bytes']:.1%}** | "
+            f"{r['per_tile'] / 1e3:.0f} KB | {r['per_km2'] / mb:.0f} MB ({r['area_km2']:.2f} km²) | "
+            f"{r['pack_s']:.1f} s | **{r['load_s']:.2f} s** | {r['rss_t1']:.0f} MB, {r['spp_t1']:.2f} s | "
+            f"**{r['rss_t2']:.0f} MB**, {r['spp_t2']:.2f} s | {r['fixes']}/{r['photos']} |")
+    goals = []
+    for r in rows:
+        goals.append(f"- {r['map']}: bundle {r['bundle_bytes'] / r['map_bytes']:.1%} of the folder (goal <= 15 %)"
+                     + (f"; preview bundle {r['preview_bundle_bytes'] / mb:.1f} MB "
+                        f"({r['preview_bundle_bytes'] / r['map_bytes']:.1%})" if "preview_bundle_bytes" in r else "")
+                     + (f"; results on the bundle == on the folder (all columns but time_s): {r['same_results']} "
+                        f"(folder, 2 threads: {r['rss_folder_t2']:.0f} MB, {r['spp_folder_t2']:.2f} s/photo)"
+                        if "same_results" in r else "")
+                     + (f"; load {r['load_s']:.2f} s (goal <= 5 s), peak RSS {r['rss_t2']:.0f} MB with 2 threads "
+                        "(goal <= 1.5 GB)" if r["tiles"] >= 1000 else ""))
+    return "\n".join([*lines, "", *goals, "", note])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--photos", type=int, default=6, help="simulated photos per run")
+    ap.add_argument("--no-big", action="store_true", help="skip the 1,000-tile map")
+    ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--probe", nargs=4, metavar=("MAP", "PHOTOS", "THREADS", "CSV"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.probe:
+        run_probe(args.probe[0], args.probe[1], int(args.probe[2]), args.probe[3])
+        return 0
+    from bench import bench_scale
+    from bench.results_md import record_section
+    from wildnav.simulate import simulate_flight
+
+    OUT.mkdir(parents=True, exist_ok=True)
+    load0 = os.getloadavg()[0]
+    real = bench_scale.build_real_map("map40", seed=11)
+    photos = OUT / "photos"
+    if not (photos / "truth.csv").is_file():
+        simulate_flight(bench_scale.OUT / "world_map40.tif", photos, count=args.photos, altitude_m=120.0,
+                        width=1024, seed=5)
+    rows = [measure_map("map40", real.root, photos, previews=True, compare=True)]
+    if not args.no_big:
+        pool = bench_scale.build_real_map("pool", seed=23, size_px=bench_scale.POOL_PX)
+        big = bench_scale.assemble_big_map(real, pool)
+        rows.append(measure_map("map1000", big.root, photos, previews=False, compare=False))
+    note = (f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} on {os.cpu_count()} CPU cores shared "
+            f"with other jobs (load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end): "
+            "times are upper bounds. `.venv/bin/python bench/bench_bundle.py`. Load = opening the .wnav file in "
+            "place and loading its manifest and tile index (`indexed_localizer`, model loading excluded; best "
+            "of 3). Peak RSS = VmHWM of a fresh `wildnav run --map NAME.wnav` process (torch and the ALIKED "
+            "model included); s/photo = median `time_s` of the results. map1000's distractor tiles are hard "
+            "links to 12 real tiles (see the scale section), counted at full size in the folder's bytes.")
+    text = format_table(rows, note)
+    print(text)
+    (OUT / "bundle_results.json").write_text(json.dumps(rows, indent=1, default=str))
+    if not args.no_record:
+        record_section("bundle", text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
