@@ -50,6 +50,7 @@ def run_probe(map_path: str, photos: str, threads: int, out_csv: str) -> None:
     from wildnav.cli import app
 
     t0 = time.perf_counter()
+    load0 = os.getloadavg()[0]
     try:
         app(["run", "--map", map_path, "--photos", photos, "--out", out_csv, "--threads", str(threads),
              "--no-progress", "--truth", str(Path(photos) / "truth.csv")], standalone_mode=False)
@@ -62,7 +63,8 @@ def run_probe(map_path: str, photos: str, threads: int, out_csv: str) -> None:
     rows = list(csv.DictReader(io.StringIO(Path(out_csv).read_text())))
     times = [float(r["time_s"]) for r in rows]
     print(json.dumps({"peak_rss_mb": hwm, "s_per_photo": statistics.median(times), "wall_s": wall,
-                      "fixes": sum(r["status"] == "fix" for r in rows), "photos": len(rows)}))
+                      "fixes": sum(r["status"] == "fix" for r in rows), "photos": len(rows),
+                      "load_avg": round((load0 + os.getloadavg()[0]) / 2, 1)}))
 
 
 def measure_run(map_path: Path, photos: Path, threads: int, tag: str) -> dict[str, Any]:
@@ -109,6 +111,7 @@ def measure_map(label: str, map_dir: Path, photos: Path, *, previews: bool, comp
     for threads in (1, 2):
         r = measure_run(bundle, photos, threads, label)
         row[f"rss_t{threads}"], row[f"spp_t{threads}"] = r["peak_rss_mb"], r["s_per_photo"]
+        row[f"load_t{threads}"] = r.get("load_avg")
         row["fixes"], row["photos"] = r["fixes"], r["photos"]
         print(f"[{label}] run, {threads} thread(s): {r}", flush=True)
     if compare:
@@ -116,6 +119,41 @@ def measure_map(label: str, map_dir: Path, photos: Path, *, previews: bool, comp
         row["rss_folder_t2"], row["spp_folder_t2"] = ref["peak_rss_mb"], ref["s_per_photo"]
         row["same_results"] = _without_time(ref["csv"]) == _without_time(OUT / f"run_{label}_t2.csv")
     return row
+
+
+REAL_AREAS = Path(os.environ.get("WILDNAV_SHARED_DATA", ROOT.parent / "shared" / "data")) / "real" / "areas"
+
+
+def measure_real(name: str) -> dict[str, Any] | None:
+    """Size and load time of the bundle of a map built from a real orthophoto (``../shared/data``), or None."""
+    from tilegen.build import build_map
+    from tilegen.bundle import measure_load, pack
+    from tilegen.cli.index import build_map_index
+
+    src = REAL_AREAS / f"{name}.tif"
+    if not src.is_file():
+        print(f"[{name}] {src} not found: skipped", flush=True)
+        return None
+    map_dir = OUT / f"real-{name}"
+    report = build_map([str(src)], map_dir, features=CONF, workers=1, resume=True)
+    if not report.complete:
+        raise SystemExit(f"the map of {src} is incomplete")
+    print(f"[{name}] index: {build_map_index(map_dir, CONF, progress=False)}", flush=True)
+    man = json.loads((map_dir / "map.json").read_text())
+    bundle = OUT / f"real-{name}.wnav"
+    t0 = time.perf_counter()
+    rep = pack(map_dir, bundle, extractors=[CONF], tiles="none", measure=False)
+    return {"map": f"real: {name}", "tiles": len(man["tiles"]), "map_bytes": _folder_bytes(map_dir),
+            "flight_bytes": _flight_bytes(map_dir), "pack_s": time.perf_counter() - t0,
+            "bundle_bytes": rep.size_bytes, "per_km2": rep.per_km2, "per_tile": rep.per_tile,
+            "area_km2": rep.info.area_km2, "load_s": min(measure_load(bundle, CONF)[0] for _ in range(3))}
+
+
+def _cell(r: dict[str, Any], threads: int) -> str:
+    if f"rss_t{threads}" not in r:
+        return "-"
+    load = f" (load {r[f'load_t{threads}']})" if r.get(f"load_t{threads}") is not None else ""
+    return f"{r[f'rss_t{threads}']:.0f} MB, {r[f'spp_t{threads}']:.2f} s{load}"
 
 
 def format_table(rows: list[dict[str, Any]], note: str) -> str:
@@ -130,8 +168,8 @@ def format_table(rows: list[dict[str, Any]], note: str) -> str:
             f"| {r['map']} | {r['tiles']} | {r['map_bytes'] / mb:.0f} MB | {r['flight_bytes'] / mb:.0f} MB | "
             f"{r['bundle_bytes'] / mb:.1f} MB | **{r['bundle_bytes'] / r['map_bytes']:.1%}** | "
             f"{r['per_tile'] / 1e3:.0f} KB | {r['per_km2'] / mb:.0f} MB ({r['area_km2']:.2f} km²) | "
-            f"{r['pack_s']:.1f} s | **{r['load_s']:.2f} s** | {r['rss_t1']:.0f} MB, {r['spp_t1']:.2f} s | "
-            f"**{r['rss_t2']:.0f} MB**, {r['spp_t2']:.2f} s | {r['fixes']}/{r['photos']} |")
+            f"{r['pack_s']:.1f} s | **{r['load_s']:.2f} s** | {_cell(r, 1)} | {_cell(r, 2)} | "
+            + (f"{r['fixes']}/{r['photos']}" if "fixes" in r else "-") + " |")
     goals = []
     for r in rows:
         goals.append(f"- {r['map']}: bundle {r['bundle_bytes'] / r['map_bytes']:.1%} of the folder (goal <= 15 %)"
@@ -141,7 +179,7 @@ def format_table(rows: list[dict[str, Any]], note: str) -> str:
                         f"(folder, 2 threads: {r['rss_folder_t2']:.0f} MB, {r['spp_folder_t2']:.2f} s/photo)"
                         if "same_results" in r else "")
                      + (f"; load {r['load_s']:.2f} s (goal <= 5 s), peak RSS {r['rss_t2']:.0f} MB with 2 threads "
-                        "(goal <= 1.5 GB)" if r["tiles"] >= 1000 else ""))
+                        "(goal <= 1.5 GB)" if r["tiles"] >= 1000 and "rss_t2" in r else ""))
     return "\n".join([*lines, "", *goals, "", note])
 
 
@@ -149,6 +187,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--photos", type=int, default=6, help="simulated photos per run")
     ap.add_argument("--no-big", action="store_true", help="skip the 1,000-tile map")
+    ap.add_argument("--only", action="append", choices=["map40", "map1000", "real"],
+                    help="measure only these rows (repeatable); the table also shows the rows saved by earlier runs")
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
     ap.add_argument("--probe", nargs=4, metavar=("MAP", "PHOTOS", "THREADS", "CSV"), help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -160,17 +200,32 @@ def main() -> int:
     from wildnav.simulate import simulate_flight
 
     OUT.mkdir(parents=True, exist_ok=True)
+    saved = OUT / "rows"
+    saved.mkdir(exist_ok=True)
+    only = set(args.only or ["map40", "real"] + ([] if args.no_big else ["map1000"]))
     load0 = os.getloadavg()[0]
-    real = bench_scale.build_real_map("map40", seed=11)
-    photos = OUT / "photos"
-    if not (photos / "truth.csv").is_file():
-        simulate_flight(bench_scale.OUT / "world_map40.tif", photos, count=args.photos, altitude_m=120.0,
-                        width=1024, seed=5)
-    rows = [measure_map("map40", real.root, photos, previews=True, compare=True)]
-    if not args.no_big:
-        pool = bench_scale.build_real_map("pool", seed=23, size_px=bench_scale.POOL_PX)
-        big = bench_scale.assemble_big_map(real, pool)
-        rows.append(measure_map("map1000", big.root, photos, previews=False, compare=False))
+
+    def keep(label: str, row: dict[str, Any] | None) -> None:
+        if row is not None:
+            (saved / f"{label}.json").write_text(json.dumps(row, indent=1, default=str))
+
+    if only & {"map40", "map1000"}:
+        real = bench_scale.build_real_map("map40", seed=11)
+        photos = OUT / "photos"
+        if not (photos / "truth.csv").is_file():
+            simulate_flight(bench_scale.OUT / "world_map40.tif", photos, count=args.photos, altitude_m=120.0,
+                            width=1024, seed=5)
+        if "map40" in only:
+            keep("map40", measure_map("map40", real.root, photos, previews=True, compare=True))
+        if "map1000" in only:
+            pool = bench_scale.build_real_map("pool", seed=23, size_px=bench_scale.POOL_PX)
+            big = bench_scale.assemble_big_map(real, pool)
+            keep("map1000", measure_map("map1000", big.root, photos, previews=False, compare=False))
+    if "real" in only:
+        for name in ("ontario-rural", "changhua-urban"):
+            keep(f"real-{name}", measure_real(name))
+    order = ["map40", "map1000", "real-ontario-rural", "real-changhua-urban"]
+    rows = [json.loads((saved / f"{k}.json").read_text()) for k in order if (saved / f"{k}.json").is_file()]
     note = (f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} on {os.cpu_count()} CPU cores shared "
             f"with other jobs (load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end): "
             "times are upper bounds. `.venv/bin/python bench/bench_bundle.py`. Load = opening the .wnav file in "
@@ -180,7 +235,6 @@ def main() -> int:
             "links to 12 real tiles (see the scale section), counted at full size in the folder's bytes.")
     text = format_table(rows, note)
     print(text)
-    (OUT / "bundle_results.json").write_text(json.dumps(rows, indent=1, default=str))
     if not args.no_record:
         record_section("bundle", text)
     return 0

@@ -34,7 +34,7 @@ from typing import Any
 from tilegen.bundle import Member, plan_bundle
 from wildnav.bundle import FIXED_MTIME, FIXED_MTIME_NS, SUMS_NAME, BundleError, BundleFolder, is_bundle_file, parse_sums
 from wildnav.errors import InvalidInputError, WildnavError
-from wildnav.mapfolder import sha256_file
+from wildnav.mapfolder import MANIFEST_NAME, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -140,6 +140,9 @@ def push_local(members: list[Member], dest: Path, *, progress: Callable[[Iterabl
     dest = dest.expanduser().absolute()
     if dest.exists() and not dest.is_dir():
         raise InvalidInputError(f"{dest} exists and is not a folder")
+    if dest.is_dir() and any(dest.iterdir()) and not any((dest / n).is_file() for n in (SUMS_NAME, MANIFEST_NAME)):
+        raise InvalidInputError(f"{dest} exists and is not a map folder: it would be replaced; push into a folder of "
+                                f"its own, e.g. {dest / 'NAME'}")
     dest.parent.mkdir(parents=True, exist_ok=True)
     _recover_local(dest)
     stage, old = _paths(dest)
@@ -256,7 +259,12 @@ def push_ssh(members: list[Member], host: str, path: str, *, ssh: str = "ssh",
                 raise PushError(f"{host}:{dest}: {what} failed ({res.returncode}): {why}; the old map is untouched")
             return res.stdout
 
-        state = remote(f"set -e; mkdir -p {q(parent)}; "
+        d = q(dest)
+        guard = (f"if [ -d {d} ] && [ -n \"$(ls -A {d})\" ] && [ ! -f {d}/{SUMS_NAME} ] "
+                 f"&& [ ! -f {d}/{MANIFEST_NAME} ]; "
+                 "then echo 'the destination exists and is not a map folder: it would be replaced; push into a "
+                 "folder of its own' >&2; exit 3; fi; ")
+        state = remote(f"set -e; {guard}mkdir -p {q(parent)}; "
                        f"if [ ! -e {q(dest)} ] && [ -d {q(old)} ]; then mv {q(old)} {q(dest)}; fi; "
                        f"mkdir -p {q(stage)}; command -v rsync >/dev/null; command -v sha256sum >/dev/null; "
                        f"if [ -d {q(dest)} ]; then echo live; fi", "preparing the far side (needs rsync and sha256sum)")

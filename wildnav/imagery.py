@@ -8,6 +8,7 @@ A flight bundle packed with ``--tiles none`` holds no imagery; ``--tiles preview
 from __future__ import annotations
 
 import io
+from pathlib import Path
 
 import numpy as np
 
@@ -17,7 +18,8 @@ from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
 PREVIEWS_DIR = "previews"
 
 
-def preview_path(folder: MapFolder, tile: TileRecord | str):  # type: ignore[no-untyped-def]
+def preview_path(folder: MapFolder, tile: TileRecord | str) -> Path:
+    """Where a bundle keeps the preview JPEG of ``tile``."""
     tid = tile.id if isinstance(tile, TileRecord) else tile
     return folder.root / PREVIEWS_DIR / f"{tid}.jpg"
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from bundlekit import tilegen
 
-from tilegen.push import push
+from tilegen.push import PushError, push
 from wildnav.bundle import SUMS_NAME, verify_bundle
 
 
@@ -175,6 +175,12 @@ def test_push_over_ssh(built_map: Path, map_copy: Path, tmp_path: Path, sshd) ->
     _ok(dest)
     assert (dest / "ATTRIBUTION.txt").read_text() == "changed\n"
     assert not list(dest.parent.glob(".field.*"))
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / "notes.txt").write_text("keep me")
+    with pytest.raises(PushError, match="not a map folder"):
+        push(built_map, f"{host}:{home}", extractors=["sift"], ssh=ssh)
+    assert (home / "notes.txt").read_text() == "keep me"
 
 
 @pytest.mark.parametrize(("dest", "host", "path"), [
