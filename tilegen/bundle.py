@@ -123,10 +123,20 @@ class BundlePlan:
         return {m.name: m.sha256 for m in self.members if m.name != SUMS_NAME}
 
 
-def _area_km2(manifest: MapManifest) -> float:
-    from tilegen.inspect import _area_km2 as area
+def tiles_area_km2(manifest: MapManifest) -> float:
+    """Ground area covered by the map's tiles (union of their footprints, map CRS metres), in km²."""
+    import numpy as np
 
-    return float(area(manifest))
+    if not manifest.tiles:
+        return 0.0
+    b = np.array([t.bounds() for t in manifest.tiles])  # left, bottom, right, top
+    xs, ys = np.unique(b[:, [0, 2]]), np.unique(b[:, [1, 3]])
+    cx, cy = (xs[:-1] + xs[1:]) / 2, (ys[:-1] + ys[1:]) / 2  # cell centres of the compressed grid
+    covered = np.zeros((len(cy), len(cx)), bool)
+    for left, bottom, right, top in b:
+        covered[np.ix_((cy > bottom) & (cy < top), (cx > left) & (cx < right))] = True
+    cell = np.outer(np.diff(ys), np.diff(xs))
+    return float((cell * covered).sum()) / 1e6
 
 
 def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Iterable[str] | None) -> list[str]:
@@ -231,7 +241,7 @@ def plan_bundle(
             members.append(m)
     members.sort(key=lambda m: m.name)
     info = BundleInfo(name=manifest.name, map_settings_hash=manifest.settings_hash, extractors=entries, tiles=tiles,
-                      tile_count=len(manifest.tiles), area_km2=round(_area_km2(manifest), 6),
+                      tile_count=len(manifest.tiles), area_km2=round(tiles_area_km2(manifest), 6),
                       members=len(members) + 1, member_bytes=sum(m.size for m in members),
                       tool_version=f"tilegen {__version__}",
                       preview_max_side=preview_max_side if tiles == "preview" else None)
