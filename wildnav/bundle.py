@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from wildnav.errors import WildnavError
+from wildnav.errors import BundleError, WildnavError
 from wildnav.imagery import PREVIEWS_DIR
 from wildnav.mapfolder import MANIFEST_NAME, MapFolder, MapManifest, sha256_file
 
@@ -42,14 +42,6 @@ BUNDLE_SUFFIX = ".wnav"
 TILE_MODES = ("none", "preview", "full")
 FIXED_MTIME = 946_684_800  # 2000-01-01T00:00:00Z, the mtime of every member (packed and unpacked)
 FIXED_MTIME_NS = FIXED_MTIME * 1_000_000_000
-
-
-class BundleError(WildnavError, ValueError):
-    """A bundle is malformed, truncated or corrupted; ``member`` names the faulty member when one is known."""
-
-    def __init__(self, message: str, member: str | None = None) -> None:
-        super().__init__(message)
-        self.member = member
 
 
 @dataclass(frozen=True)

@@ -41,3 +41,11 @@ class WeightsError(WildnavError, FileNotFoundError):
 
 class ImageReadError(WildnavError, OSError):
     """A photo or tile image cannot be decoded."""
+
+
+class BundleError(WildnavError, ValueError):
+    """A flight bundle is malformed, truncated or corrupted; ``member`` names the faulty member when one is known."""
+
+    def __init__(self, message: str, member: str | None = None) -> None:
+        super().__init__(message)
+        self.member = member

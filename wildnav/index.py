@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from wildnav.atomic import atomic_path, write_json_atomic
-from wildnav.errors import CacheMismatchError, MapFormatError
+from wildnav.errors import BundleError, CacheMismatchError, MapFormatError
 from wildnav.features.base import Features
 from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, open_map, sha256_file
 
@@ -308,6 +308,8 @@ class TileIndex:
             )
         try:
             meta = IndexMeta.from_json(json.loads(folder.read_bytes(meta_path).decode("utf-8")))
+        except BundleError:
+            raise  # a damaged bundle member is refused, never worked around
         except (OSError, ValueError) as exc:
             raise StaleIndexError(f"cannot read {meta_path}: {exc}") from exc
         check_index(meta, folder, manifest, conf, config_hash, verify=verify)

@@ -65,15 +65,17 @@ def test_imagery_steps_say_they_need_the_full_map(bundles: dict[str, Path], tmp_
     assert not any((tmp_path / "sim").rglob("*"))  # nothing written
 
 
-def test_run_refuses_a_corrupted_bundle(bundles: dict[str, Path], flight: list[Path], tmp_path: Path) -> None:
+@pytest.mark.parametrize("member", ["features/sift/index.faiss", "features/sift/index.json", "map.json"])
+def test_run_refuses_a_corrupted_bundle(bundles: dict[str, Path], flight: list[Path], tmp_path: Path,
+                                        member: str) -> None:
     import shutil
 
     from bundlekit import flip_byte
 
     bad = tmp_path / "bad.wnav"
     shutil.copyfile(bundles["none"], bad)
-    flip_byte(bad, "features/sift/index.faiss")
+    flip_byte(bad, member)
     res = wildnav("run", "--map", bad, "--photos", flight[0], "--extractor", "sift", "--out", tmp_path / "r.csv",
                   "--no-progress")
-    assert res.exit_code == 1 and "features/sift/index.faiss" in res.output, res.output
+    assert res.exit_code == 1 and member in res.output and res.output.count("error:") == 1, res.output
     assert not (tmp_path / "r.csv").exists()
