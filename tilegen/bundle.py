@@ -299,7 +299,7 @@ class PackReport:
 
     def lines(self) -> list[str]:
         i = self.info
-        out = [f"{self.path}: {human(self.size_bytes)}, {i.members} members, {i.tile_count} tiles, "
+        out = [f"{self.path}: {human(self.size_bytes)}, {i.members + 1} members, {i.tile_count} tiles, "
                f"{', '.join(i.extractors)} caches{' + index' if all(e['index'] for e in i.extractors.values()) else ''}"
                f", tiles: {i.tiles}",
                f"size       {human(self.per_km2)} per km² ({i.area_km2:.3f} km²), {human(self.per_tile)} per tile; "
