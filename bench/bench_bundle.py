@@ -172,7 +172,10 @@ def format_table(rows: list[dict[str, Any]], note: str) -> str:
             + (f"{r['fixes']}/{r['photos']}" if "fixes" in r else "-") + " |")
     goals = []
     for r in rows:
-        goals.append(f"- {r['map']}: bundle {r['bundle_bytes'] / r['map_bytes']:.1%} of the folder (goal <= 15 %)"
+        tile_mb = (r["map_bytes"] - r["flight_bytes"]) / r["tiles"] / mb
+        need_mb = r["bundle_bytes"] / r["tiles"] * (1 / 0.15 - 1) / mb
+        goals.append(f"- {r['map']}: bundle {r['bundle_bytes'] / r['map_bytes']:.1%} of the folder (goal <= 15 %; "
+                     f"its tile GeoTIFFs average {tile_mb:.1f} MB, the goal needs >= {need_mb:.1f} MB per tile)"
                      + (f"; preview bundle {r['preview_bundle_bytes'] / mb:.1f} MB "
                         f"({r['preview_bundle_bytes'] / r['map_bytes']:.1%})" if "preview_bundle_bytes" in r else "")
                      + (f"; results on the bundle == on the folder (all columns but time_s): {r['same_results']} "
@@ -190,6 +193,7 @@ def main() -> int:
     ap.add_argument("--only", action="append", choices=["map40", "map1000", "real"],
                     help="measure only these rows (repeatable); the table also shows the rows saved by earlier runs")
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--table-only", action="store_true", help="rewrite the table from the saved rows only")
     ap.add_argument("--probe", nargs=4, metavar=("MAP", "PHOTOS", "THREADS", "CSV"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.probe:
@@ -202,11 +206,11 @@ def main() -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     saved = OUT / "rows"
     saved.mkdir(exist_ok=True)
-    only = set(args.only or ["map40", "real"] + ([] if args.no_big else ["map1000"]))
-    load0 = os.getloadavg()[0]
+    only = set() if args.table_only else set(args.only or ["map40", "real"] + ([] if args.no_big else ["map1000"]))
 
     def keep(label: str, row: dict[str, Any] | None) -> None:
         if row is not None:
+            row["when"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
             (saved / f"{label}.json").write_text(json.dumps(row, indent=1, default=str))
 
     if only & {"map40", "map1000"}:
@@ -226,13 +230,18 @@ def main() -> int:
             keep(f"real-{name}", measure_real(name))
     order = ["map40", "map1000", "real-ontario-rural", "real-changhua-urban"]
     rows = [json.loads((saved / f"{k}.json").read_text()) for k in order if (saved / f"{k}.json").is_file()]
-    note = (f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} on {os.cpu_count()} CPU cores shared "
-            f"with other jobs (load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end): "
-            "times are upper bounds. `.venv/bin/python bench/bench_bundle.py`. Load = opening the .wnav file in "
-            "place and loading its manifest and tile index (`indexed_localizer`, model loading excluded; best "
-            "of 3). Peak RSS = VmHWM of a fresh `wildnav run --map NAME.wnav` process (torch and the ALIKED "
-            "model included); s/photo = median `time_s` of the results. map1000's distractor tiles are hard "
-            "links to 12 real tiles (see the scale section), counted at full size in the folder's bytes.")
+    when = sorted(r.get("when", "?") for r in rows)
+    note = (f"Measured {when[0]} to {when[-1]} on {os.cpu_count()} CPU cores shared with other jobs (the load "
+            "average during each run in brackets; the runs' times are upper bounds, see the scale and localize "
+            "sections for unshared timings). `.venv/bin/python bench/bench_bundle.py` (real rows: "
+            "`../shared/data/real/areas`, skipped when absent). Load = opening the .wnav file in place and loading "
+            "its manifest and tile index (`indexed_localizer`, model loading excluded; best of 3). Peak RSS = VmHWM "
+            "of a fresh `wildnav run --map NAME.wnav` process (torch and the ALIKED model included); s/photo = "
+            "median `time_s` of the results. map1000's distractor tiles are hard links to 12 real tiles (see the "
+            "scale section), counted at full size in the folder's bytes. The bundle is the flight part of the "
+            "folder plus a few KB (bundle.json, SHA256SUMS, ZIP headers); its share of the folder is set by how "
+            "large the tile GeoTIFFs are: the caches (float16 descriptors) deflate by only ~9 %, so they are "
+            "stored, for reads in place and the same bytes on every machine.")
     text = format_table(rows, note)
     print(text)
     if not args.no_record:
