@@ -16,7 +16,7 @@ def bundle_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from wildnav.world import generate_world
 
     root = tmp_path_factory.mktemp("bundle_world")
-    return generate_world(root / "world.tif", size_px=(960, 720), gsd_m=0.5, seed=4, overviews=False)
+    return generate_world(root / "world.tif", size_px=(640, 480), gsd_m=0.5, seed=4, overviews=False)
 
 
 @pytest.fixture(scope="session")

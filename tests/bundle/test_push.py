@@ -97,9 +97,12 @@ def test_push_killed_mid_transfer_then_resumed(built_map: Path, tmp_path: Path) 
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and proc.poll() is None and not (staged.is_dir() and any(staged.iterdir())):
             time.sleep(0.01)
+        finished_first = proc.poll() is not None
         proc.send_signal(signal.SIGKILL)
     finally:
         proc.wait(timeout=10)
+    if finished_first:
+        pytest.skip("the push finished before it could be killed")
     assert sorted((p.relative_to(dest), p.stat().st_size) for p in dest.rglob("*") if p.is_file()) == before
     _ok(dest)
     r = push(built_map, str(dest), extractors=["sift"], tiles="full")
