@@ -9,7 +9,6 @@ already complete, runs the tasks (in-process or in a process pool) and is the on
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import os
 import shutil
 import time
@@ -44,6 +43,7 @@ from wildnav.mapfolder import (
     sha256_file,
     tile_id,
 )
+from wildnav.procs import THREADS_ENV, die_with_parent, pool_context, threads_per_worker
 
 log = logging.getLogger(__name__)
 
@@ -440,20 +440,30 @@ def run_tile_task(task: TileTask) -> TileResult:
     return TileResult(task.tile_id, "written", record=record, seconds=time.perf_counter() - t0, **stats)
 
 
+def _feature_levels(name: str) -> list[str]:
+    """The configurations ``--features name`` writes: the configuration and its coarser pyramid levels."""
+    from wildnav.features.registry import feature_levels
+
+    return feature_levels(name)
+
+
 def _write_features(folder: MapFolder, record: TileRecord, name: str, rgb: np.ndarray, valid: np.ndarray) -> None:
-    """Compute and cache the tile's features (sets ``record.keypoints``)."""
+    """Compute and cache the tile's features at every level of ``name`` (sets ``record.keypoints``)."""
     feat_mod, cache_mod = _features_api()
-    extractor = feat_mod.get_extractor(name)
     image = np.ascontiguousarray(rgb.transpose(1, 2, 0))
-    cache_mod.write_tile_features(folder, record, extractor, image, mask=valid)
+    for level in _feature_levels(name):
+        cache_mod.write_tile_features(folder, record, feat_mod.get_extractor(level), image, mask=valid)
 
 
 def _features_complete(folder: MapFolder, record: TileRecord, features: str) -> bool:
-    """Whether a tile's feature cache for ``features`` is present and valid for this tile and configuration."""
+    """Whether a tile's feature caches for ``features`` (every level) are present and valid for this tile."""
     if features == "none":
         return True
     feat_mod, cache_mod = _features_api()
-    return bool(cache_mod.cache_status(folder, record, feat_mod.get_extractor(features)) == "ok")
+    return all(
+        cache_mod.cache_status(folder, record, feat_mod.get_extractor(level)) == "ok"
+        for level in _feature_levels(features)
+    )
 
 
 # ----------------------------------------------------------------------------------------------- orchestration
@@ -544,8 +554,9 @@ def _manifest(plan: BuildPlan, records: dict[str, TileRecord], missing: list[str
     )
     if plan.features != "none":
         feat_mod, cache_mod = _features_api()
-        extractor = feat_mod.get_extractor(plan.features)
-        manifest.features[extractor.name] = cache_mod.features_summary(manifest, extractor)
+        for level in _feature_levels(plan.features):
+            extractor = feat_mod.get_extractor(level)
+            manifest.features[extractor.name] = cache_mod.features_summary(manifest, extractor)
     return manifest
 
 
@@ -559,7 +570,10 @@ def _run_serial(tasks: list[TileTask]) -> Iterator[TileResult]:
         yield run_tile_task(task)
 
 
-def _pool_init(limits: dict[str, Any]) -> None:
+def _pool_init(limits: dict[str, Any], parent_pid: int, threads: int) -> None:
+    """Pool worker start: exit with the parent, share its HTTP caps, use ``threads`` CPU threads for torch."""
+    die_with_parent(parent_pid)
+    os.environ.setdefault(THREADS_ENV, str(threads))
     install_process_limiters(limits)
 
 
@@ -586,15 +600,20 @@ def _run_executor(tasks: list[TileTask], ex: Any, window: int) -> Iterator[TileR
 
 
 def _run_pool(tasks: list[TileTask], workers: int) -> Iterator[TileResult]:
-    """Run tasks in a local process pool; the per-host HTTP caps are shared by every worker process."""
-    ctx = multiprocessing.get_context("spawn" if os.name != "posix" else "fork")
+    """Run tasks in a local process pool; the per-host HTTP caps are shared by every worker process.
+
+    The workers are spawned (never forked: the parent may have run torch already, see :mod:`wildnav.procs`),
+    exit when this process dies, and split the CPU cores between them.
+    """
+    ctx = pool_context()
     hosts: dict[str, int] = {}
     for t in tasks[:1]:
         for s in t.sources:
             if s.is_remote:
                 hosts[s.host] = t.fetch.max_connections or s.max_connections
     limits = {h: ctx.BoundedSemaphore(n) for h, n in hosts.items()}
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_pool_init, initargs=(limits,)) as ex:
+    init = (limits, os.getpid(), threads_per_worker(workers))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_pool_init, initargs=init) as ex:
         yield from _run_executor(tasks, ex, 2 * workers)
 
 

@@ -8,6 +8,7 @@ every member as it goes.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -37,7 +38,7 @@ from wildnav.bundle import (
     is_bundle_file,
     sums_text,
 )
-from wildnav.errors import InvalidInputError
+from wildnav.errors import InvalidInputError, WildnavError
 from wildnav.mapfolder import ATTRIBUTION_NAME, CSV_NAME, MANIFEST_NAME, MapFolder, MapManifest, sha256_file
 
 log = logging.getLogger(__name__)
@@ -140,14 +141,18 @@ def tiles_area_km2(manifest: MapManifest) -> float:
 
 
 def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Iterable[str] | None) -> list[str]:
-    """The extractor confs to pack: the ones asked for, else ``aliked``, else the map's only one."""
+    """The extractor confs to pack: the ones asked for (else ``aliked``, else the map's only one), each with the
+    coarser pyramid levels of it that the map records."""
     have = sorted(set(manifest.features) | {p.name for p in (folder.root / "features").glob("*") if p.is_dir()})
     wanted = sorted(set(extractors or []))
     if not wanted:
+        from wildnav.features.registry import level_base
+
+        bases = sorted({level_base(c) for c in have})
         if "aliked" in have:
             wanted = ["aliked"]
-        elif len(have) == 1:
-            wanted = have
+        elif len(bases) == 1 and bases[0] in have:
+            wanted = bases
         else:
             raise InvalidInputError(f"map {folder.root} has caches of {', '.join(have) or 'no extractor'}; choose "
                                     "with --extractor NAME (repeat it for several)")
@@ -155,7 +160,15 @@ def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Ite
         if conf not in have:
             raise InvalidInputError(f"map {folder.root} has no {conf} feature caches; compute them with "
                                     f"`tilegen features --map {folder.root} --extractor {conf}`")
-    return wanted
+    from wildnav.features.registry import feature_levels
+
+    # the coarser pyramid levels the map records go with their base: `wildnav run` uses them (wildnav.levels)
+    levels = {lvl for conf in wanted for lvl in feature_levels(conf)[1:] if lvl in manifest.features}
+    missing = sorted(lvl for lvl in levels if lvl not in have)
+    if missing:
+        raise InvalidInputError(f"map {folder.root} records {missing[0]} caches but has none; compute them with "
+                                f"`tilegen features --map {folder.root} --extractor {missing[0].split('-')[0]}`")
+    return sorted(set(wanted) | levels)
 
 
 def make_preview(folder: MapFolder, tile: Any, max_side: int = PREVIEW_MAX_SIDE) -> bytes:
@@ -316,12 +329,15 @@ def folder_bytes(root: Path) -> int:
 
 def measure_load(bundle: Path, conf: str) -> tuple[float, str]:
     """Seconds ``wildnav run`` takes to open ``bundle`` and load its ``conf`` caches/index (model not included)."""
+    from wildnav.features.registry import feature_levels
     from wildnav.index import indexed_localizer
     from wildnav.localize import load_extractor
 
-    ext = load_extractor(conf)
+    for name in feature_levels(conf):  # models load once per process: load them first, outside the timing
+        with contextlib.suppress(WildnavError, KeyError, ValueError):
+            load_extractor(name)
     t0 = time.perf_counter()
-    loc, note = indexed_localizer(bundle, ext, "cpu", None, warm_up=False)
+    loc, note = indexed_localizer(bundle, conf, "cpu", None, warm_up=False)
     dt = time.perf_counter() - t0
     del loc
     return dt, note.split(" (")[0]

@@ -449,7 +449,7 @@ class IndexRanker:
     """A drop-in ``Localizer.ranker``: ``(photo_features, candidate_ids) -> list[TileScore]``, best first.
 
     Over the whole map (cold start) the FAISS index shortlists ``shortlist`` tiles, which are then re-scored
-    exactly by mutual nearest neighbours (:func:`wildnav.ranking.mutual_nn_counts`). A small candidate set
+    exactly, as the exhaustive ranking does (:func:`wildnav.ranking.tile_scores`). A small candidate set
     (a prior disc, tracking: at most ``exact_below`` tiles) skips the index and is scored exactly.
     """
 
@@ -463,8 +463,12 @@ class IndexRanker:
         max_tile_keypoints: int = 1024,
         max_photo_keypoints: int = 1024,
         min_similarity: float = 0.5,
+        low_similarity: float | None = None,
+        low_weight: float = 0.1,
+        fallback_ratio: float | None = None,
     ) -> None:
         self.index, self.tile_features = index, tile_features
+        self.low_similarity, self.low_weight, self.fallback_ratio = low_similarity, low_weight, fallback_ratio
         self.shortlist, self.exact_below = shortlist, exact_below
         self.max_tile_keypoints, self.max_photo_keypoints = max_tile_keypoints, max_photo_keypoints
         self.min_similarity = min_similarity
@@ -482,8 +486,8 @@ class IndexRanker:
         return d
 
     def exact(self, photo: Features, tiles: Collection[str]) -> list[Any]:
-        """Mutual-nearest-neighbour counts against ``tiles``, best first."""
-        from wildnav.ranking import TileScore, mutual_nn_counts
+        """Scores against ``tiles`` (:func:`wildnav.ranking.tile_scores`, as the exhaustive ranking), best first."""
+        from wildnav.ranking import TileScore, tile_scores
 
         tiles = [t for t in tiles if t in self.tile_features]
         if not tiles or len(photo) == 0:
@@ -494,7 +498,10 @@ class IndexRanker:
         stack = np.zeros((len(tiles), k, q.shape[1]), np.float32)
         for i, d in enumerate(descs):
             stack[i, : len(d)] = d
-        counts = mutual_nn_counts(q, stack, min_similarity=self.min_similarity)
+        counts = tile_scores(
+            q, stack, min_similarity=self.min_similarity, low_similarity=self.low_similarity,
+            low_weight=self.low_weight, fallback_ratio=self.fallback_ratio,
+        )  # fmt: skip
         return sorted((TileScore(t, float(c)) for t, c in zip(tiles, counts, strict=True)), key=lambda s: -s.score)
 
     def __call__(self, photo: Features, candidates: Collection[str]) -> list[Any]:
@@ -511,24 +518,60 @@ class IndexRanker:
 AUTO_INDEX_MIN_TILES = 64  # with --index left to auto, smaller maps without an index rank exhaustively quietly
 
 
+#: Working sizes (tile widths) a photo of unknown footprint is tried at on a coarser pyramid level: together with
+#: the base level's (0.35, 0.7) they cover footprints of ~0.3 to 1.5 tile widths (docs "wildnav run").
+COARSE_UNKNOWN_SCALE_FRACTIONS = (1.0, 1.5)
+
+
 def indexed_localizer(
     map_dir: str | Path,
     extractor: str | Any = "aliked",
     device: str = "cpu",
     use_index: bool | None = None,
+    *,
+    levels: bool = True,
     **conf: Any,
 ) -> tuple[Any, str]:
     """A :class:`wildnav.localize.Localizer` whose cold-start ranking uses the map's tile index.
 
     ``use_index``: True: use the index, building it first when missing or stale; None (auto): use it when a
     fresh one is saved, else rank exhaustively; False: rank exhaustively. With the index, tile caches are
-    read lazily (bounded memory). Returns the localizer and a one-line note on the ranking used.
+    read lazily (bounded memory). Where the map holds coarser pyramid levels of the extractor (and
+    ``levels``), the result is a :class:`wildnav.levels.LevelledLocalizer` over all of them. Returns the
+    localizer and a one-line note on the ranking used.
     """
-    from wildnav.localize import Localizer, load_extractor
+    from wildnav.levels import LevelledLocalizer, level_names
+    from wildnav.localize import load_extractor
 
     folder = open_map(map_dir)
     manifest = folder.load()
     ext = load_extractor(extractor, device) if isinstance(extractor, str) else extractor
+    loc, note = _level_localizer(folder, manifest, ext, device, use_index, conf)
+    names = level_names(manifest, ext.name) if levels and isinstance(extractor, str) else [ext.name]
+    if len(names) == 1:
+        return loc, note
+    out = [loc]
+    for name in names[1:]:
+        level_conf = {"unknown_scale_fractions": COARSE_UNKNOWN_SCALE_FRACTIONS, **conf}
+        out.append(_level_localizer(folder, manifest, load_extractor(name, device), device, use_index, level_conf,
+                                    photo_extractor=ext)[0])  # fmt: skip
+    return LevelledLocalizer(out), f"{note}; pyramid levels {', '.join(names)}"
+
+
+def _level_localizer(
+    folder: MapFolder,
+    manifest: MapManifest,
+    ext: Any,
+    device: str,
+    use_index: bool | None,
+    conf: dict[str, Any],
+    photo_extractor: Any = None,
+) -> tuple[Any, str]:
+    """One level's localizer (see :func:`indexed_localizer`)."""
+    from wildnav.localize import Localizer
+
+    map_dir = folder.root
+    conf = {**conf, "photo_extractor": photo_extractor}
     if use_index is False:
         return Localizer(map_dir, ext, device, **conf), "ranking: exhaustive (--no-index)"
     try:
@@ -554,5 +597,7 @@ def indexed_localizer(
     if similarity is None:
         similarity = cfg.rank_min_similarity if cfg.rank_min_similarity is not None else 0.5
     loc.ranker = IndexRanker(index, lazy, shortlist=max(10, cfg.top_k), max_tile_keypoints=cfg.rank_tile_keypoints,
-                             max_photo_keypoints=cfg.rank_photo_keypoints, min_similarity=float(similarity))
+                             max_photo_keypoints=cfg.rank_photo_keypoints, min_similarity=float(similarity),
+                             low_similarity=cfg.rank_low_similarity, low_weight=cfg.rank_low_weight,
+                             fallback_ratio=cfg.rank_fallback_ratio)
     return loc, note
