@@ -143,7 +143,8 @@ def tiles_area_km2(manifest: MapManifest) -> float:
 def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Iterable[str] | None) -> list[str]:
     """The extractor confs to pack: the ones asked for (else ``aliked``, else the map's only one), each with the
     coarser pyramid levels of it that the map records."""
-    have = sorted(set(manifest.features) | {p.name for p in (folder.root / "features").glob("*") if p.is_dir()})
+    on_disk = {p.name for p in (folder.root / "features").glob("*") if p.is_dir()}
+    have = sorted(on_disk)  # caches present (a conf only listed in map.json has none to pack)
     wanted = sorted(set(extractors or []))
     if not wanted:
         from wildnav.features.registry import level_base
@@ -164,7 +165,7 @@ def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Ite
 
     # the coarser pyramid levels the map records go with their base: `wildnav run` uses them (wildnav.levels)
     levels = {lvl for conf in wanted for lvl in feature_levels(conf)[1:] if lvl in manifest.features}
-    missing = sorted(lvl for lvl in levels if lvl not in have)
+    missing = sorted(lvl for lvl in levels if lvl not in on_disk)
     if missing:
         raise InvalidInputError(f"map {folder.root} records {missing[0]} caches but has none; compute them with "
                                 f"`tilegen features --map {folder.root} --extractor {missing[0].split('-')[0]}`")

@@ -135,3 +135,23 @@ def test_preview_and_full_tiles(built_map: Path, tmp_path: Path) -> None:
     assert len(jpgs) == n_tiles
     for b in (pv, full):
         assert tilegen("verify", b).exit_code == 0
+
+
+def test_an_extractor_is_packed_with_its_pyramid_levels(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    from tilegen.bundle import resolve_extractors
+    from wildnav.errors import InvalidInputError
+    from wildnav.mapfolder import MapFolder
+
+    for conf in ("aliked", "aliked-400", "sift"):
+        (tmp_path / "features" / conf).mkdir(parents=True)
+    manifest = SimpleNamespace(features={"aliked": {}, "aliked-400": {}, "sift": {}})
+    folder = MapFolder(tmp_path)
+    assert resolve_extractors(manifest, folder, None) == ["aliked", "aliked-400"]  # type: ignore[arg-type]
+    assert resolve_extractors(manifest, folder, ["sift"]) == ["sift"]  # type: ignore[arg-type]
+    (tmp_path / "features" / "aliked-400").rmdir()  # recorded in map.json but absent: refused, not half-packed
+    with pytest.raises(InvalidInputError, match="aliked-400"):
+        resolve_extractors(manifest, folder, ["aliked"])  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match="no disk feature caches"):
+        resolve_extractors(manifest, folder, ["disk"])  # type: ignore[arg-type]
