@@ -86,6 +86,18 @@ def _without_time(path: Path) -> list[list[str]]:
     return [r[:i] + r[i + 1:] for r in rows]
 
 
+def _drop_absent_levels(folder: Any) -> None:
+    """The assembled 1,000-tile map links only the base caches: forget the pyramid levels it copied from map40's
+    manifest without their caches (else pack, rightly, refuses a map that records caches it lacks)."""
+    manifest = folder.load()
+    gone = [c for c in manifest.features if not folder.features_dir(c).is_dir()]
+    if gone:
+        for c in gone:
+            del manifest.features[c]
+        folder.save(manifest)
+        print(f"[map1000] without the pyramid level(s) {', '.join(gone)} (not linked by the scale benchmark)")
+
+
 def measure_map(label: str, map_dir: Path, photos: Path, *, previews: bool, compare: bool) -> dict[str, Any]:
     from tilegen.bundle import measure_load, pack
     from tilegen.cli.index import build_map_index
@@ -224,6 +236,7 @@ def main() -> int:
         if "map1000" in only:
             pool = bench_scale.build_real_map("pool", seed=23, size_px=bench_scale.POOL_PX)
             big = bench_scale.assemble_big_map(real, pool)
+            _drop_absent_levels(big)
             keep("map1000", measure_map("map1000", big.root, photos, previews=False, compare=False))
     if "real" in only:
         for name in ("ontario-rural", "changhua-urban"):
