@@ -21,8 +21,10 @@ from wildnav.localize import LocalizationResult, Localizer, Prior, _canvas_scale
 from wildnav.metadata import PhotoMetadata
 
 #: The largest shrink of the working photo below the features' ground scale that a level accepts before the
-#: next coarser one is used (bench/RESULTS.md "real": ALIKED + LightGlue still match across ~1.3x).
-MAX_LEVEL_SHRINK = 1.3
+#: next coarser one is used. Measured on ontario-rural built at 0.13 m (bench/RESULTS.md "real"): 120 m views,
+#: shrunk 1.6-2.3x on the base level, were fixed 20 of 20 there; 220 m views, shrunk ~3x, 4 of 10 (10 of 10 on
+#: the coarse level). Below 2.5 the base level's finer features are kept.
+MAX_LEVEL_SHRINK = 2.5
 
 
 class LevelledLocalizer:

@@ -22,7 +22,7 @@ TILE = (1400, 1200)  # production tiles: ALIKED sees them at 800 px, its coarse 
 def fine_world(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Raster]:
     from wildnav.world import generate_world
 
-    path = generate_world(tmp_path_factory.mktemp("levels") / "world.tif", size_px=(1900, 1500), gsd_m=GSD, seed=5,
+    path = generate_world(tmp_path_factory.mktemp("levels") / "world.tif", size_px=(2600, 2100), gsd_m=GSD, seed=5,
                           overviews=False)  # fmt: skip
     return path, Raster.open(path)
 
@@ -53,9 +53,10 @@ def test_large_footprint_uses_the_coarse_level_and_is_fixed(levelled_map: Path, 
     _, raster = fine_world
     loc, note = indexed_localizer(levelled_map, "aliked", use_index=False)
     assert isinstance(loc, LevelledLocalizer) and "aliked-400" in note
-    # a ~250 m wide footprint on a 0.25 m map: a rotated canvas of ~470k px of base-level features, ~3x the budget
-    high = pose_at(raster, 0.5, 0.5, 190.0, 30.0)
-    low = pose_at(raster, 0.5, 0.5, 60.0, 30.0)
+    # a ~380 m wide footprint on a 0.25 m map, 45 deg from north: a rotated canvas of ~1.2M px of base-level
+    # features, a 2.7x shrink to fit the 160k px budget (MAX_LEVEL_SHRINK 2.5)
+    high = pose_at(raster, 0.5, 0.5, 290.0, 45.0)
+    low = pose_at(raster, 0.5, 0.5, 60.0, 45.0)
     assert loc.level_for((CAM.height, CAM.width), meta_for(high)).extractor.name == "aliked-400"
     assert loc.level_for((CAM.height, CAM.width), meta_for(low)).extractor.name == "aliked"
     assert loc.level_for((CAM.height, CAM.width), meta_for(high, altitude=False)) is None  # footprint unknown
