@@ -915,14 +915,23 @@ def _to_photo_pixels(result: LocalizationResult, factor: float) -> None:
 
 
 def localize_file(
-    localizer: Localizer, path: str | Path, *, heading_offset_deg: float = 0.0, prior: Prior | None = None
+    localizer: Localizer,
+    path: str | Path,
+    *,
+    heading_offset_deg: float = 0.0,
+    prior: Prior | None = None,
+    fill_metadata: Callable[[PhotoMetadata], PhotoMetadata] | None = None,
 ) -> LocalizationResult:
-    """One photo file: read it and its metadata, apply the heading offset, localize. Never raises for the photo."""
+    """One photo file: read it and its metadata, apply the heading offset, localize. Never raises for the photo.
+
+    ``fill_metadata`` may complete the photo's metadata before localization (e.g. from autopilot telemetry)."""
     t0 = time.perf_counter()
     try:
         image, meta = load_photo(path, min_long_side=localizer.decode_long_side)
     except ImageReadError as exc:
         return LocalizationResult(Path(path).name, "no_fix:unreadable_image", message=str(exc))
+    if fill_metadata is not None:
+        meta = fill_metadata(meta)
     if heading_offset_deg:
         meta = meta.with_heading_offset(heading_offset_deg)
     result = localizer.localize(image, meta, prior, filename=Path(path).name)

@@ -38,6 +38,15 @@ RESULT_COLUMNS = (
     "course_deg",
     "sigma_m",
 )
+# issue 13: appended after RESULT_COLUMNS only by `wildnav run --mavlink` / `--camera` (values from result.extra)
+LIVE_COLUMNS = (
+    "heading_source",  # xmp | mavlink | none
+    "attitude_source",
+    "height_source",
+    "capture_time",  # UTC, ISO 8601: the photo's capture time (frames: arrival)
+    "frame_age_s",  # --camera: arrival to the start of localization
+    "mavlink_latency_s",  # arrival to GPS_INPUT queued
+)
 # The original wildnav's results/calculated_coordinates.csv header.
 WILDNAV_COLUMNS = (
     "Filename",
@@ -150,6 +159,14 @@ def result_row(r: LocalizationResult) -> list[str]:
     ]
 
 
+def _extra_cell(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return _f(value, 3)
+    return str(value)
+
+
 def wildnav_row(r: LocalizationResult, corrected: bool = False) -> list[str]:
     lat_err = lon_err = None
     if r.is_fix and r.true_latitude is not None and r.latitude is not None:
@@ -169,7 +186,14 @@ def wildnav_row(r: LocalizationResult, corrected: bool = False) -> list[str]:
     ]
 
 
-def results_csv_text(results: Sequence[LocalizationResult], fmt: str = "csv", *, corrected: bool = False) -> str:
+def results_csv_text(
+    results: Sequence[LocalizationResult],
+    fmt: str = "csv",
+    *,
+    corrected: bool = False,
+    extra_columns: Sequence[str] = (),
+) -> str:
+    """The results table; ``extra_columns`` (csv format only) are appended, read from each ``result.extra``."""
     if fmt not in FORMATS:
         raise InvalidInputError(f"unknown results format {fmt!r}; choose from {', '.join(FORMATS)}")
     buf = io.StringIO()
@@ -178,16 +202,21 @@ def results_csv_text(results: Sequence[LocalizationResult], fmt: str = "csv", *,
         w.writerow(WILDNAV_COLUMNS)
         w.writerows(wildnav_row(r, corrected) for r in results)
     else:
-        w.writerow(RESULT_COLUMNS)
-        w.writerows(result_row(r) for r in results)
+        w.writerow((*RESULT_COLUMNS, *extra_columns))
+        w.writerows([*result_row(r), *(_extra_cell(r.extra.get(c)) for c in extra_columns)] for r in results)
     return buf.getvalue()
 
 
 def write_results_csv(
-    path: str | Path, results: Sequence[LocalizationResult], fmt: str = "csv", *, corrected: bool = False
+    path: str | Path,
+    results: Sequence[LocalizationResult],
+    fmt: str = "csv",
+    *,
+    corrected: bool = False,
+    extra_columns: Sequence[str] = (),
 ) -> Path:
     """Write the results table atomically."""
-    write_text_atomic(path, results_csv_text(results, fmt, corrected=corrected))
+    write_text_atomic(path, results_csv_text(results, fmt, corrected=corrected, extra_columns=extra_columns))
     return Path(path)
 
 

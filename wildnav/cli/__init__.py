@@ -11,6 +11,7 @@ from wildnav.cli import demo as _demo  # noqa: F401  isort: skip
 from wildnav.cli import forecast as _forecast  # noqa: F401  isort: skip
 from wildnav.cli import run as _run  # noqa: F401  isort: skip
 from wildnav.cli import models as _models  # noqa: F401  isort: skip
+from wildnav.cli import mavlink_check as _mavlink_check  # noqa: F401  isort: skip
 
 
 def main() -> None:
