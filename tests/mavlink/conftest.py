@@ -1,0 +1,73 @@
+"""Fixtures for the MAVLink tests: a small SIFT map, three simulated photos, and a short video of a hover.
+
+The map is the scale tests' small world (960x720 px at 0.5 m/px, 320x240 tiles, SIFT caches, built by
+``tilegen build``); photos come from ``wildnav simulate`` (320 px wide, 80 m, no tilt so that an ATTITUDE of
+zero is the truth); the video repeats one simulated frame (a hover) at 8 fps with cv2.VideoWriter.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("pymavlink")
+
+VIDEO_FPS = 8.0
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _two_threads():
+    from wildnav.features import configure_threads
+
+    configure_threads(2)
+
+
+@pytest.fixture(scope="session")
+def mav_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from wildnav.world import generate_world
+
+    root = tmp_path_factory.mktemp("mav_world")
+    return generate_world(root / "world.tif", size_px=(960, 720), gsd_m=0.5, seed=4, overviews=False)
+
+
+@pytest.fixture(scope="session")
+def mav_map(mav_world: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from typer.testing import CliRunner
+
+    from tilegen.cli import app as tilegen_app
+
+    out = tmp_path_factory.mktemp("mav_map") / "map"
+    res = CliRunner().invoke(tilegen_app, ["-q", "build", "--source", str(mav_world), "--out", str(out),
+                                           "--tile-size", "320x240", "--features", "sift", "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.fixture(scope="session")
+def mav_flight(mav_world: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[list[Path], dict[str, dict]]:
+    """Three simulated photos (DJI XMP, capture times 3 s apart) and their truth rows by file name."""
+    from wildnav.simulate import TRUTH_NAME, simulate_flight
+
+    out = tmp_path_factory.mktemp("mav_shots")
+    shots = simulate_flight(mav_world, out, count=3, altitude_m=80.0, width=320, seed=1, tilt_noise_deg=0.0,
+                            heading_noise_deg=0.0)
+    truth = {r["filename"]: r for r in csv.DictReader((out / TRUTH_NAME).open())}
+    return [Path(s.path) for s in shots], truth
+
+
+@pytest.fixture(scope="session")
+def hover_video(mav_flight, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """A 6 s video at 8 fps of the first simulated photo (no metadata: a live camera), and its truth row."""
+    import cv2
+
+    photos, truth = mav_flight
+    bgr = cv2.imread(str(photos[0]))
+    path = tmp_path_factory.mktemp("mav_video") / "hover.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), VIDEO_FPS, (bgr.shape[1], bgr.shape[0]))
+    assert writer.isOpened()
+    for _ in range(int(6 * VIDEO_FPS)):
+        writer.write(bgr)
+    writer.release()
+    return path, truth[photos[0].name]
