@@ -190,10 +190,10 @@ def frames_at_rate(
                 log.info("no frame from %s for %.0f s: stop", grabber.source, idle_timeout_s)
                 return
             continue
-        last, last_frame_t = frame.index, time.monotonic()
+        last = frame.index
+        last_frame_t = taken = time.monotonic()
         yield frame
-        now = time.monotonic()
-        next_t = next_t + period if now < next_t + period else now  # late: take the newest frame at once
+        next_t = taken + period  # when the consumer took longer than a period, the next take is at once
 
 
 # -- camera models ---------------------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 The map is the scale tests' small world (960x720 px at 0.5 m/px, 320x240 tiles, SIFT caches, built by
 ``tilegen build``); photos come from ``wildnav simulate`` (320 px wide, 80 m, no tilt so that an ATTITUDE of
-zero is the truth); the video repeats one simulated frame (a hover) at 8 fps with cv2.VideoWriter.
+zero is the truth); the video repeats one simulated frame (a hover) for 5 s at 8 fps with cv2.VideoWriter.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import pytest
 pytest.importorskip("pymavlink")
 
 VIDEO_FPS = 8.0
+VIDEO_S = 5.0
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -59,7 +60,7 @@ def mav_flight(mav_world: Path, tmp_path_factory: pytest.TempPathFactory) -> tup
 
 @pytest.fixture(scope="session")
 def hover_video(mav_flight, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
-    """A 6 s video at 8 fps of the first simulated photo (no metadata: a live camera), and its truth row."""
+    """A 5 s video at 8 fps of the first simulated photo (no metadata: a live camera), and its truth row."""
     import cv2
 
     photos, truth = mav_flight
@@ -67,7 +68,7 @@ def hover_video(mav_flight, tmp_path_factory: pytest.TempPathFactory) -> tuple[P
     path = tmp_path_factory.mktemp("mav_video") / "hover.avi"
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), VIDEO_FPS, (bgr.shape[1], bgr.shape[0]))
     assert writer.isOpened()
-    for _ in range(int(6 * VIDEO_FPS)):
+    for _ in range(int(VIDEO_S * VIDEO_FPS)):
         writer.write(bgr)
     writer.release()
     return path, truth[photos[0].name]

@@ -114,5 +114,5 @@ class AutopilotPeer:
             conn.mav.global_position_int_send(boot_ms, 0, 0, round(self.alt_msl_m * 1000),
                                               round(self.relative_alt_m * 1000), 0, 0, 0, 65535)
         elif kind == "DISTANCE_SENSOR" and self.range_m is not None:
-            conn.mav.distance_sensor_send(boot_ms, 10, 4000, round(self.range_m * 100), 0, 0,
+            conn.mav.distance_sensor_send(boot_ms, 10, 20000, round(self.range_m * 100), 0, 0,
                                           m.MAV_SENSOR_ROTATION_PITCH_270, 0)
