@@ -133,3 +133,19 @@ def test_sources_and_urls():
     for bad in ("", "http://x", "tcp:host", "/dev/tty,fast"):
         with pytest.raises(InvalidInputError):
             parse_url(bad)
+
+
+def test_track_of_frames_half_a_second_apart_has_the_true_speed():
+    from wildnav.geo import GEOD
+    from wildnav.tracking import FlightTracker
+
+    tracker = FlightTracker(0.25, track=True, max_speed_mps=30.0, time_resolution_s=0.01)
+    lon, lat = 22.3, 60.4
+    speed = None
+    for i in range(6):  # 5 m north every 0.5 s: 10 m/s
+        lo, la, _ = GEOD.fwd(lon, lat, 0.0, 5.0 * i)
+        r = LocalizationResult(f"f{i}", "fix", latitude=la, longitude=lo)
+        tracker.process(r, 1000.0 + 0.5 * i)
+        speed = r.extra.get("speed_mps")
+    assert speed == pytest.approx(10.0, rel=0.05)
+    assert gps_input_fields(r, 1.7e9)["vn"] == pytest.approx(10.0, rel=0.05)

@@ -142,6 +142,7 @@ def run(
     tracker = FlightTracker(
         localizer.manifest.gsd_m, track=track, max_speed_mps=max_speed,
         prior=SearchDisc(search.latitude, search.longitude, search.radius_m) if search else None,
+        time_resolution_s=0.01 if camera is not None else 1.0,  # frames are stamped on arrival, not by EXIF
     )  # fmt: skip
     session = None
     if mavlink is not None or camera is not None or camera_spec is not None:
