@@ -229,12 +229,21 @@ def live_part(map_dir: Path, video: Path, truth: list[dict[str, str]], seconds: 
         view = truth[(int(r["filename"].split("_")[1]) // per_view) % len(truth)]
         errors.append(distance_m(float(r["longitude"]), float(r["latitude"]), float(view["longitude"]),
                                  float(view["latitude"])))  # fmt: skip
-    n = len(rows)
-    first, last = ages[: max(1, n // 5)], ages[-max(1, n // 5) :]
     frames_read = int(res.output.split("camera: ")[1].split(" frames read")[0]) if "camera: " in res.output else 0
+    # the video's last frame is taken after the file ended (no newer frame can come): not a live-camera case
+    live_ages = ages[:-1] if rows and int(rows[-1]["filename"].split("_")[1]) == frames_read - 1 else ages
+    n = len(live_ages)
+    first, last = live_ages[: max(1, n // 5)], live_ages[-max(1, n // 5) :]
+    ts = [unix(r["capture_time"]) for r in rows[:n]]
+    slope = 0.0
+    if n >= 3:
+        mt, ma = statistics.fmean(ts), statistics.fmean(live_ages)
+        var = sum((t - mt) ** 2 for t in ts)
+        slope = 60.0 * sum((t - mt) * (a - ma) for t, a in zip(ts, live_ages, strict=True)) / var if var else 0.0
     return {
         "wall": wall, "rows": n, "frames_read": frames_read, "ages": ages, "loc": loc, "bound_ok": bound_ok,
         "age_first": statistics.median(first), "age_last": statistics.median(last), "overhead": lat_take,
+        "slope": slope,
         "errors": errors, "fixes": sum(r["status"] == "fix" for r in rows),
         "sent": sum(g["fix_type"] == 3 for g in got),
         "sources": {(r["heading_source"], r["attitude_source"], r["height_source"]) for r in rows},
@@ -269,12 +278,12 @@ def main() -> int:
          "every fix once, equal", "yes" if ph["match"] else "**no**"),
         ("photos: localization time per photo (median / max)",
          f"{statistics.median(ph['loc']):.2f} s / {max(ph['loc']):.2f} s", "", ""),
-        ("photos: start of processing -> GPS_INPUT queued, minus localization time (median / p95 / max)",
+        ("photos: start of processing -> GPS_INPUT sent, minus localization time (median / p95 / max)",
          f"{1e3 * statistics.median(ph['overhead']):.0f} / {1e3 * pct(ph['overhead'], 95):.0f} / "
          f"{1e3 * max(ph['overhead']):.0f} ms", "<= 50 ms", "yes" if max(ph["overhead"]) <= 0.05 else "**no**"),
         ("live: run length / frames read / frames localized",
-         f"{lv['wall']:.0f} s / {lv['frames_read']} / {lv['rows']}", f"{args.seconds / 60:.0f} min at "
-         f"{args.rate:g} Hz", ""),
+         f"{lv['wall']:.0f} s / {lv['frames_read']} / {lv['rows']}", f"5 min at {args.rate:g} Hz",
+         "yes" if lv["wall"] >= 300 else f"**no** ({lv['wall'] / 60:.1f} min)"),
         ("live: localization time per frame (median / max)",
          f"{statistics.median(lv['loc']):.2f} s / {max(lv['loc']):.2f} s", "", ""),
         ("live: frame age at localization (median / p99 / max)",
@@ -282,13 +291,15 @@ def main() -> int:
          f"<= {p:.2f} s + localization time", ""),
         ("live: frames within the goal (age <= period + previous localization time)",
          f"{lv['bound_ok']} of {lv['rows']}", "all", "yes" if lv["bound_ok"] == lv["rows"] else "**no**"),
-        ("live: median frame age, first fifth -> last fifth of the run (backlog would grow)",
-         f"{lv['age_first']:.3f} s -> {lv['age_last']:.3f} s", "no growth",
-         "yes" if lv["age_last"] <= lv["age_first"] + 0.05 else "**no**"),
+        ("live: median frame age, first fifth -> last fifth of the run; trend (a backlog would grow)",
+         f"{lv['age_first']:.3f} s -> {lv['age_last']:.3f} s; {1e3 * lv['slope']:+.1f} ms per minute",
+         "no growth", "yes" if lv["age_last"] <= lv["age_first"] + 0.05 and lv["slope"] < 0.01 else "**no**"),
         ("live: RSS, first fifth -> last fifth (median)", f"{rss_first:.0f} MB -> {rss_last:.0f} MB", "flat", ""),
-        ("live: frame taken -> GPS_INPUT at the peer, minus localization time (median / p95 / max)",
+        ("live: frame taken -> GPS_INPUT at the peer, minus localization time (median / p95 / max; max after the "
+         "first fix)",
          f"{1e3 * statistics.median(lv['overhead']):.0f} / {1e3 * pct(lv['overhead'], 95):.0f} / "
-         f"{1e3 * max(lv['overhead']):.0f} ms", "<= 50 ms", "yes" if max(lv["overhead"]) <= 0.05 else "**no**"),
+         f"{1e3 * max(lv['overhead']):.0f} ms; {1e3 * max(lv['overhead'][1:] or [0.0]):.0f} ms", "<= 50 ms",
+         "yes" if max(lv["overhead"]) <= 0.05 else "**no**"),
         ("live: fixes / GPS_INPUT received; error to truth (median / max)",
          f"{lv['fixes']} / {lv['sent']}; {statistics.median(lv['errors']):.1f} m / {max(lv['errors']):.1f} m", "",
          ""),

@@ -25,13 +25,15 @@ from wildnav.metadata import PhotoMetadata
 from wildnav.telemetry import Sources, Telemetry, fill_metadata
 
 
-def photo_time(path: str | Path) -> float:
-    """POSIX seconds of a photo's capture (EXIF DateTimeOriginal, else the file's modification time)."""
-    from wildnav.tracking import capture_seconds
+def photo_time(path: str | Path, exif_s: float | None = None) -> float:
+    """POSIX seconds of a photo's capture: ``exif_s`` (its EXIF DateTimeOriginal, read when not given), else the
+    file's modification time."""
+    if exif_s is None:
+        from wildnav.tracking import capture_seconds
 
-    t = capture_seconds(path)
-    if t is not None:
-        return t
+        exif_s = capture_seconds(path)
+    if exif_s is not None:
+        return exif_s
     try:
         return Path(path).stat().st_mtime
     except OSError:

@@ -23,8 +23,10 @@ In
 
 Link loss
 ---------
-Nothing here blocks the caller: messages go through a bounded queue to the sender thread (the oldest is
-dropped when it is full), a receiver thread reads. When nothing has arrived for :data:`LINK_TIMEOUT_S`, a TCP or
+Nothing here waits for the autopilot: a fix is written at once from the caller's thread (a non-blocking
+socket, or a serial port without flow control: a write never waits for the peer; a failed write drops the
+message), heartbeats and stream requests go through a bounded queue to a sender thread (the oldest is dropped
+when it is full), a receiver thread reads. When nothing has arrived for :data:`LINK_TIMEOUT_S`, a TCP or
 serial connection is closed and reopened (with back-off); UDP needs nothing (pymavlink replies to the address
 it last heard from). Localization never waits for the link.
 """
@@ -203,6 +205,7 @@ class MavlinkLink:
         self._conn: Any = None
         self._queue: queue.Queue[tuple[str, dict[str, Any]]] = queue.Queue(maxsize=64)
         self._stop = threading.Event()
+        self._send_lock = threading.Lock()
         self._threads: list[threading.Thread] = []
         self._streams_requested = False
         self._opened_s = 0.0
@@ -248,13 +251,13 @@ class MavlinkLink:
 
     # -- sending -----------------------------------------------------------------------------------------------
     def publish(self, result: Any, capture_unix_s: float) -> bool:
-        """Queue the message for one localization result; False when the policy sends nothing (never blocks)."""
+        """Send the message for one localization result now; False when the policy sends nothing."""
         if not result.is_fix and self.no_fix == "silent":
             return False
         alt = self.telemetry.at("alt_msl", capture_unix_s)
         if self.message == "gps_input":
             fields = gps_input_fields(result, capture_unix_s, gps_id=self.gps_id, alt_msl_m=alt[0] if alt else None)
-            self._enqueue("gps_input", fields)
+            self._send("gps_input", fields)
             return True
         now = time.time()
         fix = result.is_fix and result.latitude is not None and result.longitude is not None
@@ -268,7 +271,7 @@ class MavlinkLink:
             "alt_ellipsoid": float("nan"), "alt": alt[0] if alt and fix else float("nan"),
             "eph": float(sigma) if sigma else float("nan"), "epv": float("nan"),
         }  # fmt: skip
-        self._enqueue("global_position_sensor", fields)
+        self._send("global_position_sensor", fields)
         return True
 
     def _enqueue(self, kind: str, fields: dict[str, Any]) -> None:
@@ -289,7 +292,8 @@ class MavlinkLink:
             self.stats.dropped += 1
             return
         try:
-            getattr(conn.mav, f"{kind}_send")(**fields)
+            with self._send_lock:  # the caller's fixes and the sender thread's heartbeats share the sequence
+                getattr(conn.mav, f"{kind}_send")(**fields)
         except (OSError, ValueError) as exc:  # a dead serial port / TCP peer: the receiver reopens it
             log.debug("MAVLink send %s failed: %s", kind, exc)
             self.stats.dropped += 1

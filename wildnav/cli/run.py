@@ -148,6 +148,7 @@ def run(
     if mavlink is not None or camera is not None or camera_spec is not None:
         link = None
         if mavlink is not None:
+            import wildnav.accuracy  # noqa: F401  (imported now, not inside the first fix's latency)
             from wildnav.mavlink import MavlinkLink
             from wildnav.telemetry import Telemetry
 
@@ -204,8 +205,9 @@ def run(
                 name = item.name
             else:
                 path = item
-                t = capture_seconds(path) if track else None
-                capture_s = photo_time(path) if session is not None else 0.0
+                exif_s = capture_seconds(path) if track or session is not None else None
+                t = exif_s if track else None
+                capture_s = photo_time(path, exif_s) if session is not None else 0.0
                 started = None
                 fill = functools.partial(session.fill, capture_s=capture_s) if session is not None else None
                 result = localize_file(localizer, path, heading_offset_deg=heading_offset,
