@@ -8,6 +8,7 @@ GPS_INPUT, GLOBAL_POSITION_SENSOR, HEARTBEAT and COMMAND_LONG it receives with t
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import socket
@@ -116,3 +117,52 @@ class AutopilotPeer:
         elif kind == "DISTANCE_SENSOR" and self.range_m is not None:
             conn.mav.distance_sensor_send(boot_ms, 10, 20000, round(self.range_m * 100), 0, 0,
                                           m.MAV_SENSOR_ROTATION_PITCH_270, 0)
+
+
+class PtyAutopilot:
+    """The autopilot on the master side of a pseudo-terminal: wildnav opens ``device`` like a serial port."""
+
+    def __init__(self) -> None:
+        import tty
+
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.device = os.ttyname(self.slave)
+        self.mav = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.received: list[Any] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> PtyAutopilot:
+        os.set_blocking(self.master, False)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        os.close(self.master)
+        os.close(self.slave)
+
+    def _run(self) -> None:
+        m = mavutil.mavlink
+        t0, next_send = time.monotonic(), 0.0
+        while not self._stop.is_set():
+            try:
+                data = os.read(self.master, 4096)
+            except BlockingIOError:
+                data = b""
+            except OSError:
+                return
+            for msg in self.mav.parse_buffer(data) or []:
+                self.received.append(msg)
+            now = time.monotonic()
+            if now >= next_send:
+                next_send = now + 0.1
+                boot = int((now - t0) * 1000)
+                for msg in (self.mav.heartbeat_encode(m.MAV_TYPE_FIXED_WING, m.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4),
+                            self.mav.attitude_encode(boot, 0.0, 0.0, math.radians(45.0), 0, 0, 0),
+                            self.mav.global_position_int_encode(boot, 0, 0, 150000, 60000, 0, 0, 0, 65535)):
+                    with contextlib.suppress(OSError):  # the tty buffer is full while nobody reads
+                        os.write(self.master, msg.pack(self.mav))
+            self._stop.wait(0.01)

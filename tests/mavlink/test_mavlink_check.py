@@ -43,3 +43,15 @@ def test_check_default_timeout_is_5_s():
 def test_check_rejects_a_bad_url():
     res = CliRunner().invoke(wildnav_app, ["mavlink-check", "udpin:nowhere"])
     assert res.exit_code == 1 and "error: --mavlink udpin:nowhere: expected udpin:HOST:PORT" in res.output
+
+
+def test_check_over_a_serial_port():
+    from mavkit import PtyAutopilot
+
+    with PtyAutopilot() as ap:
+        res = CliRunner().invoke(wildnav_app, ["mavlink-check", f"{ap.device},115200", "--listen", "1"])
+        time.sleep(0.2)
+        ours = [m for m in ap.received if m.get_type() == "HEARTBEAT"]
+    assert res.exit_code == 0, res.output
+    assert "MAV_TYPE_FIXED_WING" in res.stdout and "yaw 45.0 deg" in res.stdout and "above home 60.0 m" in res.stdout
+    assert ours and ours[0].type == 18  # our heartbeat went out over the tty
