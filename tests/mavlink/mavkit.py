@@ -21,8 +21,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+def free_udp_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
@@ -44,6 +44,7 @@ class AutopilotPeer:
     range_m: float | None = None
     sysid: int = 1
     compid: int = 1
+    tcp: bool = False  # listen on TCP (tcpin) instead of UDP
     received: list[Received] = field(default_factory=list)
     _conn: Any = None
     _thread: threading.Thread | None = None
@@ -51,14 +52,18 @@ class AutopilotPeer:
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _t0: float = field(default_factory=time.monotonic)
 
+    def __post_init__(self) -> None:
+        if self.tcp:
+            self.port = free_udp_port(socket.SOCK_STREAM)
+
     @property
     def url(self) -> str:
         """What wildnav connects to."""
-        return f"udpout:127.0.0.1:{self.port}"
+        return f"tcp:127.0.0.1:{self.port}" if self.tcp else f"udpout:127.0.0.1:{self.port}"
 
     def start(self) -> AutopilotPeer:
-        self._conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.port}", source_system=self.sysid,
-                                                source_component=self.compid)
+        listen = f"tcpin:127.0.0.1:{self.port}" if self.tcp else f"udpin:127.0.0.1:{self.port}"
+        self._conn = mavutil.mavlink_connection(listen, source_system=self.sysid, source_component=self.compid)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -96,7 +101,7 @@ class AutopilotPeer:
                         self.received.append(Received(time.time(), msg))
             now = time.monotonic()
             boot_ms = int((now - self._t0) * 1000)
-            if conn.clients:  # someone talked to us: stream to them
+            if (conn.port is not None) if self.tcp else conn.clients:  # someone is connected: stream to them
                 for kind, t in due.items():
                     if now < t:
                         continue

@@ -149,3 +149,34 @@ def test_track_of_frames_half_a_second_apart_has_the_true_speed():
         speed = r.extra.get("speed_mps")
     assert speed == pytest.approx(10.0, rel=0.05)
     assert gps_input_fields(r, 1.7e9)["vn"] == pytest.approx(10.0, rel=0.05)
+
+
+def test_a_tcp_link_reopens_by_itself_after_the_peer_restarts():
+    import time
+
+    from mavkit import AutopilotPeer
+
+    from wildnav.mavlink import MavlinkLink
+
+    def wait(cond, timeout_s):
+        end = time.monotonic() + timeout_s
+        while not cond() and time.monotonic() < end:
+            time.sleep(0.05)
+        return cond()
+
+    peer = AutopilotPeer(tcp=True, yaw_deg=30.0).start()
+    fix = LocalizationResult("a", "fix", latitude=60.0, longitude=22.0)
+    with MavlinkLink(peer.url) as link:
+        try:
+            assert wait(lambda: link.telemetry.latest("attitude") is not None, 5.0)
+            peer.stop()  # the autopilot goes away: the TCP peer closes
+            assert wait(lambda: not link.connected, 6.0)
+            link.publish(fix, time.time())  # never raises nor blocks while the link is down
+            peer.start()
+            assert wait(lambda: link.stats.reconnects >= 1 and link.connected, 10.0)
+            t = time.time()
+            assert wait(lambda: (link.telemetry.latest("attitude") or (0,))[0] > t, 3.0)
+            link.publish(fix, time.time())
+            assert wait(lambda: bool(peer.messages("GPS_INPUT")), 3.0)
+        finally:
+            peer.stop()
