@@ -119,6 +119,14 @@ def run(
     if not paths and not live_source:
         raise InvalidInputError("no photos found (JPEG, MPO, PNG or TIFF files or folders of them)")
     camera_spec = load_camera_spec(camera_model) if camera_model else None
+    if mavlink is not None:  # before the (slow) map load: a typo in the link is one error line at once
+        from wildnav.mavlink import MESSAGES, NO_FIX_POLICIES, parse_url
+
+        parse_url(mavlink)
+        if mavlink_no_fix not in NO_FIX_POLICIES:
+            raise InvalidInputError(f"--mavlink-no-fix must be one of {', '.join(NO_FIX_POLICIES)}")
+        if mavlink_message not in MESSAGES:
+            raise InvalidInputError(f"--mavlink-message must be one of {', '.join(MESSAGES)}")
     if threads is not None:
         from wildnav.features import configure_threads
 
