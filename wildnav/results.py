@@ -45,7 +45,7 @@ LIVE_COLUMNS = (
     "height_source",
     "capture_time",  # UTC, ISO 8601: the photo's capture time (frames: arrival)
     "frame_age_s",  # --camera: arrival to the start of localization
-    "mavlink_latency_s",  # arrival to GPS_INPUT queued
+    "mavlink_latency_s",  # arrival to GPS_INPUT sent
 )
 # The original wildnav's results/calculated_coordinates.csv header.
 WILDNAV_COLUMNS = (
