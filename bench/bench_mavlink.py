@@ -14,9 +14,10 @@ time.
 1. Photos: ``wildnav run --photos`` (the 40 JPEGs, DJI XMP) ``--mavlink``: every fix must arrive once, in photo
    order, with the CSV's lat/lon to 1e-7 deg; latency = the GPS_INPUT's arrival at the peer minus the start of
    the photo's processing, against the photo's localization time (goal: <= localization time + 50 ms).
-2. Live: a video of the views (each held 2 s, 5 fps, as long as ``--seconds``), read by ``--camera`` in real
-   time at ``--rate`` with ATTITUDE and altitude from the peer: frame age at localization (goal: <= one
-   period + the localization time, always), its trend over the run, memory, and the same latency.
+2. Live: a video of the views (each held 2 s, along the line and back, 5 fps, as long as ``--seconds``),
+   read by ``--camera`` in real time at ``--rate`` with ATTITUDE and altitude from the peer: frame age at
+   localization (goal: <= one period + the localization time, always), its trend over the run, memory, and the
+   same latency.
 """
 
 from __future__ import annotations
@@ -101,20 +102,25 @@ def build() -> tuple[Path, list[Path], list[dict[str, str]]]:
     return map_dir, [shots / r["filename"] for r in truth], truth
 
 
+def view_of(frame_index: int, views: int = VIEWS) -> int:
+    """The view shown in a video frame: each held HOLD_S, there and back again (a continuous flight)."""
+    k = (frame_index // round(HOLD_S * VIDEO_FPS)) % (2 * views - 2)
+    return k if k < views else 2 * views - 2 - k
+
+
 def make_video(photos: list[Path], seconds: float) -> Path:
-    """The views one after another, each held HOLD_S, looped to ``seconds`` (MJPG, cached)."""
+    """The views along the line and back, each held HOLD_S, for ``seconds`` (MJPG, cached)."""
     import cv2
 
-    path = OUT / f"flight_{round(seconds)}s.avi"
+    path = OUT / f"flight_pingpong_{round(seconds)}s.avi"
     if path.is_file():
         return path
     frames = [cv2.imread(str(p)) for p in photos]
     h, w = frames[0].shape[:2]
     tmp = path.with_suffix(".part.avi")
     writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"MJPG"), VIDEO_FPS, (w, h))
-    per_view = round(HOLD_S * VIDEO_FPS)
     for i in range(round(seconds * VIDEO_FPS)):
-        writer.write(frames[(i // per_view) % len(frames)])
+        writer.write(frames[view_of(i, len(frames))])
     writer.release()
     tmp.replace(path)
     return path
@@ -212,7 +218,6 @@ def live_part(map_dir: Path, video: Path, truth: list[dict[str, str]], seconds: 
         stop.set()
         got = peer.close()
     rows = list(csv.DictReader(out.open()))
-    per_view = round(HOLD_S * VIDEO_FPS)
     period = 1.0 / rate
     ages = [float(r["frame_age_s"]) for r in rows]
     loc = [float(r["time_s"]) for r in rows]
@@ -226,7 +231,7 @@ def live_part(map_dir: Path, video: Path, truth: list[dict[str, str]], seconds: 
         g = by_usec.get(round(cap * 1e6)) or min(got, key=lambda g, c=cap: abs(g["time_usec"] / 1e6 - c))
         taken = cap + float(r["frame_age_s"])
         lat_take.append((g["recv"] - taken) - float(r["time_s"]))
-        view = truth[(int(r["filename"].split("_")[1]) // per_view) % len(truth)]
+        view = truth[view_of(int(r["filename"].split("_")[1]), len(truth))]
         errors.append(distance_m(float(r["longitude"]), float(r["latitude"]), float(view["longitude"]),
                                  float(view["latitude"])))  # fmt: skip
     frames_read = int(res.output.split("camera: ")[1].split(" frames read")[0]) if "camera: " in res.output else 0
@@ -241,7 +246,8 @@ def live_part(map_dir: Path, video: Path, truth: list[dict[str, str]], seconds: 
         var = sum((t - mt) ** 2 for t in ts)
         slope = 60.0 * sum((t - mt) * (a - ma) for t, a in zip(ts, live_ages, strict=True)) / var if var else 0.0
     return {
-        "wall": wall, "rows": n, "frames_read": frames_read, "ages": ages, "loc": loc, "bound_ok": bound_ok,
+        "wall": wall, "rows": len(rows), "live_max_age": max(live_ages) if live_ages else 0.0,
+        "frames_read": frames_read, "ages": ages, "loc": loc, "bound_ok": bound_ok,
         "age_first": statistics.median(first), "age_last": statistics.median(last), "overhead": lat_take,
         "slope": slope,
         "errors": errors, "fixes": sum(r["status"] == "fix" for r in rows),
@@ -289,6 +295,8 @@ def main() -> int:
         ("live: frame age at localization (median / p99 / max)",
          f"{statistics.median(lv['ages']):.3f} / {pct(lv['ages'], 99):.3f} / {max(lv['ages']):.3f} s",
          f"<= {p:.2f} s + localization time", ""),
+        ("live: frame age, max without the video's last frame (taken after the file ended)",
+         f"{lv['live_max_age']:.3f} s", f"<= {1.0 / VIDEO_FPS:.2f} s (one source frame) + scheduling", ""),
         ("live: frames within the goal (age <= period + previous localization time)",
          f"{lv['bound_ok']} of {lv['rows']}", "all", "yes" if lv["bound_ok"] == lv["rows"] else "**no**"),
         ("live: median frame age, first fifth -> last fifth of the run; trend (a backlog would grow)",
@@ -316,7 +324,8 @@ def main() -> int:
         "rendered by `wildnav simulate` along a line. The autopilot is the pymavlink peer of tests/mavlink/mavkit.py "
         "in its own process on loopback UDP (HEARTBEAT, ATTITUDE yaw 0, GLOBAL_POSITION_INT 100 m; it logs every "
         "GPS_INPUT on arrival). Photos: `wildnav run --photos` (40 JPEGs with DJI XMP) `--mavlink`. Live: an MJPG "
-        f"video of the views (each held {HOLD_S:g} s, {VIDEO_FPS:g} fps) played in real time by `--camera` at "
+        f"video of the views (each held {HOLD_S:g} s, along the line and back, {VIDEO_FPS:g} fps) played in real "
+        "time by `--camera` at "
         f"`--rate {args.rate:g}` with `--camera-model h20t`, heading and height from the peer.",
         "",
         f"Measured with {cmd} ({args.threads} CPU threads; load average {load0:.1f} at start, {load1:.1f} at end, "

@@ -10,6 +10,7 @@ Per photo (or live frame) :class:`LiveSession`
 
 Capture time of a photo file (:func:`photo_time`): its EXIF ``DateTimeOriginal`` (read as the machine's local
 time, like the flight tracker) when it has one, else its modification time. A live frame's is its arrival.
+An unreadable photo (never filled) gets the time it was processed.
 """
 
 from __future__ import annotations
@@ -25,17 +26,13 @@ from wildnav.metadata import PhotoMetadata
 from wildnav.telemetry import Sources, Telemetry, fill_metadata
 
 
-def photo_time(path: str | Path, exif_s: float | None = None) -> float:
-    """POSIX seconds of a photo's capture: ``exif_s`` (its EXIF DateTimeOriginal, read when not given), else the
-    file's modification time."""
-    if exif_s is None:
-        from wildnav.tracking import capture_seconds
-
-        exif_s = capture_seconds(path)
-    if exif_s is not None:
-        return exif_s
+def photo_time(meta: PhotoMetadata) -> float:
+    """POSIX seconds of a photo's capture: its EXIF DateTimeOriginal (as local time, like the flight tracker),
+    else the file's modification time, else now."""
+    if meta.datetime_original is not None:
+        return meta.datetime_original.timestamp()
     try:
-        return Path(path).stat().st_mtime
+        return Path(meta.path).stat().st_mtime
     except OSError:
         return time.time()
 
@@ -52,22 +49,31 @@ class LiveSession:
     camera_spec: dict[str, float] | None = None
     mount: str = "fixed"
     sources: dict[str, Sources] = field(default_factory=dict)
+    captures: dict[str, float] = field(default_factory=dict)
 
     @property
     def telemetry(self) -> Telemetry | None:
         return self.link.telemetry if self.link is not None else None
 
-    def fill(self, meta: PhotoMetadata, capture_s: float) -> PhotoMetadata:
-        """``meta`` completed from telemetry at ``capture_s`` and from the camera model; remembers the sources."""
+    def fill(self, meta: PhotoMetadata, capture_s: float | None = None) -> PhotoMetadata:
+        """``meta`` completed from telemetry at ``capture_s`` (default: :func:`photo_time`) and from the camera
+        model; remembers the sources and the capture time for :meth:`finish`."""
+        if capture_s is None:
+            capture_s = photo_time(meta)
         if self.camera_spec is not None and meta.camera() is None:
             meta = replace(meta, **camera_fields(self.camera_spec, meta.width))
         meta, src = fill_metadata(meta, self.telemetry, capture_s, mount=self.mount)
         self.sources[Path(meta.path).name] = src
+        self.captures[Path(meta.path).name] = capture_s
         return meta
 
-    def finish(self, result: Any, capture_s: float, arrival_mono: float, started_mono: float | None = None) -> None:
-        """Send ``result`` to the autopilot and fill its live CSV cells."""
+    def finish(
+        self, result: Any, arrival_mono: float, started_mono: float | None = None, capture_s: float | None = None
+    ) -> None:
+        """Send ``result`` to the autopilot and fill its live CSV cells (``capture_s``: as given to :meth:`fill`)."""
         src = self.sources.pop(result.filename, None) or Sources()
+        remembered = self.captures.pop(result.filename, None)
+        capture_s = capture_s if capture_s is not None else remembered if remembered is not None else time.time()
         result.extra.update(src.as_extra())
         result.extra["capture_time"] = iso_utc(capture_s)
         if started_mono is not None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import logging
 import time
 from pathlib import Path
@@ -80,7 +79,7 @@ def run(
 ) -> None:
     """Localize drone photos against a map's cached features; write one CSV row per photo and a summary."""
     from wildnav.framesource import Frame, FrameGrabber, frame_metadata, frames_at_rate, load_camera_spec, parse_source
-    from wildnav.live import LiveSession, photo_time
+    from wildnav.live import LiveSession
     from wildnav.localize import Prior, localize_file
     from wildnav.photos import find_photos, order_by_capture_time
     from wildnav.results import (
@@ -213,18 +212,17 @@ def run(
                 name = item.name
             else:
                 path = item
-                exif_s = capture_seconds(path) if track or session is not None else None
-                t = exif_s if track else None
-                capture_s = photo_time(path, exif_s) if session is not None else 0.0
+                t = capture_seconds(path) if track else None
+                capture_s = None  # the session takes it from the photo's metadata
                 started = None
-                fill = functools.partial(session.fill, capture_s=capture_s) if session is not None else None
+                fill = session.fill if session is not None else None
                 result = localize_file(localizer, path, heading_offset_deg=heading_offset,
                                        prior=prior_disc(tracker, t, search) if track else search, fill_metadata=fill)
                 done_paths.append(path)
                 name = path.name
             tracker.process(result, t)
             if session is not None:
-                session.finish(result, capture_s, arrival, started)
+                session.finish(result, arrival, started, capture_s)
             meta_truth = None
             lat, lon = result.extra.get("exif_latitude"), result.extra.get("exif_longitude")
             if lat is not None and lon is not None:
