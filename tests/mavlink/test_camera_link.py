@@ -50,7 +50,10 @@ def test_camera_frames_at_a_rate_newest_only_with_telemetry(mav_map, hover_video
     loc = [float(r["time_s"]) for r in table]
     for i, age in enumerate(ages):  # the goal: at most one period plus the (previous) localization time
         assert 0.0 <= age <= 1.0 / RATE_HZ + (loc[i - 1] if i else 0.0) + 0.05, (i, ages, loc)
-    assert max(ages) <= 1.0 / VIDEO_FPS + 0.25  # newest frame only: at most about one source frame old
+    # newest frame only: at most about one source frame old (but the video's last frame, taken after the file
+    # ended, waited for the rate like any frame would without a newer one)
+    live = ages[:-1] if idx[-1] == round(VIDEO_S * VIDEO_FPS) - 1 else ages
+    assert max(live) <= 1.0 / VIDEO_FPS + 0.25, ages
     times = [unix(r["capture_time"]) for r in table]  # stamped on arrival
     assert all(t0 - 1 <= t <= t0 + wall for t in times)
     assert len(table) <= wall * RATE_HZ + 1  # taken at the rate, not faster
