@@ -44,8 +44,9 @@ def run(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
     follow: Path | None = typer.Option(None, "--follow", help="Localize photos as a camera writes them into this "
                                        "folder (taken once complete), printing one line per photo."),
-    follow_timeout: float | None = typer.Option(None, "--follow-timeout", help="With --follow: stop after this many "
-                                                "seconds without a new photo (default: until Ctrl-C)."),
+    follow_timeout: float | None = typer.Option(None, "--follow-timeout", help="With --follow (or --camera): stop "
+                                                "after this many seconds without a new photo (default: until "
+                                                "Ctrl-C; a video file ends at its last frame)."),
     use_index: bool | None = typer.Option(None, "--index/--no-index", help="Cold-start ranking through the map's "
                                           "tile index (`tilegen index`; --index builds it when missing or stale). "
                                           "Default: use it when the map has an up-to-date one."),
