@@ -223,7 +223,7 @@ def live_part(map_dir: Path, video: Path, truth: list[dict[str, str]], seconds: 
     loc = [float(r["time_s"]) for r in rows]
     bound_ok = sum(a <= period + (loc[i - 1] if i else 0.0) for i, a in enumerate(ages))
     by_usec = {g["time_usec"]: g for g in got}
-    lat_take, errors = [], []
+    lat_take, lat_sent, errors = [], [], []
     for r in rows:
         if r["status"] != "fix":
             continue
@@ -231,6 +231,7 @@ def live_part(map_dir: Path, video: Path, truth: list[dict[str, str]], seconds: 
         g = by_usec.get(round(cap * 1e6)) or min(got, key=lambda g, c=cap: abs(g["time_usec"] / 1e6 - c))
         taken = cap + float(r["frame_age_s"])
         lat_take.append((g["recv"] - taken) - float(r["time_s"]))
+        lat_sent.append(float(r["mavlink_latency_s"]) - float(r["frame_age_s"]) - float(r["time_s"]))
         view = truth[view_of(int(r["filename"].split("_")[1]), len(truth))]
         errors.append(distance_m(float(r["longitude"]), float(r["latitude"]), float(view["longitude"]),
                                  float(view["latitude"])))  # fmt: skip
@@ -249,6 +250,7 @@ def live_part(map_dir: Path, video: Path, truth: list[dict[str, str]], seconds: 
         "wall": wall, "rows": len(rows), "live_max_age": max(live_ages) if live_ages else 0.0,
         "frames_read": frames_read, "ages": ages, "loc": loc, "bound_ok": bound_ok,
         "age_first": statistics.median(first), "age_last": statistics.median(last), "overhead": lat_take,
+        "overhead_sent": lat_sent,
         "slope": slope,
         "errors": errors, "fixes": sum(r["status"] == "fix" for r in rows),
         "sent": sum(g["fix_type"] == 3 for g in got),
@@ -308,6 +310,13 @@ def main() -> int:
          f"{1e3 * statistics.median(lv['overhead']):.0f} / {1e3 * pct(lv['overhead'], 95):.0f} / "
          f"{1e3 * max(lv['overhead']):.0f} ms; {1e3 * max(lv['overhead'][1:] or [0.0]):.0f} ms", "<= 50 ms",
          "yes" if max(lv["overhead"]) <= 0.05 else "**no**"),
+        ("live: fixes over the goal, at the peer / when sent (wildnav's clock: the rest is the peer process "
+         "being scheduled late on the loaded machine); the first fix includes creating the track's projection",
+         f"{sum(x > 0.05 for x in lv['overhead'])} / {sum(x > 0.05 for x in lv['overhead_sent'])} of "
+         f"{len(lv['overhead'])}; first fix {1e3 * lv['overhead_sent'][0]:.0f} ms when sent", "0", ""),
+        ("live: frame taken -> GPS_INPUT sent, minus localization time (median / p95 / max after the first fix)",
+         f"{1e3 * statistics.median(lv['overhead_sent']):.0f} / {1e3 * pct(lv['overhead_sent'], 95):.0f} / "
+         f"{1e3 * max(lv['overhead_sent'][1:] or [0.0]):.0f} ms", "<= 50 ms", ""),
         ("live: fixes / GPS_INPUT received; error to truth (median / max)",
          f"{lv['fixes']} / {lv['sent']}; {statistics.median(lv['errors']):.1f} m / {max(lv['errors']):.1f} m", "",
          ""),
