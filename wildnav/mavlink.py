@@ -243,6 +243,15 @@ class MavlinkLink:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def wait_for_autopilot(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the autopilot's first ATTITUDE (or any message); True when heard."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if self.stats.received["ATTITUDE"] or (self.connected and time.monotonic() > end - timeout_s / 2):
+                return True
+            time.sleep(0.02)
+        return self.connected
+
     @property
     def connected(self) -> bool:
         """Whether the autopilot was heard within :data:`LINK_TIMEOUT_S`."""

@@ -14,8 +14,7 @@ import pytest
 
 pytest.importorskip("pymavlink")
 
-VIDEO_FPS = 8.0
-VIDEO_S = 5.0
+from mavkit import VIDEO_FPS, VIDEO_S
 
 
 @pytest.fixture(scope="session", autouse=True)

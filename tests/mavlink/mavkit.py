@@ -20,6 +20,9 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
+VIDEO_FPS = 8.0  # the tests' hover video (conftest.hover_video)
+VIDEO_S = 5.0
+
 
 def free_udp_port(kind: int = socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:

@@ -7,8 +7,7 @@ import threading
 import time
 from datetime import datetime
 
-from conftest import VIDEO_FPS, VIDEO_S
-from mavkit import AutopilotPeer
+from mavkit import VIDEO_FPS, VIDEO_S, AutopilotPeer
 from typer.testing import CliRunner
 
 from wildnav.cli import app as wildnav_app

@@ -106,10 +106,9 @@ def test_telemetry_fills_what_a_photo_lacks(mav_map, mav_flight, tmp_path):
     Image.open(photos[1]).save(bare)
     t = truth[photos[1].name]
     with AutopilotPeer(yaw_deg=float(t["heading_deg"]), relative_alt_m=float(t["altitude_m"])) as peer:
-        time.sleep(0.5)  # the peer streams once it has heard our heartbeat; the photo was written before
-        bare.touch()
+        bare.touch()  # its capture time: telemetry comes once the run has loaded the map and started the link
         res = run(mav_map, tmp_path / "r.csv", "--photos", str(bare), "--mavlink", peer.url,
-                  "--camera-model", "h20t")  # fmt: skip
+                  "--camera-model", "h20t", "--mavlink-max-age", "30")  # fmt: skip
         assert res.exit_code == 0, res.output
         got = peer.messages("GPS_INPUT")
     row = rows(tmp_path / "r.csv")[0]

@@ -15,6 +15,7 @@ from wildnav.errors import InvalidInputError
 from wildnav.telemetry import MOUNTS
 
 log = logging.getLogger(__name__)
+LINK_WAIT_S = 3.0  # with --mavlink: how long to wait for the autopilot's telemetry before the first photo
 
 
 @app.command(context_settings={"allow_extra_args": True})
@@ -166,6 +167,9 @@ def run(
                 message=mavlink_message,
             ).start()  # fmt: skip
             typer.echo(f"mavlink {mavlink}: heartbeat 1 Hz, {mavlink_message} per photo", err=True)
+            if not link.wait_for_autopilot(LINK_WAIT_S):
+                typer.echo(f"warning: nothing heard from {mavlink} in {LINK_WAIT_S:g} s; going on without "
+                           "telemetry until it comes", err=True)  # fmt: skip
         session = LiveSession(link, camera_spec, mount)
     extra_columns = LIVE_COLUMNS if (mavlink is not None or camera is not None) else ()
     grabber = None
