@@ -180,3 +180,29 @@ def test_a_tcp_link_reopens_by_itself_after_the_peer_restarts():
             assert wait(lambda: bool(peer.messages("GPS_INPUT")), 3.0)
         finally:
             peer.stop()
+
+
+def test_global_position_sensor_for_px4():
+    import time
+
+    from mavkit import AutopilotPeer
+
+    from wildnav.mavlink import MavlinkLink
+
+    fix = LocalizationResult("a", "fix", latitude=60.1234567, longitude=22.7654321)
+    fix.extra["sigma_m"] = 2.5
+    with AutopilotPeer() as peer, MavlinkLink(peer.url, message="global_position_sensor", gps_id=3) as link:
+        assert link.wait_for_autopilot(3.0)
+        t = time.time() - 0.4  # the photo was taken 0.4 s ago
+        link.publish(fix, t)
+        link.publish(LocalizationResult("b", "no_fix:few_matches"), t)
+        end = time.monotonic() + 3.0
+        while len(peer.messages("GLOBAL_POSITION_SENSOR")) < 2 and time.monotonic() < end:
+            time.sleep(0.02)
+        got = [r.msg for r in peer.messages("GLOBAL_POSITION_SENSOR")]
+    assert len(got) == 2
+    m = got[0]
+    assert (m.lat, m.lon, m.id, m.source, m.flags, m.target_system) == (601234567, 227654321, 3, 2, 0, 1)
+    assert m.eph == 2.5 and math.isnan(m.epv) and m.alt == 180.0
+    assert 0.35e6 <= m.processing_time <= 1.5e6  # capture to sending, in us
+    assert got[1].flags == 1 and got[1].lat == 0  # a no_fix: GLOBAL_POSITION_UNHEALTHY, no position
