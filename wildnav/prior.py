@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from pyproj import CRS, Transformer
@@ -48,8 +49,11 @@ def parse_prior(text: str) -> SearchDisc:
     return SearchDisc(lat, lon, radius)
 
 
+@lru_cache(maxsize=32)
 def local_transformer(lat: float, lon: float) -> Transformer:
-    """WGS84 -> azimuthal-equidistant metres centred on ``(lat, lon)`` (distances from the centre are true)."""
+    """WGS84 -> azimuthal-equidistant metres centred on ``(lat, lon)`` (distances from the centre are true).
+
+    Cached: making one costs tens of ms, which would land on the latency of a photo."""
     aeqd = CRS.from_proj4(f"+proj=aeqd +lat_0={lat} +lon_0={lon} +datum=WGS84 +units=m +no_defs")
     return Transformer.from_crs(WGS84, aeqd, always_xy=True)
 
@@ -74,13 +78,25 @@ def _polygons_meet_disc(poly: np.ndarray, radius: float) -> np.ndarray:
     return inside | (dist <= radius)
 
 
+def map_centre(manifest: MapManifest) -> tuple[float, float]:
+    """(lat, lon) of the mean of the map's tile corners: the origin of its local frame."""
+    corners = _corner_array(manifest)
+    return float(corners[..., 1].mean()), float(corners[..., 0].mean())
+
+
 def tiles_in_disc(manifest: MapManifest, disc: SearchDisc) -> list[str]:
-    """Ids of the tiles whose footprint intersects ``disc`` (manifest order)."""
+    """Ids of the tiles whose footprint intersects ``disc`` (manifest order).
+
+    Computed in the azimuthal-equidistant frame of the map's centre (one cached transformer per map): over a
+    map of 50 km, distances between any two points there are true to ~1e-5 of their length.
+    """
     if not manifest.tiles:
         return []
     corners = _corner_array(manifest)
-    x, y = local_transformer(disc.lat, disc.lon).transform(corners[..., 0], corners[..., 1])
-    poly = np.stack([np.asarray(x), np.asarray(y)], axis=-1)
+    proj = local_transformer(*map_centre(manifest))
+    x, y = proj.transform(corners[..., 0], corners[..., 1])
+    cx, cy = proj.transform(disc.lon, disc.lat)
+    poly = np.stack([np.asarray(x) - cx, np.asarray(y) - cy], axis=-1)
     hit = _polygons_meet_disc(poly, disc.radius_m)
     return [t.id for t, h in zip(manifest.tiles, hit, strict=True) if h]
 

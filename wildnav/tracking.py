@@ -165,13 +165,20 @@ class FlightTracker:
     prior: SearchDisc | None = None
     use_fixes_as_prior: bool = True
     time_resolution_s: float = 1.0  # of the capture times (EXIF: 1 s; live frames stamped on arrival: finer)
+    origin: tuple[float, float] | None = None  # (lat, lon) of the track's local frame (default: the first fix)
     _planner: SearchPlanner | None = None
     _track: Track | None = None
     _last_t: float | None = None
 
     def __post_init__(self) -> None:
         self._planner = SearchPlanner(max_speed_mps=self.max_speed_mps, max_misses=self.max_misses, prior=self.prior)
-        self._track = Track(max_speed_mps=self.max_speed_mps, time_resolution_s=self.time_resolution_s)
+        self._track = self._new_track()
+
+    def _new_track(self) -> Track:
+        track = Track(max_speed_mps=self.max_speed_mps, time_resolution_s=self.time_resolution_s)
+        if self.origin is not None:  # made now, not on the first fix's latency
+            track._proj = local_transformer(*self.origin)
+        return track
 
     def prior_for(self, t: float | None) -> SearchDisc | None:
         assert self._planner is not None
@@ -197,7 +204,7 @@ class FlightTracker:
             return result
         if self._last_t is not None and t < self._last_t:
             log.warning("photo %s was taken before the previous one: track restarted", result.filename)
-            self._track = Track(max_speed_mps=self.max_speed_mps, time_resolution_s=self.time_resolution_s)
+            self._track = self._new_track()
         self._last_t = t
         if result.status != "fix" or result.latitude is None:
             self._planner.record_miss(t)

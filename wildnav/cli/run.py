@@ -135,7 +135,7 @@ def run(
         configure_threads(threads)
     from wildnav.follow import follow_folder, photo_line
     from wildnav.index import indexed_localizer
-    from wildnav.prior import SearchDisc
+    from wildnav.prior import SearchDisc, map_centre
     from wildnav.tracking import FlightTracker, capture_seconds, prior_disc
 
     localizer, ranking_note = indexed_localizer(
@@ -153,6 +153,7 @@ def run(
         localizer.manifest.gsd_m, track=track, max_speed_mps=max_speed,
         prior=SearchDisc(search.latitude, search.longitude, search.radius_m) if search else None,
         time_resolution_s=0.01 if camera is not None else 1.0,  # frames are stamped on arrival, not by EXIF
+        origin=map_centre(localizer.manifest),
     )  # fmt: skip
     session = None
     if mavlink is not None or camera is not None or camera_spec is not None:
