@@ -49,6 +49,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+try:
+    from bench.common import WRONG_M
+    from bench.common import metres as _m
+    from bench.common import pct as _pct
+except ModuleNotFoundError:  # run as a script: bench/ itself is on sys.path
+    from common import WRONG_M
+    from common import metres as _m
+    from common import pct as _pct
+
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "bench" / "out" / "accuracy"
 SHARED_RASTERS = Path(os.environ.get("WILDNAV_SHARED_DATA", ROOT.parent / "shared" / "data")) / "rasters"
@@ -59,7 +68,6 @@ CONDITIONS = {
     "strong+bias": {"photometric": "strong", "heading_bias_deg": 12.0},
 }
 STAGES = ("read+rotate", "extract", "rank", "match", "geometry")
-WRONG_M = 50.0
 
 log = logging.getLogger("bench.accuracy")
 
@@ -282,14 +290,6 @@ def evaluate(spec: MapSpec, extractor: str, baseline_photos: int, conditions: li
         row.median_err = statistics.median(errs) if errs else None
         rows.append(row)
     return rows, speed
-
-
-def _pct(n: int, d: int) -> str:
-    return f"{100.0 * n / d:.0f}%" if d else "-"
-
-
-def _m(v: float | None) -> str:
-    return "-" if v is None else f"{v:.1f}"
 
 
 def tables(specs: list[MapSpec], builds: dict[str, BuildInfo], rows: list[Row], speeds: dict[str, dict[str, Any]],

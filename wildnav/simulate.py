@@ -256,6 +256,7 @@ class Waypoint:
     lon: float
     lat: float
     heading_deg: float
+    altitude_m: float | None = None  # this photo's height above ground (None: the flight's ``altitude_m``)
 
 
 def footprint_radius_m(camera: CameraModel, altitude_m: float, tilt_deg: float = 0.0) -> float:
@@ -474,7 +475,8 @@ def simulate_flight(
             rng = np.random.default_rng([seed, i, 7])
             pitch = -90.0 + float(rng.normal(0, tilt_noise_deg)) if tilt_noise_deg else -90.0
             roll = float(rng.normal(0, tilt_noise_deg)) if tilt_noise_deg else 0.0
-            view = ViewPose(wp.lon, wp.lat, altitude_m, wp.heading_deg, pitch, roll)
+            alt = altitude_m if wp.altitude_m is None else wp.altitude_m
+            view = ViewPose(wp.lon, wp.lat, alt, wp.heading_deg, pitch, roll)
             rendered = render_view(source, cam, view)
             params = draw_params(photometric, rng)
             image = apply_photometric(rendered.image, params, rendered.valid)
@@ -485,14 +487,14 @@ def simulate_flight(
                 taken=FLIGHT_START + timedelta(seconds=3 * i + seed % 1000),
                 gimbal_yaw_deg=rec_heading, gimbal_pitch_deg=rec_pitch, gimbal_roll_deg=rec_roll,
                 flight_yaw_deg=rec_heading, flight_pitch_deg=float(rng.normal(0, 2.0)),
-                flight_roll_deg=float(rng.normal(0, 2.0)), relative_altitude_m=altitude_m,
-                absolute_altitude_m=altitude_m + ground_elevation_m,
+                flight_roll_deg=float(rng.normal(0, 2.0)), relative_altitude_m=alt,
+                absolute_altitude_m=alt + ground_elevation_m,
                 latitude=wp.lat if gps else None, longitude=wp.lon if gps else None,
             )
             photo_path = out / f"DJI_{i + 1:04d}.JPG"
             write_drone_jpeg(photo_path, image, tags, params.jpeg_quality)
             photos.append(SimulatedPhoto(
-                path=photo_path, latitude=wp.lat, longitude=wp.lon, altitude_m=altitude_m,
+                path=photo_path, latitude=wp.lat, longitude=wp.lon, altitude_m=alt,
                 heading_deg=wp.heading_deg % 360, pitch_deg=pitch, roll_deg=roll,
                 recorded_heading_deg=rec_heading % 360, recorded_pitch_deg=rec_pitch, recorded_roll_deg=rec_roll,
                 center_latitude=rendered.center_lonlat[1], center_longitude=rendered.center_lonlat[0],

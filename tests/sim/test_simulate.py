@@ -130,3 +130,17 @@ def test_cli_simulate(tiny_world, tmp_path):
     assert r.exit_code == 1 and "error:" in r.output
     r = CliRunner().invoke(app, ["simulate", "--raster", str(tmp_path / "nope.tif"), "--out", str(tmp_path / "g")])
     assert r.exit_code == 1 and "does not exist" in r.output
+
+
+def test_waypoint_altitude_overrides_the_flight_altitude(tiny_world, tmp_path):
+    from wildnav.metadata import read_photo_metadata
+    from wildnav.simulate import Waypoint
+
+    base = simulate_flight(tiny_world, tmp_path / "a", count=2, altitude_m=40.0, width=256, seed=2)
+    wps = [Waypoint(p.longitude, p.latitude, p.heading_deg, alt) for p, alt in zip(base, (30.0, None), strict=True)]
+    photos = simulate_flight(tiny_world, tmp_path / "b", waypoints=wps, altitude_m=40.0, width=256, seed=2)
+    assert [p.altitude_m for p in photos] == [30.0, 40.0]
+    assert read_photo_metadata(photos[0].path).relative_altitude_m == pytest.approx(30.0)
+    assert photos[0].gsd_m == pytest.approx(0.75 * base[0].gsd_m, rel=0.02)  # ground metres per px scale with height
+    assert photos[1].gsd_m == pytest.approx(base[1].gsd_m, rel=1e-6)
+    assert photos[1].path.read_bytes() == base[1].path.read_bytes()
