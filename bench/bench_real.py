@@ -86,6 +86,7 @@ TILT_DEG = 3.0  # unrecorded pitch/roll noise (sd)
 NO_HEADING_SHARE = 0.3
 FLIGHT_SPEED, FLIGHT_INTERVAL = 12.0, 2.0
 SEED = 14
+DEFAULT_VIEWS = 10
 
 log = logging.getLogger("bench.real")
 
@@ -324,6 +325,7 @@ class Row:
     extractor: str
     map: str
     photos: list[dict[str, Any]] = field(default_factory=list)
+    when: str = field(default_factory=lambda: time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
 
     def _of(self, no_heading: bool | None) -> list[dict[str, Any]]:
         return [p for p in self.photos if no_heading is None or p["no_heading"] == no_heading]
@@ -426,10 +428,11 @@ def _map_for(area: str, cond: str, source: Path) -> MapSpec:
 
 
 def run_real(options: Any = None, *, areas: list[str] | None = None, conditions: list[str] | None = None,
-             views: int = 12, extractors: list[str] | None = None, on_row: Any = None) -> list[Row]:
+             views: int = DEFAULT_VIEWS, repro_views: int = 20, extractors: list[str] | None = None,
+             on_row: Any = None) -> list[Row]:
     """Localize every view of the chosen areas and conditions with ``options``; returns one Row per
-    (area, condition, extractor). Maps and views are built on first use and cached. ``on_row(row)`` is
-    called as each row completes."""
+    (area, condition, extractor). Maps and views are built on first use and cached. ``repro``: the issue's
+    ``repro_views`` views (its case is 20). ``on_row(row)`` is called as each row completes."""
     from wildnav.results import read_truth, truth_for
 
     found = areas_available()
@@ -470,7 +473,7 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
         spec = _map_for(area, cond, source)
         info = ensure_map(spec, exts)
         kind = {"low": "low", "repro": "repro"}.get(cond, "main")
-        vs = ensure_views(area, source, kind, min(views, 20) if cond == "repro" else views)
+        vs = ensure_views(area, source, kind, repro_views if cond == "repro" else views)
         for ext in exts:
             loc = localizer(spec.folder, ext)
             row = Row(area, cond, ext, f"{info['gsd_m']:.2f} m, {info['tiles']} tiles")
@@ -497,9 +500,10 @@ def _ratio(n: int, d: int) -> str:
 
 
 def format_table(rows: list[Row]) -> str:
-    out = ["| area | condition | extractor | map | views | fixes | fix rate | <=10 m | <=25 m | <=50 m | wrong (>50 m) "
-           "| median err m | within 2 sigma | s/photo | no heading: views, fixes, <=25 m, s/photo | misses |",
-           "|---" * 16 + "|"]
+    out = ["| area | condition | extractor | map | views | fixes | fix rate | <=10 m | <=25 m | <=50 m "
+           "| wrong (>50 m) | median err m | within 2 sigma | s/photo | no heading: views, fixes, <=25 m, s/photo "
+           "| misses | measured |",
+           "|---" * 17 + "|"]
     for r in rows:
         s, nh = r.summary(), r.summary(no_heading=True)
         v = s["views"]
@@ -510,7 +514,7 @@ def format_table(rows: list[Row]) -> str:
                    f"{pct(s['fixes'], v)} | {pct(s['within'][10], v)} | {pct(s['within'][25], v)} | "
                    f"{pct(s['within'][50], v)} | {s['wrong']} | "
                    f"{metres(s['median_err_m'])} | {_ratio(s['within_2sigma'], s['sigma_n'])} | "
-                   f"{metres(s['s_per_photo'], 2)} | {nh_txt} | {misses} |")
+                   f"{metres(s['s_per_photo'], 2)} | {nh_txt} | {misses} | {r.when} |")
     cross = [r for r in rows if r.condition == "cross"]
     if cross:
         out += ["", "Cross-acquisition photo, per photo (error = fix to the camera's nadir from truth.csv):", "",
@@ -537,17 +541,52 @@ def note(args: argparse.Namespace, seconds: float) -> str:
             "yet (wildnav.simulate has cloud shadows only).")
 
 
+ORDER = {c: i for i, c in enumerate(CONDITIONS)}
+
+
+def _rows_dir(options: Any, views: int, repro_views: int) -> Path:
+    """Where each row of a run is saved: one folder per (localizer options, view counts)."""
+    opts = asdict(options) if hasattr(options, "__dataclass_fields__") else dict(options or {})
+    return OUT / "rows" / _key({"options": opts, "views": views, "repro_views": repro_views})
+
+
+def save_row(folder: Path, row: Row) -> None:
+    from wildnav.atomic import write_json_atomic
+
+    write_json_atomic(folder / f"{row.area}__{row.condition}__{row.extractor}.json", asdict(row))
+
+
+def load_rows(folder: Path) -> list[Row]:
+    rows = []
+    for p in sorted(folder.glob("*.json")):
+        try:
+            rows.append(Row(**json.loads(p.read_text())))
+        except (OSError, ValueError, TypeError):
+            log.warning("ignoring unreadable row %s", p)
+    return rows
+
+
+def sort_rows(rows: list[Row]) -> list[Row]:
+    ext_order = {e: i for i, e in enumerate(EXTRACTORS)}
+    return sorted(rows, key=lambda r: (r.condition == "cross", r.area, ORDER.get(r.condition, 99),
+                                       ext_order.get(r.extractor, 99)))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help=f"one area ({REPRO_AREA}), 8 views per condition")
     ap.add_argument("--areas", default="", help="comma list of areas (default: all in ../shared/data/real/areas)")
     ap.add_argument("--conditions", default=",".join(CONDITIONS), help="comma list of " + ", ".join(CONDITIONS))
-    ap.add_argument("--views", type=int, default=12, help="views per area and condition (repro: at most 20)")
+    ap.add_argument("--views", type=int, default=DEFAULT_VIEWS, help="views per area and condition")
+    ap.add_argument("--repro-views", type=int, default=20, help="views of the repro condition (the issue's: 20)")
     ap.add_argument("--extractors", default="",
                     help="comma list (default: aliked,disk,sift, +superpoint when its weights exist); the first runs "
                          f"every condition, all run {', '.join(MULTI_EXTRACTOR)}")
     ap.add_argument("--options", default="", help='localizer options as JSON, e.g. \'{"max_work_pixels": 0}\'')
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-merge", dest="merge", action="store_false",
+                    help="table of this run's rows only (default: also rows measured earlier with the same options "
+                         "and view counts, each with its date)")
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
@@ -564,36 +603,48 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown condition(s) {bad}; choose from {', '.join(CONDITIONS)}")
     areas = [a.strip() for a in args.areas.split(",") if a.strip()] or None
     if args.quick:
-        areas, args.views = areas or [REPRO_AREA], min(args.views, 8)
+        areas, args.views, args.repro_views = areas or [REPRO_AREA], min(args.views, 8), min(args.repro_views, 8)
     extractors = [e.strip() for e in args.extractors.split(",") if e.strip()] or default_extractors()
     bad = [e for e in extractors if e not in EXTRACTORS]
     if bad:
         ap.error(f"unknown extractor(s) {bad}; choose from {', '.join(EXTRACTORS)}")
     if "superpoint" in extractors and not superpoint_available():
         ap.error("superpoint: its weights are absent (see wildnav/features/weights.py)")
-    options = json.loads(args.options) if args.options else None
+    try:
+        options = json.loads(args.options) if args.options else None
+        from wildnav.localize import LocalizerConfig
+
+        LocalizerConfig.from_kwargs(**dict(options or {}))
+    except (ValueError, TypeError) as exc:
+        print(f"error: --options: {exc}", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
+    rows_dir = _rows_dir(options, args.views, args.repro_views)
     done: list[Row] = []
-    results = OUT / "results.json"
+
+    def table() -> str:
+        keys = {(r.area, r.condition, r.extractor) for r in done}
+        earlier = [r for r in load_rows(rows_dir) if (r.area, r.condition, r.extractor) not in keys]
+        return format_table(sort_rows(done + (earlier if args.merge else [])))
 
     def on_row(row: Row) -> None:
         done.append(row)
-        print(format_table([row]).splitlines()[-1] if row.condition != "cross" else f"{row.area} {row.extractor} done",
-              flush=True)
-        from wildnav.atomic import write_json_atomic
-
-        write_json_atomic(results, {"argv": sys.argv[1:], "rows": [asdict(r) for r in done]})
+        save_row(rows_dir, row)
+        print(format_table([row]).splitlines()[2], flush=True)
+        if not args.no_record:
+            record("real", f"{note(args, time.perf_counter() - t0)}\n\n{table()}")
 
     try:
-        run_real(options, areas=areas, conditions=conditions, views=args.views, extractors=extractors, on_row=on_row)
+        run_real(options, areas=areas, conditions=conditions, views=args.views, repro_views=args.repro_views,
+                 extractors=extractors, on_row=on_row)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    text = format_table(done)
+    text = table()
     print(text)
     if not args.no_record:
         record("real", f"{note(args, time.perf_counter() - t0)}\n\n{text}")
-    print(f"\n(total {time.perf_counter() - t0:.0f} s; per-photo results in {results.relative_to(ROOT)})")
+    print(f"\n(total {time.perf_counter() - t0:.0f} s; per-photo results in {rows_dir.relative_to(ROOT)}/)")
     return 0
 
 
