@@ -528,11 +528,12 @@ def format_table(rows: list[Row]) -> str:
     return "\n".join(out)
 
 
-def note(args: argparse.Namespace, seconds: float) -> str:
+def note(args: argparse.Namespace, seconds: float, load_start: float) -> str:
     cmd = " ".join([".venv/bin/python -m bench real --", *sys.argv[1:]]) if sys.argv[1:] else \
         ".venv/bin/python -m bench real"
     when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    return (f"`{cmd}` ({args.threads} CPU threads; {load_note()} at the end; {when}; "
+    return (f"`{cmd}` ({args.threads} CPU threads; load average {load_start:.1f} at the start, {load_note()} at the "
+            f"end (the cores are shared: s/photo is inflated by the load); {when}; "
             f"{seconds:.0f} s in all, map builds included when not cached). See the docstring of bench/bench_real.py "
             "for how the maps, views and conditions are made. Fix rate and the <=N m shares are of all views; "
             "wrong = fixes more than 50 m off; within 2 sigma = share of fixes whose error is at most twice the "
@@ -545,20 +546,22 @@ ORDER = {c: i for i, c in enumerate(CONDITIONS)}
 
 
 def _rows_dir(options: Any, views: int, repro_views: int) -> Path:
-    """Where each row of a run is saved: one folder per (localizer options, view counts)."""
+    """Where each row of a run is saved: one folder per (localizer options, view counts); the cross rows (two
+    photos whatever the view counts) in the folder of view counts 0."""
     opts = asdict(options) if hasattr(options, "__dataclass_fields__") else dict(options or {})
     return OUT / "rows" / _key({"options": opts, "views": views, "repro_views": repro_views})
 
 
-def save_row(folder: Path, row: Row) -> None:
+def save_row(folder: Path, cross_folder: Path, row: Row) -> None:
     from wildnav.atomic import write_json_atomic
 
-    write_json_atomic(folder / f"{row.area}__{row.condition}__{row.extractor}.json", asdict(row))
+    where = cross_folder if row.condition == "cross" else folder
+    write_json_atomic(where / f"{row.area}__{row.condition}__{row.extractor}.json", asdict(row))
 
 
-def load_rows(folder: Path) -> list[Row]:
+def load_rows(*folders: Path) -> list[Row]:
     rows = []
-    for p in sorted(folder.glob("*.json")):
+    for p in sorted(q for f in folders for q in f.glob("*.json")):
         try:
             rows.append(Row(**json.loads(p.read_text())))
         except (OSError, ValueError, TypeError):
@@ -618,21 +621,22 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError) as exc:
         print(f"error: --options: {exc}", file=sys.stderr)
         return 2
-    t0 = time.perf_counter()
+    t0, load0 = time.perf_counter(), os.getloadavg()[0]
     rows_dir = _rows_dir(options, args.views, args.repro_views)
+    cross_dir = _rows_dir(options, 0, 0)
     done: list[Row] = []
 
     def table() -> str:
         keys = {(r.area, r.condition, r.extractor) for r in done}
-        earlier = [r for r in load_rows(rows_dir) if (r.area, r.condition, r.extractor) not in keys]
+        earlier = [r for r in load_rows(rows_dir, cross_dir) if (r.area, r.condition, r.extractor) not in keys]
         return format_table(sort_rows(done + (earlier if args.merge else [])))
 
     def on_row(row: Row) -> None:
         done.append(row)
-        save_row(rows_dir, row)
+        save_row(rows_dir, cross_dir, row)
         print(format_table([row]).splitlines()[2], flush=True)
         if not args.no_record:
-            record("real", f"{note(args, time.perf_counter() - t0)}\n\n{table()}")
+            record("real", f"{note(args, time.perf_counter() - t0, load0)}\n\n{table()}")
 
     try:
         run_real(options, areas=areas, conditions=conditions, views=args.views, repro_views=args.repro_views,
@@ -643,7 +647,7 @@ def main(argv: list[str] | None = None) -> int:
     text = table()
     print(text)
     if not args.no_record:
-        record("real", f"{note(args, time.perf_counter() - t0)}\n\n{text}")
+        record("real", f"{note(args, time.perf_counter() - t0, load0)}\n\n{text}")
     print(f"\n(total {time.perf_counter() - t0:.0f} s; per-photo results in {rows_dir.relative_to(ROOT)}/)")
     return 0
 
