@@ -528,18 +528,29 @@ def format_table(rows: list[Row]) -> str:
     return "\n".join(out)
 
 
+EXPLAIN = (
+    'See the docstring of bench/bench_real.py for how the maps, views and conditions are made. Fix rate '
+    'and the <=N m shares are of all views; wrong = fixes more than 50 m off; within 2 sigma = share of '
+    'fixes whose error is at most twice the reported 1-sigma; s/photo = median wall time per photo '
+    '(decode included). 30 % of the views carry no heading (broken out). Misses: no_fix reasons. Seasonal'
+    ' change and sun-cast shadows are not simulated yet (wildnav.simulate has cloud shadows only).'
+)
+
+
 def note(args: argparse.Namespace, seconds: float, load_start: float) -> str:
+    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    if args.table_only:
+        opts = args.options or "default"
+        return (f"Rows measured by earlier runs of `.venv/bin/python -m bench real` (options {opts}, "
+                f"{args.views} views per condition, repro {args.repro_views}; {args.threads} CPU threads; each row's "
+                f"date in \"measured\"), tabled with `--table-only` on {when}. The cores are shared (load average "
+                f"8-12 on 2 cores during these runs): s/photo is inflated by the load. {EXPLAIN}")
     cmd = " ".join([".venv/bin/python -m bench real --", *sys.argv[1:]]) if sys.argv[1:] else \
         ".venv/bin/python -m bench real"
-    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     return (f"`{cmd}` ({args.threads} CPU threads; load average {load_start:.1f} at the start, {load_note()} at the "
-            f"end (the cores are shared: s/photo is inflated by the load); {when}; "
-            f"{seconds:.0f} s in all, map builds included when not cached). See the docstring of bench/bench_real.py "
-            "for how the maps, views and conditions are made. Fix rate and the <=N m shares are of all views; "
-            "wrong = fixes more than 50 m off; within 2 sigma = share of fixes whose error is at most twice the "
-            "reported 1-sigma; s/photo = median wall time per photo (decode included). 30 % of the views carry no "
-            "heading (broken out). Misses: no_fix reasons. Seasonal change and sun-cast shadows are not simulated "
-            "yet (wildnav.simulate has cloud shadows only).")
+            f"end (the cores are shared: s/photo is inflated by the load); {when}; {seconds:.0f} s in all, map builds "
+            f"included when not cached). Rows of earlier runs with the same options and view counts are merged in "
+            f"(their date in \"measured\"). {EXPLAIN}")
 
 
 ORDER = {c: i for i, c in enumerate(CONDITIONS)}
@@ -591,6 +602,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="table of this run's rows only (default: also rows measured earlier with the same options "
                          "and view counts, each with its date)")
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--table-only", action="store_true",
+                    help="localize nothing: print (and record) the table of the rows saved by earlier runs with the "
+                         "same options and view counts")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     log.setLevel(logging.INFO)
@@ -638,6 +652,12 @@ def main(argv: list[str] | None = None) -> int:
         if not args.no_record:
             record("real", f"{note(args, time.perf_counter() - t0, load0)}\n\n{table()}")
 
+    if args.table_only:
+        text = format_table(sort_rows(load_rows(rows_dir, cross_dir)))
+        print(text)
+        if not args.no_record:
+            record("real", f"{note(args, 0.0, load0)}\n\n{text}")
+        return 0
     try:
         run_real(options, areas=areas, conditions=conditions, views=args.views, repro_views=args.repro_views,
                  extractors=extractors, on_row=on_row)

@@ -50,3 +50,23 @@ def test_main_skips_cleanly_without_real_data(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(bench_real, "REAL", tmp_path / "absent")
     assert bench_real.main([]) == 0
     assert "skipped" in capsys.readouterr().out
+
+
+def test_row_summary_and_table_count_what_they_say(tmp_path):
+    def photo(status, err, sigma, nh, t=1.0):
+        return {"name": "x", "status": status, "error_m": err, "sigma_m": sigma, "time_s": t, "no_heading": nh}
+
+    row = bench_real.Row("a", "native", "aliked", "m", [
+        photo("fix", 3.0, 2.0, False), photo("fix", 30.0, 1.0, False), photo("fix", 80.0, 50.0, True, 5.0),
+        photo("no_fix:few_matches", None, None, True, 3.0),
+    ])
+    s = row.summary()
+    assert (s["views"], s["fixes"], s["wrong"]) == (4, 3, 1)
+    assert s["within"] == {10: 1, 25: 1, 50: 2} and s["median_err_m"] == 30.0
+    assert (s["within_2sigma"], s["sigma_n"]) == (2, 3) and s["misses"] == {"few_matches": 1}
+    nh = row.summary(no_heading=True)
+    assert (nh["views"], nh["fixes"], nh["s_per_photo"]) == (2, 1, 4.0)
+    line = bench_real.format_table([row]).splitlines()[2]
+    assert "| 4 | 3 | 75% | 25% | 25% | 50% | 1 | 30.0 | 2/3 (67%) | 2.00 | 2, 1, 0, 4.00 | few_matches 1 |" in line
+    bench_real.save_row(tmp_path / "r", tmp_path / "c", row)
+    assert bench_real.load_rows(tmp_path / "r", tmp_path / "c")[0].summary() == s
