@@ -149,8 +149,10 @@ class MapSpec:
 def ensure_map(spec: MapSpec, extractors: list[str]) -> dict[str, Any]:
     """Build the map's tiles (once) and each extractor's caches (once); returns the build info (cached)."""
     from tilegen.build import build_map
+    from tilegen.cli.index import build_map_index
     from wildnav.features import get_extractor
     from wildnav.features.mapjob import compute_map_features
+    from wildnav.features.registry import feature_levels
     from wildnav.mapfolder import MapFolder
 
     folder = MapFolder(spec.folder)
@@ -169,12 +171,14 @@ def ensure_map(spec: MapSpec, extractors: list[str]) -> dict[str, Any]:
     manifest = folder.load()
     info["tiles"] = len(manifest.tiles)
     info["gsd_m"] = manifest.gsd_m
-    for name in extractors:
+    tile_side = max(manifest.tile_width, manifest.tile_height)
+    for name in [level for base in extractors for level in feature_levels(base, tile_side)]:  # + pyramid levels
         if name in info.get("features_s", {}):
             continue
         rep = compute_map_features(folder, manifest, get_extractor(name), progress=sys.stderr.isatty())
         if rep.failed:
             raise RuntimeError(f"{name} caches of {spec.folder.name}: {len(rep.failed)} tiles failed")
+        build_map_index(spec.folder, name, progress=False)  # as `tilegen build --features` does
         info.setdefault("features_s", {})[name] = round(rep.seconds, 1)
         manifest = folder.load()
         log.info("map %s: %s caches of %d tiles in %.0f s", spec.folder.name, name, len(manifest.tiles), rep.seconds)
@@ -349,12 +353,13 @@ class Row:
 
 
 def make_localizer(map_dir: Path, extractor: str, options: Any) -> Any:
-    """The localizer under test: ``options`` is a ``LocalizerConfig``, a dict of its fields, or None."""
-    from wildnav.localize import Localizer, LocalizerConfig
+    """The localizer under test, as ``wildnav run`` makes it (tile index, pyramid levels): ``options`` is a
+    ``LocalizerConfig``, a dict of its fields, or None."""
+    from wildnav.index import indexed_localizer
+    from wildnav.localize import LocalizerConfig
 
-    if isinstance(options, LocalizerConfig):
-        return Localizer(map_dir, extractor, config=options)
-    return Localizer(map_dir, extractor, **dict(options or {}))
+    conf = {"config": options} if isinstance(options, LocalizerConfig) else dict(options or {})
+    return indexed_localizer(map_dir, extractor, **conf)[0]
 
 
 def _sigma(res: Any, loc: Any) -> float | None:
