@@ -326,6 +326,7 @@ class Row:
     map: str
     photos: list[dict[str, Any]] = field(default_factory=list)
     when: str = field(default_factory=lambda: time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+    load: float | None = None  # 1-minute load average when the row was done (the cores are shared)
 
     def _of(self, no_heading: bool | None) -> list[dict[str, Any]]:
         return [p for p in self.photos if no_heading is None or p["no_heading"] == no_heading]
@@ -465,6 +466,7 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
                     row = Row(f"cross:{label}", cond, ext, f"{label} {info['gsd_m']:.2f} m, {info['tiles']} tiles")
                     for p in photos:
                         row.photos.append(localize_photo(loc, p, truth_for(p.name, truth)))
+                    row.load = os.getloadavg()[0]
                     rows.append(row)
                     if on_row:
                         on_row(row)
@@ -480,6 +482,7 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
             for p in vs.photos:
                 row.photos.append(localize_photo(loc, p, truth_for(p.name, vs.truth), no_heading=vs.no_heading[p.name],
                                                  no_meta=cond == "nometa"))
+            row.load = os.getloadavg()[0]
             rows.append(row)
             if on_row:
                 on_row(row)
@@ -514,7 +517,8 @@ def format_table(rows: list[Row]) -> str:
                    f"{pct(s['fixes'], v)} | {pct(s['within'][10], v)} | {pct(s['within'][25], v)} | "
                    f"{pct(s['within'][50], v)} | {s['wrong']} | "
                    f"{metres(s['median_err_m'])} | {_ratio(s['within_2sigma'], s['sigma_n'])} | "
-                   f"{metres(s['s_per_photo'], 2)} | {nh_txt} | {misses} | {r.when} |")
+                   f"{metres(s['s_per_photo'], 2)} | {nh_txt} | {misses} | {r.when}"
+                   f"{'' if r.load is None else f', load {r.load:.1f}'} |")
     cross = [r for r in rows if r.condition == "cross"]
     if cross:
         out += ["", "Cross-acquisition photo, per photo (error = fix to the camera's nadir from truth.csv):", "",
@@ -543,8 +547,8 @@ def note(args: argparse.Namespace, seconds: float, load_start: float) -> str:
         opts = args.options or "default"
         return (f"Rows measured by earlier runs of `.venv/bin/python -m bench real` (options {opts}, "
                 f"{args.views} views per condition, repro {args.repro_views}; {args.threads} CPU threads; each row's "
-                f"date in \"measured\"), tabled with `--table-only` on {when}. The cores are shared (load average "
-                f"8-12 on 2 cores during these runs): s/photo is inflated by the load. {EXPLAIN}")
+                f"date (and load average, on {os.cpu_count()} cores, when recorded) in \"measured\"), tabled with "
+                f"`--table-only` on {when}. The cores are shared: s/photo is inflated by the load. {EXPLAIN}")
     cmd = " ".join([".venv/bin/python -m bench real --", *sys.argv[1:]]) if sys.argv[1:] else \
         ".venv/bin/python -m bench real"
     return (f"`{cmd}` ({args.threads} CPU threads; load average {load_start:.1f} at the start, {load_note()} at the "
@@ -605,6 +609,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--table-only", action="store_true",
                     help="localize nothing: print (and record) the table of the rows saved by earlier runs with the "
                          "same options and view counts")
+    ap.add_argument("--remark", default="", help="a sentence added to the note recorded in bench/RESULTS.md")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     log.setLevel(logging.INFO)
@@ -650,13 +655,13 @@ def main(argv: list[str] | None = None) -> int:
         save_row(rows_dir, cross_dir, row)
         print(format_table([row]).splitlines()[2], flush=True)
         if not args.no_record:
-            record("real", f"{note(args, time.perf_counter() - t0, load0)}\n\n{table()}")
+            record("real", f"{note(args, time.perf_counter() - t0, load0)} {args.remark}\n\n{table()}")
 
     if args.table_only:
         text = format_table(sort_rows(load_rows(rows_dir, cross_dir)))
         print(text)
         if not args.no_record:
-            record("real", f"{note(args, 0.0, load0)}\n\n{text}")
+            record("real", f"{note(args, 0.0, load0)} {args.remark}\n\n{text}")
         return 0
     try:
         run_real(options, areas=areas, conditions=conditions, views=args.views, repro_views=args.repro_views,
@@ -667,7 +672,7 @@ def main(argv: list[str] | None = None) -> int:
     text = table()
     print(text)
     if not args.no_record:
-        record("real", f"{note(args, time.perf_counter() - t0, load0)}\n\n{text}")
+        record("real", f"{note(args, time.perf_counter() - t0, load0)} {args.remark}\n\n{text}")
     print(f"\n(total {time.perf_counter() - t0:.0f} s; per-photo results in {rows_dir.relative_to(ROOT)}/)")
     return 0
 
