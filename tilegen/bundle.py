@@ -164,7 +164,7 @@ def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Ite
     from wildnav.features.registry import feature_levels
 
     # the coarser pyramid levels the map records go with their base: `wildnav run` uses them (wildnav.levels)
-    levels = {lvl for conf in wanted for lvl in feature_levels(conf)[1:] if lvl in manifest.features}
+    levels = {lvl for conf in wanted for lvl in feature_levels(conf, fine=True)[1:] if lvl in manifest.features}
     missing = sorted(lvl for lvl in levels if lvl not in on_disk)
     if missing:
         raise InvalidInputError(f"map {folder.root} records {missing[0]} caches but has none; compute them with "

@@ -552,7 +552,8 @@ def indexed_localizer(
         return loc, note
     out = [loc]
     for name in names[1:]:
-        level_conf = {"unknown_scale_fractions": COARSE_UNKNOWN_SCALE_FRACTIONS, **conf}
+        coarser = not name.endswith("-native")  # the native level keeps the base's fractions, at its finer scale
+        level_conf = {"unknown_scale_fractions": COARSE_UNKNOWN_SCALE_FRACTIONS, **conf} if coarser else dict(conf)
         out.append(_level_localizer(folder, manifest, load_extractor(name, device), device, use_index, level_conf,
                                     photo_extractor=ext)[0])  # fmt: skip
     return LevelledLocalizer(out), f"{note}; pyramid levels {', '.join(names)}"

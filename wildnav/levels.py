@@ -6,8 +6,9 @@ A map built with ``--features aliked`` holds the base configuration and its coar
 only while its rotated canvas fits ``max_work_pixels``: beyond that (a fine map, a wide lens, a high flight)
 the canvas cap shows it coarser than the features, and the match fails. The rule (:meth:`LevelledLocalizer.
 level_for`): the finest level at which the photo's expected canvas needs at most a ``MAX_LEVEL_SHRINK``-fold
-shrink; else the coarsest. A photo whose footprint is unknown (no altitude or focal length) is tried at every
-level from the finest until one gives a fix.
+shrink; else the coarsest. A photo whose footprint is unknown (no altitude or focal length) is tried on the
+base level, then on the others from the finest, until one gives a fix. An opt-in ``<name>-native`` level (the
+tiles' own pixels) serves photos whose footprint is small next to the base level's feature scale.
 """
 
 from __future__ import annotations
@@ -28,21 +29,24 @@ MAX_LEVEL_SHRINK = 2.5
 
 
 class LevelledLocalizer:
-    """Several :class:`~wildnav.localize.Localizer` s over one map, one per cache level (finest first), used
-    as one: ``localize`` picks the level per photo; every other attribute is the finest level's."""
+    """Several :class:`~wildnav.localize.Localizer` s over one map, one per cache level, used as one:
+    ``localize`` picks the level per photo; every other attribute is the first (the base) level's."""
 
     def __init__(self, levels: list[Localizer]) -> None:
         if not levels:
             raise ValueError("a LevelledLocalizer needs at least one level")
-        self.levels = levels
+        self.base = levels[0]
+        self.levels = sorted(levels, key=lambda loc: loc.feature_gsd_m)  # finest first
 
     def __getattr__(self, name: str) -> Any:
-        return getattr(self.levels[0], name)
+        if name in ("base", "levels"):  # not set yet (unpickling, a failed __init__)
+            raise AttributeError(name)
+        return getattr(self.base, name)
 
     def level_for(self, image_shape: tuple[int, ...], meta: PhotoMetadata | None) -> Localizer | None:
         """The level for a photo of ``image_shape`` (rows, cols, ...) with ``meta``; None when its ground
         footprint is unknown (then every level may be needed)."""
-        base = self.levels[0]
+        base = self.base
         h0, w0 = int(image_shape[0]), int(image_shape[1])
         ground_gsd = base.ground_gsd_m(w0, h0, meta)
         if ground_gsd is None:
@@ -65,18 +69,18 @@ class LevelledLocalizer:
         *,
         filename: str | None = None,
     ) -> LocalizationResult:
-        """:meth:`Localizer.localize` at the photo's level (every level from the finest while the footprint is
-        unknown and no fix is found); ``extra["level"]`` names the cache level used."""
+        """:meth:`Localizer.localize` at the photo's level (while the footprint is unknown: the base level, then
+        the others from the finest, until one fixes); ``extra["level"]`` names the cache level used."""
         if isinstance(image_or_path, (str, Path)):
             from wildnav.photos import load_photo
 
-            image, file_meta = load_photo(image_or_path, min_long_side=self.levels[0].decode_long_side)
+            image, file_meta = load_photo(image_or_path, min_long_side=self.base.decode_long_side)
             metadata = metadata or file_meta
             filename = filename or Path(image_or_path).name
         else:
             image = np.asarray(image_or_path)
         level = self.level_for(image.shape, metadata)
-        tried = [level] if level is not None else self.levels
+        tried = [level] if level is not None else sorted(self.levels, key=lambda loc: loc is not self.base)
         best: LocalizationResult | None = None
         for loc in tried:
             result = loc.localize(image, metadata, prior, filename=filename)
@@ -90,7 +94,7 @@ class LevelledLocalizer:
 
 
 def level_names(manifest: Any, base: str) -> list[str]:
-    """The levels of ``base`` whose caches the map's manifest records, finest first (``base`` always first)."""
+    """The levels of ``base`` whose caches the map's manifest records (``base`` first, then the others)."""
     from wildnav.features.registry import feature_levels
 
-    return [name for i, name in enumerate(feature_levels(base)) if i == 0 or name in manifest.features]
+    return [name for i, name in enumerate(feature_levels(base, fine=True)) if i == 0 or name in manifest.features]

@@ -22,7 +22,7 @@ TILE = (1400, 1200)  # production tiles: ALIKED sees them at 800 px, its coarse 
 def fine_world(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Raster]:
     from wildnav.world import generate_world
 
-    path = generate_world(tmp_path_factory.mktemp("levels") / "world.tif", size_px=(2600, 2100), gsd_m=GSD, seed=5,
+    path = generate_world(tmp_path_factory.mktemp("levels") / "world.tif", size_px=(1400, 1200), gsd_m=GSD, seed=5,
                           overviews=False)  # fmt: skip
     return path, Raster.open(path)
 
@@ -51,12 +51,13 @@ def test_build_writes_every_level_only_where_it_is_coarser(levelled_map: Path) -
 
 def test_large_footprint_uses_the_coarse_level_and_is_fixed(levelled_map: Path, fine_world) -> None:
     _, raster = fine_world
-    loc, note = indexed_localizer(levelled_map, "aliked", use_index=False)
+    # a small canvas budget (40k px instead of 160k) puts a 1-tile world's views where a real fine map's are
+    loc, note = indexed_localizer(levelled_map, "aliked", use_index=False, max_work_pixels=40_000)
     assert isinstance(loc, LevelledLocalizer) and "aliked-400" in note
-    # a ~380 m wide footprint on a 0.25 m map, 45 deg from north: a rotated canvas of ~1.2M px of base-level
-    # features, a 2.7x shrink to fit the 160k px budget (MAX_LEVEL_SHRINK 2.5)
-    high = pose_at(raster, 0.5, 0.5, 290.0, 45.0)
-    low = pose_at(raster, 0.5, 0.5, 60.0, 45.0)
+    # a ~200 m wide footprint on a 0.25 m map, 45 deg from north: a rotated canvas of ~320k px of base-level
+    # features, a 2.8x shrink to fit the 40k px budget (MAX_LEVEL_SHRINK 2.5); 1.4x on the coarse level
+    high = pose_at(raster, 0.5, 0.5, 150.0, 45.0)
+    low = pose_at(raster, 0.5, 0.5, 50.0, 45.0)
     assert loc.level_for((CAM.height, CAM.width), meta_for(high)).extractor.name == "aliked-400"
     assert loc.level_for((CAM.height, CAM.width), meta_for(low)).extractor.name == "aliked"
     assert loc.level_for((CAM.height, CAM.width), meta_for(high, altitude=False)) is None  # footprint unknown

@@ -141,29 +141,36 @@ CONFS: dict[str, dict[str, Any]] = {
 # scale-invariant: a photo whose ground footprint is large next to the canvas budget (a fine map, a wide lens,
 # a high flight) is seen much coarser than the base level's features, and matches a coarse level instead.
 # ``tilegen build --features NAME`` writes every level; ``wildnav run`` picks one per photo (wildnav.levels).
+# A finer level, ``<name>-native`` (the tile's own pixels, ``max_side`` 0), is for photos whose footprint is small
+# next to the base level's feature scale (low flights over a fine map): opt-in, as it costs ~3x the base level's
+# build time (``tilegen features --extractor aliked-native``; bench/RESULTS.md "real", condition low).
 LEVEL_SIDES: dict[str, tuple[int, ...]] = {"aliked": (400,), "disk": (400,), "superpoint": (512,)}
 for _base, _sides in LEVEL_SIDES.items():
     for _side in _sides:
         CONFS[f"{_base}-{_side}"] = {**copy.deepcopy(CONFS[_base]), "max_side": _side}
+    CONFS[f"{_base}-native"] = {**copy.deepcopy(CONFS[_base]), "max_side": 0}
 
 
-def feature_levels(name: str, tile_side: int | None = None) -> list[str]:
-    """The configurations a map built with ``--features name`` holds: ``name`` first, then its coarser levels.
+def feature_levels(name: str, tile_side: int | None = None, *, fine: bool = False) -> list[str]:
+    """The configurations a map built with ``--features name`` holds: ``name`` first, then its coarser levels
+    (and, with ``fine``, the opt-in ``<name>-native`` level a map may also hold).
 
-    With ``tile_side`` (the tiles' longer side, px), only the levels that see such a tile coarser than ``name``
-    does (a 320 px tile is seen at 320 px by both ``aliked`` and ``aliked-400``: no new level).
+    With ``tile_side`` (the tiles' longer side, px), only the levels that see such a tile at another scale than
+    ``name`` does (a 320 px tile is seen at 320 px by ``aliked``, ``aliked-400`` and ``aliked-native``).
     """
     levels = [f"{name}-{side}" for side in LEVEL_SIDES.get(name, ())]
+    native = [f"{name}-native"] if fine and name in LEVEL_SIDES else []
     if tile_side is not None and name in CONFS:
         base_side = min(tile_side, CONFS[name]["max_side"] or tile_side)
         levels = [lv for lv in levels if CONFS[lv]["max_side"] < base_side]
-    return [name, *levels]
+        native = native if base_side < tile_side else []
+    return [name, *native, *levels]
 
 
 def level_base(name: str) -> str:
     """The base configuration of a level (``aliked-400`` -> ``aliked``); a base configuration is its own."""
     for base in LEVEL_SIDES:
-        if name in feature_levels(base):
+        if name in feature_levels(base, fine=True):
             return base
     return name
 
