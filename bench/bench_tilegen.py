@@ -15,7 +15,8 @@ Cases (each in its own Python process, so each peak RSS is its own):
 * ``xyz-warm``: the same build again into a new folder, every source tile from the disk cache;
 * ``plan-5km``: planning a 5x5 km map at 0.15 m (tasks and source-tile count), no fetching;
 * ``features-pool`` (``--features-pool``): the README's pre-flight step as a user runs it, ``tilegen build -s R
-  -o M --features aliked`` (default ``--workers``: the CPU count) on a 7700x4800 px raster (35 tiles), against
+  -o M --features aliked`` (default ``--workers``: the CPU count) on a 7700x4800 px synthetic world (``wildnav.world``,
+  0.1 m: 48 tiles), against
   the same command with ``--workers 1``; each a CLI subprocess with a timeout (issue 11: the pool used to hang).
 
 Peak RSS is the builder process's own high-water mark (``VmHWM``; worker processes, if any, via
@@ -181,7 +182,12 @@ def features_pool(timeout_s: float = 1800.0) -> list[tuple[str, str, dict[str, o
 
     from wildnav.mapfolder import MapFolder, sha256_file
 
-    raster = make_raster(7700, 4800)
+    raster = OUT / "world_7700x4800.tif"  # real texture (the sine raster above has no ALIKED keypoints)
+    if not raster.is_file():
+        from wildnav.world import generate_world
+
+        OUT.mkdir(parents=True, exist_ok=True)
+        generate_world(raster, size_px=(7700, 4800), gsd_m=0.1, seed=3, overviews=False)
     rows = []
     maps = {}
     tilegen = [sys.executable, "-m", "tilegen", "-q", "build", "-s", str(raster), "--features", "aliked"]
@@ -198,7 +204,7 @@ def features_pool(timeout_s: float = 1800.0) -> list[tuple[str, str, dict[str, o
         manifest = MapFolder(out).load()
         maps[label] = {t.id: sha256_file(out / t.file) for t in manifest.tiles}
         workers = "default (" + str(os.cpu_count()) + ")" if not extra else "1"
-        rows.append((label, f"7700x4800 px, 0.1 m, --features aliked, --workers {workers}", {
+        rows.append((label, f"7700x4800 px world, 0.1 m, --features aliked, --workers {workers}", {
             "tiles": len(manifest.tiles), "written": len(manifest.tiles), "seconds": time.perf_counter() - t0,
             "cpu_s": (after.children_user + after.children_system) - (before.children_user + before.children_system),
             "rss_mb": 0.0, "children_rss_mb": 0.0, "complete": manifest.complete,
