@@ -604,7 +604,7 @@ class Localizer:
                 inliers=(project(inv, p0[inl]), p1[inl]), attitude_known=attitude_known, focal_rel_sigma=focal_rel,
             )
         elif not attitude_known:
-            hyp.nadir_sigma_px = self._tilt_sigma_px(h_orig, view.original_size, None, altitude_m)
+            hyp.nadir_sigma_px = self._tilt_sigma_px(h_orig, view.original_size, camera, altitude_m)
         hyp.nadir_tile_px = (float(nt[0]), float(nt[1]))
         if np.all(np.isfinite(nt)):
             lon, lat = pixel_to_lonlat(tile.affine, self.manifest.crs, nt[0], nt[1])

@@ -80,7 +80,10 @@ def _polygons_meet_disc(poly: np.ndarray, radius: float) -> np.ndarray:
 
 def map_centre(manifest: MapManifest) -> tuple[float, float]:
     """(lat, lon) of the mean of the map's tile corners: the origin of its local frame."""
-    corners = _corner_array(manifest)
+    return _centre(_corner_array(manifest))
+
+
+def _centre(corners: np.ndarray) -> tuple[float, float]:
     return float(corners[..., 1].mean()), float(corners[..., 0].mean())
 
 
@@ -93,7 +96,7 @@ def tiles_in_disc(manifest: MapManifest, disc: SearchDisc) -> list[str]:
     if not manifest.tiles:
         return []
     corners = _corner_array(manifest)
-    proj = local_transformer(*map_centre(manifest))
+    proj = local_transformer(*_centre(corners))
     x, y = proj.transform(corners[..., 0], corners[..., 1])
     cx, cy = proj.transform(disc.lon, disc.lat)
     poly = np.stack([np.asarray(x) - cx, np.asarray(y) - cy], axis=-1)

@@ -49,7 +49,7 @@ def test_build_writes_every_level_only_where_it_is_coarser(levelled_map: Path) -
     assert feature_levels("sift", 1400) == ["sift"]  # scale-invariant: no pyramid
 
 
-def test_large_footprint_uses_the_coarse_level_and_is_fixed(levelled_map: Path, fine_world) -> None:
+def test_large_footprint_uses_the_coarse_level_and_is_fixed(levelled_map: Path, fine_world, tmp_path: Path) -> None:
     _, raster = fine_world
     # a small canvas budget (40k px instead of 160k) puts a 1-tile world's views where a real fine map's are
     loc, note = indexed_localizer(levelled_map, "aliked", use_index=False, max_work_pixels=40_000)
@@ -66,3 +66,6 @@ def test_large_footprint_uses_the_coarse_level_and_is_fixed(levelled_map: Path, 
     assert r.extra["level"] == "aliked-400"
     lon, lat = truth_lonlat(raster, high)
     assert distance_m(r.longitude, r.latitude, lon, lat) <= 4 * 0.875  # 4 px of the coarse level's features
+    bad = tmp_path / "broken.jpg"
+    bad.write_bytes(b"\xff\xd8 not a jpeg")
+    assert loc.localize(bad).status == "no_fix:unreadable_image"  # never raises for a bad photo
