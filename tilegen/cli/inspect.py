@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -69,28 +71,29 @@ def verify(
 
     if map_dir.is_file() or (map_dir / SUMS_NAME).is_file() or (map_dir / BUNDLE_MANIFEST).is_file():
         info, bproblems = verify_bundle(map_dir, check_caches=not no_caches)
-        if as_json:
-            typer.echo(json.dumps([p.__dict__ for p in bproblems], indent=2))
-        else:
-            for bp in bproblems:
-                typer.echo(f"{bp.kind:<12} {bp.member:<30} {bp.message}")
-        if bproblems:
-            typer.echo(f"error: {map_dir}: {len(bproblems)} problem(s); first: member {bproblems[0].member}", err=True)
-            raise typer.Exit(1)
+        _report(bproblems, as_json, lambda p: f"{p.kind:<12} {p.member:<30} {p.message}",
+                f"error: {map_dir}: {len(bproblems)} problem(s); first: member "
+                f"{bproblems[0].member if bproblems else ''}")  # fmt: skip
         if not as_json and info is not None:
             typer.echo(f"{map_dir}: OK, bundle of {info.tile_count} tiles, {info.members} members verified")
         return
     m, problems = verify_map(map_dir, check_caches=not no_caches)
+    _report(problems, as_json, lambda p: f"{p.kind:<12} {p.tile:<12} {p.message}",
+            f"error: {map_dir}: {len(problems)} problem(s) in {len(m.tiles)} tiles")  # fmt: skip
+    if not as_json:
+        typer.echo(f"{map_dir}: OK, {len(m.tiles)} tiles verified")
+
+
+def _report(problems: list[Any], as_json: bool, line: Callable[[Any], str], error: str) -> None:
+    """Print ``problems`` (one ``line`` each, or JSON); with any, ``error`` on stderr and exit 1."""
     if as_json:
         typer.echo(json.dumps([p.__dict__ for p in problems], indent=2))
     else:
         for p in problems:
-            typer.echo(f"{p.kind:<12} {p.tile:<12} {p.message}")
+            typer.echo(line(p))
     if problems:
-        typer.echo(f"error: {map_dir}: {len(problems)} problem(s) in {len(m.tiles)} tiles", err=True)
+        typer.echo(error, err=True)
         raise typer.Exit(1)
-    if not as_json:
-        typer.echo(f"{map_dir}: OK, {len(m.tiles)} tiles verified")
 
 
 @app.command()
