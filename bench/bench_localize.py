@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported (see wildnav/localize.py)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported (see wildnav/localize/__init__.py)
 
 import numpy as np
 
@@ -108,8 +108,8 @@ def main() -> int:
     from wildnav.features import configure_threads
     from wildnav.geo import distance_m
     from wildnav.localize import Localizer, localize_file
+    from wildnav.localize.ranking import mutual_nn_counts
     from wildnav.metadata import read_photo_metadata
-    from wildnav.ranking import mutual_nn_counts
 
     configure_threads(2)
     world, map_dir = build_map_once()

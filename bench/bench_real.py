@@ -392,7 +392,8 @@ def localize_photo(loc: Any, path: Path, truth: Any, *, no_heading: bool = False
     log.info("%s: %s err %s sigma %s %.2f s", path.name, res.status, metres(res.error_m), metres(sigma), elapsed)
     return {"name": path.name, "status": res.status, "error_m": res.error_m, "guess_error_m": res.guess_error_m,
             "sigma_m": sigma, "time_s": elapsed, "no_heading": no_heading, "inliers": res.inliers,
-            "tile": res.tile, "message": res.message}
+            "tile": res.tile, "message": res.message, "level": res.extra.get("level"),
+            "stage_s": res.extra.get("stage_s"), "verified_tiles": res.extra.get("verified_tiles")}
 
 
 def superpoint_available() -> bool:

@@ -19,8 +19,8 @@ import numpy as np
 
 from wildnav.acceptance import project
 from wildnav.camera import nadir_pixel
-from wildnav.geo import pixel_to_lonlat
 from wildnav.localize import FIX, LocalizationResult, Localizer
+from wildnav.localize.views import camera_for
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
 
@@ -74,14 +74,14 @@ class BaselineLocalizer:
         if h is None:
             res.status = "no_fix:degenerate_homography"
         else:
-            cam = self.loc._camera(metadata, w0, h0)
+            cam = camera_for(metadata, w0, h0)
             nadir = (
                 nadir_pixel(cam, metadata.camera_pitch_deg, metadata.camera_roll_deg)
                 if cam is not None and metadata is not None
                 else (w0 / 2.0, h0 / 2.0)
             )
             pt = project(h @ view.affine, np.array([nadir]))[0]
-            lon, lat = pixel_to_lonlat(tile.affine, self.loc.manifest.crs, pt[0], pt[1])
+            lon, lat = tile.pixel_to_lonlat(pt[0], pt[1])
             res.status, res.inliers = FIX, int(mask.sum()) if mask is not None else 0
             res.longitude, res.latitude = float(lon), float(lat)
             res.guess_longitude, res.guess_latitude = res.longitude, res.latitude

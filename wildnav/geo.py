@@ -126,6 +126,30 @@ def lonlat_to_pixel(
     return map_to_pixel(transform, x, y)
 
 
+@lru_cache(maxsize=32)
+def local_transformer(lat: float, lon: float) -> Transformer:
+    """WGS84 -> azimuthal-equidistant metres centred on ``(lat, lon)`` (distances from the centre are true).
+
+    Cached: making one costs tens of ms, which would land on the latency of a photo."""
+    aeqd = CRS.from_proj4(f"+proj=aeqd +lat_0={lat} +lon_0={lon} +datum=WGS84 +units=m +no_defs")
+    return Transformer.from_crs(WGS84, aeqd, always_xy=True)
+
+
+def quads_meet_disc(quads: np.ndarray, radius: float) -> np.ndarray:
+    """(T,) whether each convex quad (T, 4, 2), in metres centred on a disc, meets that disc of ``radius``."""
+    a = quads
+    b = np.roll(quads, -1, axis=1)
+    ab = b - a
+    # the centre is inside: it lies on the same side of every edge
+    cross = ab[..., 0] * (-a[..., 1]) - ab[..., 1] * (-a[..., 0])
+    inside = (cross >= 0).all(axis=1) | (cross <= 0).all(axis=1)
+    # else: the nearest edge is within the radius
+    t = np.clip(-(a * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    nearest = a + t[..., None] * ab
+    dist = np.sqrt((nearest**2).sum(-1)).min(axis=1)
+    return inside | (dist <= radius)
+
+
 def distance_m(lon1: float, lat1: float, lon2: float, lat2: float) -> float:
     """Geodesic distance in metres on the WGS84 ellipsoid."""
     _, _, dist = GEOD.inv(lon1, lat1, lon2, lat2)

@@ -449,7 +449,7 @@ class IndexRanker:
     """A drop-in ``Localizer.ranker``: ``(photo_features, candidate_ids) -> list[TileScore]``, best first.
 
     Over the whole map (cold start) the FAISS index shortlists ``shortlist`` tiles, which are then re-scored
-    exactly, as the exhaustive ranking does (:func:`wildnav.ranking.tile_scores`). A small candidate set
+    exactly, as the exhaustive ranking does (:func:`wildnav.localize.ranking.tile_scores`). A small candidate set
     (a prior disc, tracking: at most ``exact_below`` tiles) skips the index and is scored exactly.
     """
 
@@ -486,8 +486,9 @@ class IndexRanker:
         return d
 
     def exact(self, photo: Features, tiles: Collection[str]) -> list[Any]:
-        """Scores against ``tiles`` (:func:`wildnav.ranking.tile_scores`, as the exhaustive ranking), best first."""
-        from wildnav.ranking import TileScore, tile_scores
+        """Scores against ``tiles`` (:func:`wildnav.localize.ranking.tile_scores`, as the exhaustive ranking),
+        best first."""
+        from wildnav.localize.ranking import TileScore, tile_scores
 
         tiles = [t for t in tiles if t in self.tile_features]
         if not tiles or len(photo) == 0:

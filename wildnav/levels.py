@@ -8,17 +8,20 @@ the canvas cap shows it coarser than the features, and the match fails. The rule
 level_for`): the finest level at which the photo's expected canvas needs at most a ``MAX_LEVEL_SHRINK``-fold
 shrink; else the coarsest. A photo whose footprint is unknown (no altitude or focal length) is tried on the
 base level, then on the others from the finest, until one gives a fix. An opt-in ``<name>-native`` level (the
-tiles' own pixels) serves photos whose footprint is small next to the base level's feature scale.
+tiles' own pixels) serves photos whose footprint is small next to the base level's feature scale. A photo
+without a heading first has its rotations ranked on the next coarser level (:mod:`wildnav.localize.heading`).
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from wildnav.localize import LocalizationResult, Localizer, Prior, _canvas_scale_cap
+from wildnav.localize import LocalizationResult, Localizer, Prior, canvas_scale_cap
+from wildnav.localize.heading import HEADING_CANDIDATES, rank_rotations, with_heading
 from wildnav.metadata import PhotoMetadata
 
 #: The largest shrink of the working photo below the features' ground scale that a level accepts before the
@@ -54,7 +57,7 @@ class LevelledLocalizer:
         cfg = base.config
         heading = meta.heading_deg if meta is not None else None
         rotation = heading if heading is not None else 45.0  # unknown: the widest canvas of the search
-        cap = min(_canvas_scale_cap(w0, h0, rotation, cfg.max_work_pixels), cfg.max_work_side / max(w0, h0))
+        cap = min(canvas_scale_cap(w0, h0, rotation, cfg.max_work_pixels), cfg.max_work_side / max(w0, h0))
         for level in self.levels:
             wanted = ground_gsd / (level.feature_gsd_m * cfg.gsd_factor)
             if wanted <= cap * MAX_LEVEL_SHRINK:
@@ -84,6 +87,10 @@ class LevelledLocalizer:
         else:
             image = np.asarray(image_or_path)
         level = self.level_for(image.shape, metadata)
+        if level is not None and metadata is not None and metadata.heading_deg is None:
+            found = self._by_heading_presearch(level, image, metadata, prior, filename)
+            if found is not None:
+                return found
         tried = [level] if level is not None else sorted(self.levels, key=lambda loc: loc is not self.base)
         best: LocalizationResult | None = None
         for loc in tried:
@@ -95,6 +102,29 @@ class LevelledLocalizer:
                 break
         assert best is not None
         return best
+
+    def _by_heading_presearch(
+        self, level: Localizer, image: np.ndarray, metadata: PhotoMetadata, prior: Prior | None, filename: str | None
+    ) -> LocalizationResult | None:
+        """A photo without a heading: its rotations ranked on the next coarser level
+        (:func:`wildnav.localize.heading.rank_rotations`), then localized on ``level`` with the best ones as its
+        heading; the fix, or None (then the full rotation search runs)."""
+        i = self.levels.index(level)
+        if i + 1 >= len(self.levels) or level.rotation_invariant:
+            return None
+        t0 = time.perf_counter()
+        ranked = rank_rotations(self.levels[i + 1], image, metadata, prior)
+        for rotation, score in ranked[:HEADING_CANDIDATES]:
+            if score <= 0:
+                break
+            result = level.localize(image, with_heading(metadata, rotation), prior, filename=filename)
+            if result.is_fix:
+                result.extra["level"] = level.extractor.name
+                coarse = self.levels[i + 1].extractor.name
+                result.extra["heading_search"] = f"pre-search on {coarse}: {rotation:.0f} deg"
+                result.time_s = time.perf_counter() - t0
+                return result
+        return None
 
 
 def level_names(manifest: Any, base: str) -> list[str]:

@@ -29,7 +29,7 @@ from pyproj import CRS
 
 from wildnav.atomic import write_json_atomic, write_text_atomic
 from wildnav.errors import MapFormatError
-from wildnav.geo import LngLatBbox, pixel_to_lonlat
+from wildnav.geo import LngLatBbox, local_transformer, lonlat_to_pixel, pixel_to_lonlat, quads_meet_disc
 
 MAP_FORMAT = "wildnav-map"
 MAP_FORMAT_VERSION = 1
@@ -64,7 +64,10 @@ def settings_hash(settings: dict[str, Any]) -> str:
 
 @dataclass
 class TileRecord:
-    """One output tile: where its pixels lie on Earth and how to check its file."""
+    """One output tile: where its pixels lie on Earth and how to check its file.
+
+    A tile answers its own geography (:meth:`pixel_to_lonlat`, :meth:`lonlat_to_pixel`, :meth:`contains`,
+    :meth:`meets_disc`) in its map's CRS, which the manifest gives it (``crs``; not stored per tile)."""
 
     id: str
     file: str  # relative to the map folder
@@ -77,6 +80,7 @@ class TileRecord:
     valid_fraction: float
     sha256: str
     keypoints: dict[str, int] = field(default_factory=dict)  # extractor conf -> keypoint count
+    crs: str = field(default="", repr=False, compare=False)  # the map's CRS (set by MapManifest)
 
     @property
     def affine(self) -> Affine:
@@ -90,6 +94,34 @@ class TileRecord:
         ys = [t.f, t.f + t.e * self.height]
         return min(xs), min(ys), max(xs), max(ys)
 
+    def _crs(self) -> str:
+        if not self.crs:
+            raise MapFormatError(f"tile {self.id} has no CRS (a TileRecord outside a MapManifest)")
+        return self.crs
+
+    def pixel_to_lonlat(self, px: np.ndarray | float, py: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """Tile pixel ``(x, y)`` (corner-origin, full tile pixels) to WGS84 ``(lon, lat)``."""
+        return pixel_to_lonlat(self.affine, self._crs(), px, py)
+
+    def lonlat_to_pixel(self, lon: np.ndarray | float, lat: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """WGS84 ``(lon, lat)`` to tile pixel ``(x, y)``."""
+        return lonlat_to_pixel(self.affine, self._crs(), lon, lat)
+
+    def contains(self, lon: float, lat: float) -> bool:
+        """Whether the ground point ``(lon, lat)`` lies on this tile's footprint."""
+        px, py = self.lonlat_to_pixel(lon, lat)
+        return bool(0.0 <= float(px) <= self.width and 0.0 <= float(py) <= self.height)
+
+    def corner_lonlats(self) -> np.ndarray:
+        """(4, 2) the footprint's corners as (lon, lat), TL, TR, BR, BL (from ``corners``)."""
+        return np.array([self.corners[n][::-1] for n in CORNER_NAMES], float)
+
+    def meets_disc(self, lat: float, lon: float, radius_m: float) -> bool:
+        """Whether the footprint meets the ground disc of ``radius_m`` around ``(lat, lon)``."""
+        proj = local_transformer(lat, lon)
+        x, y = proj.transform(*self.corner_lonlats().T)
+        return bool(quads_meet_disc(np.stack([x, y], axis=-1)[None], radius_m)[0])
+
     @staticmethod
     def corners_for(transform: Affine, crs: CRS | str, width: int, height: int) -> dict[str, tuple[float, float]]:
         """The four pixel-extent corners of a ``width`` x ``height`` image as (lat, lon), via pyproj."""
@@ -100,6 +132,7 @@ class TileRecord:
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
+        del d["crs"]
         d["transform"] = list(self.transform)
         d["corners"] = {k: list(v) for k, v in self.corners.items()}
         return d
@@ -149,9 +182,36 @@ class MapManifest:
     format: str = MAP_FORMAT
     format_version: int = MAP_FORMAT_VERSION
 
+    def __post_init__(self) -> None:
+        for t in self.tiles:  # every tile of a map answers in the map's CRS
+            t.crs = self.crs
+
     @property
     def pyproj_crs(self) -> CRS:
         return CRS.from_user_input(self.crs)
+
+    def corner_array(self) -> np.ndarray:
+        """(T, 4, 2) every tile's footprint corners as (lon, lat), TL, TR, BR, BL, in manifest order."""
+        return np.array([t.corner_lonlats() for t in self.tiles], float).reshape(-1, 4, 2)
+
+    def centre(self) -> tuple[float, float]:
+        """(lat, lon) of the mean of the tile corners: the origin of the map's local frame."""
+        c = self.corner_array()
+        return float(c[..., 1].mean()), float(c[..., 0].mean())
+
+    def tiles_meeting_disc(self, lat: float, lon: float, radius_m: float) -> list[str]:
+        """Ids of the tiles whose footprint meets the ground disc of ``radius_m`` around ``(lat, lon)``.
+
+        Computed in the azimuthal-equidistant frame of the map's centre (one cached transformer per map): over a
+        map of 50 km, distances there are true to ~1e-5 of their length."""
+        if not self.tiles:
+            return []
+        corners = self.corner_array()
+        proj = local_transformer(float(corners[..., 1].mean()), float(corners[..., 0].mean()))
+        x, y = proj.transform(corners[..., 0], corners[..., 1])
+        cx, cy = proj.transform(lon, lat)
+        hit = quads_meet_disc(np.stack([np.asarray(x) - cx, np.asarray(y) - cy], axis=-1), radius_m)
+        return [t.id for t, h in zip(self.tiles, hit, strict=True) if h]
 
     def tile(self, tid: str) -> TileRecord:
         for t in self.tiles:

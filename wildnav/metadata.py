@@ -148,7 +148,7 @@ class PhotoMetadata:
 
         Absent angles are not recorded, and neither is the nominal nadir pair (pitch exactly -90, roll exactly
         0) that gimbals in a locked-nadir mode and many tools write whatever the true attitude: a measured
-        attitude almost never rounds to both (``LocalizerConfig.assumed_tilt_deg`` covers such photos).
+        attitude almost never rounds to both (``PositionConfig.assumed_tilt_deg`` covers such photos).
         """
         if self.gimbal_pitch_deg is not None:
             return not (self.gimbal_pitch_deg == -90.0 and (self.gimbal_roll_deg or 0.0) == 0.0)

@@ -1,9 +1,9 @@
 """Prior-driven search: which tiles to rank, given a prior disc or the last fixes of a flight.
 
 A :class:`SearchDisc` is a centre (lat, lon) and a radius in metres. Only tiles whose footprint polygon
-(its four corners from ``map.json``, projected with pyproj into an azimuthal-equidistant frame centred on
-the disc) intersects the disc are ranked. Along a flight, :class:`SearchPlanner` centres the disc on the
-last fix and grows its radius with the time since that fix times a maximum speed; after ``max_misses``
+(its four corners from ``map.json``) meets the disc are ranked: the map answers that
+(:meth:`wildnav.mapfolder.MapManifest.tiles_meeting_disc`). Along a flight, :class:`SearchPlanner` centres the
+disc on the last fix and grows its radius with the time since that fix times a maximum speed; after ``max_misses``
 photos in a row without a fix it falls back to a cold start (the whole map) until the next fix.
 """
 
@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from functools import lru_cache
-
-import numpy as np
-from pyproj import CRS, Transformer
 
 from wildnav.errors import InvalidInputError
-from wildnav.geo import WGS84
-from wildnav.mapfolder import CORNER_NAMES, MapManifest
+from wildnav.geo import local_transformer
+from wildnav.mapfolder import MapManifest
+
+__all__ = ["SearchDisc", "SearchPlanner", "local_transformer", "map_centre", "parse_prior", "tiles_in_disc"]
 
 log = logging.getLogger(__name__)
 
@@ -49,59 +47,14 @@ def parse_prior(text: str) -> SearchDisc:
     return SearchDisc(lat, lon, radius)
 
 
-@lru_cache(maxsize=32)
-def local_transformer(lat: float, lon: float) -> Transformer:
-    """WGS84 -> azimuthal-equidistant metres centred on ``(lat, lon)`` (distances from the centre are true).
-
-    Cached: making one costs tens of ms, which would land on the latency of a photo."""
-    aeqd = CRS.from_proj4(f"+proj=aeqd +lat_0={lat} +lon_0={lon} +datum=WGS84 +units=m +no_defs")
-    return Transformer.from_crs(WGS84, aeqd, always_xy=True)
-
-
-def _corner_array(manifest: MapManifest) -> np.ndarray:
-    """(T, 4, 2) tile corners as (lon, lat) in TL, TR, BR, BL order."""
-    return np.array([[t.corners[n][::-1] for n in CORNER_NAMES] for t in manifest.tiles], float).reshape(-1, 4, 2)
-
-
-def _polygons_meet_disc(poly: np.ndarray, radius: float) -> np.ndarray:
-    """(T,) whether each convex quad (T, 4, 2) in disc-centred metres meets the disc at the origin."""
-    a = poly
-    b = np.roll(poly, -1, axis=1)
-    ab = b - a
-    # Centre inside: the origin is on the same side of every edge.
-    cross = ab[..., 0] * (-a[..., 1]) - ab[..., 1] * (-a[..., 0])
-    inside = (cross >= 0).all(axis=1) | (cross <= 0).all(axis=1)
-    # Else: the nearest edge is within the radius.
-    t = np.clip(-(a * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-    nearest = a + t[..., None] * ab
-    dist = np.sqrt((nearest**2).sum(-1)).min(axis=1)
-    return inside | (dist <= radius)
-
-
 def map_centre(manifest: MapManifest) -> tuple[float, float]:
     """(lat, lon) of the mean of the map's tile corners: the origin of its local frame."""
-    return _centre(_corner_array(manifest))
-
-
-def _centre(corners: np.ndarray) -> tuple[float, float]:
-    return float(corners[..., 1].mean()), float(corners[..., 0].mean())
+    return manifest.centre()
 
 
 def tiles_in_disc(manifest: MapManifest, disc: SearchDisc) -> list[str]:
-    """Ids of the tiles whose footprint intersects ``disc`` (manifest order).
-
-    Computed in the azimuthal-equidistant frame of the map's centre (one cached transformer per map): over a
-    map of 50 km, distances between any two points there are true to ~1e-5 of their length.
-    """
-    if not manifest.tiles:
-        return []
-    corners = _corner_array(manifest)
-    proj = local_transformer(*_centre(corners))
-    x, y = proj.transform(corners[..., 0], corners[..., 1])
-    cx, cy = proj.transform(disc.lon, disc.lat)
-    poly = np.stack([np.asarray(x) - cx, np.asarray(y) - cy], axis=-1)
-    hit = _polygons_meet_disc(poly, disc.radius_m)
-    return [t.id for t, h in zip(manifest.tiles, hit, strict=True) if h]
+    """Ids of the tiles whose footprint intersects ``disc`` (manifest order): :meth:`MapManifest.tiles_meeting_disc`."""
+    return manifest.tiles_meeting_disc(disc.lat, disc.lon, disc.radius_m)
 
 
 @dataclass

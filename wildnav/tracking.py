@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 from pyproj import Transformer
 
-from wildnav.prior import SearchDisc, SearchPlanner, local_transformer
+from wildnav.geo import local_transformer
+from wildnav.prior import SearchDisc, SearchPlanner
 
 log = logging.getLogger(__name__)
 

@@ -69,3 +69,17 @@ def test_large_footprint_uses_the_coarse_level_and_is_fixed(levelled_map: Path, 
     bad = tmp_path / "broken.jpg"
     bad.write_bytes(b"\xff\xd8 not a jpeg")
     assert loc.localize(bad).status == "no_fix:unreadable_image"  # never raises for a bad photo
+
+
+def test_photo_without_heading_is_fixed_by_the_coarse_level_heading_presearch(levelled_map: Path, fine_world) -> None:
+    _, raster = fine_world
+    loc, _ = indexed_localizer(levelled_map, "aliked", use_index=False)
+    pose = pose_at(raster, 0.45, 0.55, 60.0, 130.0)  # 130 deg: 5 deg off the nearest rotation of the search
+    meta = meta_for(pose, heading=False)
+    assert loc.level_for((CAM.height, CAM.width), meta).extractor.name == "aliked"
+    r = loc.localize(render_view(raster, CAM, pose), meta)
+    assert r.is_fix, r
+    assert r.extra["heading_search"].startswith("pre-search on aliked-400: 135")
+    assert abs((r.heading_deg - 130.0 + 180.0) % 360.0 - 180.0) < 3.0  # the heading comes from the homography
+    lon, lat = truth_lonlat(raster, pose)
+    assert distance_m(r.longitude, r.latitude, lon, lat) <= 4 * GSD

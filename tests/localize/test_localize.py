@@ -226,7 +226,7 @@ def test_unrecorded_tilt_is_recovered_from_the_homography(aliked_localizer: Loca
     assert distance_m(r.longitude, r.latitude, lon, lat) <= 2 * GSD
     # the recorded-attitude fallback is what the pose replaces: ~ altitude x tan(tilt) off
     monkeypatch.setattr(
-        aliked_localizer, "config", dataclasses.replace(aliked_localizer.config, pose_from_homography=False)
+        aliked_localizer, "config", aliked_localizer.config.updated(pose_from_homography=False)
     )
     r0 = aliked_localizer.localize(img, meta_for(recorded))
     assert distance_m(r0.longitude, r0.latitude, lon, lat) > 5.0

@@ -14,10 +14,10 @@ from wildnav.accuracy import result_sigma_m
 from wildnav.camera import CameraModel, CameraPose
 from wildnav.features.base import Features
 from wildnav.geo import GEOD, distance_m
-from wildnav.localize import Localizer, Prior, _canvas_scale_cap, localize_file, make_view
+from wildnav.localize import Localizer, Prior, canvas_scale_cap, localize_file, make_view
+from wildnav.localize.ranking import coarse_windows
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
-from wildnav.ranking import coarse_windows
 from wildnav.tracking import FlightTracker, Track, prior_disc
 
 CAM = CameraModel.from_diagonal_fov(640, 480, 80.0)
@@ -53,11 +53,11 @@ def test_rotated_view_keeps_pixel_centres_where_its_affine_says(rotation):
 def test_canvas_cap_bounds_the_rotated_canvas(rotation):
     img = np.zeros((768, 1024, 3), np.uint8)
     cap = 160_000
-    s = _canvas_scale_cap(1024, 768, rotation, cap)
+    s = canvas_scale_cap(1024, 768, rotation, cap)
     v = make_view(img, rotation, s)
     assert v.image.shape[0] * v.image.shape[1] <= cap * 1.02
     assert v.image.shape[0] * v.image.shape[1] >= cap * 0.95  # the cap is used, not undershot
-    assert _canvas_scale_cap(1024, 768, rotation, 0) == math.inf
+    assert canvas_scale_cap(1024, 768, rotation, 0) == math.inf
 
 
 def test_coarse_windows_keep_only_photo_keypoints_that_land_on_the_tile():
@@ -177,7 +177,6 @@ def test_prior_disc_carries_the_track_prediction():
 
 
 def test_fast_verification_agrees_with_the_full_matcher(aliked_localizer: Localizer, raster: Raster):
-    from dataclasses import replace
 
     e, n = raster.xy(0.4, 0.45)
     pose = CameraPose(e, n, 105.0, 130.0, -87.0, 2.0)
@@ -186,7 +185,7 @@ def test_fast_verification_agrees_with_the_full_matcher(aliked_localizer: Locali
     base = aliked_localizer.config
     try:
         fast = aliked_localizer.localize(img, _meta(pose))
-        aliked_localizer.config = replace(base, fast_min_inliers=10**6)  # the fast path can never pass
+        aliked_localizer.config = base.updated(fast_min_inliers=10**6)  # the fast path can never pass
         full = aliked_localizer.localize(img, _meta(pose))
     finally:
         aliked_localizer.config = base
@@ -210,7 +209,6 @@ RECORDED_CASES = [
 
 @pytest.mark.parametrize("case", RECORDED_CASES, ids=["noisy-pose", "tilted", "tilted-sharp"])
 def test_recorded_attitude_is_kept_when_the_pose_only_adds_noise(aliked_localizer: Localizer, raster: Raster, case):
-    from dataclasses import replace
 
     fx, fy, alt, heading, pitch, roll, blur, noise, contrast = case
     e, n = raster.xy(fx, fy)
@@ -220,7 +218,7 @@ def test_recorded_attitude_is_kept_when_the_pose_only_adds_noise(aliked_localize
     base = aliked_localizer.config
     try:
         default = aliked_localizer.localize(img, _meta(pose))
-        aliked_localizer.config = replace(base, pose_from_homography=False)
+        aliked_localizer.config = base.updated(pose_from_homography=False)
         recorded = aliked_localizer.localize(img, _meta(pose))
     finally:
         aliked_localizer.config = base

@@ -16,9 +16,10 @@ from wildnav.confidence import (
     conservative_intercept,
     fit_logistic,
 )
+from wildnav.errors import InvalidInputError
 from wildnav.features.base import Features
 from wildnav.localize import LocalizationResult, LocalizerConfig
-from wildnav.ranking import FALLBACK_WEIGHT, DescriptorIndex, mutual_nn_counts, rank_tiles, tile_scores
+from wildnav.localize.ranking import FALLBACK_WEIGHT, DescriptorIndex, mutual_nn_counts, rank_tiles, tile_scores
 from wildnav.results import RESULT_COLUMNS, Truth, geojson, results_csv_text, score, summarize
 
 
@@ -153,3 +154,24 @@ def test_geojson_keeps_best_guesses():
     kinds = [f["properties"]["kind"] for f in gj["features"]]
     assert kinds.count("fix") == 1 and kinds.count("guess") == 1 and "footprint" in kinds
     assert "truth_track" in kinds
+
+
+def test_localizer_config_groups_take_flat_names():
+    from dataclasses import fields
+
+    from wildnav.localize.config import GROUPS
+
+    names = [f.name for cls in GROUPS.values() for f in fields(cls)]
+    assert len(names) == len(set(names))  # a flat name belongs to one group only
+    cfg = LocalizerConfig.from_kwargs(top_k=5, max_work_pixels=0, assumed_tilt_deg=8.0, min_inliers=30,
+                                      early_stop=False, warm_up=False)
+    assert (cfg.ranking.top_k, cfg.views.max_work_pixels, cfg.position.assumed_tilt_deg) == (5, 0, 8.0)
+    assert (cfg.acceptance.min_inliers, cfg.decision.early_stop, cfg.warm_up) == (30, False, False)
+    assert cfg.top_k == 5 and cfg.min_inliers == 30  # flat reads
+    changed = cfg.updated(ransac_px=2.5)
+    assert changed.verification.ransac_px == 2.5 and cfg.verification.ransac_px == 4.0  # a copy
+    assert LocalizerConfig.from_kwargs(**changed.flat()) == changed
+    with pytest.raises(AttributeError):
+        _ = cfg.no_such_option
+    with pytest.raises(InvalidInputError, match="unknown localizer option"):
+        cfg.updated(topk=5)

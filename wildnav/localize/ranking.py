@@ -1,25 +1,44 @@
-"""Cheap candidate-tile ranking from cached descriptors (no tile is ever re-processed).
+"""Ranking: cheap candidate-tile scores from cached descriptors (no tile is ever re-processed).
 
 :func:`rank_tiles` scores every candidate tile by the number of mutual nearest neighbours between the
 photo's descriptors and the tile's strongest cached descriptors, in one batched matrix product (chunked
 over tiles to bound memory). It takes the candidate tile ids explicitly, so a prior region or a global
 index can narrow or replace the candidate set without touching the localization loop.
+:class:`ExhaustiveRanker` is the stage the localizer calls by default; the tile index
+(:class:`wildnav.index.IndexRanker`) is the other ranker, for large maps.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from wildnav.features.base import Features
+from wildnav.localize.config import RankingConfig
 
 #: Lowe ratio of the fallback ranking (:func:`tile_scores`), and the weight of its counts (below any count that
 #: passes the similarity floors). See bench/RESULTS.md "real".
 FALLBACK_RATIO = 0.9
 FALLBACK_WEIGHT = 0.01
+
+# Ranking similarity floor per extractor model (``rank_min_similarity=None``). Measured on the 40-tile bench
+# map (bench/RESULTS.md "localize"): with ALIKED at 0.5 unrelated tiles score ~70 % of the true tile (chance
+# mutual neighbours) and the true tile came 3rd; at 0.7 the true tile is first on every photo and unrelated
+# tiles score ~0-15 %, which is what lets the early stop skip LightGlue on them. On real imagery a photo whose
+# descriptors all fall below it is still ranked: the weak term and the Lowe-ratio fallback (tile_scores).
+RANK_MIN_SIMILARITY = {"aliked": 0.7}
+DEFAULT_RANK_MIN_SIMILARITY = 0.5
+
+
+def min_similarity_for(extractor: Any, config: RankingConfig) -> float:
+    """The ranking floor: ``config.rank_min_similarity``, else the extractor model's (RANK_MIN_SIMILARITY)."""
+    if config.rank_min_similarity is not None:
+        return config.rank_min_similarity
+    model = str(getattr(extractor, "conf", {}).get("model", getattr(extractor, "name", "")))
+    return RANK_MIN_SIMILARITY.get(model, DEFAULT_RANK_MIN_SIMILARITY)
 
 
 @dataclass(frozen=True)
@@ -240,3 +259,33 @@ def coarse_windows(
     if tile_keep.sum() < min_inliers or photo_keep.sum() < min_inliers:
         return None
     return CoarseWindow(photo_keep, tile_keep, order[mutual], nn_p[mutual])
+
+
+class ExhaustiveRanker:
+    """Ranks every candidate tile against the dense stack of the tiles' strongest cached descriptors."""
+
+    def __init__(
+        self, tile_features: Mapping[str, Features], tile_ids: Sequence[str], config: RankingConfig,
+        min_similarity: float,
+    ) -> None:  # fmt: skip
+        self.tile_features = tile_features
+        self.tile_ids = list(tile_ids)
+        self.config = config
+        self.min_similarity = min_similarity
+        self._index: DescriptorIndex | None = None
+
+    @property
+    def index(self) -> DescriptorIndex:
+        """The dense descriptor stack (built on first use: the features may be lazy)."""
+        if self._index is None:
+            feats = {tid: self.tile_features[tid] for tid in self.tile_ids}
+            self._index = DescriptorIndex(feats, max_keypoints=self.config.rank_tile_keypoints)
+        return self._index
+
+    def __call__(self, photo: Features, candidates: Sequence[str]) -> list[TileScore]:
+        cfg = self.config
+        return rank_tiles(
+            photo, candidates, self.index, max_photo_keypoints=cfg.rank_photo_keypoints,
+            min_similarity=self.min_similarity, low_similarity=cfg.rank_low_similarity,
+            low_weight=cfg.rank_low_weight, fallback_ratio=cfg.rank_fallback_ratio,
+        )  # fmt: skip

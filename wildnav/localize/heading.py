@@ -1,0 +1,45 @@
+"""Heading search for a photo without a heading, on a coarser pyramid level first.
+
+Without a heading the localizer extracts one view per ``rotation_step_deg`` (8 at 45 deg) and verifies the
+best (view, tile) pairs of all of them: extraction alone costs 8x a photo with a heading. ALIKED and DISK are
+not rotation-invariant, but they are scale-consistent across the pyramid: the photo seen on the next coarser
+level at that level's ground scale is a quarter of the pixels, and its ranking scores still tell the right
+rotation from the wrong ones. :func:`rank_rotations` scores every rotation there; the photo is then localized
+on its own level with the best ``HEADING_CANDIDATES`` rotations as if it had that heading, and only when none
+of them gives a fix does the full rotation search run (so recall cannot drop; a miss costs the pre-search more).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from wildnav.localize.result import Prior
+from wildnav.metadata import PhotoMetadata
+
+#: Rotations of the pre-search tried as headings before the full search (best ranked first). See bench "real".
+HEADING_CANDIDATES = 2
+
+
+def rank_rotations(coarse: Any, image: np.ndarray, meta: PhotoMetadata | None, prior: Prior | None = None,
+                   ) -> list[tuple[float, float]]:  # fmt: skip
+    """``(rotation_deg, best tile score)`` of every rotation of the search, seen on the ``coarse`` level's
+    localizer, best first (rotations without usable keypoints are left out)."""
+    candidates = coarse.candidate_tiles(prior)
+    if not candidates:
+        return []
+    out = []
+    for view in coarse.plan_views(image, meta):
+        feats = coarse.extract_view(view)
+        if len(feats) < 4:
+            continue
+        scores = coarse.ranker(feats, candidates)
+        out.append((float(view.rotation_deg), max((s.score for s in scores), default=0.0)))
+    return sorted(out, key=lambda rs: -rs[1])
+
+
+def with_heading(meta: PhotoMetadata, heading_deg: float) -> PhotoMetadata:
+    """``meta`` with ``heading_deg`` as its heading (what :attr:`PhotoMetadata.heading_deg` then returns)."""
+    return replace(meta, override_heading_deg=(heading_deg - meta.heading_offset_deg) % 360.0)

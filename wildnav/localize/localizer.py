@@ -1,0 +1,317 @@
+"""The localizer: one photo in, a fix or an honest no_fix out, through the stages of this package.
+
+Per photo (:meth:`Localizer.localize`): views (:mod:`~wildnav.localize.views`), features of each view extracted
+once with the map's extractor, candidate tiles (the map answers which meet the prior disc) ranked from the
+cached descriptors (:mod:`~wildnav.localize.ranking`), the best few verified
+(:mod:`~wildnav.localize.verification`, :mod:`~wildnav.localize.position`), and the decision
+(:mod:`~wildnav.localize.decision`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from wildnav.camera import CameraModel, nadir_pixel
+from wildnav.errors import ImageReadError, InvalidInputError, MapFormatError
+from wildnav.features.base import Features
+from wildnav.localize.config import LocalizerConfig
+from wildnav.localize.decision import Skipped, decide, skippable
+from wildnav.localize.position import PositionEstimator
+from wildnav.localize.ranking import DescriptorIndex, ExhaustiveRanker, TileScore, min_similarity_for
+from wildnav.localize.result import LocalizationResult, Prior
+from wildnav.localize.verification import Hypothesis, Verifier
+from wildnav.localize.views import View, ViewPlanner, camera_for, extract_view, feature_gsd_m
+from wildnav.localize.views import ground_gsd_m as photo_ground_gsd_m
+from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, open_map
+from wildnav.metadata import PhotoMetadata
+from wildnav.photos import load_photo
+
+log = logging.getLogger(__name__)
+
+
+def load_extractor(name: str, device: str = "cpu") -> Any:
+    """The shared extractor from :mod:`wildnav.features` (loaded once per process)."""
+    from wildnav.features import get_extractor
+
+    return get_extractor(name, device=device)
+
+
+def load_tile_features(folder: MapFolder, manifest: MapManifest, extractor: Any) -> dict[str, Features]:
+    """All tiles' cached features (validated); a missing cache set is one clear error naming the fix."""
+    from wildnav.features.cache import load_map_features, recompute_hint
+
+    if not folder.is_dir(folder.features_dir(extractor.name)):
+        raise MapFormatError(
+            f"map {folder.root} has no feature caches for extractor {extractor.name!r}; compute them with "
+            f"{recompute_hint(folder, extractor.name, overwrite=False)}"
+        )
+    return load_map_features(folder, manifest, extractor)
+
+
+class Localizer:
+    """Localize photos against one map folder with one extractor (loaded once)."""
+
+    def __init__(
+        self,
+        map_dir: str | Path,
+        extractor: str | Any = "aliked",
+        device: str = "cpu",
+        *,
+        tile_features: dict[str, Features] | None = None,
+        photo_extractor: Any = None,
+        **conf: Any,
+    ) -> None:
+        """``conf``: flat options of :class:`LocalizerConfig` (or ``config=`` one). ``photo_extractor`` (default:
+        ``extractor``) describes the photos: the base configuration of a pyramid level (``wildnav.levels``),
+        whose smaller ``max_side`` must not shrink the pre-scaled working photo."""
+        self.folder = open_map(map_dir)
+        self.manifest = self.folder.load()
+        if not self.manifest.tiles:
+            raise MapFormatError(f"map {map_dir} has no tiles")
+        config: LocalizerConfig = conf.pop("config", None) or LocalizerConfig.from_kwargs(**conf)
+        self.extractor = load_extractor(extractor, device) if isinstance(extractor, str) else extractor
+        self.matcher = self.extractor.matcher()
+        self.photo_extractor = photo_extractor or self.extractor
+        t0 = time.perf_counter()
+        given = tile_features is not None
+        self.tile_features = tile_features if given else load_tile_features(self.folder, self.manifest, self.extractor)
+        self.tiles: dict[str, TileRecord] = {t.id: t for t in self.manifest.tiles if t.id in self.tile_features}
+        conf_of = getattr(self.extractor, "conf", {})
+        self.rotation_invariant = bool(conf_of.get("rotation_invariant", False)) or str(
+            self.extractor.name
+        ).startswith("sift")
+        self.matcher_type = str(conf_of.get("matcher", {}).get("type", "lightglue"))
+        self.config = config  # builds the stages
+        #: ranks candidate tiles for a photo's features (replaced by the tile index on large maps)
+        self.ranker: Callable[[Features, Sequence[str]], list[TileScore]] = self.exhaustive
+        if not given:  # features given by the caller (possibly lazy): build the dense index on first use
+            _ = self.exhaustive.index
+        self.load_time_s = time.perf_counter() - t0
+        if config.warm_up:
+            self.warm_up()
+        log.info("map %s: %d tiles, caches loaded in %.2f s", map_dir, len(self.tiles), self.load_time_s)
+
+    @property
+    def config(self) -> LocalizerConfig:
+        """The options; setting them rebuilds the stages (the exhaustive ranker's index only when its options
+        change)."""
+        return self._config
+
+    @config.setter
+    def config(self, config: LocalizerConfig) -> None:
+        self._config = config
+        self.rank_min_similarity = min_similarity_for(self.extractor, config.ranking)
+        old = getattr(self, "exhaustive", None)
+        self.exhaustive = ExhaustiveRanker(
+            self.tile_features, list(self.tiles), config.ranking, self.rank_min_similarity
+        )
+        if old is not None and old.config.rank_tile_keypoints == config.ranking.rank_tile_keypoints:
+            self.exhaustive._index = old._index
+        if getattr(self, "ranker", None) is old and old is not None:
+            self.ranker = self.exhaustive
+        self.views = ViewPlanner(
+            config.views, feature_gsd_m(self.manifest, self.extractor), self.manifest.gsd_m,
+            max(self.manifest.tile_width, self.manifest.tile_height), self.rotation_invariant,
+        )  # fmt: skip
+        self.verifier = Verifier(
+            self.tile_features, self.matcher, config.verification, config.acceptance,
+            PositionEstimator(config.position, self.manifest.gsd_m),
+            rank_photo_keypoints=config.ranking.rank_photo_keypoints,
+        )  # fmt: skip
+
+    def warm_up(self) -> None:
+        """Run the extractor and the matcher once on a small textured image: the first calls of a torch model
+        allocate and pick kernels (seconds), which must not land on the first photo of a flight."""
+        rng = np.random.default_rng(0)
+        img = cv2.GaussianBlur(rng.integers(0, 256, (256, 256, 3), dtype=np.uint8), (3, 3), 0)
+        try:
+            f = self.photo_extractor.extract(img)
+            if len(f) >= 4:
+                self.matcher.match(f, f)
+        except Exception as exc:  # warm-up is an optimisation only; a real problem shows on the first photo
+            log.debug("warm-up failed: %s", exc)
+
+    # -- the stages, as the localizer runs them ---------------------------------------------------------------
+    @property
+    def index(self) -> DescriptorIndex:
+        """The dense descriptor stack of the exhaustive ranker (built once)."""
+        return self.exhaustive.index
+
+    @property
+    def feature_gsd_m(self) -> float:
+        """Ground size of one pixel of the image the tile features were detected in (metres)."""
+        return self.views.feature_gsd_m
+
+    @property
+    def decode_long_side(self) -> int:
+        """The smallest long side a photo may be decoded at (:attr:`ViewPlanner.decode_long_side`)."""
+        return self.views.decode_long_side
+
+    def candidate_tiles(self, prior: Prior | None = None) -> list[str]:
+        """All tile ids, or those whose footprint meets the prior disc (the map answers)."""
+        if prior is None:
+            return list(self.tiles)
+        return [t for t in self.manifest.tiles_meeting_disc(prior.latitude, prior.longitude, prior.radius_m)
+                if t in self.tiles]  # fmt: skip
+
+    def plan_views(self, image: np.ndarray, meta: PhotoMetadata | None) -> list[View]:
+        """The rotated, scaled versions of ``image`` to extract features from."""
+        return self.views.plan(image, meta)
+
+    def ground_gsd_m(self, w0: int, h0: int, meta: PhotoMetadata | None) -> float | None:
+        """Mean ground metres per pixel of a ``w0`` x ``h0`` photo, or None (:func:`views.ground_gsd_m`)."""
+        return photo_ground_gsd_m(meta, w0, h0)
+
+    def extract_view(self, view: View) -> Features:
+        """Features of a view; keypoints near the rotated photo's border are dropped."""
+        return extract_view(self.photo_extractor, view, self.config.views.border_px)
+
+    def verify(
+        self,
+        view: View,
+        tile: TileRecord,
+        rank_score: float,
+        nadir_orig: tuple[float, float],
+        *,
+        camera: CameraModel | None = None,
+        altitude_m: float | None = None,
+        attitude_known: bool = True,
+    ) -> Hypothesis:
+        """One (view, tile) hypothesis (:meth:`Verifier.verify`)."""
+        return self.verifier.verify(
+            view, tile, rank_score, nadir_orig, camera=camera, altitude_m=altitude_m, attitude_known=attitude_known
+        )
+
+    # -- one photo -------------------------------------------------------------------------------------------
+    def localize(
+        self,
+        image_or_path: np.ndarray | str | Path,
+        metadata: PhotoMetadata | None = None,
+        prior: Prior | None = None,
+        *,
+        filename: str | None = None,
+    ) -> LocalizationResult:
+        """Localize one photo (an RGB array or a file). Never raises for a bad photo: returns a ``no_fix``."""
+        t0 = time.perf_counter()
+        name = filename or (Path(image_or_path).name if isinstance(image_or_path, (str, Path)) else "photo")
+        try:
+            if isinstance(image_or_path, (str, Path)):
+                image, file_meta = load_photo(image_or_path, min_long_side=self.decode_long_side)
+                metadata = metadata or file_meta
+            else:
+                image = np.asarray(image_or_path)
+                if image.ndim == 2:
+                    image = np.repeat(image[..., None], 3, axis=2)
+                if image.ndim != 3 or image.shape[2] < 3 or image.dtype != np.uint8:
+                    raise ImageReadError(f"expected an HxWx3 uint8 RGB image, got {image.shape} {image.dtype}")
+                image = np.ascontiguousarray(image[..., :3])
+        except ImageReadError as exc:
+            return LocalizationResult(
+                name, "no_fix:unreadable_image", message=str(exc), time_s=time.perf_counter() - t0
+            )
+        result = self._localize_image(image, metadata, prior, name)
+        if metadata is not None and metadata.width and image.shape[1] != metadata.width:  # decoded at reduced size
+            _to_photo_pixels(result, metadata.width / image.shape[1])
+        result.time_s = time.perf_counter() - t0
+        return result
+
+    def _localize_image(
+        self, image: np.ndarray, meta: PhotoMetadata | None, prior: Prior | None, name: str
+    ) -> LocalizationResult:
+        cfg = self.config
+        candidates = self.candidate_tiles(prior)
+        if not candidates:
+            return LocalizationResult(name, "no_fix:outside_map", message="the prior region does not meet the map")
+        h0, w0 = image.shape[:2]
+        cam = camera_for(meta, w0, h0)
+        if cam is not None and meta is not None:
+            try:
+                nadir = nadir_pixel(cam, meta.camera_pitch_deg, meta.camera_roll_deg)
+            except InvalidInputError as exc:
+                return LocalizationResult(name, "no_fix:nadir_not_in_view", message=str(exc))
+        else:
+            nadir = (w0 / 2.0, h0 / 2.0)
+        attitude_known = meta is not None and meta.attitude_recorded
+        stages = {"views": 0.0, "extract": 0.0, "rank": 0.0, "verify": 0.0}  # wall s per stage
+        t = time.perf_counter()
+        views = self.plan_views(image, meta)
+        stages["views"] = time.perf_counter() - t
+        ranked: list[tuple[View, TileScore]] = []
+        for view in views:
+            t = time.perf_counter()
+            feats = self.extract_view(view)
+            stages["extract"] += time.perf_counter() - t
+            if len(feats) < 4:
+                continue
+            t = time.perf_counter()
+            ranked.extend((view, s) for s in self.ranker(feats, candidates))
+            stages["rank"] += time.perf_counter() - t
+        if not ranked:
+            return LocalizationResult(name, "no_fix:few_features", message="no usable keypoints in the photo")
+        ranked.sort(key=lambda vs: -vs[1].score)
+        budget = cfg.ranking.top_k if len(views) == 1 else cfg.ranking.top_k + 1
+        picked = [vs for vs in ranked if vs[1].score > 0][:budget]
+        if not picked:
+            return LocalizationResult(name, "no_fix:few_matches", message="no tile shares descriptors with the photo")
+        hyps: list[Hypothesis] = []
+        skipped: list[Skipped] = []
+        t = time.perf_counter()
+        for i, (v, s) in enumerate(picked):
+            hyps.append(
+                self.verify(
+                    v, self.tiles[s.tile], s.score, nadir, camera=cam, altitude_m=meta.altitude_m if meta else None,
+                    attitude_known=attitude_known,
+                )
+            )
+            if not cfg.decision.early_stop:
+                continue
+            rest = skippable(hyps, [score for _, score in picked[i + 1 :]], self.tiles, cfg.decision, prior)
+            if rest is not None:
+                skipped = rest
+                break
+        stages["verify"] = time.perf_counter() - t
+        result = decide(name, hyps, cfg.decision, cfg.acceptance, self.matcher_type, skipped)
+        result.extra["verified_tiles"] = len(hyps)
+        result.extra["full_matcher_tiles"] = sum(h.method == "full" for h in hyps)
+        result.extra["stage_s"] = stages
+        return result
+
+
+def _to_photo_pixels(result: LocalizationResult, factor: float) -> None:
+    """Express a result's photo-side points in full-size photo pixels (the photo was decoded ``1/factor``)."""
+    if result.detail is not None:
+        result.detail.photo_points = result.detail.photo_points * factor
+
+
+def localize_file(
+    localizer: Localizer,
+    path: str | Path,
+    *,
+    heading_offset_deg: float = 0.0,
+    prior: Prior | None = None,
+    fill_metadata: Callable[[PhotoMetadata], PhotoMetadata] | None = None,
+) -> LocalizationResult:
+    """One photo file: read it and its metadata, apply the heading offset, localize. Never raises for the photo.
+
+    ``fill_metadata`` may complete the photo's metadata before localization (e.g. from autopilot telemetry)."""
+    t0 = time.perf_counter()
+    try:
+        image, meta = load_photo(path, min_long_side=localizer.decode_long_side)
+    except ImageReadError as exc:
+        return LocalizationResult(Path(path).name, "no_fix:unreadable_image", message=str(exc))
+    if fill_metadata is not None:
+        meta = fill_metadata(meta)
+    if heading_offset_deg:
+        meta = meta.with_heading_offset(heading_offset_deg)
+    result = localizer.localize(image, meta, prior, filename=Path(path).name)
+    result.time_s = time.perf_counter() - t0
+    # recorded for scoring only (the estimate never reads the photo's GPS)
+    result.extra["exif_latitude"], result.extra["exif_longitude"] = meta.latitude, meta.longitude
+    return result

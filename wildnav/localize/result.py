@@ -1,0 +1,88 @@
+"""What goes in and out of the localizer: the search prior and the per-photo result."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from wildnav.errors import InvalidInputError
+
+FIX = "fix"
+
+
+@dataclass(frozen=True)
+class Prior:
+    """A search region: only tiles whose footprint meets this disc are ranked."""
+
+    latitude: float
+    longitude: float
+    radius_m: float
+    # the track's predicted position (lat, lon) and its 1-sigma (m), when a flight track gives one: a fix that
+    # lands inside its gate needs no competing tile verified (DecisionConfig.early_stop_track_sigmas)
+    predicted: tuple[float, float, float] | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> Prior:
+        """``"LAT,LON,RADIUS_M"``."""
+        parts = [p for p in text.replace(",", " ").split() if p]
+        try:
+            lat, lon, radius = (float(p) for p in parts)
+        except ValueError:
+            raise InvalidInputError(f"prior must be LAT,LON,RADIUS_M (3 numbers), got {text!r}") from None
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180) or not radius > 0:
+            raise InvalidInputError(f"prior out of range (lat in [-90,90], lon in [-180,180], radius > 0): {text!r}")
+        return cls(lat, lon, radius)
+
+
+@dataclass
+class MatchDetail:
+    """What a hypothesis looked like, for plots: inliers and the photo footprint in tile pixels."""
+
+    tile: str
+    photo_points: np.ndarray  # (M, 2) inlier points in ORIGINAL photo pixels
+    tile_points: np.ndarray  # (M, 2) inlier points in tile pixels
+    footprint_tile_px: np.ndarray  # (4, 2) photo corners TL, TR, BR, BL projected into the tile
+    nadir_tile_px: tuple[float, float]
+    rotation_deg: float
+    work_px_tile_px: float = float("nan")  # tile pixels per working-photo pixel (the homography's mean scale)
+    nadir_sigma_px: float = 0.0  # 1-sigma of the homography pose's nadir when it placed the fix (tile px)
+
+
+@dataclass
+class LocalizationResult:
+    """The answer for one photo. ``latitude``/``longitude`` are set only for a fix; the best guess always."""
+
+    filename: str
+    status: str
+    latitude: float | None = None
+    longitude: float | None = None
+    heading_deg: float | None = None
+    confidence: float = 0.0
+    inliers: int = 0
+    tile: str | None = None
+    time_s: float = 0.0
+    guess_latitude: float | None = None
+    guess_longitude: float | None = None
+    matches: int = 0
+    inlier_ratio: float = 0.0
+    second_ratio: float = 0.0
+    scale_error: float = float("nan")
+    rank_score: float = 0.0
+    message: str = ""
+    true_latitude: float | None = None
+    true_longitude: float | None = None
+    error_m: float | None = None  # fix to truth (set when truth is known and there is a fix)
+    guess_error_m: float | None = None  # best guess to truth, also for a no_fix
+    footprint_lonlat: list[tuple[float, float]] | None = None
+    detail: MatchDetail | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def is_fix(self) -> bool:
+        return self.status == FIX
+
+    @property
+    def reason(self) -> str | None:
+        return None if self.is_fix else self.status.split(":", 1)[-1]
