@@ -349,6 +349,8 @@ class Row:
             "sigma_n": len(with_sigma),
             "within_2sigma": sum(p["error_m"] <= 2 * p["sigma_m"] for p in with_sigma),
             "s_per_photo": statistics.median([p["time_s"] for p in ps]) if ps else None,
+            "cpu_per_photo": statistics.median([p["cpu_s"] for p in ps]) if ps and all("cpu_s" in p for p in ps)
+            else None,
             "misses": Counter(p["status"].removeprefix("no_fix:") for p in ps if p["status"] != "fix"),
         }
 
@@ -378,7 +380,7 @@ def localize_photo(loc: Any, path: Path, truth: Any, *, no_heading: bool = False
     from wildnav.photos import load_photo
     from wildnav.results import score
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     image, meta = load_photo(path, min_long_side=loc.decode_long_side)
     if no_heading:
         meta = replace(meta, gimbal_yaw_deg=None, flight_yaw_deg=None, sensefly_heading_deg=None)
@@ -386,12 +388,12 @@ def localize_photo(loc: Any, path: Path, truth: Any, *, no_heading: bool = False
         meta = replace(meta, relative_altitude_m=None, absolute_altitude_m=None, gps_altitude_m=None,
                        sensefly_height_m=None, focal_length_mm=None, focal_35mm=None, focal_plane_px_per_mm=None)
     res = loc.localize(image, meta, filename=path.name)
-    elapsed = time.perf_counter() - t0
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
     score(res, truth)
     sigma = _sigma(res, loc) if res.is_fix else None
     log.info("%s: %s err %s sigma %s %.2f s", path.name, res.status, metres(res.error_m), metres(sigma), elapsed)
     return {"name": path.name, "status": res.status, "error_m": res.error_m, "guess_error_m": res.guess_error_m,
-            "sigma_m": sigma, "time_s": elapsed, "no_heading": no_heading, "inliers": res.inliers,
+            "sigma_m": sigma, "time_s": elapsed, "cpu_s": cpu, "no_heading": no_heading, "inliers": res.inliers,
             "tile": res.tile, "message": res.message, "level": res.extra.get("level"),
             "stage_s": res.extra.get("stage_s"), "verified_tiles": res.extra.get("verified_tiles")}
 
@@ -508,6 +510,13 @@ def _ratio(n: int, d: int) -> str:
     return f"{n}/{d} ({pct(n, d)})" if d else "-"
 
 
+def _secs(summary: dict[str, Any]) -> str:
+    """Median wall s/photo, and CPU s/photo (all threads) in brackets where recorded: the CPU time barely
+    moves with the load of a shared machine, the wall time does."""
+    wall, cpu = summary["s_per_photo"], summary.get("cpu_per_photo")
+    return metres(wall, 2) + ("" if cpu is None else f" (cpu {cpu:.2f})")
+
+
 def format_table(rows: list[Row]) -> str:
     out = ["| area | condition | extractor | map | views | fixes | fix rate | <=10 m | <=25 m | <=50 m "
            "| wrong (>50 m) | median err m | within 2 sigma | s/photo | no heading: views, fixes, <=25 m, s/photo "
@@ -516,14 +525,13 @@ def format_table(rows: list[Row]) -> str:
     for r in rows:
         s, nh = r.summary(), r.summary(no_heading=True)
         v = s["views"]
-        nh_txt = (f"{nh['views']}, {nh['fixes']}, {nh['within'][25]}, {nh['s_per_photo']:.2f}" if nh["views"]
-                  else "-")
+        nh_txt = (f"{nh['views']}, {nh['fixes']}, {nh['within'][25]}, {_secs(nh)}" if nh["views"] else "-")
         misses = ", ".join(f"{k} {n}" for k, n in s["misses"].most_common()) or "-"
         out.append(f"| {r.area} | {r.condition} | {r.extractor} | {r.map} | {v} | {s['fixes']} | "
                    f"{pct(s['fixes'], v)} | {pct(s['within'][10], v)} | {pct(s['within'][25], v)} | "
                    f"{pct(s['within'][50], v)} | {s['wrong']} | "
                    f"{metres(s['median_err_m'])} | {_ratio(s['within_2sigma'], s['sigma_n'])} | "
-                   f"{metres(s['s_per_photo'], 2)} | {nh_txt} | {misses} | {r.when}"
+                   f"{_secs(s)} | {nh_txt} | {misses} | {r.when}"
                    f"{'' if r.load is None else f', load {r.load:.1f}'} |")
     cross = [r for r in rows if r.condition == "cross"]
     if cross:
@@ -542,8 +550,10 @@ EXPLAIN = (
     'See the docstring of bench/bench_real.py for how the maps, views and conditions are made. Fix rate '
     'and the <=N m shares are of all views; wrong = fixes more than 50 m off; within 2 sigma = share of '
     'fixes whose error is at most twice the reported 1-sigma; s/photo = median wall time per photo '
-    '(decode included). 30 % of the views carry no heading (broken out). Misses: no_fix reasons. Seasonal'
-    ' change and sun-cast shadows are not simulated yet (wildnav.simulate has cloud shadows only).'
+    '(decode included), and in brackets the median CPU time of the process (all threads; it barely moves '
+    'with the load of a shared machine, the wall time does). 30 % of the views carry no heading (broken '
+    'out). Misses: no_fix reasons. Seasonal change and sun-cast shadows are not simulated yet '
+    '(wildnav.simulate has cloud shadows only).'
 )
 
 

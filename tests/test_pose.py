@@ -60,3 +60,16 @@ def test_a_camera_below_the_plane_is_rejected():
     flip = np.diag([1.0, -1.0, 1.0])  # a mirror image: no proper rotation explains it
     h = np.linalg.inv(homography_ground_to_image(CAM, pose)) @ flip
     assert pose_from_homography(h, CAM) is None
+
+
+@pytest.mark.parametrize(("pitch", "roll", "tilt"), [(-90.0, 0.0, 0.0), (-85.0, 0.0, 5.0), (-65.0, 0.0, 25.0),
+                                                     (-90.0, 10.0, 10.0)])
+def test_perspective_tilt_reads_the_tilt_off_the_homography(pitch: float, roll: float, tilt: float) -> None:
+    from wildnav.camera import CameraModel, CameraPose, homography_ground_to_image
+    from wildnav.pose import perspective_tilt_deg
+
+    cam = CameraModel.from_diagonal_fov(1024, 768, 82.9)
+    h = np.linalg.inv(homography_ground_to_image(cam, CameraPose(10.0, 20.0, 120.0, 37.0, pitch, roll)))
+    assert perspective_tilt_deg(h, 1024, 768, cam.fx) == pytest.approx(tilt, abs=0.05)
+    if tilt:  # a focal length 30 % off still tells an oblique camera from a straight-down one
+        assert tilt < perspective_tilt_deg(h, 1024, 768, 1.3 * cam.fx) < 1.35 * tilt

@@ -97,3 +97,25 @@ def focal_from_homography(
     if residual > max_residual or not 0.2 * max(width, height) <= f <= 5.0 * max(width, height):
         return None
     return f
+
+
+def perspective_tilt_deg(h_image_to_plane: np.ndarray, width: int, height: int, focal_px: float) -> float | None:
+    """Tilt from nadir (degrees) that the perspective part of ``h_image_to_plane`` shows for a camera of focal
+    length ``focal_px`` (square pixels, principal point at the image centre); None when degenerate.
+
+    Where the pose cannot be resolved (no focal length and no self-calibration, or an implausible pose), this
+    still tells a straight-down camera from an oblique one: the image -> plane map of a nadir camera is affine.
+    """
+    h = np.asarray(h_image_to_plane, float)
+    if h.shape != (3, 3) or not np.all(np.isfinite(h)) or abs(np.linalg.det(h)) < 1e-300 or not focal_px > 0:
+        return None
+    shift = np.array([[1.0, 0.0, -width / 2.0], [0.0, 1.0, -height / 2.0], [0.0, 0.0, 1.0]])
+    a = shift @ np.linalg.inv(h)  # plane -> centred pixels, ~ K [r1 r2 t] up to scale
+    k_inv = np.diag([1.0 / focal_px, 1.0 / focal_px, 1.0])
+    m = k_inv @ a  # ~ [r1 r2 t] up to scale
+    r1, r2 = m[:, 0], m[:, 1]
+    n = np.cross(r1, r2)  # the plane's normal in the camera frame (not normalised)
+    norm = float(np.linalg.norm(n))
+    if not norm > 0:
+        return None
+    return math.degrees(math.acos(min(1.0, abs(float(n[2])) / norm)))

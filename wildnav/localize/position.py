@@ -21,7 +21,7 @@ from wildnav.camera import CameraModel
 from wildnav.geo import map_to_pixel
 from wildnav.localize.config import PositionConfig
 from wildnav.mapfolder import TileRecord
-from wildnav.pose import focal_from_homography, pose_from_homography
+from wildnav.pose import focal_from_homography, perspective_tilt_deg, pose_from_homography
 
 
 class PositionEstimator:
@@ -186,17 +186,21 @@ class PositionEstimator:
         self, h_orig_to_tile: np.ndarray, size: tuple[int, int], camera: CameraModel | None, height_m: float | None
     ) -> float:
         """1-sigma (tile px) of the nadir of a camera assumed straight down whose attitude is not recorded:
-        height x tan(``assumed_tilt_deg``). The height is the recorded one, else the focal length x the ground
-        size of a photo pixel, else the photo's ground width over 2 tan(``assumed_hfov_deg`` / 2)."""
+        height x tan(``assumed_tilt_deg``), widened by the tilt the homography's perspective shows
+        (:func:`wildnav.pose.perspective_tilt_deg`, with the camera's focal length or one from
+        ``assumed_hfov_deg``): an oblique photo whose pose could not be resolved is not reported as if it
+        were straight down. The height is the recorded one, else the focal length x the ground size of a photo
+        pixel, else the photo's ground width over 2 tan(``assumed_hfov_deg`` / 2)."""
         w, h = size
         centre = np.array([[w / 2.0, h / 2.0], [w / 2.0 + 1.0, h / 2.0], [w / 2.0, h / 2.0 + 1.0]])
         q = project(h_orig_to_tile, centre)
         a, b = q[1] - q[0], q[2] - q[0]
         px_m = math.sqrt(abs(float(a[0] * b[1] - a[1] * b[0]))) * self.gsd_m  # m per photo px
+        assumed_f = w / (2.0 * math.tan(math.radians(self.config.assumed_hfov_deg) / 2.0))
+        focal = camera.fx if camera is not None else assumed_f
         if not height_m or not math.isfinite(height_m):
-            if camera is not None:
-                height_m = camera.fx * px_m
-            else:
-                height_m = w * px_m / (2.0 * math.tan(math.radians(self.config.assumed_hfov_deg) / 2.0))
-        sigma_m = height_m * math.tan(math.radians(self.config.assumed_tilt_deg))
+            height_m = focal * px_m
+        seen = perspective_tilt_deg(h_orig_to_tile, w, h, focal) or 0.0
+        tan_tilt = math.hypot(math.tan(math.radians(self.config.assumed_tilt_deg)), math.tan(math.radians(seen)))
+        sigma_m = height_m * tan_tilt
         return sigma_m / self.gsd_m if math.isfinite(sigma_m) else 0.0
