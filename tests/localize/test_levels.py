@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 from localize_synth import Raster, render_view, truth_lonlat
-from test_localize import CAM, meta_for, pose_at
+from test_localize import CAM, angle_diff, grid_convergence, meta_for, pose_at
 
 from wildnav.features.registry import feature_levels
 from wildnav.geo import distance_m
@@ -80,6 +80,6 @@ def test_photo_without_heading_is_fixed_by_the_coarse_level_heading_presearch(le
     r = loc.localize(render_view(raster, CAM, pose), meta)
     assert r.is_fix, r
     assert r.extra["heading_search"].startswith("pre-search on aliked-400: 135")
-    assert abs((r.heading_deg - 130.0 + 180.0) % 360.0 - 180.0) < 3.0  # the heading comes from the homography
+    assert angle_diff(r.heading_deg, 130.0 + grid_convergence(raster, pose)) < 2.0  # from the homography
     lon, lat = truth_lonlat(raster, pose)
     assert distance_m(r.longitude, r.latitude, lon, lat) <= 4 * GSD

@@ -18,7 +18,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from wildnav.camera import CameraModel, nadir_pixel
+from wildnav.camera import nadir_pixel
 from wildnav.errors import ImageReadError, InvalidInputError, MapFormatError
 from wildnav.features.base import Features
 from wildnav.localize.config import LocalizerConfig
@@ -173,22 +173,6 @@ class Localizer:
         """Features of a view; keypoints near the rotated photo's border are dropped."""
         return extract_view(self.photo_extractor, view, self.config.views.border_px)
 
-    def verify(
-        self,
-        view: View,
-        tile: TileRecord,
-        rank_score: float,
-        nadir_orig: tuple[float, float],
-        *,
-        camera: CameraModel | None = None,
-        altitude_m: float | None = None,
-        attitude_known: bool = True,
-    ) -> Hypothesis:
-        """One (view, tile) hypothesis (:meth:`Verifier.verify`)."""
-        return self.verifier.verify(
-            view, tile, rank_score, nadir_orig, camera=camera, altitude_m=altitude_m, attitude_known=attitude_known
-        )
-
     # -- one photo -------------------------------------------------------------------------------------------
     def localize(
         self,
@@ -265,7 +249,7 @@ class Localizer:
         t = time.perf_counter()
         for i, (v, s) in enumerate(picked):
             hyps.append(
-                self.verify(
+                self.verifier.verify(
                     v, self.tiles[s.tile], s.score, nadir, camera=cam, altitude_m=meta.altitude_m if meta else None,
                     attitude_known=attitude_known,
                 )
