@@ -139,6 +139,8 @@ class MapSpec:
     source: Path
     gsd: float | None = None
     box_m: float | None = None
+    altitude: tuple[float, float] | None = None  # the flights it is for (None: tilegen build's default)
+    camera: str | None = None
 
     @property
     def folder(self) -> Path:
@@ -146,13 +148,21 @@ class MapSpec:
         return OUT / "maps" / self.area / f"{self.label}-{_key(params)}"
 
 
+def spec_levels(spec: MapSpec, manifest: Any, base: str) -> list[str]:
+    """The cache levels of ``base`` that ``tilegen build --features base`` writes for this map (wildnav.levels)."""
+    from wildnav.levels import DEFAULT_ALTITUDE_M, DEFAULT_CAMERA, levels_for_flights
+
+    return levels_for_flights(base, manifest.gsd_m, (manifest.tile_width, manifest.tile_height),
+                              spec.altitude or DEFAULT_ALTITUDE_M, spec.camera or DEFAULT_CAMERA)
+
+
 def ensure_map(spec: MapSpec, extractors: list[str]) -> dict[str, Any]:
-    """Build the map's tiles (once) and each extractor's caches (once); returns the build info (cached)."""
+    """Build the map's tiles (once) and each extractor's caches at the levels ``tilegen build`` writes for it
+    (once); returns the build info (cached), with ``levels``: the levels of each extractor."""
     from tilegen.build import build_map
     from tilegen.cli.index import build_map_index
     from wildnav.features import get_extractor
     from wildnav.features.mapjob import compute_map_features
-    from wildnav.features.registry import feature_levels
     from wildnav.mapfolder import MapFolder
 
     folder = MapFolder(spec.folder)
@@ -171,8 +181,8 @@ def ensure_map(spec: MapSpec, extractors: list[str]) -> dict[str, Any]:
     manifest = folder.load()
     info["tiles"] = len(manifest.tiles)
     info["gsd_m"] = manifest.gsd_m
-    tile_side = max(manifest.tile_width, manifest.tile_height)
-    for name in [level for base in extractors for level in feature_levels(base, tile_side)]:  # + pyramid levels
+    info["levels"] = {base: spec_levels(spec, manifest, base) for base in extractors}
+    for name in [level for base in extractors for level in info["levels"][base]]:
         if name in info.get("features_s", {}):
             continue
         rep = compute_map_features(folder, manifest, get_extractor(name), progress=sys.stderr.isatty())
@@ -180,6 +190,7 @@ def ensure_map(spec: MapSpec, extractors: list[str]) -> dict[str, Any]:
             raise RuntimeError(f"{name} caches of {spec.folder.name}: {len(rep.failed)} tiles failed")
         build_map_index(spec.folder, name, progress=False)  # as `tilegen build --features` does
         info.setdefault("features_s", {})[name] = round(rep.seconds, 1)
+        info.setdefault("features_load", {})[name] = round(os.getloadavg()[0], 1)
         manifest = folder.load()
         log.info("map %s: %s caches of %d tiles in %.0f s", spec.folder.name, name, len(manifest.tiles), rep.seconds)
     from wildnav.atomic import write_json_atomic
@@ -331,6 +342,7 @@ class Row:
     photos: list[dict[str, Any]] = field(default_factory=list)
     when: str = field(default_factory=lambda: time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
     load: float | None = None  # 1-minute load average when the row was done (the cores are shared)
+    levels: dict[str, dict[str, Any]] = field(default_factory=dict)  # level -> build s/tile, MB/tile, load
 
     def _of(self, no_heading: bool | None) -> list[dict[str, Any]]:
         return [p for p in self.photos if no_heading is None or p["no_heading"] == no_heading]
@@ -353,14 +365,15 @@ class Row:
         }
 
 
-def make_localizer(map_dir: Path, extractor: str, options: Any) -> Any:
+def make_localizer(map_dir: Path, extractor: str, options: Any, levels: list[str] | None = None) -> Any:
     """The localizer under test, as ``wildnav run`` makes it (tile index, pyramid levels): ``options`` is a
-    ``LocalizerConfig``, a dict of its fields, or None."""
+    ``LocalizerConfig``, a dict of its fields, or None; ``levels``: only these of the levels the map holds
+    (those ``tilegen build`` would write; a cached map may hold more from earlier runs)."""
     from wildnav.index import indexed_localizer
     from wildnav.localize import LocalizerConfig
 
     conf = {"config": options} if isinstance(options, LocalizerConfig) else dict(options or {})
-    return indexed_localizer(map_dir, extractor, **conf)[0]
+    return indexed_localizer(map_dir, extractor, levels=levels if levels is not None else True, **conf)[0]
 
 
 def _sigma(res: Any, loc: Any) -> float | None:
@@ -392,7 +405,7 @@ def localize_photo(loc: Any, path: Path, truth: Any, *, no_heading: bool = False
     log.info("%s: %s err %s sigma %s %.2f s", path.name, res.status, metres(res.error_m), metres(sigma), elapsed)
     return {"name": path.name, "status": res.status, "error_m": res.error_m, "guess_error_m": res.guess_error_m,
             "sigma_m": sigma, "time_s": elapsed, "no_heading": no_heading, "inliers": res.inliers,
-            "tile": res.tile, "message": res.message}
+            "tile": res.tile, "message": res.message, "level": res.extra.get("level")}
 
 
 def superpoint_available() -> bool:
@@ -428,8 +441,8 @@ def _map_for(area: str, cond: str, source: Path) -> MapSpec:
         return MapSpec(area, f"gsd{LOW_GSD}", source, LOW_GSD, LOW_BOX_M)
     if cond == "degraded":
         return MapSpec(area, f"degraded{DEGRADED_GSD}", degraded_raster(source), DEGRADED_GSD)
-    if cond == "repro":
-        return MapSpec(area, f"gsd{REPRO_GSD}", source, REPRO_GSD)
+    if cond == "repro":  # a map for the issue's 220 m flights
+        return MapSpec(area, f"gsd{REPRO_GSD}", source, REPRO_GSD, altitude=(220.0, 220.0), camera=CAMERA)
     raise ValueError(cond)
 
 
@@ -451,11 +464,11 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
     rows: list[Row] = []
     locs: dict[tuple[str, str], Any] = {}
 
-    def localizer(map_dir: Path, ext: str) -> Any:
+    def localizer(map_dir: Path, ext: str, info: dict[str, Any]) -> Any:
         key = (str(map_dir), ext)
         if key not in locs:
             locs.clear()  # one map's caches in memory at a time
-            locs[key] = make_localizer(map_dir, ext, options)
+            locs[key] = make_localizer(map_dir, ext, options, info.get("levels", {}).get(ext))
         return locs[key]
 
     for area, cond, exts in _plan(areas, conditions, extractors):
@@ -467,8 +480,9 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
                 spec = MapSpec("cross-acquisition", label, cross / tif)
                 info = ensure_map(spec, exts)
                 for ext in exts:
-                    loc = localizer(spec.folder, ext)
-                    row = Row(f"cross:{label}", cond, ext, f"{label} {info['gsd_m']:.2f} m, {info['tiles']} tiles")
+                    loc = localizer(spec.folder, ext, info)
+                    row = Row(f"cross:{label}", cond, ext, f"{label} {info['gsd_m']:.2f} m, {info['tiles']} tiles",
+                              levels=level_costs(spec, info, ext))
                     for p in photos:
                         row.photos.append(localize_photo(loc, p, truth_for(p.name, truth)))
                     row.load = os.getloadavg()[0]
@@ -482,8 +496,9 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
         kind = {"low": "low", "repro": "repro"}.get(cond, "main")
         vs = ensure_views(area, source, kind, repro_views if cond == "repro" else views)
         for ext in exts:
-            loc = localizer(spec.folder, ext)
-            row = Row(area, cond, ext, f"{info['gsd_m']:.2f} m, {info['tiles']} tiles")
+            loc = localizer(spec.folder, ext, info)
+            row = Row(area, cond, ext, f"{info['gsd_m']:.2f} m, {info['tiles']} tiles",
+                      levels=level_costs(spec, info, ext))
             for p in vs.photos:
                 row.photos.append(localize_photo(loc, p, truth_for(p.name, vs.truth), no_heading=vs.no_heading[p.name],
                                                  no_meta=cond == "nometa"))
@@ -492,6 +507,19 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
             if on_row:
                 on_row(row)
     return rows
+
+
+def level_costs(spec: MapSpec, info: dict[str, Any], ext: str) -> dict[str, dict[str, Any]]:
+    """Per level of ``ext`` on the map: build seconds per tile (and the load average then), cache MB per tile."""
+    out = {}
+    tiles = max(1, int(info.get("tiles", 0)))
+    for name in info.get("levels", {}).get(ext, [ext]):
+        folder = spec.folder / "features" / name
+        size = sum(p.stat().st_size for p in folder.glob("*") if p.is_file()) if folder.is_dir() else 0
+        secs = info.get("features_s", {}).get(name)
+        out[name] = {"s_per_tile": None if secs is None else round(secs / tiles, 2), "mb_per_tile": round(
+            size / tiles / 1e6, 2), "load": info.get("features_load", {}).get(name)}
+    return out
 
 
 def default_extractors() -> list[str]:
@@ -524,6 +552,24 @@ def format_table(rows: list[Row]) -> str:
                    f"{metres(s['median_err_m'])} | {_ratio(s['within_2sigma'], s['sigma_n'])} | "
                    f"{metres(s['s_per_photo'], 2)} | {nh_txt} | {misses} | {r.when}"
                    f"{'' if r.load is None else f', load {r.load:.1f}'} |")
+    costs = [r for r in rows if r.levels]
+    if costs:
+        out += ["", "Cache levels of each map (those `tilegen build --features` writes for it: wildnav.levels; build "
+                "s/tile measured when the level was added, load average then) and the levels the photos used:", "",
+                "| area | condition | map | level | build s/tile | cache MB/tile | photos matched on it |",
+                "|---" * 7 + "|"]
+        seen = set()
+        for r in costs:
+            used = Counter(p.get("level") for p in r.photos)
+            for name, c in r.levels.items():
+                key = (r.area, r.condition, name)
+                if key in seen:
+                    continue
+                seen.add(key)
+                secs = "-" if c["s_per_tile"] is None else f"{c['s_per_tile']:.1f}" + (
+                    f" (load {c['load']:.1f})" if c.get("load") is not None else "")
+                out.append(f"| {r.area} | {r.condition} | {r.map} | {name} | {secs} | {c['mb_per_tile']:.2f} | "
+                           f"{used.get(name, 0)} |")
     cross = [r for r in rows if r.condition == "cross"]
     if cross:
         out += ["", "Cross-acquisition photo, per photo (error = fix to the camera's nadir from truth.csv):", "",
@@ -569,7 +615,7 @@ def _rows_dir(options: Any, views: int, repro_views: int) -> Path:
     """Where each row of a run is saved: one folder per (localizer options, view counts); the cross rows (two
     photos whatever the view counts) in the folder of view counts 0."""
     opts = asdict(options) if hasattr(options, "__dataclass_fields__") else dict(options or {})
-    return OUT / "rows" / _key({"options": opts, "views": views, "repro_views": repro_views})
+    return OUT / "rows" / _key({"options": opts, "views": views, "repro_views": repro_views, "level_rule": 1})
 
 
 def save_row(folder: Path, cross_folder: Path, row: Row) -> None:

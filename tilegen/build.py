@@ -12,7 +12,7 @@ import logging
 import os
 import shutil
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -76,6 +76,7 @@ class TileTask:
     copyright: str = ""
     source_tiles: int = 0
     src_nodata: float | None = None  # remote source tiles this tile needs (planning estimate)
+    levels: tuple[str, ...] = ()  # the cache levels of ``features`` to write (wildnav.levels.map_levels)
 
 
 @dataclass
@@ -108,6 +109,7 @@ class BuildPlan:
     settings_hash: str
     source_tiles: int  # distinct remote source tiles to fetch (0 for local rasters)
     features: str = "none"
+    levels: tuple[str, ...] = ()  # the cache levels of ``features`` written (base first)
 
     @property
     def bytes_estimate(self) -> int:
@@ -129,6 +131,8 @@ class BuildPlan:
             "empty_cells": len(self.empty),
             "source_tiles": self.source_tiles,
             "bytes_estimate": self.bytes_estimate,
+            "levels": list(self.levels),
+            "flights": self.settings.get("levels", {}),
             "sources": [s.describe() for s in self.sources],
         }
 
@@ -215,9 +219,18 @@ def plan_build(
     placeholders: tuple[str, ...] = (),
     allow_restricted: bool = False,
     src_nodata: float | None = None,
+    altitude: tuple[float, float] | None = None,
+    camera: str | None = None,
+    levels: Sequence[str] | None = None,
     **_ignored: Any,
 ) -> BuildPlan:
-    """Work out the output grid and one task per output tile; reads only raster headers, fetches nothing."""
+    """Work out the output grid and one task per output tile; reads only raster headers, fetches nothing.
+
+    ``altitude`` (low, high metres above ground) and ``camera`` (a preset of ``wildnav.camera``) are the
+    flights the map is for (default: ``wildnav.levels.DEFAULT_ALTITUDE_M``, ``DEFAULT_CAMERA``): they pick
+    which cache levels of ``features`` are written (``wildnav.levels.levels_for_flights``), unless ``levels``
+    names them. They are stored in the settings (``levels``) but not hashed: the tiles do not depend on them.
+    """
     if not sources:
         raise InvalidInputError("at least one --source is needed")
     if resampling not in ("nearest", "bilinear", "cubic"):
@@ -294,6 +307,8 @@ def plan_build(
             anchor = (f.bounds[0], f.bounds[3])  # keep the first such raster's pixel grid: no resampling
             break
     grid = make_grid(bounds, out_crs, gsd, tile_size, overlap, anchor=anchor)
+    flights = _flights(altitude, camera)
+    level_names = _plan_levels(features, gsd, (grid.tile_width, grid.tile_height), flights, levels)
 
     fetch = FetchConfig(
         cache_dir=str(Path(cache_dir).expanduser()) if cache_dir else str(DEFAULT_CACHE_DIR),
@@ -341,6 +356,7 @@ def plan_build(
                 copyright=copyright_text,
                 source_tiles=n_src,
                 src_nodata=src_nodata,
+                levels=level_names,
             )
         )
     settings = {
@@ -358,6 +374,7 @@ def plan_build(
         "src_nodata": src_nodata,
         "features": features,
         "grid_origin": [grid.origin_x, grid.origin_y],
+        "levels": {**flights, **({"base": features, "names": list(level_names)} if features != "none" else {})},
     }
     return BuildPlan(
         out=Path(out),
@@ -369,10 +386,54 @@ def plan_build(
         zoom=zoom if remote else None,
         gsd=gsd,
         settings=settings,
-        settings_hash=settings_hash(settings),
+        settings_hash=map_settings_hash(settings),
         source_tiles=len(all_xyz),
         features=features,
+        levels=level_names,
     )
+
+
+def map_settings_hash(settings: dict[str, Any]) -> str:
+    """The hash that identifies a map: of its settings but ``levels`` (which caches, not which tiles; a map
+    built before the level rule resumes, and a re-run for other flights adds the levels they need)."""
+    return settings_hash({k: v for k, v in settings.items() if k != "levels"})
+
+
+def _flights(altitude: tuple[float, float] | None, camera: str | None) -> dict[str, Any]:
+    """The flights a map is for, as stored in its settings (checked: a bad value is an InvalidInputError)."""
+    from wildnav.camera import CAMERA_PRESETS
+    from wildnav.levels import DEFAULT_ALTITUDE_M, DEFAULT_CAMERA
+
+    lo, hi = altitude if altitude is not None else DEFAULT_ALTITUDE_M
+    if not (0 < lo <= hi):
+        raise InvalidInputError(f"--altitude must be LOW-HIGH metres above ground with 0 < LOW <= HIGH, got {lo}-{hi}")
+    camera = camera or DEFAULT_CAMERA
+    if camera not in CAMERA_PRESETS:
+        raise InvalidInputError(f"unknown --camera {camera!r}; choose from {', '.join(sorted(CAMERA_PRESETS))}")
+    return {"altitude_m": [float(lo), float(hi)], "camera": camera}
+
+
+def _plan_levels(
+    features: str, gsd: float, tile_size: tuple[int, int], flights: dict[str, Any], levels: Sequence[str] | None
+) -> tuple[str, ...]:
+    """The cache levels ``--features`` writes: ``levels`` when given (checked), else the rule's for ``flights``."""
+    if features == "none":
+        return ()
+    from wildnav.features.registry import feature_levels
+
+    possible = feature_levels(features, max(tile_size), fine=True)
+    if levels:
+        unknown = [lv for lv in levels if lv not in possible]
+        if unknown:
+            size = f"{tile_size[0]}x{tile_size[1]}"
+            raise InvalidInputError(
+                f"--levels {', '.join(unknown)}: not a level of {features} for {size} px tiles; "
+                f"possible: {', '.join(possible)}"
+            )
+        return tuple(lv for lv in possible if lv == features or lv in levels)
+    from wildnav.levels import levels_for_flights
+
+    return tuple(levels_for_flights(features, gsd, tile_size, tuple(flights["altitude_m"]), flights["camera"]))
 
 
 # ----------------------------------------------------------------------------------------------- one tile
@@ -436,33 +497,33 @@ def run_tile_task(task: TileTask) -> TileResult:
         sha256=sha256_file(path),
     )
     if task.features != "none":
-        _write_features(folder, record, task.features, rgb, valid)
+        _write_features(folder, record, task.features, rgb, valid, task.levels)
     return TileResult(task.tile_id, "written", record=record, seconds=time.perf_counter() - t0, **stats)
 
 
-def _feature_levels(name: str, tile_side: int) -> list[str]:
-    """The configurations ``--features name`` writes for tiles of ``tile_side`` px: it and its coarser levels."""
-    from wildnav.features.registry import feature_levels
-
-    return feature_levels(name, tile_side)
+def _feature_levels(name: str, levels: Sequence[str]) -> list[str]:
+    """The configurations ``--features name`` writes: the planned ``levels`` (a task of an older plan: ``name``)."""
+    return list(levels) or [name]
 
 
-def _write_features(folder: MapFolder, record: TileRecord, name: str, rgb: np.ndarray, valid: np.ndarray) -> None:
-    """Compute and cache the tile's features at every level of ``name`` (sets ``record.keypoints``)."""
+def _write_features(
+    folder: MapFolder, record: TileRecord, name: str, rgb: np.ndarray, valid: np.ndarray, levels: Sequence[str] = ()
+) -> None:
+    """Compute and cache the tile's features at every planned level of ``name`` (sets ``record.keypoints``)."""
     feat_mod, cache_mod = _features_api()
     image = np.ascontiguousarray(rgb.transpose(1, 2, 0))
-    for level in _feature_levels(name, max(record.width, record.height)):
+    for level in _feature_levels(name, levels):
         cache_mod.write_tile_features(folder, record, feat_mod.get_extractor(level), image, mask=valid)
 
 
-def _features_complete(folder: MapFolder, record: TileRecord, features: str) -> bool:
-    """Whether a tile's feature caches for ``features`` (every level) are present and valid for this tile."""
+def _features_complete(folder: MapFolder, record: TileRecord, features: str, levels: Sequence[str] = ()) -> bool:
+    """Whether a tile's feature caches for ``features`` (every planned level) are present and valid for this tile."""
     if features == "none":
         return True
     feat_mod, cache_mod = _features_api()
     return all(
         cache_mod.cache_status(folder, record, feat_mod.get_extractor(level)) == "ok"
-        for level in _feature_levels(features, max(record.width, record.height))
+        for level in _feature_levels(features, levels)
     )
 
 
@@ -554,15 +615,15 @@ def _manifest(plan: BuildPlan, records: dict[str, TileRecord], missing: list[str
     )
     if plan.features != "none":
         feat_mod, cache_mod = _features_api()
-        for level in _feature_levels(plan.features, max(plan.grid.tile_width, plan.grid.tile_height)):
+        for level in _feature_levels(plan.features, plan.levels):
             extractor = feat_mod.get_extractor(level)
             manifest.features[extractor.name] = cache_mod.features_summary(manifest, extractor)
     return manifest
 
 
-def _tile_is_complete(folder: MapFolder, rec: TileRecord, features: str) -> bool:
+def _tile_is_complete(folder: MapFolder, rec: TileRecord, features: str, levels: Sequence[str] = ()) -> bool:
     path = folder.tile_path(rec)
-    return path.is_file() and sha256_file(path) == rec.sha256 and _features_complete(folder, rec, features)
+    return path.is_file() and sha256_file(path) == rec.sha256 and _features_complete(folder, rec, features, levels)
 
 
 def _run_serial(tasks: list[TileTask]) -> Iterator[TileResult]:
@@ -705,7 +766,7 @@ def build_map(
     if previous is not None:
         planned = {t.tile_id for t in plan.tasks}
         for rec in previous.tiles:
-            if rec.id in planned and _tile_is_complete(folder, rec, plan.features):
+            if rec.id in planned and _tile_is_complete(folder, rec, plan.features, plan.levels):
                 records[rec.id] = rec
     known_empty = set(previous.grid.get("empty", [])) if previous is not None else set()
     known_empty -= set(plan.empty)

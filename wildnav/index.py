@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import Callable, Collection, Iterable, Mapping
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -529,15 +529,16 @@ def indexed_localizer(
     device: str = "cpu",
     use_index: bool | None = None,
     *,
-    levels: bool = True,
+    levels: bool | Sequence[str] = True,
     **conf: Any,
 ) -> tuple[Any, str]:
     """A :class:`wildnav.localize.Localizer` whose cold-start ranking uses the map's tile index.
 
     ``use_index``: True: use the index, building it first when missing or stale; None (auto): use it when a
     fresh one is saved, else rank exhaustively; False: rank exhaustively. With the index, tile caches are
-    read lazily (bounded memory). Where the map holds coarser pyramid levels of the extractor (and
-    ``levels``), the result is a :class:`wildnav.levels.LevelledLocalizer` over all of them. Returns the
+    read lazily (bounded memory). Where the map holds other pyramid levels of the extractor (and
+    ``levels``: True, or a list naming some of them), the result is a :class:`wildnav.levels.LevelledLocalizer`
+    over them. Returns the
     localizer and a one-line note on the ranking used.
     """
     from wildnav.levels import LevelledLocalizer, level_names
@@ -548,6 +549,8 @@ def indexed_localizer(
     ext = load_extractor(extractor, device) if isinstance(extractor, str) else extractor
     loc, note = _level_localizer(folder, manifest, ext, device, use_index, conf)
     names = level_names(manifest, ext.name) if levels and isinstance(extractor, str) else [ext.name]
+    if not isinstance(levels, bool):
+        names = [n for i, n in enumerate(names) if i == 0 or n in levels]
     if len(names) == 1:
         return loc, note
     out = [loc]

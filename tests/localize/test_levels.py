@@ -12,7 +12,8 @@ from test_localize import CAM, meta_for, pose_at
 from wildnav.features.registry import feature_levels
 from wildnav.geo import distance_m
 from wildnav.index import indexed_localizer
-from wildnav.levels import LevelledLocalizer
+from wildnav.levels import LevelledLocalizer, map_levels
+from wildnav.mapfolder import MapFolder
 
 GSD = 0.25
 TILE = (1400, 1200)  # production tiles: ALIKED sees them at 800 px, its coarse level at 400 px
@@ -33,14 +34,18 @@ def levelled_map(fine_world: tuple[Path, Raster], tmp_path_factory: pytest.TempP
 
     world, raster = fine_world
     out = tmp_path_factory.mktemp("levels") / "map"
-    report = build_map([str(world)], out, gsd=GSD, tile_size=TILE, features="aliked", crs=raster.crs)
+    # the levels named (the rule would pick aliked + aliked-native for 40-150 m flights over 0.25 m)
+    report = build_map([str(world)], out, gsd=GSD, tile_size=TILE, features="aliked", crs=raster.crs,
+                       levels=["aliked-400"])  # fmt: skip
     assert report.complete
     return out
 
 
-def test_build_writes_every_level_only_where_it_is_coarser(levelled_map: Path) -> None:
+def test_build_writes_the_levels_asked_for_and_records_them(levelled_map: Path) -> None:
     manifest = json.loads((levelled_map / "map.json").read_text())
     assert set(manifest["features"]) == {"aliked", "aliked-400"}
+    assert manifest["settings"]["levels"]["names"] == ["aliked", "aliked-400"]
+    assert map_levels(MapFolder(levelled_map).load(), "aliked") == ["aliked", "aliked-400"]  # `tilegen features`
     for name in ("aliked", "aliked-400"):
         caches = sorted((levelled_map / "features" / name).glob("*.npz"))
         assert len(caches) == len(manifest["tiles"]) >= 1

@@ -14,6 +14,7 @@ from tilegen.cli.app import app
 from wildnav.cli.common import cli_errors
 from wildnav.errors import InvalidInputError
 from wildnav.geo import parse_bbox
+from wildnav.levels import parse_altitude_range
 
 EXIT_INCOMPLETE = 2
 
@@ -66,6 +67,13 @@ def build(
     overlap: float = typer.Option(0.25, "--overlap", help="Fraction of a tile shared by adjacent tiles, in [0, 1)."),
     crs: str | None = typer.Option(None, "--crs", help="Output projected CRS (default: UTM zone of the bbox centre)."),
     features: str = typer.Option("none", "--features", help="Feature caches: aliked|disk|superpoint|sift|none."),
+    altitude: str | None = typer.Option(None, "--altitude", help="Heights above ground (m) of the flights the map is "
+                                        "for, LOW-HIGH or one value (default 40-150): picks the feature pyramid "
+                                        "levels written (docs/features.md \"Feature pyramid\")."),
+    camera: str | None = typer.Option(None, "--camera", help="Camera preset of those flights (default mavic3: 4:3, "
+                                      "84 deg diagonal; h20t, phantom4, ...)."),
+    levels: str | None = typer.Option(None, "--levels", help="Write exactly these pyramid levels of --features "
+                                      "(comma list, e.g. aliked,aliked-native) instead of the ones --altitude picks."),
     resume: bool = typer.Option(False, "--resume", help="Complete an interrupted build (a re-run does this too)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a map built with other settings."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan and exit; fetch and write nothing."),
@@ -122,6 +130,9 @@ def build(
         "placeholders": _placeholders(placeholder),
         "allow_restricted": allow_restricted,
         "src_nodata": src_nodata,
+        "altitude": parse_altitude_range(altitude) if altitude else None,
+        "camera": camera,
+        "levels": [v.strip() for v in levels.split(",") if v.strip()] if levels else None,
     }
     quiet = logging.getLogger().getEffectiveLevel() > logging.WARNING
     plan = plan_build(source, out, **kwargs)  # type: ignore[arg-type]
@@ -161,9 +172,7 @@ def build(
         raise typer.Exit(EXIT_INCOMPLETE)
     if plan.features != "none" and report.complete:  # the global tile index over the caches (issue 6)
         from tilegen.cli.index import build_map_index
-        from wildnav.features.registry import feature_levels
-
-        for level in feature_levels(plan.features, max(plan.grid.tile_width, plan.grid.tile_height)):
+        for level in plan.levels:
             typer.echo(build_map_index(out, level, progress=not quiet), err=True)
 
 
@@ -181,3 +190,7 @@ def _print_plan(s: dict[str, object], as_json: bool) -> None:
     typer.echo(f"  tiles      {s['output_tiles']} of {w}x{h} px (grid {rows}x{cols}, {s['empty_cells']} empty)")
     typer.echo(f"  source     {s['source_tiles']} tiles to fetch")
     typer.echo(f"  estimate   {_human_bytes(float(s['bytes_estimate']))}")  # type: ignore[arg-type]
+    if s["levels"]:
+        fl = s["flights"]
+        lo, hi = fl["altitude_m"]  # type: ignore[index]
+        typer.echo(f"  levels     {', '.join(s['levels'])} (flights at {lo:g}-{hi:g} m, camera {fl['camera']})")  # type: ignore[arg-type,index]

@@ -27,21 +27,20 @@ def features(
     density: Path | None = typer.Option(None, "--density", help="Also write a keypoint-density overview PNG here."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar (tiles/s)."),
 ) -> None:
-    """Compute EXTRACTOR's keypoint/descriptor caches for every tile of a map (resumable), with its coarser
-    pyramid levels (e.g. aliked-400) where the tiles are large enough for them.
+    """Compute EXTRACTOR's keypoint/descriptor caches for every tile of a map (resumable), with the pyramid
+    levels (e.g. aliked-400, aliked-native) the flights the map was built for need (docs/features.md).
 
     Valid caches are kept; missing or corrupt ones are computed. Caches made with another configuration are
     refused unless --overwrite. An unreadable tile is reported and skipped; the rest is still cached (exit 1).
     """
     from wildnav.features import get_extractor
     from wildnav.features.mapjob import compute_map_features
-    from wildnav.features.registry import feature_levels
+    from wildnav.levels import map_levels
     from wildnav.mapfolder import load_map
 
     folder, manifest = load_map(map_dir)
     failed: dict[str, str] = {}
-    tile_side = max(manifest.tile_width, manifest.tile_height)
-    for level in feature_levels(extractor, tile_side) if weights is None else [extractor]:  # + coarser levels
+    for level in map_levels(manifest, extractor) if weights is None else [extractor]:  # + the pyramid levels
         ext = get_extractor(level, device=device, weights=weights, threads=threads)
         report = compute_map_features(folder, manifest, ext, overwrite=overwrite,
                                       progress=progress and sys.stderr.isatty())  # fmt: skip
