@@ -44,6 +44,7 @@ of ``VIEW_BOX_M`` (the fine map's extent). Conditions:
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import logging
@@ -100,9 +101,20 @@ def _key(params: dict[str, Any]) -> str:
     return hashlib.sha1(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
+@functools.lru_cache(maxsize=64)
+def _content_id(path: Path, size: int, mtime_ns: int) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
 def _source_id(path: Path) -> dict[str, Any]:
+    """What a cached map or view set was made from: the file's name and content (not its mtime: a copy or a
+    re-provisioned data folder keeps its caches)."""
     st = path.stat()
-    return {"name": path.name, "size": st.st_size, "mtime": int(st.st_mtime)}
+    return {"name": path.name, "size": st.st_size, "sha256": _content_id(path, st.st_size, st.st_mtime_ns)}
 
 
 def _local_box(source_path: Path, side_m: float | None) -> tuple[Any, tuple[float, float, float, float]]:
@@ -510,12 +522,13 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
 
 
 def level_costs(spec: MapSpec, info: dict[str, Any], ext: str) -> dict[str, dict[str, Any]]:
-    """Per level of ``ext`` on the map: build seconds per tile (and the load average then), cache MB per tile."""
+    """Per level of ``ext`` on the map: build seconds per tile (and the load average then), cache MB per tile
+    (the tile caches; the level's tile index, about 0.1-0.2 MB per tile, aside)."""
     out = {}
     tiles = max(1, int(info.get("tiles", 0)))
     for name in info.get("levels", {}).get(ext, [ext]):
         folder = spec.folder / "features" / name
-        size = sum(p.stat().st_size for p in folder.glob("*") if p.is_file()) if folder.is_dir() else 0
+        size = sum(p.stat().st_size for p in folder.glob("*.npz")) if folder.is_dir() else 0  # the tile caches
         secs = info.get("features_s", {}).get(name)
         out[name] = {"s_per_tile": None if secs is None else round(secs / tiles, 2), "mb_per_tile": round(
             size / tiles / 1e6, 2), "load": info.get("features_load", {}).get(name)}
@@ -556,7 +569,7 @@ def format_table(rows: list[Row]) -> str:
     if costs:
         out += ["", "Cache levels of each map (those `tilegen build --features` writes for it: wildnav.levels; build "
                 "s/tile measured when the level was added, load average then) and the levels the photos used:", "",
-                "| area | condition | map | level | build s/tile | cache MB/tile | photos matched on it |",
+                "| area | condition | map | level | build s/tile | tile caches MB/tile | photos matched on it |",
                 "|---" * 7 + "|"]
         seen = set()
         for r in costs:

@@ -334,7 +334,7 @@ def measure_load(bundle: Path, conf: str) -> tuple[float, str]:
     from wildnav.index import indexed_localizer
     from wildnav.localize import load_extractor
 
-    for name in feature_levels(conf):  # models load once per process: load them first, outside the timing
+    for name in feature_levels(conf, fine=True):  # models load once per process: load them first, outside the timing
         with contextlib.suppress(WildnavError, KeyError, ValueError):
             load_extractor(name)
     t0 = time.perf_counter()
