@@ -136,14 +136,14 @@ CONFS: dict[str, dict[str, Any]] = {
 }
 
 
-# Feature pyramid (bench/RESULTS.md "real"): a configuration's coarser levels are configurations of their own
-# (own cache folder, own hash), the same model seeing the tile at a smaller ``max_side``. ALIKED and DISK are not
+# Feature pyramid (bench/RESULTS.md "real"): a configuration's other levels are configurations of their own
+# (own cache folder, own hash), the same model seeing the tile at another ``max_side``. ALIKED and DISK are not
 # scale-invariant: a photo whose ground footprint is large next to the canvas budget (a fine map, a wide lens,
-# a high flight) is seen much coarser than the base level's features, and matches a coarse level instead.
-# ``tilegen build --features NAME`` writes every level; ``wildnav run`` picks one per photo (wildnav.levels).
-# A finer level, ``<name>-native`` (the tile's own pixels, ``max_side`` 0), is for photos whose footprint is small
-# next to the base level's feature scale (low flights over a fine map): opt-in, as it costs ~3x the base level's
-# build time (``tilegen features --extractor aliked-native``; bench/RESULTS.md "real", condition low).
+# a high flight) is seen much coarser than the base level's features, and matches a coarse level instead; one
+# whose footprint is small next to the base level's feature scale (a low flight, a coarse map) has too few
+# working pixels there, and matches the ``<name>-native`` level (the tile's own pixels, ``max_side`` 0).
+# ``tilegen build --features NAME`` writes the levels the flights the map is for need, and ``wildnav run`` picks
+# one per photo, both by the rule of wildnav.levels.
 LEVEL_SIDES: dict[str, tuple[int, ...]] = {"aliked": (400,), "disk": (400,), "superpoint": (512,)}
 for _base, _sides in LEVEL_SIDES.items():
     for _side in _sides:
@@ -153,7 +153,7 @@ for _base, _sides in LEVEL_SIDES.items():
 
 def feature_levels(name: str, tile_side: int | None = None, *, fine: bool = False) -> list[str]:
     """The configurations a map built with ``--features name`` holds: ``name`` first, then its coarser levels
-    (and, with ``fine``, the opt-in ``<name>-native`` level a map may also hold).
+    (and, with ``fine``, the ``<name>-native`` level a map may also hold; wildnav.levels picks which are built).
 
     With ``tile_side`` (the tiles' longer side, px), only the levels that see such a tile at another scale than
     ``name`` does (a 320 px tile is seen at 320 px by ``aliked``, ``aliked-400`` and ``aliked-native``).
