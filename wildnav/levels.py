@@ -144,7 +144,7 @@ def map_levels(manifest: Any, base: str) -> list[str]:
     stored = (manifest.settings or {}).get("levels") or {}
     if stored.get("names") and stored.get("base") == base:
         return list(stored["names"])
-    if base not in feature_levels(base) or len(feature_levels(base, fine=True)) == 1:
+    if len(feature_levels(base, fine=True)) == 1:  # no pyramid (sift, or a level itself: aliked-native)
         return [base]
     return levels_for_flights(
         base, manifest.gsd_m, (manifest.tile_width, manifest.tile_height),
