@@ -4,10 +4,11 @@ Run: ``.venv/bin/python bench/bench_bundle.py [--photos 6] [--no-big]`` (or ``py
 a table and writes it into bench/RESULTS.md, section "bundle".
 
 Maps are the scale benchmark's (bench/bench_scale.py, cached in bench/out/scale/ and shared with it):
-``map40`` (40 real 1400x1200 tiles, 0.15 m/px, ALIKED caches) and ``map1000`` (1,000 tiles: map40 in the middle
-of a grid of hard links to a second real map's tiles and caches). Both get their tile index (``tilegen
-index``), then ``tilegen pack --tiles none`` (and ``--tiles preview`` for map40). The map folder's size counts
-every file at its own size (hard links included), i.e. what a real map of that many tiles occupies.
+``map40`` (54 real 1400x1200 tiles, 0.15 m/px, ALIKED caches) and ``map1000`` (1,000 distinct tiles: map40 in the
+middle of a grid of the tiles and caches of the four real areas and of other generator worlds, each hard-linked
+once from its own map). Both get their tile index (``tilegen index``), then ``tilegen pack --tiles none`` (and
+``--tiles preview`` for map40). The map folder's size counts every file at its own size, i.e. what a real map of
+that many tiles occupies.
 
 `wildnav run` runs in a fresh process per measurement (``--photos`` simulated H20T photos at 1024x768 over the
 map40 area, which map1000 holds at the same place): its peak RSS (VmHWM) and the median ``time_s`` per photo,
@@ -234,8 +235,7 @@ def main() -> int:
         if "map40" in only:
             keep("map40", measure_map("map40", real.root, photos, previews=True, compare=True))
         if "map1000" in only:
-            pool = bench_scale.build_real_map("pool", seed=23, size_px=bench_scale.POOL_PX)
-            big = bench_scale.assemble_big_map(real, pool)
+            _, big, _ = bench_scale.build_all()
             _drop_absent_levels(big)
             keep("map1000", measure_map("map1000", big.root, photos, previews=False, compare=False))
     if "real" in only:
@@ -250,8 +250,9 @@ def main() -> int:
             "`../shared/data/real/areas`, skipped when absent). Load = opening the .wnav file in place and loading "
             "its manifest and tile index (`indexed_localizer`, model loading excluded; best of 3). Peak RSS = VmHWM "
             "of a fresh `wildnav run --map NAME.wnav` process (torch and the ALIKED model included); s/photo = "
-            "median `time_s` of the results. map1000's distractor tiles are hard links to 12 real tiles (see the "
-            "scale section), counted at full size in the folder's bytes. The bundle is the flight part of the "
+            "median `time_s` of the results. map1000's 946 distractor tiles are distinct real tiles (the real "
+            "areas and other generator worlds, see the scale section), hard-linked once from their own maps and "
+            "counted at full size in the folder's bytes. The bundle is the flight part of the "
             "folder plus a few KB (bundle.json, SHA256SUMS, ZIP headers); its share of the folder is set by how "
             "large the tile GeoTIFFs are: the caches (float16 descriptors) deflate by only ~9 %, so they are "
             "stored, for reads in place and the same bytes on every machine.")

@@ -3,16 +3,22 @@
 Run: ``.venv/bin/python bench/bench_scale.py [--photos N] [--views N] [--threads 2]``. It prints a table and
 writes it into bench/RESULTS.md, section "scale". Maps and rendered photos are cached in bench/out/scale/.
 
-Maps:
+Maps (every tile built by ``tilegen.build.build_map`` into 1400x1200 tiles, 25 % overlap, real ALIKED caches of
+the default ``aliked`` configuration; ``build_map`` also writes its coarser ``aliked-400`` level, which map1000
+does not use):
 
-* ``map40``: a synthetic world (seed 11, 0.15 m/px, EPSG:3067) built by ``tilegen.build.build_map`` into
-  1400x1200 tiles with 25 % overlap and real ALIKED caches (default configuration).
-* ``pool``: a second synthetic world (seed 23, same size) built the same way: real tiles and caches of
-  *another* area, used as distractors.
+* ``map40``: a synthetic world (seed 11, 0.15 m/px, EPSG:3067), 54 tiles.
+* ``area_*``: every real satellite mosaic in ``../shared/data/real/areas/`` (four places, EPSG:3857, set
+  ``WILDNAV_SHARED_DATA`` to the data folder when it is not next to the checkout) built at 0.15 m/px (UTM),
+  178 tiles in all.
+* ``world<seed>``: generator worlds of other seeds (12 x 8 tiles each, the last one smaller), as many as it
+  takes to reach 1,000 tiles: 8 worlds with the real areas, 10 without them (the bench then uses generator
+  worlds only).
 * ``map1000``: 1,000 tiles on a 40 x 25 grid with the same tile spacing. The true ``map40`` tiles sit in the
-  middle at their real positions (same tile files and caches, hard-linked); the other 960 grid cells hold
-  hard links to the ``pool`` tiles and caches (each pool tile used ~24 times, under distinct tile ids and
-  footprints). Every cache is a real ALIKED cache of a real tile; the 960 distractors are NOT all distinct.
+  middle at their real positions; the other 946 cells hold the distractor tiles, each once (a fixed shuffle of
+  all the ``area_*`` and ``world<seed>`` tiles, under new tile ids and footprints). Tile files and base caches
+  are hard links of the source maps' files, one link per source file: the bench checks that the 1,000 tile
+  files and the 1,000 caches have 1,000 distinct sha256 each.
 
 Everything is cached under ``bench/out/scale/`` and reused by later runs.
 """
@@ -20,6 +26,7 @@ Everything is cached under ``bench/out/scale/`` and reused by later runs.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import math
@@ -43,18 +50,21 @@ from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, tile_id
 
 log = logging.getLogger("bench.scale")
 
-OUT = Path(__file__).resolve().parent / "out" / "scale"
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "bench" / "out" / "scale"
+REAL_AREAS = Path(os.environ.get("WILDNAV_SHARED_DATA", ROOT.parent / "shared" / "data")) / "real" / "areas"
 GSD = 0.15
-COLS, ROWS = 8, 5  # the real map's grid
+COLS, ROWS = 8, 5  # the real map's grid (the build adds a partly covered column and row: 9 x 6 tiles)
 WORLD_PX = (1400 + (COLS - 1) * 1050, 1200 + (ROWS - 1) * 900)
-POOL_PX = (1400 + 3 * 1050, 1200 + 2 * 900)  # the distractor world: smaller, to keep the build short
 BIG_COLS, BIG_ROWS = 40, 25
 CONF = "aliked"
+# distractor worlds: DISTRACTOR_GRID tiles each (a world of cols*1050 x rows*900 px gives that grid), one seed each
+DISTRACTOR_SEEDS = (23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71)
+DISTRACTOR_GRID = (12, 8)
 
 
 def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX) -> MapFolder:
     """A world raster and its tilegen map with ALIKED caches (cached)."""
-    from tilegen.build import build_map
     from wildnav.world import generate_world
 
     OUT.mkdir(parents=True, exist_ok=True)
@@ -63,12 +73,46 @@ def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX) ->
         t0 = time.perf_counter()
         generate_world(world, size_px=size_px, gsd_m=GSD, seed=seed)
         log.info("world %s: %.0f s", world.name, time.perf_counter() - t0)
+    return _build(name, world)
+
+
+def _build(name: str, source: Path, gsd: float | None = None) -> MapFolder:
+    """``tilegen.build.build_map`` of ``source`` into bench/out/scale/NAME with ALIKED caches (resumed)."""
+    from tilegen.build import build_map
+
     folder = MapFolder(OUT / name)
     t0 = time.perf_counter()  # a re-run resumes: only tiles or caches missing or made with another conf are redone
-    report = build_map([str(world)], folder.root, features=CONF, workers=1, progress=True, resume=True)
-    log.info("map %s: %d tiles in %.0f s (complete=%s)", name, report.tiles_written, time.perf_counter() - t0,
-             report.complete)
+    report = build_map([str(source)], folder.root, gsd=gsd, features=CONF, workers=1, progress=True, resume=True)
+    log.info("map %s: %d tiles written in %.0f s (complete=%s)", name, report.tiles_written,
+             time.perf_counter() - t0, report.complete)
+    if not report.complete:
+        raise RuntimeError(f"map {name} is incomplete: {report.missing[:5]}")
     return folder
+
+
+def build_area_maps() -> list[MapFolder]:
+    """Every real satellite mosaic in ../shared/data/real/areas built at GSD (none when the folder is absent)."""
+    return [_build(f"area_{p.stem}", p, gsd=GSD) for p in sorted(REAL_AREAS.glob("*.tif"))]
+
+
+def distractor_worlds(n_tiles: int) -> list[tuple[int, tuple[int, int]]]:
+    """(seed, (cols, rows)) of the generator worlds that give at least ``n_tiles`` tiles (the last one smaller)."""
+    cols, rows = DISTRACTOR_GRID
+    out = []
+    for seed in DISTRACTOR_SEEDS:
+        if n_tiles <= 0:
+            break
+        c = min(cols, math.ceil(n_tiles / rows))
+        out.append((seed, (c, rows)))
+        n_tiles -= c * rows
+    if n_tiles > 0:
+        raise ValueError(f"DISTRACTOR_SEEDS too short for {n_tiles} more tiles")
+    return out
+
+
+def build_distractor_maps(n_tiles: int) -> list[MapFolder]:
+    """Maps of generator worlds (distinct seeds) holding at least ``n_tiles`` tiles."""
+    return [build_real_map(f"world{seed}", seed, (c * 1050, r * 900)) for seed, (c, r) in distractor_worlds(n_tiles)]
 
 
 def _link(src: Path, dst: Path) -> None:
@@ -78,16 +122,30 @@ def _link(src: Path, dst: Path) -> None:
     os.link(src, dst)
 
 
-def assemble_big_map(real: MapFolder, pool: MapFolder, name: str = "map1000") -> MapFolder:
-    """The 1,000-tile map: ``real`` in the middle of a grid filled with hard links to ``pool``'s tiles."""
+def assemble_big_map(real: MapFolder, distractors: list[MapFolder], name: str = "map1000") -> MapFolder:
+    """The 1,000-tile map: ``real`` in the middle of a grid filled with the distinct tiles of ``distractors``.
+
+    Each source tile and its base cache are hard-linked once (a link, not a copy); a tile never appears twice.
+    """
     folder = MapFolder(OUT / name)  # re-linked on every run (cheap), so it always holds the current caches
-    rm, pm = real.load(), pool.load()
+    rm = real.load()
     by_rc = {(t.row, t.col): t for t in rm.tiles}
     rows, cols = max(t.row for t in rm.tiles) + 1, max(t.col for t in rm.tiles) + 1
     t00 = by_rc[(0, 0)]
     step_x = by_rc[(0, 1)].transform[2] - t00.transform[2]
     step_y = by_rc[(1, 0)].transform[5] - t00.transform[5]
     r0, c0 = (BIG_ROWS - rows) // 2, (BIG_COLS - cols) // 2
+    pool = [(f, t) for f in distractors for t in f.load().tiles]
+    need = BIG_ROWS * BIG_COLS - len(rm.tiles)
+    if len(pool) < need:
+        raise ValueError(f"{len(pool)} distractor tiles, {need} needed")
+    # a fixed shuffle spreads real imagery and generator worlds over the grid
+    order = np.random.default_rng(0).permutation(len(pool))[:need]
+    pool = [pool[i] for i in order]
+    if folder.root.exists():
+        for sub in (folder.tiles_dir, folder.features_dir(CONF)):
+            for p in (sub.glob("*") if sub.is_dir() else ()):
+                p.unlink()
     tiles: list[TileRecord] = []
     k = 0
     for r in range(BIG_ROWS):
@@ -97,13 +155,13 @@ def assemble_big_map(real: MapFolder, pool: MapFolder, name: str = "map1000") ->
             if real_tile is not None:
                 src_folder, src = real, real_tile
             else:
-                src_folder, src = pool, pm.tiles[k % len(pm.tiles)]
+                src_folder, src = pool[k]
                 k += 1
             a = Affine(*src.transform)
             tr = Affine(a.a, a.b, t00.transform[2] + (c - c0) * step_x, a.d, a.e, t00.transform[5] + (r - r0) * step_y)
             rec = replace(src, id=tid, file=f"tiles/{tid}.tif", row=r, col=c, transform=tuple(tr)[:6],
                           corners=TileRecord.corners_for(tr, rm.crs, src.width, src.height),
-                          keypoints=dict(src.keypoints))
+                          keypoints={CONF: src.keypoints[CONF]})
             _link(src_folder.tile_path(src), folder.tile_path(rec))
             _link(src_folder.cache_path(CONF, src.id), folder.cache_path(CONF, tid))
             tiles.append(rec)
@@ -112,16 +170,45 @@ def assemble_big_map(real: MapFolder, pool: MapFolder, name: str = "map1000") ->
         overlap=rm.overlap, bbox=rm.bbox, sources=rm.sources, settings={**rm.settings, "bench": "assembled"},
         settings_hash=rm.settings_hash, tool_version=rm.tool_version, created=rm.created, updated=rm.updated,
         complete=True, grid={"rows": BIG_ROWS, "cols": BIG_COLS, "real_offset": [r0, c0]},
-        features=rm.features, tiles=tiles,
+        features={CONF: rm.features[CONF]}, tiles=tiles,
     )
     folder.save(manifest)
     return folder
 
 
-def build_all() -> tuple[MapFolder, MapFolder]:
+def distinct_files(folder: MapFolder) -> dict[str, int]:
+    """How many tiles, and distinct tile files and base caches (by sha256 of their bytes), ``folder`` holds."""
+    tiles = folder.load().tiles
+
+    def digests(paths: list[Path]) -> set[str]:
+        return {hashlib.sha256(p.read_bytes()).hexdigest() for p in paths}
+
+    return {"tiles": len(tiles), "tile_files": len(digests([folder.tile_path(t) for t in tiles])),
+            "caches": len(digests([folder.cache_path(CONF, t.id) for t in tiles]))}
+
+
+def build_all() -> tuple[MapFolder, MapFolder, dict[str, Any]]:
+    """map40, the distractor maps (real areas first, then generator worlds), the assembled map1000, and how
+    many tiles each distractor map gave and how many distinct tile files and caches map1000 holds."""
     real = build_real_map("map40", seed=11)
-    pool = build_real_map("pool", seed=23, size_px=POOL_PX)
-    return real, assemble_big_map(real, pool)
+    n_real = len(real.load().tiles)
+    areas = build_area_maps()
+    n_areas = sum(len(a.load().tiles) for a in areas)
+    worlds = build_distractor_maps(BIG_ROWS * BIG_COLS - n_real - n_areas)
+    big = assemble_big_map(real, areas + worlds)
+    counts = distinct_files(big)
+    print(f"map1000: {counts['tiles']} tiles, {counts['tile_files']} distinct tile files, {counts['caches']} "
+          "distinct caches (sha256)", flush=True)
+    if not counts["tiles"] == counts["tile_files"] == counts["caches"] == BIG_ROWS * BIG_COLS:
+        raise RuntimeError(f"map1000 repeats tiles or caches: {counts}")
+    used = {f.root.name: 0 for f in areas + worlds}
+    for rec in big.load().tiles:  # count the cells each distractor map fills (the last world may give spare tiles)
+        src = Path(os.path.realpath(big.tile_path(rec)))
+        used[src.parent.parent.name] = used.get(src.parent.parent.name, 0) + 1
+    info = {"distractor_areas": {f.root.name.removeprefix("area_"): used[f.root.name] for f in areas},
+            "distractor_worlds": {int(f.root.name.removeprefix("world")): used[f.root.name] for f in worlds},
+            "distinct_tile_files": counts["tile_files"], "distinct_caches": counts["caches"]}
+    return real, big, info
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -367,6 +454,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=6, help="extra random views for the index recall")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--build-only", action="store_true", help="build (or resume) the maps, then stop")
     ap.add_argument("--memory-probe", metavar="MAP", help=argparse.SUPPRESS)
     ap.add_argument("--memory-only", action="store_true",
                     help="re-measure only the memory of the last run (bench/out/scale/scale_results.json)")
@@ -390,7 +478,9 @@ def main() -> None:
         (OUT / "scale_results.json").write_text(json.dumps({**saved, "table": table}, indent=1, default=str))
         finish(table, args.no_record)
         return
-    real, big = build_all()
+    real, big, info = build_all()
+    if args.build_only:
+        return
     world = OUT / "world_map40.tif"
     crs = _world_frame(world)[1]  # poses are in the world raster's CRS (the map may use another)
     flight, views = make_poses(real, crs, args.photos, args.views)
@@ -409,7 +499,7 @@ def main() -> None:
     log.info("rendered %d flight photos and %d views", len(photos), len(view_photos))
     cache = CachedExtraction()
     table: dict[str, Any] = {"threads": args.threads, "load_avg_start": os.getloadavg()[0],
-                             "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+                             "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), **info}
     # ---- index build times and recall ----
     from wildnav.features import get_extractor
     from wildnav.features.cache import read_tile_features
@@ -543,7 +633,7 @@ def measure_memory(map_dir: Path, threads: int) -> dict[str, Any]:
 def finish(table: dict[str, Any], no_record: bool) -> None:
     text = format_table(table)
     print(text)
-    note = map_note(table["tiles_40"], len(MapFolder(OUT / "pool").load().tiles), table["tiles_1000"])
+    note = map_note(table)
     print(note)
     if not no_record:
         record(text, note)
@@ -562,6 +652,9 @@ def format_table(t: dict[str, Any]) -> str:
         "| measure | value | goal | met |",
         "|---|---|---|---|",
         f"| tiles (real map / big map) | {t['tiles_40']} / {t['tiles_1000']} | 40 / 1,000 | |",
+        f"| distinct tile files / caches in the big map (sha256) | {t.get('distinct_tile_files', 'n/a')} / "
+        f"{t.get('distinct_caches', 'n/a')} | 1,000 / 1,000 | "
+        f"{ok(t.get('distinct_tile_files') == t.get('distinct_caches') == t['tiles_1000'])} |",
         f"| index: vectors, factory (big map) | {t['index_vectors_1000']}, {t['index_factory_1000']} | | |",
         f"| index build time (real / big map) | {t['index_build_s_40']:.1f} s / {t['index_build_s_1000']:.1f} s | | |",
         f"| index ranking time per photo (real / big map) | {t['rank_s_40'] * 1000:.0f} ms / "
@@ -621,18 +714,25 @@ def record(text: str, note: str) -> None:
     record_section("scale", f"{note}\n\n{text}")
 
 
-def map_note(n_real: int, n_pool: int, n_big: int) -> str:
+def map_note(t: dict[str, Any]) -> str:
     """How the bench maps were made, with their actual tile counts."""
+    n_real, n_big = t["tiles_40"], t["tiles_1000"]
+    areas = t.get("distractor_areas", {})
+    worlds = t.get("distractor_worlds", {})
+    area_text = (f"{sum(areas.values())} tiles of the {len(areas)} real satellite mosaics of "
+                 f"`../shared/data/real/areas` ({', '.join(f'{k} {v}' for k, v in areas.items())}) built at {GSD} m/px "
+                 "and ") if areas else "(../shared/data/real/areas absent: generator worlds only) "
     return (
         "How the maps were made (bench/bench_scale.py): the real map is a synthetic world (seed 11, "
         f"{WORLD_PX[0]}x{WORLD_PX[1]} px at {GSD} m/px, EPSG:3067) built by `tilegen.build.build_map` into "
         f"{n_real} tiles of 1400x1200 px (25 % overlap) with real ALIKED caches (default `aliked` configuration). "
         f"The {n_big}-tile map is a {BIG_COLS} x {BIG_ROWS} grid with the same tile spacing: the {n_real} real tiles "
-        f"in the middle at their true positions, and {n_big - n_real} distractor cells holding hard links to the "
-        f"real tiles and real ALIKED caches of a second synthetic world (seed 23, {POOL_PX[0]}x{POOL_PX[1]} px, "
-        f"built the same way: {n_pool} tiles), each repeated ~{(n_big - n_real) / max(n_pool, 1):.0f} times under "
-        "distinct tile ids and footprints. Every cache is a real cache of a real tile, but the distractors are "
-        "not all distinct (a 1,000-tile ALIKED build takes hours on 2 shared cores). Photos: 1024x768 views "
+        f"in the middle at their true positions, and {n_big - n_real} distractor cells, each holding a different "
+        f"real tile with its real ALIKED cache, built the same way: {area_text}"
+        f"{sum(worlds.values())} tiles of {len(worlds)} generator worlds of other seeds "
+        f"({', '.join(str(s) for s in worlds)}), shuffled over the grid under new tile ids and footprints. No tile "
+        f"repeats: {t.get('distinct_caches', '?')} distinct caches and {t.get('distinct_tile_files', '?')} distinct "
+        "tile files (sha256) for the 1,000 cells. Photos: 1024x768 views "
         f"(H20T wide FOV) rendered from the real world raster at ~{ALTITUDE:.0f} m with a known heading, gimbal "
         "pitch/roll jitter of a few degrees, gain/gamma/colour cast, blur and noise; the flight moves at "
         f"{SPEED:.0f} m/s with a photo every {INTERVAL_S:.0f} s."
