@@ -3,9 +3,10 @@
 Run: ``.venv/bin/python bench/bench_scale.py [--photos N] [--views N] [--threads 2]``. It prints a table and
 writes it into bench/RESULTS.md, section "scale". Maps and rendered photos are cached in bench/out/scale/.
 
-Maps (every tile built by ``tilegen.build.build_map`` into 1400x1200 tiles, 25 % overlap, real ALIKED caches of
-the default ``aliked`` configuration; ``build_map`` also writes its coarser ``aliked-400`` level, which map1000
-does not use):
+Maps (every tile built by ``tilegen.build.build_map`` into 1400x1200 tiles, 25 % overlap, with real ALIKED caches of
+the default ``aliked`` configuration; map40 also has the coarser ``aliked-400`` level that ``build_map`` writes with
+them, the distractor maps only the base cache, added by ``wildnav.features.mapjob.compute_map_features``, which is
+all map1000 uses):
 
 * ``map40``: a synthetic world (seed 11, 0.15 m/px, EPSG:3067), 54 tiles.
 * ``area_*``: every real satellite mosaic in ``../shared/data/real/areas/`` (four places, EPSG:3857, set
@@ -63,36 +64,45 @@ DISTRACTOR_SEEDS = (23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71)
 DISTRACTOR_GRID = (12, 8)
 
 
-def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX) -> MapFolder:
-    """A world raster and its tilegen map with ALIKED caches (cached)."""
+def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX, *, levels: bool = True) -> MapFolder:
+    """A world raster and its tilegen map with ALIKED caches (cached); ``levels=False``: the base cache only."""
     from wildnav.world import generate_world
 
     OUT.mkdir(parents=True, exist_ok=True)
     world = OUT / f"world_{name}.tif"
     if not world.is_file():
         t0 = time.perf_counter()
-        generate_world(world, size_px=size_px, gsd_m=GSD, seed=seed)
+        generate_world(world, size_px=size_px, gsd_m=GSD, seed=seed, overviews=levels)  # no overviews: not read
         log.info("world %s: %.0f s", world.name, time.perf_counter() - t0)
-    return _build(name, world)
+    return _build(name, world, levels=levels)
 
 
-def _build(name: str, source: Path, gsd: float | None = None) -> MapFolder:
-    """``tilegen.build.build_map`` of ``source`` into bench/out/scale/NAME with ALIKED caches (resumed)."""
+def _build(name: str, source: Path, gsd: float | None = None, *, levels: bool = True) -> MapFolder:
+    """``tilegen.build.build_map`` of ``source`` into bench/out/scale/NAME with ALIKED caches (resumed).
+
+    With ``levels`` the build writes them (``aliked`` and its coarser ``aliked-400`` level, as ``tilegen build
+    --features aliked`` does); without, the tiles are built bare and only the base ``aliked`` cache is added (as
+    ``tilegen features`` does for one configuration), which is all map1000 uses.
+    """
     from tilegen.build import build_map
+    from wildnav.features import get_extractor
+    from wildnav.features.mapjob import compute_map_features
 
     folder = MapFolder(OUT / name)
     t0 = time.perf_counter()  # a re-run resumes: only tiles or caches missing or made with another conf are redone
-    report = build_map([str(source)], folder.root, gsd=gsd, features=CONF, workers=1, progress=True, resume=True)
-    log.info("map %s: %d tiles written in %.0f s (complete=%s)", name, report.tiles_written,
-             time.perf_counter() - t0, report.complete)
+    report = build_map([str(source)], folder.root, gsd=gsd, features=CONF if levels else "none", workers=1,
+                       progress=True, resume=True)
     if not report.complete:
         raise RuntimeError(f"map {name} is incomplete: {report.missing[:5]}")
+    if not levels:
+        compute_map_features(folder, folder.load(), get_extractor(CONF), progress=True)
+    log.info("map %s: %d tiles written in %.0f s", name, report.tiles_written, time.perf_counter() - t0)
     return folder
 
 
 def build_area_maps() -> list[MapFolder]:
     """Every real satellite mosaic in ../shared/data/real/areas built at GSD (none when the folder is absent)."""
-    return [_build(f"area_{p.stem}", p, gsd=GSD) for p in sorted(REAL_AREAS.glob("*.tif"))]
+    return [_build(f"area_{p.stem}", p, gsd=GSD, levels=False) for p in sorted(REAL_AREAS.glob("*.tif"))]
 
 
 def distractor_worlds(n_tiles: int) -> list[tuple[int, tuple[int, int]]]:
@@ -112,7 +122,8 @@ def distractor_worlds(n_tiles: int) -> list[tuple[int, tuple[int, int]]]:
 
 def build_distractor_maps(n_tiles: int) -> list[MapFolder]:
     """Maps of generator worlds (distinct seeds) holding at least ``n_tiles`` tiles."""
-    return [build_real_map(f"world{seed}", seed, (c * 1050, r * 900)) for seed, (c, r) in distractor_worlds(n_tiles)]
+    return [build_real_map(f"world{seed}", seed, (c * 1050, r * 900), levels=False)
+            for seed, (c, r) in distractor_worlds(n_tiles)]
 
 
 def _link(src: Path, dst: Path) -> None:
