@@ -715,14 +715,30 @@ def format_table(t: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def record(text: str, note: str) -> None:
-    """Replace the "scale" section of bench/RESULTS.md (created when missing)."""
-    try:
-        from bench.results_md import record_section
-    except ModuleNotFoundError:  # run as a script: bench/ itself is on sys.path
-        from results_md import record_section
+BEFORE = "### before (hard-linked distractors)"
 
-    record_section("scale", f"{note}\n\n{text}")
+
+def record(text: str, note: str) -> None:
+    """Replace the "scale" section of bench/RESULTS.md (created when missing), keeping its "before" sub-section.
+
+    The first run with distinct distractors keeps the previous section (distractors hard-linked to a few tiles)
+    as that sub-section, for comparison.
+    """
+    try:
+        from bench.results_md import RESULTS, record_section
+    except ModuleNotFoundError:  # run as a script: bench/ itself is on sys.path
+        from results_md import RESULTS, record_section
+
+    old = RESULTS.read_text(encoding="utf-8") if RESULTS.is_file() else ""
+    start = old.find("\n## scale\n")
+    before = ""
+    if start >= 0:
+        end = old.find("\n## ", start + 1)
+        body = old[start + len("\n## scale\n"):end if end >= 0 else len(old)].strip()
+        before = body[body.index(BEFORE):] if BEFORE in body else (
+            f"{BEFORE}\n\nThe previous run, for comparison: its distractor cells held hard links to the few "
+            f"tiles and caches of one small generator world, each repeated many times.\n\n{body}" if body else "")
+    record_section("scale", f"### distinct distractors (1,000 different tiles)\n\n{note}\n\n{text}\n\n{before}")
 
 
 def map_note(t: dict[str, Any]) -> str:
