@@ -133,7 +133,8 @@ def _link(src: Path, dst: Path) -> None:
     os.link(src, dst)
 
 
-def assemble_big_map(real: MapFolder, distractors: list[MapFolder], name: str = "map1000") -> MapFolder:
+def assemble_big_map(real: MapFolder, distractors: list[MapFolder], name: str = "map1000",
+                     grid: tuple[int, int] = (BIG_COLS, BIG_ROWS)) -> MapFolder:
     """The 1,000-tile map: ``real`` in the middle of a grid filled with the distinct tiles of ``distractors``.
 
     Each source tile and its base cache are hard-linked once (a link, not a copy); a tile never appears twice.
@@ -145,9 +146,10 @@ def assemble_big_map(real: MapFolder, distractors: list[MapFolder], name: str = 
     t00 = by_rc[(0, 0)]
     step_x = by_rc[(0, 1)].transform[2] - t00.transform[2]
     step_y = by_rc[(1, 0)].transform[5] - t00.transform[5]
-    r0, c0 = (BIG_ROWS - rows) // 2, (BIG_COLS - cols) // 2
+    big_cols, big_rows = grid
+    r0, c0 = (big_rows - rows) // 2, (big_cols - cols) // 2
     pool = [(f, t) for f in distractors for t in f.load().tiles]
-    need = BIG_ROWS * BIG_COLS - len(rm.tiles)
+    need = big_rows * big_cols - len(rm.tiles)
     if len(pool) < need:
         raise ValueError(f"{len(pool)} distractor tiles, {need} needed")
     # a fixed shuffle spreads real imagery and generator worlds over the grid
@@ -159,8 +161,8 @@ def assemble_big_map(real: MapFolder, distractors: list[MapFolder], name: str = 
                 p.unlink()
     tiles: list[TileRecord] = []
     k = 0
-    for r in range(BIG_ROWS):
-        for c in range(BIG_COLS):
+    for r in range(big_rows):
+        for c in range(big_cols):
             tid = tile_id(r, c)
             real_tile = by_rc.get((r - r0, c - c0))
             if real_tile is not None:
@@ -180,7 +182,7 @@ def assemble_big_map(real: MapFolder, distractors: list[MapFolder], name: str = 
         name=name, crs=rm.crs, gsd_m=rm.gsd_m, tile_width=rm.tile_width, tile_height=rm.tile_height,
         overlap=rm.overlap, bbox=rm.bbox, sources=rm.sources, settings={**rm.settings, "bench": "assembled"},
         settings_hash=rm.settings_hash, tool_version=rm.tool_version, created=rm.created, updated=rm.updated,
-        complete=True, grid={"rows": BIG_ROWS, "cols": BIG_COLS, "real_offset": [r0, c0]},
+        complete=True, grid={"rows": big_rows, "cols": big_cols, "real_offset": [r0, c0]},
         features={CONF: rm.features[CONF]}, tiles=tiles,
     )
     folder.save(manifest)
@@ -198,27 +200,30 @@ def distinct_files(folder: MapFolder) -> dict[str, int]:
             "caches": len(digests([folder.cache_path(CONF, t.id) for t in tiles]))}
 
 
-def build_all() -> tuple[MapFolder, MapFolder, dict[str, Any]]:
-    """map40, the distractor maps (real areas first, then generator worlds), the assembled map1000, and how
-    many tiles each distractor map gave and how many distinct tile files and caches map1000 holds."""
+def build_all(grid: tuple[int, int] = (BIG_COLS, BIG_ROWS)) -> tuple[MapFolder, MapFolder, dict[str, Any]]:
+    """map40, the distractor maps (real areas first, then generator worlds), the assembled big map (map1000 on
+    the default grid), and how many tiles each distractor map gave and how many distinct tile files and caches
+    the big map holds."""
+    n_big = grid[0] * grid[1]
     real = build_real_map("map40", seed=11)
     n_real = len(real.load().tiles)
     areas = build_area_maps()
     n_areas = sum(len(a.load().tiles) for a in areas)
-    worlds = build_distractor_maps(BIG_ROWS * BIG_COLS - n_real - n_areas)
-    big = assemble_big_map(real, areas + worlds)
+    worlds = build_distractor_maps(n_big - n_real - n_areas)
+    big = assemble_big_map(real, areas + worlds, f"map{n_big}", grid)
     counts = distinct_files(big)
-    print(f"map1000: {counts['tiles']} tiles, {counts['tile_files']} distinct tile files, {counts['caches']} "
+    print(f"{big.root.name}: {counts['tiles']} tiles, {counts['tile_files']} distinct tile files, {counts['caches']} "
           "distinct caches (sha256)", flush=True)
-    if not counts["tiles"] == counts["tile_files"] == counts["caches"] == BIG_ROWS * BIG_COLS:
-        raise RuntimeError(f"map1000 repeats tiles or caches: {counts}")
+    if not counts["tiles"] == counts["tile_files"] == counts["caches"] == n_big:
+        raise RuntimeError(f"{big.root.name} repeats tiles or caches: {counts}")
     used = {f.root.name: 0 for f in areas + worlds}
     for rec in big.load().tiles:  # count the cells each distractor map fills (the last world may give spare tiles)
         src = Path(os.path.realpath(big.tile_path(rec)))
         used[src.parent.parent.name] = used.get(src.parent.parent.name, 0) + 1
     info = {"distractor_areas": {f.root.name.removeprefix("area_"): used[f.root.name] for f in areas},
             "distractor_worlds": {int(f.root.name.removeprefix("world")): used[f.root.name] for f in worlds},
-            "distinct_tile_files": counts["tile_files"], "distinct_caches": counts["caches"]}
+            "distinct_tile_files": counts["tile_files"], "distinct_caches": counts["caches"],
+            "grid": f"{grid[0]}x{grid[1]}"}
     return real, big, info
 
 
@@ -465,6 +470,8 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=6, help="extra random views for the index recall")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--grid", default=f"{BIG_COLS}x{BIG_ROWS}",
+                    help="COLSxROWS of the big map (every cell a different tile; default: 1,000 tiles)")
     ap.add_argument("--build-only", action="store_true", help="build (or resume) the maps, then stop")
     ap.add_argument("--memory-probe", metavar="MAP", help=argparse.SUPPRESS)
     ap.add_argument("--memory-only", action="store_true",
@@ -489,7 +496,8 @@ def main() -> None:
         (OUT / "scale_results.json").write_text(json.dumps({**saved, "table": table}, indent=1, default=str))
         finish(table, args.no_record)
         return
-    real, big, info = build_all()
+    cols, rows = (int(v) for v in args.grid.lower().split("x"))
+    real, big, info = build_all((cols, rows))
     if args.build_only:
         return
     world = OUT / "world_map40.tif"
@@ -738,12 +746,13 @@ def record(text: str, note: str) -> None:
         before = body[body.index(BEFORE):] if BEFORE in body else (
             f"{BEFORE}\n\nThe previous run, for comparison: its distractor cells held hard links to the few "
             f"tiles and caches of one small generator world, each repeated many times.\n\n{body}" if body else "")
-    record_section("scale", f"### distinct distractors (1,000 different tiles)\n\n{note}\n\n{text}\n\n{before}")
+    record_section("scale", f"### distinct distractors (every tile different)\n\n{note}\n\n{text}\n\n{before}")
 
 
 def map_note(t: dict[str, Any]) -> str:
     """How the bench maps were made, with their actual tile counts."""
     n_real, n_big = t["tiles_40"], t["tiles_1000"]
+    grid = t.get("grid", f"{BIG_COLS}x{BIG_ROWS}").replace("x", " x ")
     areas = t.get("distractor_areas", {})
     worlds = t.get("distractor_worlds", {})
     area_text = (f"{sum(areas.values())} tiles of the {len(areas)} real satellite mosaics of "
@@ -753,13 +762,13 @@ def map_note(t: dict[str, Any]) -> str:
         "How the maps were made (bench/bench_scale.py): the real map is a synthetic world (seed 11, "
         f"{WORLD_PX[0]}x{WORLD_PX[1]} px at {GSD} m/px, EPSG:3067) built by `tilegen.build.build_map` into "
         f"{n_real} tiles of 1400x1200 px (25 % overlap) with real ALIKED caches (default `aliked` configuration). "
-        f"The {n_big}-tile map is a {BIG_COLS} x {BIG_ROWS} grid with the same tile spacing: the {n_real} real tiles "
+        f"The {n_big}-tile map is a {grid} grid with the same tile spacing: the {n_real} real tiles "
         f"in the middle at their true positions, and {n_big - n_real} distractor cells, each holding a different "
         f"real tile with its real ALIKED cache, built the same way: {area_text}"
         f"{sum(worlds.values())} tiles of {len(worlds)} generator worlds of other seeds "
         f"({', '.join(str(s) for s in worlds)}), shuffled over the grid under new tile ids and footprints. No tile "
         f"repeats: {t.get('distinct_caches', '?')} distinct caches and {t.get('distinct_tile_files', '?')} distinct "
-        "tile files (sha256) for the 1,000 cells. Photos: 1024x768 views "
+        f"tile files (sha256) for the {n_big} cells. Photos: 1024x768 views "
         f"(H20T wide FOV) rendered from the real world raster at ~{ALTITUDE:.0f} m with a known heading, gimbal "
         "pitch/roll jitter of a few degrees, gain/gamma/colour cast, blur and noise; the flight moves at "
         f"{SPEED:.0f} m/s with a photo every {INTERVAL_S:.0f} s."
