@@ -65,7 +65,11 @@ DISTRACTOR_GRID = (12, 8)
 
 
 def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX, *, levels: bool = True) -> MapFolder:
-    """A world raster and its tilegen map with ALIKED caches (cached); ``levels=False``: the base cache only."""
+    """A world raster and its tilegen map with ALIKED caches (cached).
+
+    ``levels=False``: the base cache only, and the tiles in the world's own CRS at GSD (no reprojection: a
+    world of cols*1050 x rows*900 px then gives exactly cols x rows tiles, none of them a sliver).
+    """
     from wildnav.world import generate_world
 
     OUT.mkdir(parents=True, exist_ok=True)
@@ -74,10 +78,13 @@ def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX, *,
         t0 = time.perf_counter()
         generate_world(world, size_px=size_px, gsd_m=GSD, seed=seed, overviews=levels)  # no overviews: not read
         log.info("world %s: %.0f s", world.name, time.perf_counter() - t0)
-    return _build(name, world, levels=levels)
+    if levels:
+        return _build(name, world)
+    return _build(name, world, gsd=GSD, crs=_world_frame(world)[1], levels=False)
 
 
-def _build(name: str, source: Path, gsd: float | None = None, *, levels: bool = True) -> MapFolder:
+def _build(name: str, source: Path, gsd: float | None = None, crs: str | None = None, *,
+           levels: bool = True) -> MapFolder:
     """``tilegen.build.build_map`` of ``source`` into bench/out/scale/NAME with ALIKED caches (resumed).
 
     With ``levels`` the build writes them (``aliked`` and its coarser ``aliked-400`` level, as ``tilegen build
@@ -90,8 +97,8 @@ def _build(name: str, source: Path, gsd: float | None = None, *, levels: bool = 
 
     folder = MapFolder(OUT / name)
     t0 = time.perf_counter()  # a re-run resumes: only tiles or caches missing or made with another conf are redone
-    report = build_map([str(source)], folder.root, gsd=gsd, features=CONF if levels else "none", workers=1,
-                       progress=True, resume=True)
+    report = build_map([str(source)], folder.root, gsd=gsd, crs=crs, features=CONF if levels else "none",
+                       workers=1, progress=True, resume=True)
     if not report.complete:
         raise RuntimeError(f"map {name} is incomplete: {report.missing[:5]}")
     if not levels:
