@@ -577,7 +577,7 @@ def main() -> None:
         if n_recall < 3:  # the exhaustive mutual-NN ranking of issue 4 over every tile, for comparison
             for label, loc in (("40", loc40), ("1000", loc1000)):
                 t0 = time.perf_counter()
-                loc._rank(feats, list(loc.tiles))
+                loc.exhaustive(feats, list(loc.tiles))
                 exhaustive[label].append(time.perf_counter() - t0)
         n_recall += 1
         log.info("recall view %s: true %s, ranked %s", name, sorted(true_tiles), ids[:3])
