@@ -1,25 +1,24 @@
 """Speed at scale and tracking (issue 6): cold start, prior/tracking, index recall, growth, memory, sigma.
 
-Run: ``.venv/bin/python bench/bench_scale.py [--photos N] [--views N] [--threads 2]``. It prints a table and
-writes it into bench/RESULTS.md, section "scale". Maps and rendered photos are cached in bench/out/scale/.
+Run: ``.venv/bin/python bench/bench_scale.py [--photos N] [--views N] [--threads 2] [--grid 40x25]``. It prints a
+table and writes it into bench/RESULTS.md, section "scale". Maps and rendered photos are cached in bench/out/scale/;
+``--build-only`` builds (or resumes) them and stops (hours on 2 shared cores: ~10 s per tile under load).
 
-Maps (every tile built by ``tilegen.build.build_map`` into 1400x1200 tiles, 25 % overlap, with real ALIKED caches of
-the default ``aliked`` configuration; map40 also has the coarser ``aliked-400`` level that ``build_map`` writes with
-them, the distractor maps only the base cache, added by ``wildnav.features.mapjob.compute_map_features``, which is
-all map1000 uses):
+Maps (every tile built by ``tilegen.build.build_map`` into 1400x1200 tiles, 25 % overlap, with its real ALIKED cache
+of the default ``aliked`` configuration, no pyramid level: the bench measures the base configuration only):
 
-* ``map40``: a synthetic world (seed 11, 0.15 m/px, EPSG:3067), 54 tiles.
-* ``area_*``: every real satellite mosaic in ``../shared/data/real/areas/`` (four places, EPSG:3857, set
-  ``WILDNAV_SHARED_DATA`` to the data folder when it is not next to the checkout) built at 0.15 m/px (UTM),
-  178 tiles in all.
-* ``world<seed>``: generator worlds of other seeds (12 x 8 tiles each, the last one smaller), as many as it
-  takes to reach 1,000 tiles: 8 worlds with the real areas, 10 without them (the bench then uses generator
-  worlds only).
-* ``map1000``: 1,000 tiles on a 40 x 25 grid with the same tile spacing. The true ``map40`` tiles sit in the
-  middle at their real positions; the other 946 cells hold the distractor tiles, each once (a fixed shuffle of
-  all the ``area_*`` and ``world<seed>`` tiles, under new tile ids and footprints). Tile files and base caches
-  are hard links of the source maps' files, one link per source file: the bench checks that the 1,000 tile
-  files and the 1,000 caches have 1,000 distinct sha256 each.
+* ``map40``: a synthetic world (seed 11, 0.15 m/px, EPSG:3067, tiled in UTM), 54 tiles.
+* ``area_*``: every real satellite mosaic in ``../shared/data/real/areas/`` (four places, EPSG:3857) built at
+  0.15 m/px (UTM), 178 tiles in all. Set ``WILDNAV_SHARED_DATA`` to the data folder when it is not next to the
+  checkout; without it the bench uses generator worlds only.
+* ``world<seed>``: generator worlds of other seeds (12 x 8 tiles each, tiled in their own CRS, the last one
+  smaller), as many as it takes to fill the grid: 8 worlds with the real areas, 10 without them.
+* ``map1000``: 1,000 tiles on a 40 x 25 grid (``--grid``; another grid gives ``map<N>``) with the same tile
+  spacing. The true ``map40`` tiles sit in the middle at their real positions; the other 946 cells hold the
+  distractor tiles, each once (a fixed shuffle of the ``area_*`` and ``world<seed>`` tiles, under new tile ids and
+  footprints). Tile files and base caches are hard links of the source maps' files, one link per source file
+  (no copy, no repeat): the bench checks that the tile files and the caches have as many distinct sha256 as the
+  grid has cells, and prints them.
 
 Everything is cached under ``bench/out/scale/`` and reused by later runs.
 """
@@ -64,11 +63,11 @@ DISTRACTOR_SEEDS = (23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71)
 DISTRACTOR_GRID = (12, 8)
 
 
-def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX, *, levels: bool = True) -> MapFolder:
-    """A world raster and its tilegen map with ALIKED caches (cached).
+def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX, *, distractor: bool = False) -> MapFolder:
+    """A world raster and its tilegen map with the base ALIKED cache (cached).
 
-    ``levels=False``: the base cache only, and the tiles in the world's own CRS at GSD (no reprojection: a
-    world of cols*1050 x rows*900 px then gives exactly cols x rows tiles, none of them a sliver).
+    A ``distractor`` world has no overviews and is tiled in its own CRS at GSD (no reprojection: a world of
+    cols*1050 x rows*900 px then gives exactly cols x rows tiles, none of them a sliver).
     """
     from wildnav.world import generate_world
 
@@ -76,20 +75,20 @@ def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX, *,
     world = OUT / f"world_{name}.tif"
     if not world.is_file():
         t0 = time.perf_counter()
-        generate_world(world, size_px=size_px, gsd_m=GSD, seed=seed, overviews=levels)  # no overviews: not read
+        generate_world(world, size_px=size_px, gsd_m=GSD, seed=seed, overviews=not distractor)
         log.info("world %s: %.0f s", world.name, time.perf_counter() - t0)
-    if levels:
+    if not distractor:
         return _build(name, world)
-    return _build(name, world, gsd=GSD, crs=_world_frame(world)[1], levels=False)
+    return _build(name, world, gsd=GSD, crs=_world_frame(world)[1], bare=True)
 
 
 def _build(name: str, source: Path, gsd: float | None = None, crs: str | None = None, *,
-           levels: bool = True) -> MapFolder:
-    """``tilegen.build.build_map`` of ``source`` into bench/out/scale/NAME with ALIKED caches (resumed).
+           bare: bool = False) -> MapFolder:
+    """``tilegen.build.build_map`` of ``source`` into bench/out/scale/NAME with the base ALIKED cache (resumed).
 
-    With ``levels`` the build writes them (``aliked`` and its coarser ``aliked-400`` level, as ``tilegen build
-    --features aliked`` does); without, the tiles are built bare and only the base ``aliked`` cache is added (as
-    ``tilegen features`` does for one configuration), which is all map1000 uses.
+    No pyramid level: the build is asked for ``levels=["aliked"]`` (it writes its default levels for the
+    flights otherwise); ``bare``: the tiles are built without features and the base cache is added after, as
+    ``tilegen features`` does for one configuration (how the distractor maps were started).
     """
     from tilegen.build import build_map
     from wildnav.features import get_extractor
@@ -97,11 +96,11 @@ def _build(name: str, source: Path, gsd: float | None = None, crs: str | None = 
 
     folder = MapFolder(OUT / name)
     t0 = time.perf_counter()  # a re-run resumes: only tiles or caches missing or made with another conf are redone
-    report = build_map([str(source)], folder.root, gsd=gsd, crs=crs, features=CONF if levels else "none",
-                       workers=1, progress=True, resume=True)
+    report = build_map([str(source)], folder.root, gsd=gsd, crs=crs, features="none" if bare else CONF,
+                       levels=[CONF], workers=1, progress=True, resume=True)
     if not report.complete:
         raise RuntimeError(f"map {name} is incomplete: {report.missing[:5]}")
-    if not levels:
+    if bare:
         compute_map_features(folder, folder.load(), get_extractor(CONF), progress=True)
     log.info("map %s: %d tiles written in %.0f s", name, report.tiles_written, time.perf_counter() - t0)
     return folder
@@ -109,7 +108,7 @@ def _build(name: str, source: Path, gsd: float | None = None, crs: str | None = 
 
 def build_area_maps() -> list[MapFolder]:
     """Every real satellite mosaic in ../shared/data/real/areas built at GSD (none when the folder is absent)."""
-    return [_build(f"area_{p.stem}", p, gsd=GSD, levels=False) for p in sorted(REAL_AREAS.glob("*.tif"))]
+    return [_build(f"area_{p.stem}", p, gsd=GSD, bare=True) for p in sorted(REAL_AREAS.glob("*.tif"))]
 
 
 def distractor_worlds(n_tiles: int) -> list[tuple[int, tuple[int, int]]]:
@@ -129,7 +128,7 @@ def distractor_worlds(n_tiles: int) -> list[tuple[int, tuple[int, int]]]:
 
 def build_distractor_maps(n_tiles: int) -> list[MapFolder]:
     """Maps of generator worlds (distinct seeds) holding at least ``n_tiles`` tiles."""
-    return [build_real_map(f"world{seed}", seed, (c * 1050, r * 900), levels=False)
+    return [build_real_map(f"world{seed}", seed, (c * 1050, r * 900), distractor=True)
             for seed, (c, r) in distractor_worlds(n_tiles)]
 
 
@@ -671,7 +670,8 @@ def format_table(t: dict[str, Any]) -> str:
 
     lines = [
         f"Measured with `.venv/bin/python bench/bench_scale.py --photos {t['track_1000_n']} "
-        f"--cold-photos {t['cold_40_n']} --views {t['recall_views'] - t['track_1000_n']}` "
+        f"--cold-photos {t['cold_40_n']} --views {t['recall_views'] - t['track_1000_n']}"
+        f"{'' if t.get('grid', f'{BIG_COLS}x{BIG_ROWS}') == f'{BIG_COLS}x{BIG_ROWS}' else ' --grid ' + t['grid']}` "
         f"({t['threads']} CPU threads; load average {t['load_avg_start']:.1f} at start, {t['load_avg_end']:.1f} at "
         f"end, on 2 cores; {t.get('when', 'date not recorded')}). Medians per photo.",
         "",
