@@ -167,6 +167,7 @@ def assemble_big_map(real: MapFolder, distractors: list[MapFolder], name: str = 
             for p in (sub.glob("*") if sub.is_dir() else ()):
                 p.unlink()
     tiles: list[TileRecord] = []
+    used: dict[str, int] = {f.root.name: 0 for f in distractors}  # cells each distractor map fills
     k = 0
     for r in range(big_rows):
         for c in range(big_cols):
@@ -176,6 +177,7 @@ def assemble_big_map(real: MapFolder, distractors: list[MapFolder], name: str = 
                 src_folder, src = real, real_tile
             else:
                 src_folder, src = pool[k]
+                used[src_folder.root.name] += 1
                 k += 1
             a = Affine(*src.transform)
             tr = Affine(a.a, a.b, t00.transform[2] + (c - c0) * step_x, a.d, a.e, t00.transform[5] + (r - r0) * step_y)
@@ -189,7 +191,7 @@ def assemble_big_map(real: MapFolder, distractors: list[MapFolder], name: str = 
         name=name, crs=rm.crs, gsd_m=rm.gsd_m, tile_width=rm.tile_width, tile_height=rm.tile_height,
         overlap=rm.overlap, bbox=rm.bbox, sources=rm.sources, settings={**rm.settings, "bench": "assembled"},
         settings_hash=rm.settings_hash, tool_version=rm.tool_version, created=rm.created, updated=rm.updated,
-        complete=True, grid={"rows": big_rows, "cols": big_cols, "real_offset": [r0, c0]},
+        complete=True, grid={"rows": big_rows, "cols": big_cols, "real_offset": [r0, c0], "distractors": used},
         features={CONF: rm.features[CONF]}, tiles=tiles,
     )
     folder.save(manifest)
@@ -223,10 +225,7 @@ def build_all(grid: tuple[int, int] = (BIG_COLS, BIG_ROWS)) -> tuple[MapFolder, 
           "distinct caches (sha256)", flush=True)
     if not counts["tiles"] == counts["tile_files"] == counts["caches"] == n_big:
         raise RuntimeError(f"{big.root.name} repeats tiles or caches: {counts}")
-    used = {f.root.name: 0 for f in areas + worlds}
-    for rec in big.load().tiles:  # count the cells each distractor map fills (the last world may give spare tiles)
-        src = Path(os.path.realpath(big.tile_path(rec)))
-        used[src.parent.parent.name] = used.get(src.parent.parent.name, 0) + 1
+    used = big.load().grid["distractors"]  # the last world may give spare tiles
     info = {"distractor_areas": {f.root.name.removeprefix("area_"): used[f.root.name] for f in areas},
             "distractor_worlds": {int(f.root.name.removeprefix("world")): used[f.root.name] for f in worlds},
             "distinct_tile_files": counts["tile_files"], "distinct_caches": counts["caches"],
