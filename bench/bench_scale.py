@@ -1,18 +1,24 @@
 """Speed at scale and tracking (issue 6): cold start, prior/tracking, index recall, growth, memory, sigma.
 
-Run: ``.venv/bin/python bench/bench_scale.py [--photos N] [--views N] [--threads 2]``. It prints a table and
-writes it into bench/RESULTS.md, section "scale". Maps and rendered photos are cached in bench/out/scale/.
+Run: ``.venv/bin/python bench/bench_scale.py [--photos N] [--views N] [--threads 2] [--grid 40x25]``. It prints a
+table and writes it into bench/RESULTS.md, section "scale". Maps and rendered photos are cached in bench/out/scale/;
+``--build-only`` builds (or resumes) them and stops (hours on 2 shared cores: ~10 s per tile under load).
 
-Maps:
+Maps (every tile built by ``tilegen.build.build_map`` into 1400x1200 tiles, 25 % overlap, with its real ALIKED cache
+of the default ``aliked`` configuration, no pyramid level: the bench measures the base configuration only):
 
-* ``map40``: a synthetic world (seed 11, 0.15 m/px, EPSG:3067) built by ``tilegen.build.build_map`` into
-  1400x1200 tiles with 25 % overlap and real ALIKED caches (default configuration).
-* ``pool``: a second synthetic world (seed 23, same size) built the same way: real tiles and caches of
-  *another* area, used as distractors.
-* ``map1000``: 1,000 tiles on a 40 x 25 grid with the same tile spacing. The true ``map40`` tiles sit in the
-  middle at their real positions (same tile files and caches, hard-linked); the other 960 grid cells hold
-  hard links to the ``pool`` tiles and caches (each pool tile used ~24 times, under distinct tile ids and
-  footprints). Every cache is a real ALIKED cache of a real tile; the 960 distractors are NOT all distinct.
+* ``map40``: a synthetic world (seed 11, 0.15 m/px, EPSG:3067, tiled in UTM), 54 tiles.
+* ``area_*``: every real satellite mosaic in ``../shared/data/real/areas/`` (four places, EPSG:3857) built at
+  0.15 m/px (UTM), 178 tiles in all. Set ``WILDNAV_SHARED_DATA`` to the data folder when it is not next to the
+  checkout; without it the bench uses generator worlds only.
+* ``world<seed>``: generator worlds of other seeds (12 x 8 tiles each, tiled in their own CRS, the last one
+  smaller), as many as it takes to fill the grid: 8 worlds with the real areas, 10 without them.
+* ``map1000``: 1,000 tiles on a 40 x 25 grid (``--grid``; another grid gives ``map<N>``) with the same tile
+  spacing. The true ``map40`` tiles sit in the middle at their real positions; the other 946 cells hold the
+  distractor tiles, each once (a fixed shuffle of the ``area_*`` and ``world<seed>`` tiles, under new tile ids and
+  footprints). Tile files and base caches are hard links of the source maps' files, one link per source file
+  (no copy, no repeat): the bench checks that the tile files and the caches have as many distinct sha256 as the
+  grid has cells, and prints them.
 
 Everything is cached under ``bench/out/scale/`` and reused by later runs.
 """
@@ -20,6 +26,7 @@ Everything is cached under ``bench/out/scale/`` and reused by later runs.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import math
@@ -39,36 +46,91 @@ import rasterio
 from affine import Affine
 from rasterio.windows import Window
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's wildnav/tilegen, not an installed one
 from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, tile_id
 
 log = logging.getLogger("bench.scale")
 
-OUT = Path(__file__).resolve().parent / "out" / "scale"
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "bench" / "out" / "scale"
+REAL_AREAS = Path(os.environ.get("WILDNAV_SHARED_DATA", ROOT.parent / "shared" / "data")) / "real" / "areas"
 GSD = 0.15
-COLS, ROWS = 8, 5  # the real map's grid
+COLS, ROWS = 8, 5  # the real map's grid (the build adds a partly covered column and row: 9 x 6 tiles)
 WORLD_PX = (1400 + (COLS - 1) * 1050, 1200 + (ROWS - 1) * 900)
-POOL_PX = (1400 + 3 * 1050, 1200 + 2 * 900)  # the distractor world: smaller, to keep the build short
 BIG_COLS, BIG_ROWS = 40, 25
 CONF = "aliked"
+# distractor worlds: DISTRACTOR_GRID tiles each (a world of cols*1050 x rows*900 px gives that grid), one seed each
+DISTRACTOR_SEEDS = (23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71)
+DISTRACTOR_GRID = (12, 8)
 
 
-def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX) -> MapFolder:
-    """A world raster and its tilegen map with ALIKED caches (cached)."""
-    from tilegen.build import build_map
+def build_real_map(name: str, seed: int, size_px: tuple[int, int] = WORLD_PX, *, distractor: bool = False) -> MapFolder:
+    """A world raster and its tilegen map with the base ALIKED cache (cached).
+
+    A ``distractor`` world has no overviews and is tiled in its own CRS at GSD (no reprojection: a world of
+    cols*1050 x rows*900 px then gives exactly cols x rows tiles, none of them a sliver).
+    """
     from wildnav.world import generate_world
 
     OUT.mkdir(parents=True, exist_ok=True)
     world = OUT / f"world_{name}.tif"
     if not world.is_file():
         t0 = time.perf_counter()
-        generate_world(world, size_px=size_px, gsd_m=GSD, seed=seed)
+        generate_world(world, size_px=size_px, gsd_m=GSD, seed=seed, overviews=not distractor)
         log.info("world %s: %.0f s", world.name, time.perf_counter() - t0)
+    if not distractor:
+        return _build(name, world)
+    return _build(name, world, gsd=GSD, crs=_world_frame(world)[1], bare=True)
+
+
+def _build(name: str, source: Path, gsd: float | None = None, crs: str | None = None, *,
+           bare: bool = False) -> MapFolder:
+    """``tilegen.build.build_map`` of ``source`` into bench/out/scale/NAME with the base ALIKED cache (resumed).
+
+    No pyramid level: the build is asked for ``levels=["aliked"]`` (it writes its default levels for the
+    flights otherwise); ``bare``: the tiles are built without features and the base cache is added after, as
+    ``tilegen features`` does for one configuration (how the distractor maps were started).
+    """
+    from tilegen.build import build_map
+    from wildnav.features import get_extractor
+    from wildnav.features.mapjob import compute_map_features
+
     folder = MapFolder(OUT / name)
     t0 = time.perf_counter()  # a re-run resumes: only tiles or caches missing or made with another conf are redone
-    report = build_map([str(world)], folder.root, features=CONF, workers=1, progress=True, resume=True)
-    log.info("map %s: %d tiles in %.0f s (complete=%s)", name, report.tiles_written, time.perf_counter() - t0,
-             report.complete)
+    report = build_map([str(source)], folder.root, gsd=gsd, crs=crs, features="none" if bare else CONF,
+                       levels=[CONF], workers=1, progress=True, resume=True)
+    if not report.complete:
+        raise RuntimeError(f"map {name} is incomplete: {report.missing[:5]}")
+    if bare:
+        compute_map_features(folder, folder.load(), get_extractor(CONF), progress=True)
+    log.info("map %s: %d tiles written in %.0f s", name, report.tiles_written, time.perf_counter() - t0)
     return folder
+
+
+def build_area_maps() -> list[MapFolder]:
+    """Every real satellite mosaic in ../shared/data/real/areas built at GSD (none when the folder is absent)."""
+    return [_build(f"area_{p.stem}", p, gsd=GSD, bare=True) for p in sorted(REAL_AREAS.glob("*.tif"))]
+
+
+def distractor_worlds(n_tiles: int) -> list[tuple[int, tuple[int, int]]]:
+    """(seed, (cols, rows)) of the generator worlds that give at least ``n_tiles`` tiles (the last one smaller)."""
+    cols, rows = DISTRACTOR_GRID
+    out = []
+    for seed in DISTRACTOR_SEEDS:
+        if n_tiles <= 0:
+            break
+        c = min(cols, math.ceil(n_tiles / rows))
+        out.append((seed, (c, rows)))
+        n_tiles -= c * rows
+    if n_tiles > 0:
+        raise ValueError(f"DISTRACTOR_SEEDS too short for {n_tiles} more tiles")
+    return out
+
+
+def build_distractor_maps(n_tiles: int) -> list[MapFolder]:
+    """Maps of generator worlds (distinct seeds) holding at least ``n_tiles`` tiles."""
+    return [build_real_map(f"world{seed}", seed, (c * 1050, r * 900), distractor=True)
+            for seed, (c, r) in distractor_worlds(n_tiles)]
 
 
 def _link(src: Path, dst: Path) -> None:
@@ -78,32 +140,50 @@ def _link(src: Path, dst: Path) -> None:
     os.link(src, dst)
 
 
-def assemble_big_map(real: MapFolder, pool: MapFolder, name: str = "map1000") -> MapFolder:
-    """The 1,000-tile map: ``real`` in the middle of a grid filled with hard links to ``pool``'s tiles."""
+def assemble_big_map(real: MapFolder, distractors: list[MapFolder], name: str = "map1000",
+                     grid: tuple[int, int] = (BIG_COLS, BIG_ROWS)) -> MapFolder:
+    """The 1,000-tile map: ``real`` in the middle of a grid filled with the distinct tiles of ``distractors``.
+
+    Each source tile and its base cache are hard-linked once (a link, not a copy); a tile never appears twice.
+    """
     folder = MapFolder(OUT / name)  # re-linked on every run (cheap), so it always holds the current caches
-    rm, pm = real.load(), pool.load()
+    rm = real.load()
     by_rc = {(t.row, t.col): t for t in rm.tiles}
     rows, cols = max(t.row for t in rm.tiles) + 1, max(t.col for t in rm.tiles) + 1
     t00 = by_rc[(0, 0)]
     step_x = by_rc[(0, 1)].transform[2] - t00.transform[2]
     step_y = by_rc[(1, 0)].transform[5] - t00.transform[5]
-    r0, c0 = (BIG_ROWS - rows) // 2, (BIG_COLS - cols) // 2
+    big_cols, big_rows = grid
+    r0, c0 = (big_rows - rows) // 2, (big_cols - cols) // 2
+    pool = [(f, t) for f in distractors for t in f.load().tiles]
+    need = big_rows * big_cols - len(rm.tiles)
+    if len(pool) < need:
+        raise ValueError(f"{len(pool)} distractor tiles, {need} needed")
+    # a fixed shuffle spreads real imagery and generator worlds over the grid
+    order = np.random.default_rng(0).permutation(len(pool))[:need]
+    pool = [pool[i] for i in order]
+    if folder.root.exists():
+        for sub in (folder.tiles_dir, folder.features_dir(CONF)):
+            for p in (sub.glob("*") if sub.is_dir() else ()):
+                p.unlink()
     tiles: list[TileRecord] = []
+    used: dict[str, int] = {f.root.name: 0 for f in distractors}  # cells each distractor map fills
     k = 0
-    for r in range(BIG_ROWS):
-        for c in range(BIG_COLS):
+    for r in range(big_rows):
+        for c in range(big_cols):
             tid = tile_id(r, c)
             real_tile = by_rc.get((r - r0, c - c0))
             if real_tile is not None:
                 src_folder, src = real, real_tile
             else:
-                src_folder, src = pool, pm.tiles[k % len(pm.tiles)]
+                src_folder, src = pool[k]
+                used[src_folder.root.name] += 1
                 k += 1
             a = Affine(*src.transform)
             tr = Affine(a.a, a.b, t00.transform[2] + (c - c0) * step_x, a.d, a.e, t00.transform[5] + (r - r0) * step_y)
             rec = replace(src, id=tid, file=f"tiles/{tid}.tif", row=r, col=c, transform=tuple(tr)[:6],
                           corners=TileRecord.corners_for(tr, rm.crs, src.width, src.height),
-                          keypoints=dict(src.keypoints))
+                          keypoints={CONF: src.keypoints[CONF]})
             _link(src_folder.tile_path(src), folder.tile_path(rec))
             _link(src_folder.cache_path(CONF, src.id), folder.cache_path(CONF, tid))
             tiles.append(rec)
@@ -111,17 +191,46 @@ def assemble_big_map(real: MapFolder, pool: MapFolder, name: str = "map1000") ->
         name=name, crs=rm.crs, gsd_m=rm.gsd_m, tile_width=rm.tile_width, tile_height=rm.tile_height,
         overlap=rm.overlap, bbox=rm.bbox, sources=rm.sources, settings={**rm.settings, "bench": "assembled"},
         settings_hash=rm.settings_hash, tool_version=rm.tool_version, created=rm.created, updated=rm.updated,
-        complete=True, grid={"rows": BIG_ROWS, "cols": BIG_COLS, "real_offset": [r0, c0]},
-        features=rm.features, tiles=tiles,
+        complete=True, grid={"rows": big_rows, "cols": big_cols, "real_offset": [r0, c0], "distractors": used},
+        features={CONF: rm.features[CONF]}, tiles=tiles,
     )
     folder.save(manifest)
     return folder
 
 
-def build_all() -> tuple[MapFolder, MapFolder]:
+def distinct_files(folder: MapFolder) -> dict[str, int]:
+    """How many tiles, and distinct tile files and base caches (by sha256 of their bytes), ``folder`` holds."""
+    tiles = folder.load().tiles
+
+    def digests(paths: list[Path]) -> set[str]:
+        return {hashlib.sha256(p.read_bytes()).hexdigest() for p in paths}
+
+    return {"tiles": len(tiles), "tile_files": len(digests([folder.tile_path(t) for t in tiles])),
+            "caches": len(digests([folder.cache_path(CONF, t.id) for t in tiles]))}
+
+
+def build_all(grid: tuple[int, int] = (BIG_COLS, BIG_ROWS)) -> tuple[MapFolder, MapFolder, dict[str, Any]]:
+    """map40, the distractor maps (real areas first, then generator worlds), the assembled big map (map1000 on
+    the default grid), and how many tiles each distractor map gave and how many distinct tile files and caches
+    the big map holds."""
+    n_big = grid[0] * grid[1]
     real = build_real_map("map40", seed=11)
-    pool = build_real_map("pool", seed=23, size_px=POOL_PX)
-    return real, assemble_big_map(real, pool)
+    n_real = len(real.load().tiles)
+    areas = build_area_maps()
+    n_areas = sum(len(a.load().tiles) for a in areas)
+    worlds = build_distractor_maps(n_big - n_real - n_areas)
+    big = assemble_big_map(real, areas + worlds, f"map{n_big}", grid)
+    counts = distinct_files(big)
+    print(f"{big.root.name}: {counts['tiles']} tiles, {counts['tile_files']} distinct tile files, {counts['caches']} "
+          "distinct caches (sha256)", flush=True)
+    if not counts["tiles"] == counts["tile_files"] == counts["caches"] == n_big:
+        raise RuntimeError(f"{big.root.name} repeats tiles or caches: {counts}")
+    used = big.load().grid["distractors"]  # the last world may give spare tiles
+    info = {"distractor_areas": {f.root.name.removeprefix("area_"): used[f.root.name] for f in areas},
+            "distractor_worlds": {int(f.root.name.removeprefix("world")): used[f.root.name] for f in worlds},
+            "distinct_tile_files": counts["tile_files"], "distinct_caches": counts["caches"],
+            "grid": f"{grid[0]}x{grid[1]}"}
+    return real, big, info
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -367,6 +476,9 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=6, help="extra random views for the index recall")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--grid", default=f"{BIG_COLS}x{BIG_ROWS}",
+                    help="COLSxROWS of the big map (every cell a different tile; default: 1,000 tiles)")
+    ap.add_argument("--build-only", action="store_true", help="build (or resume) the maps, then stop")
     ap.add_argument("--memory-probe", metavar="MAP", help=argparse.SUPPRESS)
     ap.add_argument("--memory-only", action="store_true",
                     help="re-measure only the memory of the last run (bench/out/scale/scale_results.json)")
@@ -390,7 +502,10 @@ def main() -> None:
         (OUT / "scale_results.json").write_text(json.dumps({**saved, "table": table}, indent=1, default=str))
         finish(table, args.no_record)
         return
-    real, big = build_all()
+    cols, rows = (int(v) for v in args.grid.lower().split("x"))
+    real, big, info = build_all((cols, rows))
+    if args.build_only:
+        return
     world = OUT / "world_map40.tif"
     crs = _world_frame(world)[1]  # poses are in the world raster's CRS (the map may use another)
     flight, views = make_poses(real, crs, args.photos, args.views)
@@ -409,7 +524,7 @@ def main() -> None:
     log.info("rendered %d flight photos and %d views", len(photos), len(view_photos))
     cache = CachedExtraction()
     table: dict[str, Any] = {"threads": args.threads, "load_avg_start": os.getloadavg()[0],
-                             "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+                             "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), **info}
     # ---- index build times and recall ----
     from wildnav.features import get_extractor
     from wildnav.features.cache import read_tile_features
@@ -461,7 +576,7 @@ def main() -> None:
         if n_recall < 3:  # the exhaustive mutual-NN ranking of issue 4 over every tile, for comparison
             for label, loc in (("40", loc40), ("1000", loc1000)):
                 t0 = time.perf_counter()
-                loc._rank(feats, list(loc.tiles))
+                loc.exhaustive(feats, list(loc.tiles))
                 exhaustive[label].append(time.perf_counter() - t0)
         n_recall += 1
         log.info("recall view %s: true %s, ranked %s", name, sorted(true_tiles), ids[:3])
@@ -543,7 +658,7 @@ def measure_memory(map_dir: Path, threads: int) -> dict[str, Any]:
 def finish(table: dict[str, Any], no_record: bool) -> None:
     text = format_table(table)
     print(text)
-    note = map_note(table["tiles_40"], len(MapFolder(OUT / "pool").load().tiles), table["tiles_1000"])
+    note = map_note(table)
     print(note)
     if not no_record:
         record(text, note)
@@ -555,13 +670,17 @@ def format_table(t: dict[str, Any]) -> str:
 
     lines = [
         f"Measured with `.venv/bin/python bench/bench_scale.py --photos {t['track_1000_n']} "
-        f"--cold-photos {t['cold_40_n']} --views {t['recall_views'] - t['track_1000_n']}` "
+        f"--cold-photos {t['cold_40_n']} --views {t['recall_views'] - t['track_1000_n']}"
+        f"{'' if t.get('grid', f'{BIG_COLS}x{BIG_ROWS}') == f'{BIG_COLS}x{BIG_ROWS}' else ' --grid ' + t['grid']}` "
         f"({t['threads']} CPU threads; load average {t['load_avg_start']:.1f} at start, {t['load_avg_end']:.1f} at "
         f"end, on 2 cores; {t.get('when', 'date not recorded')}). Medians per photo.",
         "",
         "| measure | value | goal | met |",
         "|---|---|---|---|",
         f"| tiles (real map / big map) | {t['tiles_40']} / {t['tiles_1000']} | 40 / 1,000 | |",
+        f"| distinct tile files / caches in the big map (sha256) | {t.get('distinct_tile_files', 'n/a')} / "
+        f"{t.get('distinct_caches', 'n/a')} | 1,000 / 1,000 | "
+        f"{ok(t.get('distinct_tile_files') == t.get('distinct_caches') == t['tiles_1000'])} |",
         f"| index: vectors, factory (big map) | {t['index_vectors_1000']}, {t['index_factory_1000']} | | |",
         f"| index build time (real / big map) | {t['index_build_s_40']:.1f} s / {t['index_build_s_1000']:.1f} s | | |",
         f"| index ranking time per photo (real / big map) | {t['rank_s_40'] * 1000:.0f} ms / "
@@ -611,28 +730,52 @@ def format_table(t: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+BEFORE = "### before (hard-linked distractors)"
+
+
 def record(text: str, note: str) -> None:
-    """Replace the "scale" section of bench/RESULTS.md (created when missing)."""
+    """Replace the "scale" section of bench/RESULTS.md (created when missing), keeping its "before" sub-section.
+
+    The first run with distinct distractors keeps the previous section (distractors hard-linked to a few tiles)
+    as that sub-section, for comparison.
+    """
     try:
-        from bench.results_md import record_section
+        from bench.results_md import RESULTS, record_section
     except ModuleNotFoundError:  # run as a script: bench/ itself is on sys.path
-        from results_md import record_section
+        from results_md import RESULTS, record_section
 
-    record_section("scale", f"{note}\n\n{text}")
+    old = RESULTS.read_text(encoding="utf-8") if RESULTS.is_file() else ""
+    start = old.find("\n## scale\n")
+    before = ""
+    if start >= 0:
+        end = old.find("\n## ", start + 1)
+        body = old[start + len("\n## scale\n"):end if end >= 0 else len(old)].strip()
+        before = body[body.index(BEFORE):] if BEFORE in body else (
+            f"{BEFORE}\n\nThe previous run, for comparison: its distractor cells held hard links to the few "
+            f"tiles and caches of one small generator world, each repeated many times.\n\n{body}" if body else "")
+    record_section("scale", f"### distinct distractors (every tile different)\n\n{note}\n\n{text}\n\n{before}")
 
 
-def map_note(n_real: int, n_pool: int, n_big: int) -> str:
+def map_note(t: dict[str, Any]) -> str:
     """How the bench maps were made, with their actual tile counts."""
+    n_real, n_big = t["tiles_40"], t["tiles_1000"]
+    grid = t.get("grid", f"{BIG_COLS}x{BIG_ROWS}").replace("x", " x ")
+    areas = t.get("distractor_areas", {})
+    worlds = t.get("distractor_worlds", {})
+    area_text = (f"{sum(areas.values())} tiles of the {len(areas)} real satellite mosaics of "
+                 f"`../shared/data/real/areas` ({', '.join(f'{k} {v}' for k, v in areas.items())}) built at {GSD} m/px "
+                 "and ") if areas else "(../shared/data/real/areas absent: generator worlds only) "
     return (
         "How the maps were made (bench/bench_scale.py): the real map is a synthetic world (seed 11, "
         f"{WORLD_PX[0]}x{WORLD_PX[1]} px at {GSD} m/px, EPSG:3067) built by `tilegen.build.build_map` into "
         f"{n_real} tiles of 1400x1200 px (25 % overlap) with real ALIKED caches (default `aliked` configuration). "
-        f"The {n_big}-tile map is a {BIG_COLS} x {BIG_ROWS} grid with the same tile spacing: the {n_real} real tiles "
-        f"in the middle at their true positions, and {n_big - n_real} distractor cells holding hard links to the "
-        f"real tiles and real ALIKED caches of a second synthetic world (seed 23, {POOL_PX[0]}x{POOL_PX[1]} px, "
-        f"built the same way: {n_pool} tiles), each repeated ~{(n_big - n_real) / max(n_pool, 1):.0f} times under "
-        "distinct tile ids and footprints. Every cache is a real cache of a real tile, but the distractors are "
-        "not all distinct (a 1,000-tile ALIKED build takes hours on 2 shared cores). Photos: 1024x768 views "
+        f"The {n_big}-tile map is a {grid} grid with the same tile spacing: the {n_real} real tiles "
+        f"in the middle at their true positions, and {n_big - n_real} distractor cells, each holding a different "
+        f"real tile with its real ALIKED cache, built the same way: {area_text}"
+        f"{sum(worlds.values())} tiles of {len(worlds)} generator worlds of other seeds "
+        f"({', '.join(str(s) for s in worlds)}), shuffled over the grid under new tile ids and footprints. No tile "
+        f"repeats: {t.get('distinct_caches', '?')} distinct caches and {t.get('distinct_tile_files', '?')} distinct "
+        f"tile files (sha256) for the {n_big} cells. Photos: 1024x768 views "
         f"(H20T wide FOV) rendered from the real world raster at ~{ALTITUDE:.0f} m with a known heading, gimbal "
         "pitch/roll jitter of a few degrees, gain/gamma/colour cast, blur and noise; the flight moves at "
         f"{SPEED:.0f} m/s with a photo every {INTERVAL_S:.0f} s."
