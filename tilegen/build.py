@@ -456,14 +456,19 @@ def _write_features(folder: MapFolder, record: TileRecord, name: str, rgb: np.nd
 
 
 def _features_complete(folder: MapFolder, record: TileRecord, features: str) -> bool:
-    """Whether a tile's feature caches for ``features`` (every level) are present and valid for this tile."""
+    """Whether a tile's feature caches for ``features`` (every level) are present and valid for this tile (a cache
+    stored at a higher descriptor precision than the configuration's is converted first, without re-extraction)."""
     if features == "none":
         return True
     feat_mod, cache_mod = _features_api()
-    return all(
-        cache_mod.cache_status(folder, record, feat_mod.get_extractor(level)) == "ok"
-        for level in _feature_levels(features, max(record.width, record.height))
-    )
+    for level in _feature_levels(features, max(record.width, record.height)):
+        extractor = feat_mod.get_extractor(level)
+        status = cache_mod.cache_status(folder, record, extractor)
+        if status == "convertible":
+            cache_mod.convert_tile_cache(folder, record, extractor)
+        elif status != "ok":
+            return False
+    return True
 
 
 # ----------------------------------------------------------------------------------------------- orchestration

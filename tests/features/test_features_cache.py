@@ -40,7 +40,7 @@ def test_cache_round_trip_is_bit_exact(map_factory, aliked):
     assert meta["weights_sha256"] == aliked.weights_sha256 and len(aliked.weights_sha256) == 64
     assert meta["conf"] == aliked.conf and meta["extractor"] == "aliked"
     with np.load(path, allow_pickle=False) as z:
-        assert z["descriptors"].dtype == np.float16
+        assert z["descriptors"].dtype == np.int8
 
 
 def _tile_image(folder, tile):

@@ -30,12 +30,17 @@ def features(
     """Compute EXTRACTOR's keypoint/descriptor caches for every tile of a map (resumable), with its coarser
     pyramid levels (e.g. aliked-400) where the tiles are large enough for them.
 
-    Valid caches are kept; missing or corrupt ones are computed. Caches made with another configuration are
-    refused unless --overwrite. An unreadable tile is reported and skipped; the rest is still cached (exit 1).
+    Valid caches are kept; missing or corrupt ones are computed. Caches stored at a higher descriptor precision
+    than the configuration's (float16 caches of an int8 configuration) are converted without re-extraction (and
+    the tile index, where the map has one, rebuilt).
+    Caches made with another configuration are refused unless --overwrite. An unreadable tile is reported and
+    skipped; the rest is still cached (exit 1).
     """
+    from tilegen.cli.index import build_map_index
     from wildnav.features import get_extractor
     from wildnav.features.mapjob import compute_map_features
     from wildnav.features.registry import feature_levels
+    from wildnav.index import index_paths
     from wildnav.mapfolder import load_map
 
     folder, manifest = load_map(map_dir)
@@ -49,10 +54,13 @@ def features(
         summary = manifest.features.get(ext.name, {})
         typer.echo(
             f"{ext.name}: {len(report.computed)} tile(s) computed ({report.tiles_per_second:.2f} tiles/s), "
-            f"{len(report.kept)} kept, {len(report.corrupt_recomputed)} corrupt recomputed, {len(report.failed)} "
-            f"failed; keypoints per tile min/mean/max {summary.get('keypoints_min', 0)}/"
+            f"{len(report.kept)} kept, {len(report.converted)} converted to {ext.conf['descriptor_dtype']}, "
+            f"{len(report.corrupt_recomputed)} corrupt recomputed, {len(report.failed)} failed; "
+            f"keypoints per tile min/mean/max {summary.get('keypoints_min', 0)}/"
             f"{summary.get('keypoints_mean', 0)}/{summary.get('keypoints_max', 0)} -> {folder.features_dir(ext.name)}"
         )
+        if report.converted and index_paths(folder, ext.name)[0].is_file():  # its index described the old caches
+            typer.echo(f"{ext.name} index: {build_map_index(folder.root, ext.name, progress=False)}")
     ext = get_extractor(extractor, device=device, weights=weights, threads=threads)
     if density is not None:
         from wildnav.features.density import keypoint_density_png

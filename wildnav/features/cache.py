@@ -1,10 +1,14 @@
 """Per-tile feature caches: ``features/<conf>/<tile-id>.npz``, written atomically, validated on every read.
 
 Each ``.npz`` holds ``keypoints`` (N, 2) float32 (original tile pixels, corner-origin), ``scores`` (N,) float32,
-``descriptors`` (N, D) in the configuration's ``descriptor_dtype``, ``image_size`` (2,) int32 ``(w, h)`` and
-``metadata``: a JSON string with the extractor name, its full configuration, the configuration hash, the
-weight file sha256, the wildnav version and the tile's sha256. Caches are data: they load with
-``allow_pickle=False``.
+``descriptors`` (N, D) in the configuration's ``descriptor_dtype`` (int8, float16 or float32: the array's
+dtype says which, see :mod:`wildnav.features.precision`), ``image_size`` (2,) int32 ``(w, h)`` and ``metadata``:
+a JSON string with the extractor name, its full configuration, the configuration hash, the weight file sha256,
+the wildnav version and the tile's sha256. Caches are data: they load with ``allow_pickle=False``.
+
+A cache that differs from its configuration only by a higher descriptor precision (a float16 cache of an int8
+configuration: caches made before int8 became the default) is *convertible*: :func:`convert_tile_cache`
+re-encodes its stored descriptors, which gives the bytes a new extraction would (no model run).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from wildnav import __version__
 from wildnav.atomic import atomic_open
 from wildnav.errors import CacheCorruptError, CacheMismatchError, ImageReadError
 from wildnav.features.base import Features
+from wildnav.features.precision import DESCRIPTOR_DTYPES, decode_descriptors, encode_descriptors
 from wildnav.features.registry import CACHE_FORMAT_VERSION, CONFS, config_hash, resolve_conf
 from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
 
@@ -35,6 +40,10 @@ ARRAY_KEYS = ("keypoints", "scores", "descriptors", "image_size", "metadata")
 
 class CacheMissingError(CacheMismatchError):
     """A tile has no feature cache for the requested configuration."""
+
+
+class CacheConvertibleError(CacheMismatchError):
+    """A cache of the right configuration but for a higher descriptor precision: :func:`convert_tile_cache`."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +57,28 @@ class CacheProblem:
 
     def __str__(self) -> str:
         return f"{self.conf}/{self.tile}: {self.kind}: {self.message}"
+
+
+_PRECISION_RANK = {"int8": 0, "float16": 1, "float32": 2}
+
+
+def convertible_from(meta: dict[str, Any], conf: dict[str, Any]) -> str | None:
+    """The stored precision of a cache (``meta``) that ``conf`` can convert without extracting again: same
+    configuration but ``descriptor_dtype``, stored at a higher precision. None when it is not that case."""
+    stored = meta.get("conf")
+    if not isinstance(stored, dict) or config_hash(stored) != meta.get("config_hash"):
+        return None
+    src, dst = stored.get("descriptor_dtype"), conf.get("descriptor_dtype")
+    if src not in _PRECISION_RANK or dst not in _PRECISION_RANK or _PRECISION_RANK[src] <= _PRECISION_RANK[dst]:
+        return None
+    rest = ("descriptor_dtype", "matcher")
+    same = {k: v for k, v in stored.items() if k not in rest} == {k: v for k, v in conf.items() if k not in rest}
+    return str(src) if same else None
+
+
+def convert_hint(folder: MapFolder, conf_name: str) -> str:
+    """The command that converts a map's caches to ``conf_name``'s descriptor precision (no re-extraction)."""
+    return f"`tilegen features --map {folder.root} --extractor {conf_name}`"
 
 
 def recompute_hint(folder: MapFolder, conf_name: str, overwrite: bool = True) -> str:
@@ -107,7 +138,7 @@ def save_features(path: Path, features: Features, metadata: dict[str, Any], desc
     arrays = {
         "keypoints": np.ascontiguousarray(features.keypoints, np.float32).reshape(-1, 2),
         "scores": np.ascontiguousarray(features.scores, np.float32).reshape(-1),
-        "descriptors": np.ascontiguousarray(features.descriptors, descriptor_dtype),
+        "descriptors": encode_descriptors(features.descriptors, descriptor_dtype),
         "image_size": np.asarray(features.image_size, np.int32).reshape(2),
         "metadata": np.array(json.dumps(metadata, sort_keys=True)),
     }
@@ -116,8 +147,9 @@ def save_features(path: Path, features: Features, metadata: dict[str, Any], desc
     return path
 
 
-def load_cache_file(path: Path, folder: MapFolder | None = None) -> tuple[Features, dict[str, Any]]:
-    """Read and structurally check one cache file; any fault is a :class:`CacheCorruptError`.
+def read_cache_arrays(path: Path, folder: MapFolder | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """One cache file's arrays as stored (descriptors int8, float16 or float32) and its metadata, checked for
+    structure; any fault is a :class:`CacheCorruptError`.
 
     ``folder``: read ``path`` through that map's member access (a bundle read in place); default the file system.
     """
@@ -145,12 +177,29 @@ def load_cache_file(path: Path, folder: MapFolder | None = None) -> tuple[Featur
         or scores.shape != (n,)
         or desc.ndim != 2
         or desc.shape[0] != n
-        or desc.dtype not in (np.float16, np.float32)
+        or desc.dtype.name not in DESCRIPTOR_DTYPES
         or size.shape != (2,)
         or meta.get("num_keypoints", n) != n
     ):
         raise CacheCorruptError(f"feature cache {path} has inconsistent arrays")
-    feats = Features(kps, scores.astype(np.float32), desc.astype(np.float32), (int(size[0]), int(size[1])))
+    conf = meta.get("conf")
+    declared = conf.get("descriptor_dtype") if isinstance(conf, dict) else None
+    if declared is not None and declared != desc.dtype.name:
+        raise CacheCorruptError(f"feature cache {path} stores {desc.dtype.name} descriptors where its configuration "
+                                f"says {declared}")
+    return data, meta
+
+
+def load_cache_file(path: Path, folder: MapFolder | None = None) -> tuple[Features, dict[str, Any]]:
+    """Read and structurally check one cache file (descriptors decoded to float32); any fault is a
+    :class:`CacheCorruptError`.
+
+    ``folder``: read ``path`` through that map's member access (a bundle read in place); default the file system.
+    """
+    data, meta = read_cache_arrays(path, folder)
+    size = data["image_size"]
+    feats = Features(data["keypoints"], data["scores"].astype(np.float32), decode_descriptors(data["descriptors"]),
+                     (int(size[0]), int(size[1])))
     return feats, meta
 
 
@@ -218,6 +267,13 @@ def read_tile_features(folder: MapFolder, tile: TileRecord, extractor: Any) -> F
     except CacheCorruptError as exc:
         raise CacheCorruptError(f"{exc}; recompute it with {recompute_hint(folder, extractor.name, False)}") from None
     hint = recompute_hint(folder, extractor.name)
+    if meta.get("config_hash") != extractor.config_hash and (src := convertible_from(meta, extractor.conf)):
+        _check_identity(path, meta, tile, str(meta["config_hash"]), extractor.weights_sha256, hint)
+        raise CacheConvertibleError(
+            f"feature cache {path} holds {src} descriptors where configuration {extractor.name} stores "
+            f"{extractor.conf['descriptor_dtype']}; convert it (no re-extraction) with "
+            f"{convert_hint(folder, extractor.name)}"
+        )
     _check_identity(path, meta, tile, extractor.config_hash, extractor.weights_sha256, hint)
     if feats.image_size != (tile.width, tile.height):
         raise CacheMismatchError(f"feature cache {path} is for a {feats.image_size} image, tile is "
@@ -226,6 +282,32 @@ def read_tile_features(folder: MapFolder, tile: TileRecord, extractor: Any) -> F
         raise CacheCorruptError(f"feature cache {path} has {feats.descriptors.shape[1]}-D descriptors, "
                                 f"expected {extractor.descriptor_dim}")
     return feats
+
+
+def convert_tile_cache(folder: MapFolder, tile: TileRecord, extractor: Any) -> Path:
+    """Re-encode a convertible cache of ``tile`` (see :func:`convertible_from`) at ``extractor``'s descriptor
+    precision, atomically: the arrays a new extraction would write, without running the model.
+
+    The metadata keeps its creation date and gains ``converted_from`` (the old precision) and ``converted``.
+    Raises :class:`CacheMismatchError` when the cache is not convertible (other configuration, weights, tile).
+    """
+    path = folder.cache_path(extractor.name, tile.id)
+    data, meta = read_cache_arrays(path, folder)
+    src = convertible_from(meta, extractor.conf)
+    hint = recompute_hint(folder, extractor.name)
+    if src is None:
+        raise CacheMismatchError(f"feature cache {path} cannot be converted to {extractor.name}'s configuration; "
+                                 f"recompute it with {hint}")
+    _check_identity(path, meta, tile, str(meta["config_hash"]), extractor.weights_sha256, hint)
+    size = data["image_size"]
+    feats = Features(data["keypoints"], data["scores"], decode_descriptors(data["descriptors"]),
+                     (int(size[0]), int(size[1])))
+    new_meta = {**meta, "cache_format": CACHE_FORMAT_VERSION, "conf": extractor.conf,
+                "config_hash": extractor.config_hash, "wildnav_version": __version__, "converted_from": src,
+                "converted": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+    save_features(path, feats, new_meta, extractor.conf["descriptor_dtype"])
+    tile.keypoints[extractor.name] = len(feats)
+    return path
 
 
 def load_map_features(
@@ -263,11 +345,14 @@ def expected_identity(conf_name: str) -> tuple[str, str | None] | None:
 
 
 def cache_status(folder: MapFolder, tile: TileRecord, extractor: Any) -> str:
-    """``ok``, ``missing``, ``corrupt`` or ``mismatch`` for one tile's cache."""
+    """``ok``, ``missing``, ``corrupt``, ``convertible`` (:func:`convert_tile_cache`) or ``mismatch`` for one tile's
+    cache."""
     try:
         read_tile_features(folder, tile, extractor)
     except CacheMissingError:
         return "missing"
+    except CacheConvertibleError:
+        return "convertible"
     except CacheCorruptError:
         return "corrupt"
     except CacheMismatchError:
@@ -300,6 +385,8 @@ def verify_caches(
         hint = recompute_hint(folder, name)
         plain = recompute_hint(folder, name, overwrite=False)
         hashes: set[str] = set()
+        current = resolve_conf(name) if name in CONFS else None
+        convertible = False
         for tile in manifest.tiles:
             path = folder.cache_path(name, tile.id)
             if not folder.is_file(path):
@@ -326,9 +413,14 @@ def verify_caches(
                 problems.append(CacheProblem(name, tile.id, "mismatch", str(exc)))
                 continue
             hashes.add(str(meta["config_hash"]))
+            if current is not None and meta["config_hash"] != config_hash(current):
+                convertible = convertible or convertible_from(meta, current) is not None
         if expected and hashes and hashes != {expected[0]}:
             problems.append(CacheProblem(name, "*", "mismatch", f"caches in features/{name} were made with another "
-                                         f"configuration than this wildnav's {name!r}; run {hint}"))
+                                         f"configuration than this wildnav's {name!r}; run "
+                                         + (f"{convert_hint(folder, name)} (converts their descriptors to "
+                                            f"{current['descriptor_dtype']}, no re-extraction)"
+                                            if convertible and current else hint)))
         conf_dir = folder.features_dir(name)
         if folder.is_dir(conf_dir):
             for p in folder.iter_files(conf_dir, "*.npz"):

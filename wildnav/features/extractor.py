@@ -15,6 +15,7 @@ import numpy as np
 
 from wildnav.errors import InvalidInputError
 from wildnav.features.base import Features, Matches
+from wildnav.features.precision import round_descriptors
 from wildnav.features.registry import config_hash, resolve_conf
 from wildnav.procs import THREADS_ENV
 
@@ -150,7 +151,7 @@ class Extractor(ABC):
         order = np.argsort(-scores, kind="stable")[: int(self.conf["max_keypoints"])]
         kps, scores, desc = kps[order], scores[order], desc[order]
         desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
-        desc = desc.astype(self.conf["descriptor_dtype"]).astype(np.float32)
+        desc = round_descriptors(desc, self.conf["descriptor_dtype"])
         return Features(kps.astype(np.float32), scores, np.ascontiguousarray(desc), (w, h))
 
     def _valid_at(self, mask: np.ndarray, kps: np.ndarray) -> np.ndarray:

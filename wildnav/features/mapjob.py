@@ -11,6 +11,7 @@ from wildnav.atomic import is_partial
 from wildnav.errors import CacheMismatchError, ImageReadError, SourceError
 from wildnav.features.cache import (
     cache_status,
+    convert_tile_cache,
     load_cache_file,
     recompute_hint,
     update_features_summary,
@@ -29,6 +30,7 @@ class FeaturesReport:
     computed: list[str] = field(default_factory=list)
     kept: list[str] = field(default_factory=list)  # already valid, not recomputed
     corrupt_recomputed: list[str] = field(default_factory=list)
+    converted: list[str] = field(default_factory=list)  # re-encoded at the configuration's precision, no model run
     failed: dict[str, str] = field(default_factory=dict)  # tile id -> reason
     seconds: float = 0.0
 
@@ -47,10 +49,11 @@ def compute_map_features(
 ) -> FeaturesReport:
     """Cache ``extractor``'s features for every tile; valid caches are kept unless ``overwrite``.
 
-    Missing and corrupt caches are (re)computed. Caches of another configuration, weights or tile version are
-    refused (:class:`CacheMismatchError`) unless ``overwrite``. A tile that cannot be read is reported in
-    ``failed`` and skipped; the rest of the map is still cached. ``map.json`` gets the summary at the end (also
-    when interrupted).
+    Missing and corrupt caches are (re)computed. Caches that differ only by a higher descriptor precision (float16
+    caches of an int8 configuration) are converted, without running the model. Caches of another configuration,
+    weights or tile version are refused (:class:`CacheMismatchError`) unless ``overwrite``. A tile that cannot be
+    read is reported in ``failed`` and skipped; the rest of the map is still cached. ``map.json`` gets the summary
+    at the end (also when interrupted).
     """
     report = FeaturesReport(extractor.name)
     conf_dir = folder.features_dir(extractor.name)
@@ -66,10 +69,23 @@ def compute_map_features(
             f"weights or another version of their tile (e.g. {mismatched[0]}); recompute them with "
             f"{recompute_hint(folder, extractor.name)}"
         )
+    to_convert: Any = [t for t in manifest.tiles if statuses[t.id] == "convertible"]
+    if progress and to_convert:
+        from tqdm import tqdm
+
+        to_convert = tqdm(to_convert, desc=f"convert {extractor.name}", unit="tile", dynamic_ncols=True)
+    for t in to_convert:
+        convert_tile_cache(folder, t, extractor)
+        report.converted.append(t.id)
+        statuses[t.id] = "ok"
+    if report.converted:
+        log.info("%s: %d cache(s) converted to %s descriptors (no re-extraction)", extractor.name,
+                 len(report.converted), extractor.conf["descriptor_dtype"])
     todo = [t for t in manifest.tiles if statuses[t.id] != "ok"]
     for t in manifest.tiles:
         if statuses[t.id] == "ok":
-            report.kept.append(t.id)
+            if t.id not in report.converted:
+                report.kept.append(t.id)
             if extractor.name not in t.keypoints:
                 t.keypoints[extractor.name] = len(load_cache_file(folder.cache_path(extractor.name, t.id))[0])
     bar = None

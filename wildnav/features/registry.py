@@ -11,6 +11,7 @@ import copy
 from typing import Any
 
 from wildnav.errors import InvalidInputError
+from wildnav.features.precision import DESCRIPTOR_DTYPES
 from wildnav.mapfolder import settings_hash
 
 CACHE_FORMAT_VERSION = 1
@@ -24,7 +25,8 @@ COMMON_KEYS: dict[str, str] = {
     "detection_threshold": "minimum detection score (model-specific scale; <= 0: top-k only)",
     "nms_radius": "non-maximum suppression radius in model-input pixels",
     "mask_margin": "drop keypoints closer than this many ORIGINAL pixels to masked (nodata) pixels",
-    "descriptor_dtype": "float16 | float32: cache precision (descriptors are rounded to it at extraction)",
+    "descriptor_dtype": "int8 | float16 | float32: cache precision (descriptors are rounded to it at extraction; "
+    "int8: one scale per unit descriptor, wildnav.features.precision)",
     "matcher": "matcher settings (not part of the cache hash)",
 }
 MODEL_KEYS: dict[str, dict[str, str]] = {
@@ -66,7 +68,7 @@ CONFS: dict[str, dict[str, Any]] = {
         "detection_threshold": 0.2,
         "nms_radius": 2,
         "mask_margin": 8,
-        "descriptor_dtype": "float16",
+        "descriptor_dtype": "int8",  # measured: bench/RESULTS.md "bundle"
         "matcher": {
             "type": "lightglue",
             "features": "aliked",
@@ -86,7 +88,7 @@ CONFS: dict[str, dict[str, Any]] = {
         "detection_threshold": 0.0,
         "nms_radius": 2,
         "mask_margin": 8,
-        "descriptor_dtype": "float16",
+        "descriptor_dtype": "int8",
         "matcher": {
             "type": "lightglue",
             "features": "disk",
@@ -106,7 +108,7 @@ CONFS: dict[str, dict[str, Any]] = {
         "detection_threshold": 0.005,
         "nms_radius": 4,
         "mask_margin": 8,
-        "descriptor_dtype": "float16",
+        "descriptor_dtype": "float16",  # int8 not measured (no SuperPoint weights where it was)
         "matcher": {
             "type": "lightglue",
             "features": "superpoint",
@@ -130,7 +132,7 @@ CONFS: dict[str, dict[str, Any]] = {
         "detection_threshold": 0.0,
         "nms_radius": 0,
         "mask_margin": 8,
-        "descriptor_dtype": "float16",
+        "descriptor_dtype": "int8",
         "matcher": {"type": "mnn", "ratio": 0.8, "min_similarity": 0.0},
     },
 }
@@ -194,8 +196,9 @@ def validate_conf(conf: dict[str, Any]) -> dict[str, Any]:
     for key in ("max_side", "max_keypoints", "nms_radius", "mask_margin"):
         if not isinstance(conf[key], int) or isinstance(conf[key], bool) or conf[key] < 0:
             raise InvalidInputError(f"configuration key {key} must be a non-negative integer, got {conf[key]!r}")
-    if conf["descriptor_dtype"] not in ("float16", "float32"):
-        raise InvalidInputError(f"descriptor_dtype must be float16 or float32, got {conf['descriptor_dtype']!r}")
+    if conf["descriptor_dtype"] not in DESCRIPTOR_DTYPES:
+        raise InvalidInputError(f"descriptor_dtype must be one of {', '.join(DESCRIPTOR_DTYPES)}, got "
+                                f"{conf['descriptor_dtype']!r}")
     matcher = conf["matcher"]
     if not isinstance(matcher, dict) or matcher.get("type") not in MATCHER_KEYS:
         raise InvalidInputError(f"matcher type must be one of {', '.join(MATCHER_KEYS)}, got {matcher!r}")
