@@ -1,0 +1,309 @@
+"""Cache descriptor precision (int8 vs float16) on real imagery: the matches, and `wildnav run`'s fixes.
+
+Run: ``.venv/bin/python bench/bench_precision.py [--areas ontario-rural] [--conditions native,fine,degraded,cross]
+[--extractors aliked]`` (or ``python -m bench precision``). It prints two tables and writes them into
+bench/RESULTS.md, section "precision".
+
+The maps, views and degraded rasters are the real-imagery benchmark's (bench/bench_real.py), read from
+``--source`` (default ``bench/out/real``) and never written: each map the plan needs is copied twice under
+``bench/out/precision/``, once kept as it is (float16 caches, the format before int8) and once converted to int8
+by ``tilegen features`` (:func:`wildnav.features.mapjob.compute_map_features`, no re-extraction: the same
+keypoints, the descriptors re-encoded) with its tile index rebuilt. Then:
+
+* **descriptors**: for every view of the area's main set against the tile that holds its true centre (native
+  map): the photo's float32 descriptors rounded each way (as extraction rounds them), then per precision the
+  nearest tile descriptor of every photo descriptor, the mutual nearest neighbours (MNN) with Lowe ratio 0.9,
+  and LightGlue's matches; reported as the share of float16's kept by int8 (and the counts);
+* **end to end**: ``bench_real.run_real`` (what `wildnav run` runs: tile index, pyramid levels) in one process
+  per precision over the two copies, with the registry's configurations set to that precision.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from bench import bench_real  # noqa: E402
+
+OUT = ROOT / "bench" / "out" / "precision"
+DTYPES = ("float16", "int8")
+
+
+def set_precision(dtype: str) -> None:
+    """Give every registry configuration of the measured models ``dtype`` caches (before any extractor loads)."""
+    from wildnav.features.registry import CONFS
+
+    for conf in CONFS.values():
+        if conf["model"] in ("aliked", "disk", "sift"):
+            conf["descriptor_dtype"] = dtype
+
+
+def _plan_maps(tree: Path, areas: list[str], conditions: list[str]) -> list[Path]:
+    """The map folders (relative to ``tree``) the plan reads; makes the degraded rasters in ``tree`` if needed."""
+    bench_real.OUT = tree
+    found = bench_real.areas_available()
+    maps: list[Path] = []
+    for area, cond, _ in bench_real._plan(areas, conditions, ["aliked"]):
+        if cond == "cross":
+            cross = bench_real.REAL / "cross-acquisition"
+            for label, tif in (("dop", "map_dop.tif"), ("xdop", "map_xdop_other_acquisition.tif")):
+                maps.append(bench_real.MapSpec("cross-acquisition", label, cross / tif).folder)
+        else:
+            maps.append(bench_real._map_for(area, cond, found[area]).folder)
+    return [m.relative_to(tree) for m in dict.fromkeys(maps)]
+
+
+def _source_map(source: Path, rel: Path) -> Path:
+    """``source/rel``, or else the newest complete map of the same area and label (bench_real keys its folders by
+    the source raster's size and mtime: a re-copied data folder changes the keys, not the maps)."""
+    if (source / rel / "bench_build.json").is_file():
+        return source / rel
+    label = rel.name.rsplit("-", 1)[0]
+    done = [p for p in (source / rel.parent).glob(f"{label}-*") if (p / "bench_build.json").is_file()
+            and "aliked" in json.loads((p / "bench_build.json").read_text()).get("features_s", {})]
+    if not done:
+        raise FileNotFoundError(f"{source / rel} is missing: run bench/bench_real.py first to build it")
+    return max(done, key=lambda p: (p / "bench_build.json").stat().st_mtime)
+
+
+def prepare(source: Path, areas: list[str], conditions: list[str], views: int) -> None:
+    """Copy the maps the plan needs (and the views and degraded rasters) from ``source`` into the float16 tree, then
+    that tree into the int8 tree, whose caches are converted and indexes rebuilt (in a child process)."""
+    f16, i8 = OUT / "float16", OUT / "int8"
+    for sub in ("views", "degraded"):
+        if not (f16 / sub).is_dir() and (source / sub).is_dir():
+            shutil.copytree(source / sub, f16 / sub, symlinks=False)
+    maps = _plan_maps(f16, areas, conditions)
+    for m in maps:
+        if not (f16 / m / "map.json").is_file():
+            src = _source_map(source, m)
+            shutil.rmtree(f16 / m, ignore_errors=True)
+            shutil.copytree(src, f16 / m, symlinks=False)
+            print(f"[float16] {m} <- {src}", flush=True)
+    for area in areas:  # render (once) the views the runs use, so both trees hold the same ones
+        bench_real.ensure_views(area, bench_real.areas_available()[area], "main", views)
+    for sub in ("views", "degraded"):
+        if (f16 / sub).is_dir():
+            shutil.copytree(f16 / sub, i8 / sub, symlinks=False, dirs_exist_ok=True)
+    for m in maps:
+        if not (i8 / m / "map.json").is_file():
+            shutil.rmtree(i8 / m, ignore_errors=True)
+            shutil.copytree(f16 / m, i8 / m, symlinks=False)
+    subprocess.run([sys.executable, __file__, "--convert", *[str(i8 / m) for m in maps]], check=True,
+                   env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def convert(map_dirs: list[str]) -> None:
+    """Child: convert each map's caches of every configuration it holds to int8, rebuild the indexes it had."""
+    from tilegen.cli.index import build_map_index
+    from wildnav.features import get_extractor
+    from wildnav.features.mapjob import compute_map_features
+    from wildnav.features.registry import CONFS
+    from wildnav.index import index_paths
+    from wildnav.mapfolder import load_map
+
+    set_precision("int8")
+    for d in map_dirs:
+        folder, manifest = load_map(d)
+        for conf in sorted(p.name for p in (folder.root / "features").iterdir() if p.is_dir()):
+            if conf not in CONFS or CONFS[conf]["model"] not in ("aliked", "disk", "sift"):
+                continue
+            t0 = time.perf_counter()
+            rep = compute_map_features(folder, manifest, get_extractor(conf))
+            if rep.converted:
+                had_index = index_paths(folder, conf)[0].is_file()
+                note = build_map_index(folder.root, conf, progress=False) if had_index else "no index"
+                print(f"[int8] {Path(d).name} {conf}: {len(rep.converted)} converted, {len(rep.computed)} computed "
+                      f"in {time.perf_counter() - t0:.1f} s; {note}", flush=True)
+            manifest = folder.load()
+
+
+def run_child(dtype: str, areas: list[str], conditions: list[str], extractors: list[str], views: int,
+              out_json: Path) -> None:
+    """Child: ``run_real`` over the ``dtype`` tree; every row's photos as JSON."""
+    set_precision(dtype)
+    bench_real.OUT = OUT / dtype
+    from wildnav.features import configure_threads
+
+    configure_threads(2)
+    t0, load0 = time.perf_counter(), os.getloadavg()[0]
+    rows = bench_real.run_real(None, areas=areas, conditions=conditions, views=views, extractors=extractors,
+                               on_row=lambda r: print(f"[{dtype}] {r.area} {r.condition} {r.extractor}: "
+                                                      f"{r.summary()['fixes']}/{len(r.photos)} fixes", flush=True))
+    out_json.write_text(json.dumps({"seconds": time.perf_counter() - t0, "load": [load0, os.getloadavg()[0]],
+                                    "rows": [{"area": r.area, "condition": r.condition, "extractor": r.extractor,
+                                              "map": r.map, "photos": r.photos} for r in rows]}, default=str))
+
+
+# ------------------------------------------------------------------------------------------------ descriptors
+def _true_tile(manifest: Any, truth: Any) -> Any:
+    from wildnav.geo import transformer
+
+    x, y = transformer("EPSG:4326", manifest.crs).transform(truth.longitude, truth.latitude)
+    for t in manifest.tiles:
+        left, bottom, right, top = t.bounds()
+        if left <= x <= right and bottom <= y <= top:
+            return t
+    return None
+
+
+def _mnn(a: np.ndarray, b: np.ndarray, ratio: float = 0.9) -> set[tuple[int, int]]:
+    sim = a @ b.T
+    nn = sim.argmax(1)
+    back = sim.argmax(0)
+    top2 = -np.partition(-sim, 1, axis=1)[:, :2]
+    dist = np.sqrt(np.maximum(2 - 2 * top2, 0))
+    keep = (back[nn] == np.arange(len(a))) & (dist[:, 0] < ratio * dist[:, 1])
+    return {(int(i), int(nn[i])) for i in np.nonzero(keep)[0]}
+
+
+def descriptor_level(area: str, views: int) -> dict[str, Any]:
+    """Matches of the views against their true tile with float16 vs int8 descriptors (both sides rounded)."""
+    from wildnav.features import get_extractor
+    from wildnav.features.base import Features
+    from wildnav.features.cache import load_cache_file
+    from wildnav.features.precision import round_descriptors
+    from wildnav.mapfolder import load_map
+    from wildnav.photos import load_photo
+    from wildnav.results import truth_for
+
+    set_precision("float16")
+    bench_real.OUT = OUT / "float16"
+    source = bench_real.areas_available()[area]
+    folder, manifest = load_map(bench_real._map_for(area, "native", source).folder)
+    vs = bench_real.ensure_views(area, source, "main", views)
+    raw = get_extractor("aliked", overrides={"descriptor_dtype": "float32"})
+    matcher = get_extractor("aliked").matcher()
+    agg: dict[str, list[float]] = {"nn": [], "mnn": [], "lg": [], "n_mnn16": [], "n_mnn8": [], "n_lg16": [],
+                                   "n_lg8": [], "cos_min": []}
+    for p in vs.photos:
+        truth = truth_for(p.name, vs.truth)
+        tile = _true_tile(manifest, truth) if truth is not None else None
+        if tile is None:
+            continue
+        image, _ = load_photo(p, min_long_side=1024)
+        photo = raw.extract(image)
+        t16, _ = load_cache_file(folder.cache_path("aliked", tile.id))
+        sets = {}
+        for dtype in DTYPES:
+            pf = Features(photo.keypoints, photo.scores, round_descriptors(photo.descriptors, dtype), photo.image_size)
+            tf = Features(t16.keypoints, t16.scores, round_descriptors(t16.descriptors, dtype), t16.image_size)
+            lg = {tuple(map(int, ij)) for ij in matcher.match(pf, tf).indices}
+            sets[dtype] = (pf, tf, _mnn(pf.descriptors, tf.descriptors), lg)
+        (p16, f16, m16, l16), (p8, f8, m8, l8) = sets["float16"], sets["int8"]
+        agg["nn"].append(float(((p16.descriptors @ f16.descriptors.T).argmax(1)
+                                == (p8.descriptors @ f8.descriptors.T).argmax(1)).mean()))
+        agg["mnn"].append(len(m16 & m8) / max(len(m16), 1))
+        agg["lg"].append(len(l16 & l8) / max(len(l16), 1))
+        agg["n_mnn16"].append(len(m16))
+        agg["n_mnn8"].append(len(m8))
+        agg["n_lg16"].append(len(l16))
+        agg["n_lg8"].append(len(l8))
+        agg["cos_min"].append(float((f16.descriptors * f8.descriptors).sum(1).min()))
+    return {"area": area, "pairs": len(agg["nn"]), **agg}
+
+
+# ------------------------------------------------------------------------------------------------ tables
+def _stats(photos: list[dict[str, Any]]) -> tuple[int, float | None, int]:
+    errs = [p["error_m"] for p in photos if p["status"] == "fix" and p["error_m"] is not None]
+    return len(errs), (statistics.median(errs) if errs else None), sum(e <= 10 for e in errs)
+
+
+def format_tables(desc: list[dict[str, Any]], runs: dict[str, dict[str, Any]]) -> str:
+    lines = ["| area | view/tile pairs | same nearest neighbour | MNN+ratio 0.9 matches: float16 -> int8, float16's "
+             "kept | LightGlue matches: float16 -> int8, float16's kept | min cosine float16 vs int8 tile descriptor |",
+             "|---|---|---|---|---|---|"]
+    for d in desc:
+        if not d["pairs"]:
+            continue
+        m = statistics.mean
+        lines.append(f"| {d['area']} | {d['pairs']} | {m(d['nn']):.1%} | "
+                     f"{m(d['n_mnn16']):.0f} -> {m(d['n_mnn8']):.0f}, {m(d['mnn']):.1%} | "
+                     f"{m(d['n_lg16']):.0f} -> {m(d['n_lg8']):.0f}, {m(d['lg']):.1%} | "
+                     f"{min(d['cos_min']):.5f} |")
+    lines += ["", "| area | condition | extractor | map | views | fixes float16 / int8 | <=10 m float16 / int8 | "
+              "median error m float16 / int8 | same status | largest error change (fixed by both) |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    a, b = runs["float16"]["rows"], runs["int8"]["rows"]
+    for ra, rb in zip(a, b, strict=True):
+        fa, ma, ta = _stats(ra["photos"])
+        fb, mb, tb = _stats(rb["photos"])
+        same = sum(x["status"] == y["status"] for x, y in zip(ra["photos"], rb["photos"], strict=True))
+        both = [abs(x["error_m"] - y["error_m"]) for x, y in zip(ra["photos"], rb["photos"], strict=True)
+                if x["status"] == y["status"] == "fix" and x["error_m"] is not None and y["error_m"] is not None]
+        med = f"{ma:.2f} / {mb:.2f}" if ma is not None and mb is not None else "-"
+        largest = f"{max(both):.2f} m" if both else "-"
+        lines.append(f"| {ra['area']} | {ra['condition']} | {ra['extractor']} | {ra['map']} | {len(ra['photos'])} | "
+                     f"{fa} / {fb} | {ta} / {tb} | {med} | {same}/{len(ra['photos'])} | {largest} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--areas", default="ontario-rural")
+    ap.add_argument("--conditions", default="native,fine,degraded,cross")
+    ap.add_argument("--extractors", default="aliked", help="comma list; the first runs every condition")
+    ap.add_argument("--views", type=int, default=bench_real.DEFAULT_VIEWS)
+    ap.add_argument("--source", type=Path, default=ROOT / "bench" / "out" / "real",
+                    help="the real benchmark's output folder to copy maps and views from (read only)")
+    ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--convert", nargs="+", help=argparse.SUPPRESS)
+    ap.add_argument("--child", nargs=2, metavar=("DTYPE", "JSON"), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.convert:
+        convert(args.convert)
+        return 0
+    if not (bench_real.REAL / "areas").is_dir():
+        print(f"bench precision: skipped, no real data at {bench_real.REAL}")
+        return 0
+    areas = [a for a in args.areas.split(",") if a]
+    conditions = [c for c in args.conditions.split(",") if c]
+    extractors = [e for e in args.extractors.split(",") if e]
+    if args.child:
+        run_child(args.child[0], areas, conditions, extractors, args.views, Path(args.child[1]))
+        return 0
+    t0, load0 = time.perf_counter(), os.getloadavg()[0]
+    OUT.mkdir(parents=True, exist_ok=True)
+    try:
+        prepare(args.source.resolve(), areas, conditions, args.views)
+    except FileNotFoundError as exc:
+        print(f"bench precision: skipped, {exc}")
+        return 0
+    desc = [descriptor_level(a, args.views) for a in areas]
+    runs = {}
+    for dtype in DTYPES:
+        out_json = OUT / f"run-{dtype}.json"
+        cmd = [sys.executable, __file__, "--child", dtype, str(out_json), "--areas", args.areas, "--conditions",
+               args.conditions, "--extractors", args.extractors, "--views", str(args.views)]
+        subprocess.run(cmd, check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        runs[dtype] = json.loads(out_json.read_text())
+    load = [round(load0, 1), round(os.getloadavg()[0], 1)]
+    text = format_tables(desc, runs)
+    note = (f"`.venv/bin/python bench/bench_precision.py --areas {args.areas} --conditions {args.conditions} "
+            f"--extractors {args.extractors}` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
+            f"{time.perf_counter() - t0:.0f} s; load average {load[0]} at the start, {load[1]} at the end, on "
+            f"{os.cpu_count()} shared cores). " + __doc__.split("\n\n", 2)[2].replace("\n", " ").strip())
+    print(text)
+    if not args.no_record:
+        from bench.results_md import record_section
+
+        record_section("precision", f"{note}\n\n{text}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
