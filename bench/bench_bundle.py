@@ -33,6 +33,32 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 OUT = ROOT / "bench" / "out" / "bundle"
 CONF = "aliked"
+PRECISION_ENV = "BENCH_BUNDLE_DESCRIPTOR_DTYPE"  # --descriptor-dtype, passed on to the `wildnav run` children
+
+
+def set_precision(dtype: str | None) -> None:
+    """Give the ALIKED configurations (every pyramid level) ``dtype`` caches (None: the registry's)."""
+    from wildnav.features.registry import CONFS
+
+    for conf in CONFS.values():
+        if dtype and conf["model"] == "aliked":
+            conf["descriptor_dtype"] = dtype
+
+
+def _levels(root: Path) -> list[str]:
+    """CONF and the pyramid levels of it the map records (what `tilegen pack --extractor aliked` packs)."""
+    from wildnav.features.registry import feature_levels
+
+    recorded = json.loads((root / "map.json").read_text()).get("features", {})
+    return [c for c in feature_levels(CONF, fine=True) if c == CONF or c in recorded]
+
+
+def _index_levels(root: Path, label: str) -> None:
+    """Every level's tile index, as `tilegen build --features` writes them."""
+    from tilegen.cli.index import build_map_index
+
+    for conf in _levels(root):
+        print(f"[{label}] index: {build_map_index(root, conf, progress=False)}", flush=True)
 
 
 def _folder_bytes(root: Path) -> int:
@@ -40,15 +66,17 @@ def _folder_bytes(root: Path) -> int:
 
 
 def _flight_bytes(root: Path) -> int:
-    """What a flight needs of the map folder: manifest, attribution, the conf's caches and index."""
+    """What a flight needs of the map folder: manifest, attribution, the conf's caches and index (every level)."""
     keep = [root / "map.json", root / "map.csv", root / "ATTRIBUTION.txt"]
-    return sum(p.stat().st_size for p in keep if p.is_file()) + _folder_bytes(root / "features" / CONF)
+    return sum(p.stat().st_size for p in keep if p.is_file()) + sum(_folder_bytes(root / "features" / c)
+                                                                    for c in _levels(root))
 
 
 def run_probe(map_path: str, photos: str, threads: int, out_csv: str) -> None:
     """Child process: ``wildnav run`` in-process, then print peak RSS and timings as JSON."""
     from wildnav.cli import app
 
+    set_precision(os.environ.get(PRECISION_ENV))
     t0 = time.perf_counter()
     load0 = os.getloadavg()[0]
     try:
@@ -100,9 +128,8 @@ def _drop_absent_levels(folder: Any) -> None:
 
 def measure_map(label: str, map_dir: Path, photos: Path, *, previews: bool, compare: bool) -> dict[str, Any]:
     from tilegen.bundle import measure_load, pack
-    from tilegen.cli.index import build_map_index
 
-    print(f"[{label}] index: {build_map_index(map_dir, CONF, progress=False)}", flush=True)
+    _index_levels(map_dir, label)
     row: dict[str, Any] = {"map": label}
     man = json.loads((map_dir / "map.json").read_text())
     row["tiles"] = len(man["tiles"])
@@ -140,7 +167,6 @@ def measure_real(name: str) -> dict[str, Any] | None:
     """Size and load time of the bundle of a map built from a real orthophoto (``../shared/data``), or None."""
     from tilegen.build import build_map
     from tilegen.bundle import measure_load, pack
-    from tilegen.cli.index import build_map_index
 
     src = REAL_AREAS / f"{name}.tif"
     if not src.is_file():
@@ -150,7 +176,7 @@ def measure_real(name: str) -> dict[str, Any] | None:
     report = build_map([str(src)], map_dir, features=CONF, workers=1, resume=True)
     if not report.complete:
         raise SystemExit(f"the map of {src} is incomplete")
-    print(f"[{name}] index: {build_map_index(map_dir, CONF, progress=False)}", flush=True)
+    _index_levels(map_dir, name)
     man = json.loads((map_dir / "map.json").read_text())
     bundle = OUT / f"real-{name}.wnav"
     t0 = time.perf_counter()
@@ -171,13 +197,15 @@ def _cell(r: dict[str, Any], threads: int) -> str:
 def format_table(rows: list[dict[str, Any]], note: str) -> str:
     mb = 1e6
     lines = [
-        "| map | tiles | map folder | flight part of it | bundle (`--tiles none`) | bundle / folder | per tile | "
+        "| map | descriptors | tiles | map folder | flight part of it | bundle (`--tiles none`) | bundle / folder | "
+        "per tile | "
         "per km² | pack | load | run, 1 thread: peak RSS, s/photo | run, 2 threads: peak RSS, s/photo | fixes |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['map']} | {r['tiles']} | {r['map_bytes'] / mb:.0f} MB | {r['flight_bytes'] / mb:.0f} MB | "
+            f"| {r['map']} | {r.get('descriptors', 'float16')} | {r['tiles']} | {r['map_bytes'] / mb:.0f} MB | "
+            f"{r['flight_bytes'] / mb:.0f} MB | "
             f"{r['bundle_bytes'] / mb:.1f} MB | **{r['bundle_bytes'] / r['map_bytes']:.1%}** | "
             f"{r['per_tile'] / 1e3:.0f} KB | {r['per_km2'] / mb:.0f} MB ({r['area_km2']:.2f} km²) | "
             f"{r['pack_s']:.1f} s | **{r['load_s']:.2f} s** | {_cell(r, 1)} | {_cell(r, 2)} | "
@@ -186,7 +214,8 @@ def format_table(rows: list[dict[str, Any]], note: str) -> str:
     for r in rows:
         tile_mb = (r["map_bytes"] - r["flight_bytes"]) / r["tiles"] / mb
         need_mb = r["bundle_bytes"] / r["tiles"] * (1 / 0.15 - 1) / mb
-        goals.append(f"- {r['map']}: bundle {r['bundle_bytes'] / r['map_bytes']:.1%} of the folder (goal <= 15 %; "
+        goals.append(f"- {r['map']} ({r.get('descriptors', 'float16')}): bundle "
+                     f"{r['bundle_bytes'] / r['map_bytes']:.1%} of the folder (goal <= 15 %; "
                      f"its tile GeoTIFFs average {tile_mb:.1f} MB, the goal needs >= {need_mb:.1f} MB per tile)"
                      + (f"; preview bundle {r['preview_bundle_bytes'] / mb:.1f} MB "
                         f"({r['preview_bundle_bytes'] / r['map_bytes']:.1%})" if "preview_bundle_bytes" in r else "")
@@ -206,6 +235,10 @@ def main() -> int:
                     help="measure only these rows (repeatable); the table also shows the rows saved by earlier runs")
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
     ap.add_argument("--table-only", action="store_true", help="rewrite the table from the saved rows only")
+    ap.add_argument("--descriptor-dtype", choices=["int8", "float16"], default=None,
+                    help="cache precision of the maps built and measured (default: the registry's, int8); float16 "
+                         "rows are saved apart, as the 'before' of the int8 change (a later int8 run converts the "
+                         "same maps' caches in place, without re-extraction)")
     ap.add_argument("--probe", nargs=4, metavar=("MAP", "PHOTOS", "THREADS", "CSV"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.probe:
@@ -213,7 +246,14 @@ def main() -> int:
         return 0
     from bench import bench_scale
     from bench.results_md import record_section
+    from wildnav.features.registry import CONFS
     from wildnav.simulate import simulate_flight
+
+    if args.descriptor_dtype:
+        os.environ[PRECISION_ENV] = args.descriptor_dtype
+        set_precision(args.descriptor_dtype)
+    dtype = CONFS[CONF]["descriptor_dtype"]
+    suffix = "" if dtype == "int8" else f"-{dtype}"
 
     OUT.mkdir(parents=True, exist_ok=True)
     saved = OUT / "rows"
@@ -223,7 +263,8 @@ def main() -> int:
     def keep(label: str, row: dict[str, Any] | None) -> None:
         if row is not None:
             row["when"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-            (saved / f"{label}.json").write_text(json.dumps(row, indent=1, default=str))
+            row["descriptors"] = dtype
+            (saved / f"{label}{suffix}.json").write_text(json.dumps(row, indent=1, default=str))
 
     if only & {"map40", "map1000"}:
         real = bench_scale.build_real_map("map40", seed=11)
@@ -242,7 +283,8 @@ def main() -> int:
         for name in ("ontario-rural", "changhua-urban"):
             keep(f"real-{name}", measure_real(name))
     order = ["map40", "map1000", "real-ontario-rural", "real-changhua-urban"]
-    rows = [json.loads((saved / f"{k}.json").read_text()) for k in order if (saved / f"{k}.json").is_file()]
+    keys = [f"{k}{sfx}" for k in order for sfx in ("-float16", "")]
+    rows = [json.loads((saved / f"{k}.json").read_text()) for k in keys if (saved / f"{k}.json").is_file()]
     when = sorted(r.get("when", "?") for r in rows)
     note = (f"Measured {when[0]} to {when[-1]} on {os.cpu_count()} CPU cores shared with other jobs (the load "
             "average during each run in brackets; the runs' times are upper bounds, see the scale and localize "
