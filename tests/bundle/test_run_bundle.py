@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import io
+import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 from bundlekit import results_without_time, tilegen, wildnav
 
@@ -37,6 +40,11 @@ def test_run_on_bundle_equals_run_on_full_map(built_map: Path, bundles: dict[str
     _run(built_map, flight, full)
     reference = results_without_time(full)
     assert reference.count("\n") == 1 + len(flight) and ",fix," in reference
+    with zipfile.ZipFile(bundles["none"]) as zf:  # the bundle holds the folder's caches: int8 descriptors
+        name = next(n for n in zf.namelist() if n.startswith("features/sift/") and n.endswith(".npz"))
+        assert zf.read(name) == (built_map / name).read_bytes()
+        with np.load(io.BytesIO(zf.read(name))) as z:
+            assert z["descriptors"].dtype == np.int8
     logs = {}
     for kind in ("none", "unpacked"):
         out = tmp_path / f"{kind}.csv"
