@@ -10,12 +10,14 @@ The maps, views and degraded rasters are the real-imagery benchmark's (bench/ben
 by ``tilegen features`` (:func:`wildnav.features.mapjob.compute_map_features`, no re-extraction: the same
 keypoints, the descriptors re-encoded) with its tile index rebuilt. Then:
 
-* **descriptors**: for every view of the area's main set against the tile that holds its true centre (native
-  map): the photo's float32 descriptors rounded each way (as extraction rounds them), then per precision the
-  nearest tile descriptor of every photo descriptor, the mutual nearest neighbours (MNN) with Lowe ratio 0.9,
-  and LightGlue's matches; reported as the share of float16's kept by int8 (and the counts);
+* **descriptors**: 10 real tiles of the area's native map, each against a warped copy of itself (rotation
+  20 deg, scale 0.8, perspective, brightness): the copy's float32 descriptors rounded each way (as extraction
+  rounds them), the tile's cached float16 ones and their int8 encoding; per precision the nearest tile
+  descriptor of every copy descriptor, the mutual nearest neighbours (MNN) with Lowe ratio 0.9 and LightGlue's
+  matches, with how many are correct (the true homography, 3 px), and the share of float16's that int8 keeps;
 * **end to end**: ``bench_real.run_real`` (what `wildnav run` runs: tile index, pyramid levels) in one process
-  per precision over the two copies, with the registry's configurations set to that precision.
+  per precision over the two copies, with the registry's configurations set to that precision; inliers are
+  the localizer's homography inliers per photo.
 """
 
 from __future__ import annotations
@@ -144,24 +146,15 @@ def run_child(dtype: str, areas: list[str], conditions: list[str], extractors: l
     rows = bench_real.run_real(None, areas=areas, conditions=conditions, views=views, extractors=extractors,
                                on_row=lambda r: print(f"[{dtype}] {r.area} {r.condition} {r.extractor}: "
                                                       f"{r.summary()['fixes']}/{len(r.photos)} fixes", flush=True))
-    out_json.write_text(json.dumps({"seconds": time.perf_counter() - t0, "load": [load0, os.getloadavg()[0]],
+    out_json.write_text(json.dumps({"args": [areas, conditions, extractors, views],
+                                    "seconds": time.perf_counter() - t0, "load": [load0, os.getloadavg()[0]],
                                     "rows": [{"area": r.area, "condition": r.condition, "extractor": r.extractor,
                                               "map": r.map, "photos": r.photos} for r in rows]}, default=str))
 
 
 # ------------------------------------------------------------------------------------------------ descriptors
-def _true_tile(manifest: Any, truth: Any) -> Any:
-    from wildnav.geo import transformer
-
-    x, y = transformer("EPSG:4326", manifest.crs).transform(truth.longitude, truth.latitude)
-    for t in manifest.tiles:
-        left, bottom, right, top = t.bounds()
-        if left <= x <= right and bottom <= y <= top:
-            return t
-    return None
-
-
 def _mnn(a: np.ndarray, b: np.ndarray, ratio: float = 0.9) -> set[tuple[int, int]]:
+    """Mutual nearest neighbours of unit descriptors passing Lowe's ratio test."""
     sim = a @ b.T
     nn = sim.argmax(1)
     back = sim.argmax(0)
@@ -171,50 +164,61 @@ def _mnn(a: np.ndarray, b: np.ndarray, ratio: float = 0.9) -> set[tuple[int, int
     return {(int(i), int(nn[i])) for i in np.nonzero(keep)[0]}
 
 
-def descriptor_level(area: str, views: int) -> dict[str, Any]:
-    """Matches of the views against their true tile with float16 vs int8 descriptors (both sides rounded)."""
+def _correct(pairs: set[tuple[int, int]], warped_kp: np.ndarray, tile_kp: np.ndarray, h: np.ndarray,
+             tol_px: float = 3.0) -> set[tuple[int, int]]:
+    """The pairs (warped index, tile index) whose tile keypoint, mapped by the true homography, lands within
+    ``tol_px`` of the warped keypoint (keypoints are corner-origin, the homography pixel-centre)."""
+    if not pairs:
+        return set()
+    idx = np.array(sorted(pairs))
+    t = np.c_[tile_kp[idx[:, 1]] - 0.5, np.ones(len(idx))] @ h.T
+    err = np.linalg.norm(t[:, :2] / t[:, 2:] + 0.5 - warped_kp[idx[:, 0]], axis=1)
+    return {tuple(map(int, ij)) for ij in idx[err < tol_px]}
+
+
+def descriptor_level(area: str, tiles: int = 10) -> dict[str, Any]:
+    """Each of ``tiles`` real tiles (native map) against a warped copy of itself (rotation 20 deg, scale 0.8,
+    perspective, brightness change): nearest neighbours, MNN+ratio and LightGlue matches, and which of them are
+    correct (true homography, 3 px), with the tile's cached float16 descriptors and their int8 encoding (the
+    warped copy's float32 descriptors rounded the same way, as extraction rounds them)."""
     from wildnav.features import get_extractor
     from wildnav.features.base import Features
-    from wildnav.features.cache import load_cache_file
+    from wildnav.features.cache import load_cache_file, read_tile_image
     from wildnav.features.precision import round_descriptors
+    from wildnav.features.synthetic import warp_homography, warped_copy
     from wildnav.mapfolder import load_map
-    from wildnav.photos import load_photo
-    from wildnav.results import truth_for
 
     set_precision("float16")
     bench_real.OUT = OUT / "float16"
     source = bench_real.areas_available()[area]
     folder, manifest = load_map(bench_real._map_for(area, "native", source).folder)
-    vs = bench_real.ensure_views(area, source, "main", views)
     raw = get_extractor("aliked", overrides={"descriptor_dtype": "float32"})
     matcher = get_extractor("aliked").matcher()
-    agg: dict[str, list[float]] = {"nn": [], "mnn": [], "lg": [], "n_mnn16": [], "n_mnn8": [], "n_lg16": [],
-                                   "n_lg8": [], "cos_min": []}
-    for p in vs.photos:
-        truth = truth_for(p.name, vs.truth)
-        tile = _true_tile(manifest, truth) if truth is not None else None
-        if tile is None:
-            continue
-        image, _ = load_photo(p, min_long_side=1024)
-        photo = raw.extract(image)
+    agg: dict[str, list[float]] = {}
+    full = [t for t in manifest.tiles if t.valid_fraction >= 0.99][:tiles]
+    for tile in full:
+        image, _ = read_tile_image(folder, tile)
+        h = warp_homography(image.shape[1], image.shape[0], angle_deg=20.0, scale=0.8, perspective=1e-4)
+        warped = raw.extract(warped_copy(image, h, gain=1.2, bias=10.0))
         t16, _ = load_cache_file(folder.cache_path("aliked", tile.id))
-        sets = {}
+        got: dict[str, dict[str, Any]] = {}
         for dtype in DTYPES:
-            pf = Features(photo.keypoints, photo.scores, round_descriptors(photo.descriptors, dtype), photo.image_size)
+            pf = Features(warped.keypoints, warped.scores, round_descriptors(warped.descriptors, dtype),
+                          warped.image_size)
             tf = Features(t16.keypoints, t16.scores, round_descriptors(t16.descriptors, dtype), t16.image_size)
-            lg = {tuple(map(int, ij)) for ij in matcher.match(pf, tf).indices}
-            sets[dtype] = (pf, tf, _mnn(pf.descriptors, tf.descriptors), lg)
-        (p16, f16, m16, l16), (p8, f8, m8, l8) = sets["float16"], sets["int8"]
-        agg["nn"].append(float(((p16.descriptors @ f16.descriptors.T).argmax(1)
-                                == (p8.descriptors @ f8.descriptors.T).argmax(1)).mean()))
-        agg["mnn"].append(len(m16 & m8) / max(len(m16), 1))
-        agg["lg"].append(len(l16 & l8) / max(len(l16), 1))
-        agg["n_mnn16"].append(len(m16))
-        agg["n_mnn8"].append(len(m8))
-        agg["n_lg16"].append(len(l16))
-        agg["n_lg8"].append(len(l8))
-        agg["cos_min"].append(float((f16.descriptors * f8.descriptors).sum(1).min()))
-    return {"area": area, "pairs": len(agg["nn"]), **agg}
+            lg = {(int(i), int(j)) for i, j in matcher.match(pf, tf).indices}
+            mnn = _mnn(pf.descriptors, tf.descriptors)
+            got[dtype] = {"nn": (pf.descriptors @ tf.descriptors.T).argmax(1), "mnn": mnn, "lg": lg,
+                          "mnn_ok": _correct(mnn, warped.keypoints, t16.keypoints, h),
+                          "lg_ok": _correct(lg, warped.keypoints, t16.keypoints, h)}
+        a, b = got["float16"], got["int8"]
+        row = {"nn_same": float((a["nn"] == b["nn"]).mean())}
+        for k in ("mnn", "lg", "mnn_ok", "lg_ok"):
+            row[f"{k}_16"], row[f"{k}_8"] = len(a[k]), len(b[k])
+            row[f"{k}_kept"] = len(a[k] & b[k]) / max(len(a[k]), 1)
+        for k, v in row.items():
+            agg.setdefault(k, []).append(v)
+    return {"area": area, "pairs": len(full), **agg}
 
 
 # ------------------------------------------------------------------------------------------------ tables
@@ -224,20 +228,19 @@ def _stats(photos: list[dict[str, Any]]) -> tuple[int, float | None, int]:
 
 
 def format_tables(desc: list[dict[str, Any]], runs: dict[str, dict[str, Any]]) -> str:
-    lines = ["| area | view/tile pairs | same nearest neighbour | MNN+ratio 0.9 matches: float16 -> int8, float16's "
-             "kept | LightGlue matches: float16 -> int8, float16's kept | min cosine float16 vs int8 tile descriptor |",
-             "|---|---|---|---|---|---|"]
+    m = statistics.mean
+    lines = ["| area | tiles | same nearest neighbour | MNN+ratio 0.9: float16 -> int8 (correct) | float16's kept | "
+             "LightGlue: float16 -> int8 (correct) | float16's kept (of the correct) |",
+             "|---|---|---|---|---|---|---|"]
     for d in desc:
-        if not d["pairs"]:
-            continue
-        m = statistics.mean
-        lines.append(f"| {d['area']} | {d['pairs']} | {m(d['nn']):.1%} | "
-                     f"{m(d['n_mnn16']):.0f} -> {m(d['n_mnn8']):.0f}, {m(d['mnn']):.1%} | "
-                     f"{m(d['n_lg16']):.0f} -> {m(d['n_lg8']):.0f}, {m(d['lg']):.1%} | "
-                     f"{min(d['cos_min']):.5f} |")
+        if d["pairs"]:
+            lines.append(f"| {d['area']} | {d['pairs']} | {m(d['nn_same']):.1%} | {m(d['mnn_16']):.0f} "
+                         f"({m(d['mnn_ok_16']):.0f}) -> {m(d['mnn_8']):.0f} ({m(d['mnn_ok_8']):.0f}) | "
+                         f"{m(d['mnn_kept']):.1%} | {m(d['lg_16']):.0f} ({m(d['lg_ok_16']):.0f}) -> {m(d['lg_8']):.0f} "
+                         f"({m(d['lg_ok_8']):.0f}) | {m(d['lg_kept']):.1%} ({m(d['lg_ok_kept']):.1%}) |")
     lines += ["", "| area | condition | extractor | map | views | fixes float16 / int8 | <=10 m float16 / int8 | "
-              "median error m float16 / int8 | same status | largest error change (fixed by both) |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              "median error m float16 / int8 | mean inliers float16 / int8 | same status | largest error change "
+              "(fixed by both) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     a, b = runs["float16"]["rows"], runs["int8"]["rows"]
     for ra, rb in zip(a, b, strict=True):
         fa, ma, ta = _stats(ra["photos"])
@@ -247,8 +250,10 @@ def format_tables(desc: list[dict[str, Any]], runs: dict[str, dict[str, Any]]) -
                 if x["status"] == y["status"] == "fix" and x["error_m"] is not None and y["error_m"] is not None]
         med = f"{ma:.2f} / {mb:.2f}" if ma is not None and mb is not None else "-"
         largest = f"{max(both):.2f} m" if both else "-"
+        inl = [statistics.mean([x.get("inliers") or 0 for x in r["photos"]]) for r in (ra, rb)]
         lines.append(f"| {ra['area']} | {ra['condition']} | {ra['extractor']} | {ra['map']} | {len(ra['photos'])} | "
-                     f"{fa} / {fb} | {ta} / {tb} | {med} | {same}/{len(ra['photos'])} | {largest} |")
+                     f"{fa} / {fb} | {ta} / {tb} | {med} | {inl[0]:.0f} / {inl[1]:.0f} | {same}/{len(ra['photos'])} | "
+                     f"{largest} |")
     return "\n".join(lines)
 
 
@@ -261,6 +266,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--source", type=Path, default=ROOT / "bench" / "out" / "real",
                     help="the real benchmark's output folder to copy maps and views from (read only)")
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--rerun", action="store_true",
+                    help="localize again (default: reuse bench/out/precision/run-*.json of the same options)")
     ap.add_argument("--convert", nargs="+", help=argparse.SUPPRESS)
     ap.add_argument("--child", nargs=2, metavar=("DTYPE", "JSON"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -283,10 +290,14 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as exc:
         print(f"bench precision: skipped, {exc}")
         return 0
-    desc = [descriptor_level(a, args.views) for a in areas]
+    desc = [descriptor_level(a) for a in areas]
     runs = {}
     for dtype in DTYPES:
         out_json = OUT / f"run-{dtype}.json"
+        if (not args.rerun and out_json.is_file()
+                and json.loads(out_json.read_text()).get("args") == [areas, conditions, extractors, args.views]):
+            runs[dtype] = json.loads(out_json.read_text())
+            continue
         cmd = [sys.executable, __file__, "--child", dtype, str(out_json), "--areas", args.areas, "--conditions",
                args.conditions, "--extractors", args.extractors, "--views", str(args.views)]
         subprocess.run(cmd, check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
