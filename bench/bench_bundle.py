@@ -295,8 +295,12 @@ def main() -> int:
             "median `time_s` of the results. map1000's distractor tiles are hard links to 12 real tiles (see the "
             "scale section), counted at full size in the folder's bytes. The bundle is the flight part of the "
             "folder plus a few KB (bundle.json, SHA256SUMS, ZIP headers); its share of the folder is set by how "
-            "large the tile GeoTIFFs are: the caches (float16 descriptors) deflate by only ~9 %, so they are "
-            "stored, for reads in place and the same bytes on every machine.")
+            "large the tile GeoTIFFs are: the caches deflate by only ~5 % (int8) to ~9 % (float16), so they are "
+            "stored, for reads in place and the same bytes on every machine. The bundle and the flight part hold "
+            "every pyramid level of aliked the map records (aliked-400) with its tile index, as `tilegen pack` "
+            "packs them. Descriptors: float16 rows are the maps built with `--descriptor-dtype float16` (the format "
+            "before int8); the int8 rows are the same maps after the int8 run converted their caches in place "
+            "(`tilegen build` resuming: the same keypoints, no re-extraction) and rebuilt their indexes.")
     text = format_table(rows, note)
     print(text)
     if not args.no_record:
