@@ -10,7 +10,7 @@ The maps, views and degraded rasters are the real-imagery benchmark's (bench/ben
 by ``tilegen features`` (:func:`wildnav.features.mapjob.compute_map_features`, no re-extraction: the same
 keypoints, the descriptors re-encoded) with its tile index rebuilt. Then:
 
-* **descriptors**: 10 real tiles of the area's native map, each against a warped copy of itself (rotation
+* **descriptors**: the 10 most valid real tiles of the area's native map, each against a warped copy of itself (rotation
   20 deg, scale 0.8, perspective, brightness): the copy's float32 descriptors rounded each way (as extraction
   rounds them), the tile's cached float16 ones and their int8 encoding; per precision the nearest tile
   descriptor of every copy descriptor, the mutual nearest neighbours (MNN) with Lowe ratio 0.9 and LightGlue's
@@ -195,7 +195,7 @@ def descriptor_level(area: str, tiles: int = 10) -> dict[str, Any]:
     raw = get_extractor("aliked", overrides={"descriptor_dtype": "float32"})
     matcher = get_extractor("aliked").matcher()
     agg: dict[str, list[float]] = {}
-    full = [t for t in manifest.tiles if t.valid_fraction >= 0.99][:tiles]
+    full = sorted(manifest.tiles, key=lambda t: (-round(t.valid_fraction, 2), t.id))[:tiles]  # the most valid
     for tile in full:
         image, _ = read_tile_image(folder, tile)
         h = warp_homography(image.shape[1], image.shape[0], angle_deg=20.0, scale=0.8, perspective=1e-4)
