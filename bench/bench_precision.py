@@ -283,14 +283,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.child:
         run_child(args.child[0], areas, conditions, extractors, args.views, Path(args.child[1]))
         return 0
-    t0, load0 = time.perf_counter(), os.getloadavg()[0]
     OUT.mkdir(parents=True, exist_ok=True)
     try:
         prepare(args.source.resolve(), areas, conditions, args.views)
     except FileNotFoundError as exc:
         print(f"bench precision: skipped, {exc}")
         return 0
-    desc = [descriptor_level(a) for a in areas]
+    desc_json = OUT / "descriptors.json"
+    saved = json.loads(desc_json.read_text()) if desc_json.is_file() and not args.rerun else {}
+    desc = [saved.get(a) or descriptor_level(a) for a in areas]
+    desc_json.write_text(json.dumps({**saved, **{d["area"]: d for d in desc}}))
     runs = {}
     for dtype in DTYPES:
         out_json = OUT / f"run-{dtype}.json"
@@ -302,12 +304,24 @@ def main(argv: list[str] | None = None) -> int:
                args.conditions, "--extractors", args.extractors, "--views", str(args.views)]
         subprocess.run(cmd, check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
         runs[dtype] = json.loads(out_json.read_text())
-    load = [round(load0, 1), round(os.getloadavg()[0], 1)]
     text = format_tables(desc, runs)
+    runs_note = "; ".join(f"{d} run {runs[d]['seconds']:.0f} s at load average {runs[d]['load'][0]:.1f}-"
+                          f"{runs[d]['load'][1]:.1f}" for d in DTYPES)
     note = (f"`.venv/bin/python bench/bench_precision.py --areas {args.areas} --conditions {args.conditions} "
-            f"--extractors {args.extractors}` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
-            f"{time.perf_counter() - t0:.0f} s; load average {load[0]} at the start, {load[1]} at the end, on "
-            f"{os.cpu_count()} shared cores). " + __doc__.split("\n\n", 2)[2].replace("\n", " ").strip())
+            f"--extractors {args.extractors}` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, on "
+            f"{os.cpu_count()} shared cores; {runs_note}). The maps, views and degraded rasters are bench_real's "
+            "(copied from bench/out/real, never written there). Each map is copied twice: one copy keeps its "
+            "float16 caches (the format before int8), the other is converted to int8 by `tilegen features` (the "
+            "same keypoints, the descriptors re-encoded, no re-extraction) and gets its tile indexes rebuilt.\n\n"
+            "- **Descriptors** (first table): the 10 most valid tiles of the native map, each matched against a "
+            "warped copy of itself (rotation 20 deg, scale 0.8, perspective, brightness). The copy's float32 "
+            "descriptors are rounded each way, as extraction rounds them. Per precision: the nearest tile "
+            "descriptor of every copy descriptor, mutual nearest neighbours with Lowe ratio 0.9, and LightGlue's "
+            "matches, with how many are correct (true homography, 3 px) and the share of float16's matches that "
+            "int8 keeps (means per tile).\n"
+            "- **End to end** (second table): `bench_real.run_real` (what `wildnav run` runs: tile index, pyramid "
+            "levels) over each copy, in one process per precision. Inliers are the localizer's homography inliers "
+            "per photo. Errors are to the simulated truth (cross: to truth.csv).")
     print(text)
     if not args.no_record:
         from bench.results_md import record_section
