@@ -94,6 +94,28 @@ def test_build_with_feature_caches_and_resume(tmp_path: Path, utm_raster: Synthe
     assert r.exit_code == 1 and "cache-" in r.output
 
 
+def test_resumed_build_converts_float16_caches_without_rebuilding(tmp_path: Path, utm_raster: SyntheticRaster,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("wildnav.features.cache")
+    import numpy as np
+
+    from wildnav.features.registry import CONFS
+
+    out = tmp_path / "map"
+    monkeypatch.setitem(CONFS["sift"], "descriptor_dtype", "float16")  # a map made before int8 caches
+    assert build_map([str(utm_raster.path)], out, tile_size=SMALL, features="sift").complete
+    monkeypatch.setitem(CONFS["sift"], "descriptor_dtype", "int8")
+    again = build_map([str(utm_raster.path)], out, tile_size=SMALL, features="sift")
+    m = MapFolder(out).load()
+    assert again.complete and again.tiles_written == 0 and again.tiles_skipped == len(m.tiles)
+    for t in m.tiles:
+        with np.load(MapFolder(out).cache_path("sift", t.id)) as z:
+            meta = json.loads(str(z["metadata"]))
+            assert z["descriptors"].dtype == np.int8 and meta["converted_from"] == "float16"
+    assert m.features["sift"]["conf"]["descriptor_dtype"] == "int8"
+    assert runner.invoke(app, ["verify", str(out)]).exit_code == 0
+
+
 @pytest.mark.shared_data
 @pytest.mark.parametrize(
     "name",
