@@ -126,6 +126,28 @@ def _drop_absent_levels(folder: Any) -> None:
         print(f"[map1000] without the pyramid level(s) {', '.join(gone)} (not linked by the scale benchmark)")
 
 
+def _tag(label: str) -> str:
+    """The file tag of a map's runs: ``label``, plus ``-float16`` for the float16 rows."""
+    dtype = os.environ.get(PRECISION_ENV)
+    return label if dtype in (None, "", "int8") else f"{label}-{dtype}"
+
+
+def compare_precisions(label: str) -> str:
+    """One line comparing the map's `wildnav run` results (bundle, 2 threads) with float16 and int8 caches."""
+    a, b = OUT / f"run_{label}-float16_t2.csv", OUT / f"run_{label}_t2.csv"
+    if not (a.is_file() and b.is_file()):
+        return ""
+    ra, rb = (list(csv.DictReader(io.StringIO(p.read_text()))) for p in (a, b))
+    both = [(x, y) for x, y in zip(ra, rb, strict=True) if x["status"] == y["status"] == "fix"]
+    errs = [(float(x["error_m"]), float(y["error_m"])) for x, y in both if x.get("error_m") and y.get("error_m")]
+    same = sum(x["status"] == y["status"] for x, y in zip(ra, rb, strict=True))
+    med = (f"median error {statistics.median(e for e, _ in errs):.2f} -> {statistics.median(e for _, e in errs):.2f} "
+           f"m, largest change {max(abs(e - f) for e, f in errs):.2f} m") if errs else "no errors to compare"
+    return (f"- {label}, float16 -> int8 caches (the same keypoints; `wildnav run` on the bundle, 2 threads): "
+            f"{sum(x['status'] == 'fix' for x in ra)} -> {sum(y['status'] == 'fix' for y in rb)} fixes of {len(ra)}, "
+            f"same status for {same}; {med}")
+
+
 def measure_map(label: str, map_dir: Path, photos: Path, *, previews: bool, compare: bool) -> dict[str, Any]:
     from tilegen.bundle import measure_load, pack
 
@@ -148,15 +170,15 @@ def measure_map(label: str, map_dir: Path, photos: Path, *, previews: bool, comp
         pv = pack(map_dir, OUT / f"{label}-preview.wnav", extractors=[CONF], tiles="preview", measure=False)
         row["preview_bundle_bytes"] = pv.size_bytes
     for threads in (1, 2):
-        r = measure_run(bundle, photos, threads, label)
+        r = measure_run(bundle, photos, threads, _tag(label))
         row[f"rss_t{threads}"], row[f"spp_t{threads}"] = r["peak_rss_mb"], r["s_per_photo"]
         row[f"load_t{threads}"] = r.get("load_avg")
         row["fixes"], row["photos"] = r["fixes"], r["photos"]
         print(f"[{label}] run, {threads} thread(s): {r}", flush=True)
     if compare:
-        ref = measure_run(map_dir, photos, 2, f"{label}_folder")
+        ref = measure_run(map_dir, photos, 2, f"{_tag(label)}_folder")
         row["rss_folder_t2"], row["spp_folder_t2"] = ref["peak_rss_mb"], ref["s_per_photo"]
-        row["same_results"] = _without_time(ref["csv"]) == _without_time(OUT / f"run_{label}_t2.csv")
+        row["same_results"] = _without_time(ref["csv"]) == _without_time(OUT / f"run_{_tag(label)}_t2.csv")
     return row
 
 
@@ -224,7 +246,8 @@ def format_table(rows: list[dict[str, Any]], note: str) -> str:
                         if "same_results" in r else "")
                      + (f"; load {r['load_s']:.2f} s (goal <= 5 s), peak RSS {r['rss_t2']:.0f} MB with 2 threads "
                         "(goal <= 1.5 GB)" if r["tiles"] >= 1000 and "rss_t2" in r else ""))
-    return "\n".join([*lines, "", *goals, "", note])
+    cmp = [c for c in (compare_precisions(k) for k in ("map40", "map1000")) if c]
+    return "\n".join([*lines, "", *goals, *cmp, "", note])
 
 
 def main() -> int:
