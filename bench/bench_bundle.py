@@ -328,7 +328,8 @@ def main() -> int:
             "about 40 % of the bundle; on real: ontario-rural, SQ4 codes would make both indexes 1.59 MB instead of "
             "2.82 MB (bundle 15.6 % of the folder) and PQ32 codes 1.23 MB (14.7 %), their ranking not measured. "
             "The int8 and float16 rows of 12:25-13:18 UTC were measured at load average 6-11 (uptime) on the 2 "
-            "cores, pack and load times included. map1000 is not re-measured in these rows; its earlier row (float16, before the pyramid): 471 of "
+            "cores, pack and load times included. map1000 is not re-measured in these rows; its earlier row "
+            "(float16, before the pyramid): 471 of "
             "1,964 MB (24.0 %), load 1.08 s, 912 MB peak RSS with 2 threads, 1.35 s/photo at load 7.9.")
     text = format_table(rows, note)
     print(text)
