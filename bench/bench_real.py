@@ -44,6 +44,7 @@ of ``VIEW_BOX_M`` (the fine map's extent). Conditions:
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import logging
@@ -100,9 +101,20 @@ def _key(params: dict[str, Any]) -> str:
     return hashlib.sha1(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
+@functools.lru_cache(maxsize=64)
+def _content_id(path: Path, size: int, mtime_ns: int) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
 def _source_id(path: Path) -> dict[str, Any]:
+    """What a cached map or view set was made from: the file's name and content (not its mtime: a copy or a
+    re-provisioned data folder keeps its caches)."""
     st = path.stat()
-    return {"name": path.name, "size": st.st_size, "mtime": int(st.st_mtime)}
+    return {"name": path.name, "size": st.st_size, "sha256": _content_id(path, st.st_size, st.st_mtime_ns)}
 
 
 def _local_box(source_path: Path, side_m: float | None) -> tuple[Any, tuple[float, float, float, float]]:
@@ -139,6 +151,8 @@ class MapSpec:
     source: Path
     gsd: float | None = None
     box_m: float | None = None
+    altitude: tuple[float, float] | None = None  # the flights it is for (None: tilegen build's default)
+    camera: str | None = None
 
     @property
     def folder(self) -> Path:
@@ -146,13 +160,21 @@ class MapSpec:
         return OUT / "maps" / self.area / f"{self.label}-{_key(params)}"
 
 
+def spec_levels(spec: MapSpec, manifest: Any, base: str) -> list[str]:
+    """The cache levels of ``base`` that ``tilegen build --features base`` writes for this map (wildnav.levels)."""
+    from wildnav.levels import DEFAULT_ALTITUDE_M, DEFAULT_CAMERA, levels_for_flights
+
+    return levels_for_flights(base, manifest.gsd_m, (manifest.tile_width, manifest.tile_height),
+                              spec.altitude or DEFAULT_ALTITUDE_M, spec.camera or DEFAULT_CAMERA)
+
+
 def ensure_map(spec: MapSpec, extractors: list[str]) -> dict[str, Any]:
-    """Build the map's tiles (once) and each extractor's caches (once); returns the build info (cached)."""
+    """Build the map's tiles (once) and each extractor's caches at the levels ``tilegen build`` writes for it
+    (once); returns the build info (cached), with ``levels``: the levels of each extractor."""
     from tilegen.build import build_map
     from tilegen.cli.index import build_map_index
     from wildnav.features import get_extractor
     from wildnav.features.mapjob import compute_map_features
-    from wildnav.features.registry import feature_levels
     from wildnav.mapfolder import MapFolder
 
     folder = MapFolder(spec.folder)
@@ -171,8 +193,8 @@ def ensure_map(spec: MapSpec, extractors: list[str]) -> dict[str, Any]:
     manifest = folder.load()
     info["tiles"] = len(manifest.tiles)
     info["gsd_m"] = manifest.gsd_m
-    tile_side = max(manifest.tile_width, manifest.tile_height)
-    for name in [level for base in extractors for level in feature_levels(base, tile_side)]:  # + pyramid levels
+    info["levels"] = {base: spec_levels(spec, manifest, base) for base in extractors}
+    for name in [level for base in extractors for level in info["levels"][base]]:
         if name in info.get("features_s", {}):
             continue
         rep = compute_map_features(folder, manifest, get_extractor(name), progress=sys.stderr.isatty())
@@ -180,6 +202,7 @@ def ensure_map(spec: MapSpec, extractors: list[str]) -> dict[str, Any]:
             raise RuntimeError(f"{name} caches of {spec.folder.name}: {len(rep.failed)} tiles failed")
         build_map_index(spec.folder, name, progress=False)  # as `tilegen build --features` does
         info.setdefault("features_s", {})[name] = round(rep.seconds, 1)
+        info.setdefault("features_load", {})[name] = round(os.getloadavg()[0], 1)
         manifest = folder.load()
         log.info("map %s: %s caches of %d tiles in %.0f s", spec.folder.name, name, len(manifest.tiles), rep.seconds)
     from wildnav.atomic import write_json_atomic
@@ -331,6 +354,7 @@ class Row:
     photos: list[dict[str, Any]] = field(default_factory=list)
     when: str = field(default_factory=lambda: time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
     load: float | None = None  # 1-minute load average when the row was done (the cores are shared)
+    levels: dict[str, dict[str, Any]] = field(default_factory=dict)  # level -> build s/tile, MB/tile, load
 
     def _of(self, no_heading: bool | None) -> list[dict[str, Any]]:
         return [p for p in self.photos if no_heading is None or p["no_heading"] == no_heading]
@@ -349,18 +373,21 @@ class Row:
             "sigma_n": len(with_sigma),
             "within_2sigma": sum(p["error_m"] <= 2 * p["sigma_m"] for p in with_sigma),
             "s_per_photo": statistics.median([p["time_s"] for p in ps]) if ps else None,
+            "cpu_per_photo": statistics.median([p["cpu_s"] for p in ps]) if ps and all("cpu_s" in p for p in ps)
+            else None,
             "misses": Counter(p["status"].removeprefix("no_fix:") for p in ps if p["status"] != "fix"),
         }
 
 
-def make_localizer(map_dir: Path, extractor: str, options: Any) -> Any:
+def make_localizer(map_dir: Path, extractor: str, options: Any, levels: list[str] | None = None) -> Any:
     """The localizer under test, as ``wildnav run`` makes it (tile index, pyramid levels): ``options`` is a
-    ``LocalizerConfig``, a dict of its fields, or None."""
+    ``LocalizerConfig``, a dict of its fields, or None; ``levels``: only these of the levels the map holds
+    (those ``tilegen build`` would write; a cached map may hold more from earlier runs)."""
     from wildnav.index import indexed_localizer
     from wildnav.localize import LocalizerConfig
 
     conf = {"config": options} if isinstance(options, LocalizerConfig) else dict(options or {})
-    return indexed_localizer(map_dir, extractor, **conf)[0]
+    return indexed_localizer(map_dir, extractor, levels=levels if levels is not None else True, **conf)[0]
 
 
 def _sigma(res: Any, loc: Any) -> float | None:
@@ -378,7 +405,7 @@ def localize_photo(loc: Any, path: Path, truth: Any, *, no_heading: bool = False
     from wildnav.photos import load_photo
     from wildnav.results import score
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     image, meta = load_photo(path, min_long_side=loc.decode_long_side)
     if no_heading:
         meta = replace(meta, gimbal_yaw_deg=None, flight_yaw_deg=None, sensefly_heading_deg=None)
@@ -386,13 +413,14 @@ def localize_photo(loc: Any, path: Path, truth: Any, *, no_heading: bool = False
         meta = replace(meta, relative_altitude_m=None, absolute_altitude_m=None, gps_altitude_m=None,
                        sensefly_height_m=None, focal_length_mm=None, focal_35mm=None, focal_plane_px_per_mm=None)
     res = loc.localize(image, meta, filename=path.name)
-    elapsed = time.perf_counter() - t0
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
     score(res, truth)
     sigma = _sigma(res, loc) if res.is_fix else None
     log.info("%s: %s err %s sigma %s %.2f s", path.name, res.status, metres(res.error_m), metres(sigma), elapsed)
     return {"name": path.name, "status": res.status, "error_m": res.error_m, "guess_error_m": res.guess_error_m,
-            "sigma_m": sigma, "time_s": elapsed, "no_heading": no_heading, "inliers": res.inliers,
-            "tile": res.tile, "message": res.message}
+            "sigma_m": sigma, "time_s": elapsed, "cpu_s": cpu, "no_heading": no_heading, "inliers": res.inliers,
+            "tile": res.tile, "message": res.message, "level": res.extra.get("level"),
+            "stage_s": res.extra.get("stage_s"), "verified_tiles": res.extra.get("verified_tiles")}
 
 
 def superpoint_available() -> bool:
@@ -428,8 +456,8 @@ def _map_for(area: str, cond: str, source: Path) -> MapSpec:
         return MapSpec(area, f"gsd{LOW_GSD}", source, LOW_GSD, LOW_BOX_M)
     if cond == "degraded":
         return MapSpec(area, f"degraded{DEGRADED_GSD}", degraded_raster(source), DEGRADED_GSD)
-    if cond == "repro":
-        return MapSpec(area, f"gsd{REPRO_GSD}", source, REPRO_GSD)
+    if cond == "repro":  # a map for the issue's 220 m flights
+        return MapSpec(area, f"gsd{REPRO_GSD}", source, REPRO_GSD, altitude=(220.0, 220.0), camera=CAMERA)
     raise ValueError(cond)
 
 
@@ -451,11 +479,11 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
     rows: list[Row] = []
     locs: dict[tuple[str, str], Any] = {}
 
-    def localizer(map_dir: Path, ext: str) -> Any:
+    def localizer(map_dir: Path, ext: str, info: dict[str, Any]) -> Any:
         key = (str(map_dir), ext)
         if key not in locs:
             locs.clear()  # one map's caches in memory at a time
-            locs[key] = make_localizer(map_dir, ext, options)
+            locs[key] = make_localizer(map_dir, ext, options, info.get("levels", {}).get(ext))
         return locs[key]
 
     for area, cond, exts in _plan(areas, conditions, extractors):
@@ -467,8 +495,9 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
                 spec = MapSpec("cross-acquisition", label, cross / tif)
                 info = ensure_map(spec, exts)
                 for ext in exts:
-                    loc = localizer(spec.folder, ext)
-                    row = Row(f"cross:{label}", cond, ext, f"{label} {info['gsd_m']:.2f} m, {info['tiles']} tiles")
+                    loc = localizer(spec.folder, ext, info)
+                    row = Row(f"cross:{label}", cond, ext, f"{label} {info['gsd_m']:.2f} m, {info['tiles']} tiles",
+                              levels=level_costs(spec, info, ext))
                     for p in photos:
                         row.photos.append(localize_photo(loc, p, truth_for(p.name, truth)))
                     row.load = os.getloadavg()[0]
@@ -482,8 +511,9 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
         kind = {"low": "low", "repro": "repro"}.get(cond, "main")
         vs = ensure_views(area, source, kind, repro_views if cond == "repro" else views)
         for ext in exts:
-            loc = localizer(spec.folder, ext)
-            row = Row(area, cond, ext, f"{info['gsd_m']:.2f} m, {info['tiles']} tiles")
+            loc = localizer(spec.folder, ext, info)
+            row = Row(area, cond, ext, f"{info['gsd_m']:.2f} m, {info['tiles']} tiles",
+                      levels=level_costs(spec, info, ext))
             for p in vs.photos:
                 row.photos.append(localize_photo(loc, p, truth_for(p.name, vs.truth), no_heading=vs.no_heading[p.name],
                                                  no_meta=cond == "nometa"))
@@ -492,6 +522,20 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
             if on_row:
                 on_row(row)
     return rows
+
+
+def level_costs(spec: MapSpec, info: dict[str, Any], ext: str) -> dict[str, dict[str, Any]]:
+    """Per level of ``ext`` on the map: build seconds per tile (and the load average then), cache MB per tile
+    (the tile caches; the level's tile index, about 0.1-0.2 MB per tile, aside)."""
+    out = {}
+    tiles = max(1, int(info.get("tiles", 0)))
+    for name in info.get("levels", {}).get(ext, [ext]):
+        folder = spec.folder / "features" / name
+        size = sum(p.stat().st_size for p in folder.glob("*.npz")) if folder.is_dir() else 0  # the tile caches
+        secs = info.get("features_s", {}).get(name)
+        out[name] = {"s_per_tile": None if secs is None else round(secs / tiles, 2), "mb_per_tile": round(
+            size / tiles / 1e6, 2), "load": info.get("features_load", {}).get(name)}
+    return out
 
 
 def default_extractors() -> list[str]:
@@ -507,6 +551,13 @@ def _ratio(n: int, d: int) -> str:
     return f"{n}/{d} ({pct(n, d)})" if d else "-"
 
 
+def _secs(summary: dict[str, Any]) -> str:
+    """Median wall s/photo, and CPU s/photo (all threads) in brackets where recorded: the CPU time barely
+    moves with the load of a shared machine, the wall time does."""
+    wall, cpu = summary["s_per_photo"], summary.get("cpu_per_photo")
+    return metres(wall, 2) + ("" if cpu is None else f" (cpu {cpu:.2f})")
+
+
 def format_table(rows: list[Row]) -> str:
     out = ["| area | condition | extractor | map | views | fixes | fix rate | <=10 m | <=25 m | <=50 m "
            "| wrong (>50 m) | median err m | within 2 sigma | s/photo | no heading: views, fixes, <=25 m, s/photo "
@@ -515,15 +566,32 @@ def format_table(rows: list[Row]) -> str:
     for r in rows:
         s, nh = r.summary(), r.summary(no_heading=True)
         v = s["views"]
-        nh_txt = (f"{nh['views']}, {nh['fixes']}, {nh['within'][25]}, {nh['s_per_photo']:.2f}" if nh["views"]
-                  else "-")
+        nh_txt = (f"{nh['views']}, {nh['fixes']}, {nh['within'][25]}, {_secs(nh)}" if nh["views"] else "-")
         misses = ", ".join(f"{k} {n}" for k, n in s["misses"].most_common()) or "-"
         out.append(f"| {r.area} | {r.condition} | {r.extractor} | {r.map} | {v} | {s['fixes']} | "
                    f"{pct(s['fixes'], v)} | {pct(s['within'][10], v)} | {pct(s['within'][25], v)} | "
                    f"{pct(s['within'][50], v)} | {s['wrong']} | "
                    f"{metres(s['median_err_m'])} | {_ratio(s['within_2sigma'], s['sigma_n'])} | "
-                   f"{metres(s['s_per_photo'], 2)} | {nh_txt} | {misses} | {r.when}"
+                   f"{_secs(s)} | {nh_txt} | {misses} | {r.when}"
                    f"{'' if r.load is None else f', load {r.load:.1f}'} |")
+    costs = [r for r in rows if r.levels]
+    if costs:
+        out += ["", "Cache levels of each map (those `tilegen build --features` writes for it: wildnav.levels; build "
+                "s/tile measured when the level was added, load average then) and the levels the photos used:", "",
+                "| area | condition | map | level | build s/tile | tile caches MB/tile | photos matched on it |",
+                "|---" * 7 + "|"]
+        seen = set()
+        for r in costs:
+            used = Counter(p.get("level") for p in r.photos)
+            for name, c in r.levels.items():
+                key = (r.area, r.condition, name)
+                if key in seen:
+                    continue
+                seen.add(key)
+                secs = "-" if c["s_per_tile"] is None else f"{c['s_per_tile']:.1f}" + (
+                    f" (load {c['load']:.1f})" if c.get("load") is not None else "")
+                out.append(f"| {r.area} | {r.condition} | {r.map} | {name} | {secs} | {c['mb_per_tile']:.2f} | "
+                           f"{used.get(name, 0)} |")
     cross = [r for r in rows if r.condition == "cross"]
     if cross:
         out += ["", "Cross-acquisition photo, per photo (error = fix to the camera's nadir from truth.csv):", "",
@@ -541,8 +609,10 @@ EXPLAIN = (
     'See the docstring of bench/bench_real.py for how the maps, views and conditions are made. Fix rate '
     'and the <=N m shares are of all views; wrong = fixes more than 50 m off; within 2 sigma = share of '
     'fixes whose error is at most twice the reported 1-sigma; s/photo = median wall time per photo '
-    '(decode included). 30 % of the views carry no heading (broken out). Misses: no_fix reasons. Seasonal'
-    ' change and sun-cast shadows are not simulated yet (wildnav.simulate has cloud shadows only).'
+    '(decode included), and in brackets the median CPU time of the process (all threads; it barely moves '
+    'with the load of a shared machine, the wall time does). 30 % of the views carry no heading (broken '
+    'out). Misses: no_fix reasons. Seasonal change and sun-cast shadows are not simulated yet '
+    '(wildnav.simulate has cloud shadows only).'
 )
 
 
@@ -569,7 +639,7 @@ def _rows_dir(options: Any, views: int, repro_views: int) -> Path:
     """Where each row of a run is saved: one folder per (localizer options, view counts); the cross rows (two
     photos whatever the view counts) in the folder of view counts 0."""
     opts = asdict(options) if hasattr(options, "__dataclass_fields__") else dict(options or {})
-    return OUT / "rows" / _key({"options": opts, "views": views, "repro_views": repro_views})
+    return OUT / "rows" / _key({"options": opts, "views": views, "repro_views": repro_views, "level_rule": 1})
 
 
 def save_row(folder: Path, cross_folder: Path, row: Row) -> None:

@@ -7,12 +7,13 @@ from pathlib import Path
 
 import pytest
 from localize_synth import Raster, render_view, truth_lonlat
-from test_localize import CAM, meta_for, pose_at
+from test_localize import CAM, angle_diff, grid_convergence, meta_for, pose_at
 
 from wildnav.features.registry import feature_levels
 from wildnav.geo import distance_m
 from wildnav.index import indexed_localizer
-from wildnav.levels import LevelledLocalizer
+from wildnav.levels import LevelledLocalizer, map_levels
+from wildnav.mapfolder import MapFolder
 
 GSD = 0.25
 TILE = (1400, 1200)  # production tiles: ALIKED sees them at 800 px, its coarse level at 400 px
@@ -33,14 +34,18 @@ def levelled_map(fine_world: tuple[Path, Raster], tmp_path_factory: pytest.TempP
 
     world, raster = fine_world
     out = tmp_path_factory.mktemp("levels") / "map"
-    report = build_map([str(world)], out, gsd=GSD, tile_size=TILE, features="aliked", crs=raster.crs)
+    # the levels named (the rule would pick aliked + aliked-native for 40-150 m flights over 0.25 m)
+    report = build_map([str(world)], out, gsd=GSD, tile_size=TILE, features="aliked", crs=raster.crs,
+                       levels=["aliked-400"])  # fmt: skip
     assert report.complete
     return out
 
 
-def test_build_writes_every_level_only_where_it_is_coarser(levelled_map: Path) -> None:
+def test_build_writes_the_levels_asked_for_and_records_them(levelled_map: Path) -> None:
     manifest = json.loads((levelled_map / "map.json").read_text())
     assert set(manifest["features"]) == {"aliked", "aliked-400"}
+    assert manifest["settings"]["levels"]["names"] == ["aliked", "aliked-400"]
+    assert map_levels(MapFolder(levelled_map).load(), "aliked") == ["aliked", "aliked-400"]  # `tilegen features`
     for name in ("aliked", "aliked-400"):
         caches = sorted((levelled_map / "features" / name).glob("*.npz"))
         assert len(caches) == len(manifest["tiles"]) >= 1
@@ -69,3 +74,17 @@ def test_large_footprint_uses_the_coarse_level_and_is_fixed(levelled_map: Path, 
     bad = tmp_path / "broken.jpg"
     bad.write_bytes(b"\xff\xd8 not a jpeg")
     assert loc.localize(bad).status == "no_fix:unreadable_image"  # never raises for a bad photo
+
+
+def test_photo_without_heading_is_fixed_by_the_coarse_level_heading_presearch(levelled_map: Path, fine_world) -> None:
+    _, raster = fine_world
+    loc, _ = indexed_localizer(levelled_map, "aliked", use_index=False)
+    pose = pose_at(raster, 0.45, 0.55, 60.0, 130.0)  # 130 deg: 5 deg off the nearest rotation of the search
+    meta = meta_for(pose, heading=False)
+    assert loc.level_for((CAM.height, CAM.width), meta).extractor.name == "aliked"
+    r = loc.localize(render_view(raster, CAM, pose), meta)
+    assert r.is_fix, r
+    assert r.extra["heading_search"].startswith("pre-search on aliked-400: 135")
+    assert angle_diff(r.heading_deg, 130.0 + grid_convergence(raster, pose)) < 2.0  # from the homography
+    lon, lat = truth_lonlat(raster, pose)
+    assert distance_m(r.longitude, r.latitude, lon, lat) <= 4 * GSD
