@@ -168,6 +168,23 @@ def spec_levels(spec: MapSpec, manifest: Any, base: str) -> list[str]:
                               spec.altitude or DEFAULT_ALTITUDE_M, spec.camera or DEFAULT_CAMERA)
 
 
+def _convert_old_caches(folder: Any, manifest: Any, name: str) -> Any:
+    """A cached map whose ``name`` caches predate int8 descriptors (float16): converted as `tilegen features`
+    converts them (the same keypoints, no re-extraction) and its index rebuilt. Returns the manifest."""
+    from tilegen.cli.index import build_map_index
+    from wildnav.features import get_extractor
+    from wildnav.features.cache import cache_status
+    from wildnav.features.mapjob import compute_map_features
+
+    ext = get_extractor(name)
+    if not manifest.tiles or cache_status(folder, manifest.tiles[0], ext) != "convertible":
+        return manifest
+    rep = compute_map_features(folder, manifest, ext)
+    log.info("map %s: %d %s caches converted to %s; %s", folder.root.name, len(rep.converted), name,
+             ext.conf["descriptor_dtype"], build_map_index(folder.root, name, progress=False))
+    return folder.load()
+
+
 def ensure_map(spec: MapSpec, extractors: list[str]) -> dict[str, Any]:
     """Build the map's tiles (once) and each extractor's caches at the levels ``tilegen build`` writes for it
     (once); returns the build info (cached), with ``levels``: the levels of each extractor."""
@@ -196,6 +213,7 @@ def ensure_map(spec: MapSpec, extractors: list[str]) -> dict[str, Any]:
     info["levels"] = {base: spec_levels(spec, manifest, base) for base in extractors}
     for name in [level for base in extractors for level in info["levels"][base]]:
         if name in info.get("features_s", {}):
+            manifest = _convert_old_caches(folder, manifest, name)
             continue
         rep = compute_map_features(folder, manifest, get_extractor(name), progress=sys.stderr.isatty())
         if rep.failed:
