@@ -266,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--source", type=Path, default=ROOT / "bench" / "out" / "real",
                     help="the real benchmark's output folder to copy maps and views from (read only)")
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--remark", default="", help="a paragraph added to the note recorded in bench/RESULTS.md")
     ap.add_argument("--rerun", action="store_true",
                     help="localize again (default: reuse bench/out/precision/run-*.json of the same options)")
     ap.add_argument("--convert", nargs="+", help=argparse.SUPPRESS)
@@ -326,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_record:
         from bench.results_md import record_section
 
-        record_section("precision", f"{note}\n\n{text}")
+        record_section("precision", f"{note}\n\n{text}" + (f"\n\n{args.remark}" if args.remark else ""))
     return 0
 
 
