@@ -176,14 +176,14 @@ def _correct(pairs: set[tuple[int, int]], warped_kp: np.ndarray, tile_kp: np.nda
     return {tuple(map(int, ij)) for ij in idx[err < tol_px]}
 
 
-def descriptor_level(area: str, tiles: int = 10) -> dict[str, Any]:
+def descriptor_level(area: str, tiles: int = 10, conf: str = "aliked") -> dict[str, Any]:
     """Each of ``tiles`` real tiles (native map) against a warped copy of itself (rotation 20 deg, scale 0.8,
     perspective, brightness change): nearest neighbours, MNN+ratio and LightGlue matches, and which of them are
     correct (true homography, 3 px), with the tile's cached float16 descriptors and their int8 encoding (the
     warped copy's float32 descriptors rounded the same way, as extraction rounds them)."""
     from wildnav.features import get_extractor
     from wildnav.features.base import Features
-    from wildnav.features.cache import load_cache_file, read_tile_image
+    from wildnav.features.cache import load_cache_file, read_tile_image, read_tile_mask
     from wildnav.features.precision import round_descriptors
     from wildnav.features.synthetic import warp_homography, warped_copy
     from wildnav.mapfolder import load_map
@@ -192,15 +192,18 @@ def descriptor_level(area: str, tiles: int = 10) -> dict[str, Any]:
     bench_real.OUT = OUT / "float16"
     source = bench_real.areas_available()[area]
     folder, manifest = load_map(bench_real._map_for(area, "native", source).folder)
-    raw = get_extractor("aliked", overrides={"descriptor_dtype": "float32"})
-    matcher = get_extractor("aliked").matcher()
+    raw = get_extractor(conf, overrides={"descriptor_dtype": "float32"})
+    matcher = get_extractor(conf).matcher()
     agg: dict[str, list[float]] = {}
     full = sorted(manifest.tiles, key=lambda t: (-round(t.valid_fraction, 2), t.id))[:tiles]  # the most valid
     for tile in full:
         image, _ = read_tile_image(folder, tile)
         h = warp_homography(image.shape[1], image.shape[0], angle_deg=20.0, scale=0.8, perspective=1e-4)
         warped = raw.extract(warped_copy(image, h, gain=1.2, bias=10.0))
-        t16, _ = load_cache_file(folder.cache_path("aliked", tile.id))
+        if conf == "aliked":  # the map's own float16 cache
+            t16, _ = load_cache_file(folder.cache_path("aliked", tile.id))
+        else:  # the map has no cache of it: what a float16 cache would hold
+            t16 = raw.extract(image, mask=read_tile_mask(folder, tile) if tile.valid_fraction < 1 else None)
         got: dict[str, dict[str, Any]] = {}
         for dtype in DTYPES:
             pf = Features(warped.keypoints, warped.scores, round_descriptors(warped.descriptors, dtype),
@@ -218,7 +221,7 @@ def descriptor_level(area: str, tiles: int = 10) -> dict[str, Any]:
             row[f"{k}_kept"] = len(a[k] & b[k]) / max(len(a[k]), 1)
         for k, v in row.items():
             agg.setdefault(k, []).append(v)
-    return {"area": area, "pairs": len(full), **agg}
+    return {"area": area if conf == "aliked" else f"{area} ({conf})", "pairs": len(full), **agg}
 
 
 # ------------------------------------------------------------------------------------------------ tables
@@ -230,7 +233,8 @@ def _stats(photos: list[dict[str, Any]]) -> tuple[int, float | None, int]:
 def format_tables(desc: list[dict[str, Any]], runs: dict[str, dict[str, Any]]) -> str:
     m = statistics.mean
     lines = ["| area | tiles | same nearest neighbour | MNN+ratio 0.9: float16 -> int8 (correct) | float16's kept | "
-             "LightGlue: float16 -> int8 (correct) | float16's kept (of the correct) |",
+             "matcher (LightGlue; sift: its MNN, ratio 0.8): float16 -> int8 (correct) | "
+             "float16's kept (of the correct) |",
              "|---|---|---|---|---|---|---|"]
     for d in desc:
         if d["pairs"]:
@@ -266,6 +270,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--source", type=Path, default=ROOT / "bench" / "out" / "real",
                     help="the real benchmark's output folder to copy maps and views from (read only)")
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--descriptor-extractors", default="aliked",
+                    help="comma list for the descriptor-level table (others than aliked: tile features extracted here)")
+    ap.add_argument("--descriptor-tiles", type=int, default=10, help="tiles per extra extractor of that table")
     ap.add_argument("--remark", default="", help="a paragraph added to the note recorded in bench/RESULTS.md")
     ap.add_argument("--rerun", action="store_true",
                     help="localize again (default: reuse bench/out/precision/run-*.json of the same options)")
@@ -293,6 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     desc_json = OUT / "descriptors.json"
     saved = json.loads(desc_json.read_text()) if desc_json.is_file() and not args.rerun else {}
     desc = [saved.get(a) or descriptor_level(a) for a in areas]
+    for conf in [c for c in args.descriptor_extractors.split(",") if c and c != "aliked"]:
+        desc += [saved.get(f"{a} ({conf})") or descriptor_level(a, args.descriptor_tiles, conf) for a in areas]
     desc_json.write_text(json.dumps({**saved, **{d["area"]: d for d in desc}}))
     runs = {}
     for dtype in DTYPES:
@@ -309,7 +318,8 @@ def main(argv: list[str] | None = None) -> int:
     runs_note = "; ".join(f"{d} run {runs[d]['seconds']:.0f} s at load average {runs[d]['load'][0]:.1f}-"
                           f"{runs[d]['load'][1]:.1f}" for d in DTYPES)
     note = (f"`.venv/bin/python bench/bench_precision.py --areas {args.areas} --conditions {args.conditions} "
-            f"--extractors {args.extractors}` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, on "
+            f"--extractors {args.extractors} --descriptor-extractors {args.descriptor_extractors} --descriptor-tiles "
+            f"{args.descriptor_tiles}` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, on "
             f"{os.cpu_count()} shared cores; {runs_note}). The maps, views and degraded rasters are bench_real's "
             "(copied from bench/out/real, never written there). Each map is copied twice: one copy keeps its "
             "float16 caches (the format before int8), the other is converted to int8 by `tilegen features` (the "
@@ -319,7 +329,8 @@ def main(argv: list[str] | None = None) -> int:
             "descriptors are rounded each way, as extraction rounds them. Per precision: the nearest tile "
             "descriptor of every copy descriptor, mutual nearest neighbours with Lowe ratio 0.9, and LightGlue's "
             "matches, with how many are correct (true homography, 3 px) and the share of float16's matches that "
-            "int8 keeps (means per tile).\n"
+            "int8 keeps (means per tile). Other extractors than aliked: `--descriptor-tiles` tiles, whose float16 "
+            "features are extracted here (the native map caches aliked only).\n"
             "- **End to end** (second table): `bench_real.run_real` (what `wildnav run` runs: tile index, pyramid "
             "levels) over each copy, in one process per precision. Inliers are the localizer's homography inliers "
             "per photo. Errors are to the simulated truth (cross: to truth.csv).")
