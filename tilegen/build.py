@@ -517,14 +517,20 @@ def _write_features(
 
 
 def _features_complete(folder: MapFolder, record: TileRecord, features: str, levels: Sequence[str] = ()) -> bool:
-    """Whether a tile's feature caches for ``features`` (every planned level) are present and valid for this tile."""
+    """Whether a tile's feature caches for ``features`` (every planned level) are present and valid for this tile (a
+    cache stored at a higher descriptor precision than the configuration's is converted first, without
+    re-extraction)."""
     if features == "none":
         return True
     feat_mod, cache_mod = _features_api()
-    return all(
-        cache_mod.cache_status(folder, record, feat_mod.get_extractor(level)) == "ok"
-        for level in _feature_levels(features, levels)
-    )
+    for level in _feature_levels(features, levels):
+        extractor = feat_mod.get_extractor(level)
+        status = cache_mod.cache_status(folder, record, extractor)
+        if status == "convertible":
+            cache_mod.convert_tile_cache(folder, record, extractor)
+        elif status != "ok":
+            return False
+    return True
 
 
 # ----------------------------------------------------------------------------------------------- orchestration
