@@ -38,7 +38,7 @@ def test_tilegen_index_builds_then_is_up_to_date_then_rebuilds_stale(sift_map: P
     feats, meta = load_cache_file(path)
     keep = slice(0, max(1, len(feats) // 2))
     save_features(path, Features(feats.keypoints[keep], feats.scores[keep], feats.descriptors[keep], feats.image_size),
-                  meta | {"num_keypoints": len(feats.keypoints[keep])}, "float32")
+                  meta | {"num_keypoints": len(feats.keypoints[keep])}, ext.conf["descriptor_dtype"])
     with pytest.raises(StaleIndexError, match="changed since"):
         TileIndex.load(folder, manifest, "sift", ext.config_hash)
     res = runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift"])
