@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+import numpy as np
+
 from tilegen import __version__
 from wildnav.atomic import atomic_path
 from wildnav.bundle import (
@@ -237,13 +239,17 @@ def plan_bundle(
             chash = chash or meta.config_hash
             for t in meta.tiles:  # the unpacked caches carry the bundle's fixed mtime: no re-hash at flight time
                 t.cache_mtime_ns = FIXED_MTIME_NS
-            members.append(_file_member(f"features/{conf}/{faiss_path.name}", faiss_path))
+            index_members, index_sha = _index_members(folder, conf, meta, faiss_path)
+            members += index_members
             members.append(_data_member(f"features/{conf}/{INDEX_META}",
                                         (json.dumps(meta.to_json(), indent=2) + "\n").encode()))
         elif len(manifest.tiles) >= 64:
             log.warning("map %s has no %s tile index: `wildnav run` will rank every tile (slow on a large map); "
                         "run `tilegen index --map %s --extractor %s` before packing", root, conf, root, conf)
         entries[conf] = {"config_hash": chash, "caches": len(manifest.tiles), "index": has_index}
+        if has_index:
+            entries[conf]["index_sha256"] = index_sha  # of the index the flight side rebuilds (tilegen verify)
+            entries[conf]["index_codes"] = "caches" if len(index_members) == 2 else "stored"
     if tiles == "preview":
         for t in walk(manifest.tiles):
             members.append(_data_member(f"{PREVIEWS_DIR}/{t.id}.jpg", make_preview(folder, t, preview_max_side)))
@@ -264,6 +270,26 @@ def plan_bundle(
     sums = _data_member(SUMS_NAME, sums_text({m.name: m.sha256 for m in members}).encode())
     members.insert(1, sums)
     return BundlePlan(root, manifest, info, members)
+
+
+def _index_members(folder: MapFolder, conf: str, meta: Any, faiss_path: Path) -> tuple[list[Member], str]:
+    """A tile index as bundle members, and its sha256: without its codes (:func:`wildnav.index.split_index`),
+    once re-encoding the vectors from the caches has given the folder's index byte for byte; else as it is."""
+    import faiss
+
+    from wildnav.index import INDEX_LISTS, INDEX_TRAINED, cached_index_vectors, join_index, split_index
+
+    whole = _file_member(f"features/{conf}/{faiss_path.name}", faiss_path)
+    parts = split_index(faiss.read_index(str(faiss_path)))
+    if parts is None:
+        return [whole], whole.sha256
+    trained, lists = parts
+    rebuilt = join_index(trained, np.load(io.BytesIO(lists)), cached_index_vectors(folder, meta))
+    if hashlib.sha256(faiss.serialize_index(rebuilt)).hexdigest() != whole.sha256:
+        log.warning("%s: re-encoding from the caches does not give this index; packing its codes", faiss_path)
+        return [whole], whole.sha256
+    return [_data_member(f"features/{conf}/{INDEX_TRAINED}", trained),
+            _data_member(f"features/{conf}/{INDEX_LISTS}", lists)], whole.sha256
 
 
 def _zipinfo(m: Member) -> zipfile.ZipInfo:

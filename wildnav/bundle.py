@@ -6,7 +6,9 @@ A bundle is a ZIP archive (any ``unzip`` lists and extracts it). Members, in thi
     SHA256SUMS                        sha256 of every other member, in ``sha256sum -c`` layout
     map.json, map.csv, ATTRIBUTION.txt
     features/<conf>/<tile-id>.npz     the chosen extractors' caches (ZIP_STORED: read with no inflation)
-    features/<conf>/index.faiss|json  their tile index, when the map has one
+    features/<conf>/index.json        their tile index, when the map has one: its metadata, and the index
+    features/<conf>/index.trained.faiss, index.lists.npy   without its codes, which are re-encoded from the
+                                      caches at load (wildnav.index.split_index); or index.faiss, whole
     previews/<tile-id>.jpg            with --tiles preview: a small JPEG of each tile
     tiles/<tile-id>.tif               with --tiles full
 
@@ -380,6 +382,8 @@ def _content_problems(folder: MapFolder, manifest: MapManifest, info: BundleInfo
         try:
             meta = IndexMeta.from_json(json.loads(folder.read_bytes(meta_path)))
             check_index(meta, folder, manifest, conf, str(entry.get("config_hash")), verify="full")
+            if entry.get("index_codes") == "caches":  # re-encoded from the caches at load: check it gives the index
+                _check_rebuilt_index(folder, meta, entry)
         except (WildnavError, OSError, ValueError) as exc:
             out.append(BundleProblem("index", folder.member(meta_path) if isinstance(folder, BundleFolder)
                                      else meta_path.relative_to(folder.root).as_posix(), str(exc)))
@@ -391,3 +395,15 @@ def _content_problems(folder: MapFolder, manifest: MapManifest, info: BundleInfo
         elif info.tiles == "full" and folder.file_sha256(folder.tile_path(t)) != t.sha256:
             out.append(BundleProblem("checksum", t.file, f"{t.file} does not match its sha256 in map.json"))
     return out
+
+
+def _check_rebuilt_index(folder: MapFolder, meta: Any, entry: dict[str, Any]) -> None:
+    """Raise unless the index re-encoded from the caches is the one packed (sha256 in ``bundle.json``)."""
+    import faiss
+
+    from wildnav.index import INDEX_LISTS, INDEX_TRAINED, StaleIndexError, index_paths, load_compact
+
+    d = index_paths(folder, meta.conf)[0].parent
+    index = load_compact(folder, meta, d / INDEX_TRAINED, d / INDEX_LISTS)
+    if hashlib.sha256(faiss.serialize_index(index)).hexdigest() != entry.get("index_sha256"):
+        raise StaleIndexError("the index re-encoded from the caches differs from the one packed (sha256)")

@@ -17,10 +17,21 @@ On disk, beside the caches it indexes::
 An index whose tile set, cache checksums or configuration differ from the map's is refused
 (:class:`StaleIndexError`); ``tilegen index`` rebuilds it. Cache files are compared by size and
 modification time first and hashed only when those differ (``verify="full"`` hashes every file).
+
+The index's vectors are rows of the caches it indexes, so a flight bundle does not carry them twice: it holds
+the index *without its codes* (:func:`split_index`)::
+
+    features/<conf>/index.trained.faiss   the trained, empty index (coarse centroids, codec parameters)
+    features/<conf>/index.lists.npy       the inverted list of every vector, in vector order (IVF only)
+
+and :meth:`TileIndex.load` re-encodes the vectors from the caches into the same lists (:func:`join_index`), which
+gives the packed index byte for byte (``tilegen pack`` checks it, and records the index's sha256 for
+``tilegen verify``).
 """
 
 from __future__ import annotations
 
+import io
 import logging
 import math
 import os
@@ -42,6 +53,8 @@ INDEX_FORMAT = "wildnav-tile-index"
 INDEX_VERSION = 1
 INDEX_FILE = "index.faiss"
 INDEX_META = "index.json"
+INDEX_TRAINED = "index.trained.faiss"  # a bundle's index without codes: the trained, empty index
+INDEX_LISTS = "index.lists.npy"  # ... and the inverted list of each vector (empty for a flat index)
 
 FeatureLoader = Callable[[TileRecord], Features]
 
@@ -150,6 +163,12 @@ def strongest(features: Features, limit: int) -> np.ndarray:
     return np.argpartition(-np.asarray(features.scores, np.float32), limit - 1)[:limit]
 
 
+def index_vectors(features: Features, max_per_tile: int) -> np.ndarray:
+    """The rows of one tile's features that its index holds: the strongest ``max_per_tile``, float32."""
+    desc = np.asarray(features.descriptors, np.float32)
+    return np.ascontiguousarray(desc[strongest(features, max_per_tile)])
+
+
 def _cache_stat(path: Path) -> tuple[int, int]:
     st = path.stat()
     return st.st_size, st.st_mtime_ns
@@ -196,9 +215,7 @@ def build_index(
             )
         size, mtime = _cache_stat(path)
         digest = sha256_file(path)
-        feats = load(tile)
-        keep = strongest(feats, cfg.max_per_tile)
-        desc = np.ascontiguousarray(np.asarray(feats.descriptors, np.float32)[keep])
+        desc = index_vectors(load(tile), cfg.max_per_tile)
         if desc.ndim != 2:
             raise MapFormatError(f"tile {tile.id}: descriptors have shape {desc.shape}")
         if desc.shape[0]:
@@ -226,6 +243,67 @@ def build_index(
     write_json_atomic(meta_path, meta.to_json())  # written last: an index.json always names a complete index
     log.info("indexed %d descriptors of %d tiles (%s)", len(vectors), len(entries), factory)
     return meta
+
+
+def split_index(index: Any) -> tuple[bytes, bytes] | None:
+    """An index as (trained, lists): the serialized index emptied of its vectors, and the inverted list of
+    every vector (``.npy`` bytes; empty for a flat index). None for an index of another kind."""
+    faiss = _faiss()
+    ivf = index if isinstance(index, faiss.IndexIVF) else None
+    if ivf is None and not isinstance(index, faiss.IndexFlat):
+        return None
+    assign = np.full(index.ntotal, -1, np.int64)
+    if ivf is not None:
+        for lst in range(ivf.nlist):
+            n = ivf.invlists.list_size(lst)
+            if n:
+                assign[faiss.rev_swig_ptr(ivf.invlists.get_ids(lst), n)] = lst
+        if (assign < 0).any():
+            return None  # ids that are not 0..ntotal-1 (never written by build_index)
+    empty = faiss.deserialize_index(faiss.serialize_index(index))
+    empty.reset()
+    buf = io.BytesIO()
+    if ivf is None:
+        np.save(buf, np.zeros(0, np.uint16))
+    else:
+        np.save(buf, assign.astype(np.uint16 if ivf.nlist <= 65536 else np.int64))
+    return faiss.serialize_index(empty).tobytes(), buf.getvalue()
+
+
+def join_index(trained: bytes, lists: np.ndarray, vectors: Iterable[np.ndarray]) -> Any:
+    """The index :func:`split_index` split, with ``vectors`` (chunks, in vector order) re-encoded into it."""
+    faiss = _faiss()
+    index = faiss.deserialize_index(np.frombuffer(trained, np.uint8))
+    ivf = index if isinstance(index, faiss.IndexIVF) else None
+    done = 0
+    for chunk in vectors:
+        x = np.ascontiguousarray(chunk, np.float32)
+        if not len(x):
+            continue
+        if ivf is None:
+            index.add(x)
+        else:
+            if done + len(x) > len(lists):
+                raise StaleIndexError(f"{INDEX_LISTS} names {len(lists)} vectors, the caches give more")
+            assign = np.ascontiguousarray(lists[done: done + len(x)], np.int64)
+            ivf.add_core(len(x), faiss.swig_ptr(x), None, faiss.swig_ptr(assign))
+        done += len(x)
+    if ivf is not None and done != len(lists):
+        raise StaleIndexError(f"{INDEX_LISTS} names {len(lists)} vectors, the caches give {done}")
+    return index
+
+
+def cached_index_vectors(folder: MapFolder, meta: IndexMeta) -> Iterable[np.ndarray]:
+    """Each indexed tile's index vectors, read from its cache (as :func:`build_index` took them)."""
+    from wildnav.features.cache import load_cache_file
+
+    per_tile = int(meta.settings.get("max_per_tile", IndexConfig.max_per_tile))
+    for t in meta.tiles:
+        feats, _ = load_cache_file(folder.cache_path(meta.conf, t.id), folder)
+        vec = index_vectors(feats, per_tile)
+        if len(vec) != t.count or (len(vec) and vec.shape[1] != meta.dim):
+            raise StaleIndexError(f"cache of tile {t.id} gives {len(vec)} index vectors, {INDEX_META} names {t.count}")
+        yield vec
 
 
 def _nlist(index: Any) -> int:
@@ -261,6 +339,24 @@ def check_index(
         changed = verify == "full" or size != t.cache_size or mtime != t.cache_mtime_ns
         if changed and (size != t.cache_size or folder.file_sha256(path) != t.cache_sha256):
             raise StaleIndexError(f"cache of tile {t.id} changed since the tile index was built; {fix}")
+
+
+def load_compact(folder: MapFolder, meta: IndexMeta, trained_path: Path, lists_path: Path) -> Any:
+    """A bundle's index without codes (:data:`INDEX_TRAINED`, :data:`INDEX_LISTS`), its vectors re-encoded from
+    the caches (checked by :func:`check_index` first)."""
+    try:
+        trained = folder.read_bytes(trained_path)
+        lists = np.load(io.BytesIO(folder.read_bytes(lists_path)), allow_pickle=False)
+        index = join_index(trained, lists, cached_index_vectors(folder, meta))
+    except BundleError:
+        raise  # a damaged member is refused by name (so is a damaged cache: CacheCorruptError)
+    except (RuntimeError, ValueError) as exc:
+        raise StaleIndexError(f"cannot rebuild the {meta.conf} tile index from {trained_path.name}, "
+                              f"{lists_path.name} and the caches: {str(exc).splitlines()[0]}") from exc
+    if index.ntotal != meta.total or index.d != meta.dim:
+        raise StaleIndexError(f"the rebuilt {meta.conf} index holds {index.ntotal} vectors, {INDEX_META} names "
+                              f"{meta.total}")
+    return index
 
 
 class TileIndex:
@@ -301,7 +397,9 @@ class TileIndex:
 
         faiss = _faiss()
         faiss_path, meta_path = index_paths(folder, conf)
-        if not folder.is_file(meta_path) or not folder.is_file(faiss_path):
+        split = faiss_path.with_name(INDEX_TRAINED), faiss_path.with_name(INDEX_LISTS)
+        compact = not folder.is_file(faiss_path) and all(folder.is_file(p) for p in split)
+        if not folder.is_file(meta_path) or not (compact or folder.is_file(faiss_path)):
             raise StaleIndexError(
                 f"{folder.root} has no {conf} tile index; "
                 f"build it: tilegen index --map {folder.root} --extractor {conf}"
@@ -313,6 +411,8 @@ class TileIndex:
         except (OSError, ValueError) as exc:
             raise StaleIndexError(f"cannot read {meta_path}: {exc}") from exc
         check_index(meta, folder, manifest, conf, config_hash, verify=verify)
+        if compact:
+            return cls(load_compact(folder, meta, *split), meta, config)
         try:
             if type(folder) is MapFolder:
                 index = faiss.read_index(str(faiss_path))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import zipfile
@@ -22,6 +23,19 @@ def _pack(map_dir: Path, out: Path, *extra: str) -> Path:
 @pytest.fixture(scope="module")
 def bundle(built_map: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _pack(built_map, tmp_path_factory.mktemp("bundles") / "field.wnav")
+
+
+def _loaded_index_bytes(map_path: Path) -> bytes:
+    """The tile index ``wildnav run`` loads from ``map_path`` (a folder or a bundle), serialized."""
+    import faiss
+
+    from wildnav.features import get_extractor
+    from wildnav.index import TileIndex
+    from wildnav.mapfolder import open_map
+
+    folder = open_map(map_path)
+    index = TileIndex.load(folder, folder.load(), "sift", get_extractor("sift").config_hash)
+    return faiss.serialize_index(index.index).tobytes()
 
 
 def test_pack_is_deterministic(built_map: Path, bundle: Path, tmp_path: Path) -> None:
@@ -47,6 +61,12 @@ def test_bundle_layout_and_manifest(built_map: Path, bundle: Path) -> None:
     assert len(caches) == len(manifest["tiles"]) == info["tile_count"]
     assert set(sums) == set(names) - {SUMS_NAME} and info["members"] == len(sums)
     assert info["tiles"] == "none" and info["extractors"]["sift"]["index"] is True
+    # the index travels without its codes (re-encoded from the caches at load), with the sha256 they give
+    assert info["extractors"]["sift"]["index_codes"] == "caches"
+    assert {"features/sift/index.trained.faiss", "features/sift/index.lists.npy"} <= set(names)
+    assert "features/sift/index.faiss" not in names
+    assert info["extractors"]["sift"]["index_sha256"] == hashlib.sha256(
+        (built_map / "features/sift/index.faiss").read_bytes()).hexdigest()
     assert all(zf_i.compress_type == zipfile.ZIP_STORED for zf_i in infos if zf_i.filename.endswith(".npz"))
 
 
@@ -58,9 +78,10 @@ def test_round_trip_pack_unpack_verify(built_map: Path, bundle: Path, tmp_path: 
     assert res.exit_code == 0, res.output
     res = tilegen("verify", out)
     assert res.exit_code == 0 and "OK" in res.output, res.output
-    for rel in ["map.json", "features/sift/r0000_c0000.npz", "features/sift/index.faiss"]:
+    for rel in ["map.json", "features/sift/r0000_c0000.npz"]:
         assert (out / rel).read_bytes() == (built_map / rel).read_bytes()
         assert (out / rel).stat().st_mtime_ns == FIXED_MTIME_NS
+    assert _loaded_index_bytes(out) == _loaded_index_bytes(built_map)  # index.faiss read as it is
     assert not (out / "tiles").exists()
     res = tilegen("unpack", bundle, "--out", out)  # never over an existing folder
     assert res.exit_code == 1 and "already exists" in res.output
@@ -69,8 +90,8 @@ def test_round_trip_pack_unpack_verify(built_map: Path, bundle: Path, tmp_path: 
     assert res.exit_code == 1 and "features/sift/r0001_c0001.npz" in res.output
 
 
-@pytest.mark.parametrize("member", ["map.json", "features/sift/r0001_c0002.npz", "features/sift/index.faiss",
-                                    SUMS_NAME, BUNDLE_MANIFEST])
+@pytest.mark.parametrize("member", ["map.json", "features/sift/r0001_c0002.npz", "features/sift/index.trained.faiss",
+                                    "features/sift/index.lists.npy", SUMS_NAME, BUNDLE_MANIFEST])
 def test_flipped_byte_is_refused_naming_the_member(bundle: Path, tmp_path: Path, member: str) -> None:
     bad = tmp_path / "bad.wnav"
     shutil.copyfile(bundle, bad)
@@ -155,3 +176,35 @@ def test_an_extractor_is_packed_with_its_pyramid_levels(tmp_path: Path) -> None:
         resolve_extractors(manifest, folder, ["aliked"])  # type: ignore[arg-type]
     with pytest.raises(InvalidInputError, match="no disk feature caches"):
         resolve_extractors(manifest, folder, ["disk"])  # type: ignore[arg-type]
+
+
+def test_an_ivf_index_travels_without_its_codes(map_copy: Path, tmp_path: Path) -> None:
+    """An inverted-file index (the kind large maps get) is packed as its trained quantizer and list numbers; the
+    bundle and its unpacked copy re-encode the caches into the folder's index, byte for byte."""
+    from wildnav.features import get_extractor
+    from wildnav.features.cache import read_tile_features
+    from wildnav.index import IndexConfig, build_index
+    from wildnav.mapfolder import open_map
+
+    folder = open_map(map_copy)
+    manifest = folder.load()
+    ext = get_extractor("sift")
+    meta = build_index(folder, manifest, "sift", ext.config_hash, config=IndexConfig(flat_below=64, nlist=8),
+                       loader=lambda t: read_tile_features(folder, t, ext))
+    assert meta.factory.startswith("IVF8,") and meta.total > 8 * 39
+    whole = (map_copy / "features/sift/index.faiss").read_bytes()
+    loaded = _loaded_index_bytes(map_copy)
+    bundle = _pack(map_copy, tmp_path / "ivf.wnav")
+    with zipfile.ZipFile(bundle) as zf:
+        lists = zf.read("features/sift/index.lists.npy")
+        index_bytes = sum(zf.getinfo(n).file_size for n in zf.namelist() if "/index." in n)
+    assert len(lists) < 2.5 * meta.total + 200  # two bytes per vector, where the codes take 128 + 8
+    assert index_bytes < len(whole) / 10
+    assert _loaded_index_bytes(bundle) == loaded
+    assert tilegen("verify", bundle).exit_code == 0
+    out = tmp_path / "drone" / "field"
+    assert tilegen("unpack", bundle, "--out", out).exit_code == 0
+    assert _loaded_index_bytes(out) == loaded
+    flip_byte(bundle, "features/sift/index.lists.npy", at=0.99)
+    res = tilegen("verify", bundle)
+    assert res.exit_code == 1 and "features/sift/index.lists.npy" in res.output, res.output

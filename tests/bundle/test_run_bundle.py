@@ -50,7 +50,7 @@ def test_run_on_bundle_equals_run_on_full_map(built_map: Path, bundles: dict[str
         out = tmp_path / f"{kind}.csv"
         plots = ("--plots", tmp_path / "plots_none") if kind == "none" else ()
         logs[kind] = log = _run(bundles[kind], flight, out, *plots)
-        assert "ranking: tile index" in log  # the bundle's index is used as is, not rebuilt
+        assert "ranking: tile index (" in log  # the bundle's index (its codes re-encoded from the caches)
         assert results_without_time(out) == reference, kind
     # no imagery: the track is drawn without it, match pictures are skipped, with one clear warning
     assert (tmp_path / "plots_none" / "track.png").is_file()
@@ -73,7 +73,8 @@ def test_imagery_steps_say_they_need_the_full_map(bundles: dict[str, Path], tmp_
     assert not any((tmp_path / "sim").rglob("*"))  # nothing written
 
 
-@pytest.mark.parametrize("member", ["features/sift/index.faiss", "features/sift/index.json", "map.json"])
+@pytest.mark.parametrize("member", ["features/sift/index.trained.faiss", "features/sift/index.lists.npy",
+                                    "features/sift/r0001_c0002.npz", "features/sift/index.json", "map.json"])
 def test_run_refuses_a_corrupted_bundle(bundles: dict[str, Path], flight: list[Path], tmp_path: Path,
                                         member: str) -> None:
     import shutil
