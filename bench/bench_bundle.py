@@ -204,10 +204,18 @@ def measure_real(name: str) -> dict[str, Any] | None:
     bundle = OUT / f"real-{name}.wnav"
     t0 = time.perf_counter()
     rep = pack(map_dir, bundle, extractors=[CONF], tiles="none", measure=False)
-    return {"map": f"real: {name}", "tiles": len(man["tiles"]), "map_bytes": _folder_bytes(map_dir),
-            "flight_bytes": _flight_bytes(map_dir), "pack_s": time.perf_counter() - t0,
-            "bundle_bytes": rep.size_bytes, "per_km2": rep.per_km2, "per_tile": rep.per_tile,
-            "area_km2": rep.info.area_km2, "load_s": min(measure_load(bundle, CONF)[0] for _ in range(3))}
+    row = {"map": f"real: {name}", "tiles": len(man["tiles"]), "map_bytes": _folder_bytes(map_dir),
+           "flight_bytes": _flight_bytes(map_dir), "pack_s": time.perf_counter() - t0,
+           "bundle_bytes": rep.size_bytes, "per_km2": rep.per_km2, "per_tile": rep.per_tile,
+           "area_km2": rep.info.area_km2, "load_s": min(measure_load(bundle, CONF)[0] for _ in range(3)),
+           "levels": sorted(rep.info.extractors)}
+    mission = pack(map_dir, OUT / f"real-{name}-mission.wnav", extractors=[CONF], tiles="none", measure=False,
+                   flights=(MISSION_ALTITUDE_M, None))  # `tilegen pack --altitude 110-130`
+    row["mission_bytes"], row["mission_levels"] = mission.size_bytes, sorted(mission.info.extractors)
+    return row
+
+
+MISSION_ALTITUDE_M = (110.0, 130.0)  # the mission bundle's heights: 120 m flights (the paper's), +-10 m
 
 
 def _cell(r: dict[str, Any], threads: int) -> str:
@@ -240,6 +248,9 @@ def format_table(rows: list[dict[str, Any]], note: str) -> str:
         goals.append(f"- {r['map']} ({r.get('descriptors', 'float16')}): bundle "
                      f"{r['bundle_bytes'] / r['map_bytes']:.1%} of the folder (goal <= 15 %; "
                      f"its tile GeoTIFFs average {tile_mb:.1f} MB, the goal needs >= {need_mb:.1f} MB per tile)"
+                     + (f" (levels {', '.join(r['levels'])}); packed for 110-130 m flights (`tilegen pack "
+                        f"--altitude 110-130`: {', '.join(r['mission_levels'])}) {r['mission_bytes'] / mb:.1f} MB, "
+                        f"**{r['mission_bytes'] / r['map_bytes']:.1%}**" if "mission_bytes" in r else "")
                      + (f"; preview bundle {r['preview_bundle_bytes'] / mb:.1f} MB "
                         f"({r['preview_bundle_bytes'] / r['map_bytes']:.1%})" if "preview_bundle_bytes" in r else "")
                      + (f"; results on the bundle == on the folder (all columns but time_s): {r['same_results']} "
@@ -255,7 +266,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--photos", type=int, default=6, help="simulated photos per run")
     ap.add_argument("--no-big", action="store_true", help="skip the 1,000-tile map")
-    ap.add_argument("--only", action="append", choices=["map40", "map1000", "real"],
+    ap.add_argument("--only", action="append", choices=["map40", "map1000", "map1000-copies", "real"],
                     help="measure only these rows (repeatable); the table also shows the rows saved by earlier runs")
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
     ap.add_argument("--table-only", action="store_true", help="rewrite the table from the saved rows only")
@@ -290,7 +301,7 @@ def main() -> int:
             row["descriptors"] = dtype
             (saved / f"{label}{suffix}.json").write_text(json.dumps(row, indent=1, default=str))
 
-    if only & {"map40", "map1000"}:
+    if only & {"map40", "map1000", "map1000-copies"}:
         real = bench_scale.build_real_map("map40", seed=11)
         photos = OUT / "photos"
         if not (photos / "truth.csv").is_file():
@@ -302,10 +313,13 @@ def main() -> int:
             _, big, _ = bench_scale.build_all()
             _drop_absent_levels(big)
             keep("map1000", measure_map("map1000", big.root, photos, previews=False, compare=False))
+        if "map1000-copies" in only:  # load time and memory only: every distractor is a copy of a map40 tile
+            copies = bench_scale.assemble_big_map(real, [real] * 19, "map1000-copies")
+            keep("map1000-copies", measure_map("map1000-copies", copies.root, photos, previews=False, compare=False))
     if "real" in only:
         for name in ("ontario-rural", "changhua-urban"):
             keep(f"real-{name}", measure_real(name))
-    order = ["map40", "map1000", "real-ontario-rural", "real-changhua-urban"]
+    order = ["map40", "map1000", "map1000-copies", "real-ontario-rural", "real-changhua-urban"]
     keys = [f"{k}{sfx}" for k in order for sfx in ("-float16", "")]
     rows = [json.loads((saved / f"{k}.json").read_text()) for k in keys if (saved / f"{k}.json").is_file()]
     when = sorted(r.get("when", "?") for r in rows)

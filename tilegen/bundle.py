@@ -142,9 +142,11 @@ def tiles_area_km2(manifest: MapManifest) -> float:
     return float((cell * covered).sum()) / 1e6
 
 
-def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Iterable[str] | None) -> list[str]:
+def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Iterable[str] | None,
+                       flights: tuple[tuple[float, float], str | None] | None = None) -> list[str]:
     """The extractor confs to pack: the ones asked for (else ``aliked``, else the map's only one), each with the
-    coarser pyramid levels of it that the map records."""
+    pyramid levels of it that the map records; with ``flights`` (altitude range, camera preset), only the levels
+    photos of those flights are matched on (:func:`wildnav.levels.levels_for_flights`)."""
     on_disk = {p.name for p in (folder.root / "features").glob("*") if p.is_dir()}
     have = sorted(on_disk)  # caches present (a conf only listed in map.json has none to pack)
     wanted = sorted(set(extractors or []))
@@ -167,6 +169,14 @@ def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Ite
 
     # the coarser pyramid levels the map records go with their base: `wildnav run` uses them (wildnav.levels)
     levels = {lvl for conf in wanted for lvl in feature_levels(conf, fine=True)[1:] if lvl in manifest.features}
+    if flights is not None:
+        from wildnav.levels import DEFAULT_CAMERA, levels_for_flights
+
+        altitude, camera = flights
+        size = (manifest.tile_width, manifest.tile_height)
+        needed = {lvl for conf in wanted
+                  for lvl in levels_for_flights(conf, manifest.gsd_m, size, altitude, camera or DEFAULT_CAMERA)}
+        levels &= needed
     missing = sorted(lvl for lvl in levels if lvl not in on_disk)
     if missing:
         raise InvalidInputError(f"map {folder.root} records {missing[0]} caches but has none; compute them with "
@@ -195,6 +205,7 @@ def plan_bundle(
     *,
     preview_max_side: int = PREVIEW_MAX_SIDE,
     check_caches: bool = True,
+    flights: tuple[tuple[float, float], str | None] | None = None,
     progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
 ) -> BundlePlan:
     """Everything a bundle of ``map_dir`` would hold; raise before anything is written when the map cannot be
@@ -214,7 +225,7 @@ def plan_bundle(
     if manifest.missing or not manifest.complete:
         raise InvalidInputError(f"map {root} is incomplete ({len(manifest.missing)} tile(s) missing): re-run the build "
                                 "before packing it")
-    confs = resolve_extractors(manifest, folder, extractors)
+    confs = resolve_extractors(manifest, folder, extractors, flights)
     if check_caches:
         bad = verify_caches(folder, manifest, confs=confs)
         if bad:
@@ -378,13 +389,15 @@ def pack(
     tiles: str = "none",
     max_size: int | None = None,
     measure: bool = True,
+    flights: tuple[tuple[float, float], str | None] | None = None,
     progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
 ) -> PackReport:
-    """Pack ``map_dir`` into the bundle file ``out``; a bundle over ``max_size`` bytes is refused before writing."""
+    """Pack ``map_dir`` into the bundle file ``out``; a bundle over ``max_size`` bytes is refused before writing.
+    ``flights`` (altitude range, camera preset): pack only the pyramid levels those flights need."""
     out = Path(out)
     if out.suffix != ".wnav":
         log.warning("%s: flight bundles are named *.wnav (wildnav run recognises them by content anyway)", out)
-    plan = plan_bundle(map_dir, extractors, tiles, progress=progress)
+    plan = plan_bundle(map_dir, extractors, tiles, flights=flights, progress=progress)
     est = plan.estimated_size()
     if max_size is not None and est > max_size:
         raise BundleError(f"the bundle of {plan.map_dir} would be {human(est)} ({est} bytes), over --max-size "

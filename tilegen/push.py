@@ -68,7 +68,8 @@ def parse_dest(dest: str) -> tuple[str | None, str]:
 
 
 def source_members(source: str | Path, extractors: Iterable[str] | None, tiles: str,
-                   progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None) -> list[Member]:
+                   progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
+                   flights: tuple[tuple[float, float], str | None] | None = None) -> list[Member]:
     """The members to push: planned from a map folder, or read from a bundle file (checked as they are read)."""
     src = Path(source)
     if src.is_file():
@@ -76,7 +77,7 @@ def source_members(source: str | Path, extractors: Iterable[str] | None, tiles: 
             raise InvalidInputError(f"{src} is neither a map folder nor a flight bundle")
         b = BundleFolder(src)
         return [_BundleMember(b, n) for n in sorted(b.names()) if n in b.sums or n == SUMS_NAME]
-    return plan_bundle(src, extractors, tiles, progress=progress).members
+    return plan_bundle(src, extractors, tiles, flights=flights, progress=progress).members
 
 
 class _BundleMember(Member):
@@ -306,9 +307,11 @@ def push_ssh(members: list[Member], host: str, path: str, *, ssh: str = "ssh",
 
 def push(source: str | Path, dest: str, *, extractors: Iterable[str] | None = None, tiles: str = "none",
          ssh: str = "ssh", progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
-         on_member: Callable[[Member], None] | None = None) -> PushReport:
-    """Push the flight bundle of ``source`` (a map folder or a ``.wnav`` file) to ``dest``."""
-    members = source_members(source, extractors, tiles)
+         on_member: Callable[[Member], None] | None = None,
+         flights: tuple[tuple[float, float], str | None] | None = None) -> PushReport:
+    """Push the flight bundle of ``source`` (a map folder or a ``.wnav`` file) to ``dest`` (``flights``: as for
+    :func:`tilegen.bundle.pack`, from a map folder)."""
+    members = source_members(source, extractors, tiles, flights=flights)
     host, path = parse_dest(dest)
     if host is None:
         return push_local(members, Path(path), progress=progress, on_member=on_member)

@@ -650,6 +650,11 @@ def indexed_localizer(
     ext = load_extractor(extractor, device) if isinstance(extractor, str) else extractor
     loc, note = _level_localizer(folder, manifest, ext, device, use_index, conf)
     names = level_names(manifest, ext.name) if levels and isinstance(extractor, str) else [ext.name]
+    absent = [n for n in names[1:] if not folder.is_dir(folder.features_dir(n))]
+    if absent:  # a bundle packed for a mission's altitudes (tilegen pack --altitude) holds only the levels it needs
+        log.info("map %s holds no %s caches: photos are matched on %s", map_dir, ", ".join(absent),
+                 ", ".join(n for n in names if n not in absent))
+        names = [n for n in names if n not in absent]
     if not isinstance(levels, bool):
         names = [n for i, n in enumerate(names) if i == 0 or n in levels]
     if len(names) == 1:

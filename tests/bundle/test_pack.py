@@ -171,6 +171,20 @@ def test_an_extractor_is_packed_with_its_pyramid_levels(tmp_path: Path) -> None:
     folder = MapFolder(tmp_path)
     assert resolve_extractors(manifest, folder, None) == ["aliked", "aliked-400"]  # type: ignore[arg-type]
     assert resolve_extractors(manifest, folder, ["sift"]) == ["sift"]  # type: ignore[arg-type]
+    # packed for a mission's heights: only the levels its photos are matched on (wildnav.levels.levels_for_flights)
+    for conf in ("aliked-native",):
+        (tmp_path / "features" / conf).mkdir(parents=True)
+    fine = SimpleNamespace(features={"aliked": {}, "aliked-native": {}, "aliked-400": {}}, gsd_m=0.15,
+                           tile_width=1400, tile_height=1200)
+    assert resolve_extractors(fine, folder, None) == ["aliked", "aliked-400", "aliked-native"]  # type: ignore[arg-type]
+    assert resolve_extractors(fine, folder, None, ((40.0, 150.0), None)) == [  # type: ignore[arg-type]
+        "aliked", "aliked-400", "aliked-native"]
+    assert resolve_extractors(fine, folder, None, ((120.0, 120.0), None)) == ["aliked"]  # type: ignore[arg-type]
+    assert resolve_extractors(fine, folder, None, ((150.0, 220.0), "mavic3")) == [  # type: ignore[arg-type]
+        "aliked", "aliked-400"]
+    assert resolve_extractors(fine, folder, None, ((40.0, 60.0), None)) == [  # type: ignore[arg-type]
+        "aliked", "aliked-native"]
+    (tmp_path / "features" / "aliked-native").rmdir()
     (tmp_path / "features" / "aliked-400").rmdir()  # recorded in map.json but absent: refused, not half-packed
     with pytest.raises(InvalidInputError, match="aliked-400"):
         resolve_extractors(manifest, folder, ["aliked"])  # type: ignore[arg-type]

@@ -88,3 +88,27 @@ def test_photo_without_heading_is_fixed_by_the_coarse_level_heading_presearch(le
     assert angle_diff(r.heading_deg, 130.0 + grid_convergence(raster, pose)) < 2.0  # from the homography
     lon, lat = truth_lonlat(raster, pose)
     assert distance_m(r.longitude, r.latitude, lon, lat) <= 4 * GSD
+
+
+def test_a_bundle_packed_for_a_missions_heights_holds_only_its_levels(levelled_map: Path, fine_world,
+                                                                     tmp_path: Path) -> None:
+    """``tilegen pack --altitude 50-60``: the coarse level no photo of that mission uses stays home, and `wildnav
+    run` on the bundle matches on the levels it holds."""
+    import zipfile
+
+    from tilegen.bundle import pack
+
+    _, raster = fine_world
+    every = pack(levelled_map, tmp_path / "every.wnav", measure=False)
+    mission = pack(levelled_map, tmp_path / "low.wnav", measure=False, flights=((50.0, 60.0), None))
+    assert set(every.info.extractors) == {"aliked", "aliked-400"} and set(mission.info.extractors) == {"aliked"}
+    with zipfile.ZipFile(mission.path) as zf:
+        assert not [n for n in zf.namelist() if n.startswith("features/aliked-400/")]
+    assert mission.size_bytes < 0.8 * every.size_bytes
+    loc, note = indexed_localizer(mission.path, "aliked", use_index=False)
+    assert not isinstance(loc, LevelledLocalizer) and "aliked-400" not in note
+    pose = pose_at(raster, 0.5, 0.5, 55.0, 20.0)
+    r = loc.localize(render_view(raster, CAM, pose), meta_for(pose))
+    assert r.is_fix, r
+    lon, lat = truth_lonlat(raster, pose)
+    assert distance_m(r.longitude, r.latitude, lon, lat) <= 4 * GSD

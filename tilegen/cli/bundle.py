@@ -18,6 +18,22 @@ def _bar(desc: str, unit: str):  # type: ignore[no-untyped-def]
     return lambda xs: tqdm(xs, desc=desc, unit=unit, disable=disable, leave=False)
 
 
+ALTITUDE_HELP = ("Heights above ground (m) of the mission, LOW-HIGH or one value: pack only the feature pyramid "
+                 "levels its photos are matched on (default: every level of the map).")
+CAMERA_HELP = "Camera preset of the mission, with --altitude (default mavic3; h20t, phantom4, ...)."
+
+
+def _flights(altitude: str | None, camera: str | None) -> tuple[tuple[float, float], str | None] | None:
+    from wildnav.errors import InvalidInputError
+    from wildnav.levels import parse_altitude_range
+
+    if altitude is None:
+        if camera is not None:
+            raise InvalidInputError("--camera needs --altitude (the levels are picked for both)")
+        return None
+    return parse_altitude_range(altitude), camera
+
+
 @app.command()
 @cli_errors
 def pack(
@@ -31,6 +47,8 @@ def pack(
                                         "than this (e.g. 2GB, 500MB, 1.5GiB)."),
     load_check: bool = typer.Option(True, "--load-check/--no-load-check", help="Time how long `wildnav run` takes "
                                     "to load the bundle (loads the extractor once)."),
+    altitude: str | None = typer.Option(None, "--altitude", help=ALTITUDE_HELP),
+    camera: str | None = typer.Option(None, "--camera", help=CAMERA_HELP),
 ) -> None:
     """Pack what flight needs (manifest, caches, index; imagery as asked) into one checksummed, deterministic file."""
     from tilegen.bundle import pack as do_pack
@@ -38,7 +56,7 @@ def pack(
 
     limit = parse_size(max_size) if max_size else None
     report = do_pack(map_dir, out, extractors=extractor, tiles=tiles, max_size=limit, measure=load_check,
-                     progress=_bar("pack", "member"))
+                     flights=_flights(altitude, camera), progress=_bar("pack", "member"))
     for line in report.lines():
         typer.echo(line)
 
@@ -65,6 +83,8 @@ def push(
     extractor: list[str] = typer.Option([], "--extractor", "-e", help="As for pack (from a map folder)."),
     tiles: str = typer.Option("none", "--tiles", help="As for pack: none, preview or full."),
     ssh: str = typer.Option("ssh", "--ssh", help="ssh command for rsync over ssh, e.g. 'ssh -p 2222 -i key'."),
+    altitude: str | None = typer.Option(None, "--altitude", help="As for pack (from a map folder): " + ALTITUDE_HELP),
+    camera: str | None = typer.Option(None, "--camera", help=CAMERA_HELP),
 ) -> None:
     """Send a map's flight bundle to the drone: resumable, only changed members travel, verified before the swap.
 
@@ -72,6 +92,7 @@ def push(
     """
     from tilegen.push import push as do_push
 
-    r = do_push(source, dest, extractors=extractor, tiles=tiles, ssh=ssh, progress=_bar("push", "member"))
+    r = do_push(source, dest, extractors=extractor, tiles=tiles, ssh=ssh, progress=_bar("push", "member"),
+                flights=_flights(altitude, camera))
     typer.echo(f"{r.dest}: {r.members} members verified; sent {r.sent} ({r.sent_bytes / 1e6:.1f} MB), "
                f"{r.reused} unchanged, {r.resumed} resumed")
