@@ -157,16 +157,21 @@ def _factory(n: int, dim: int, cfg: IndexConfig) -> str:
 
 def strongest(features: Features, limit: int) -> np.ndarray:
     """Row indices of the ``limit`` highest-scoring keypoints (all when fewer)."""
-    n = len(features)
+    return strongest_rows(features.scores, limit)
+
+
+def strongest_rows(scores: np.ndarray, limit: int) -> np.ndarray:
+    """Indices of the ``limit`` highest of ``scores`` (all when fewer)."""
+    n = len(scores)
     if n <= limit:
         return np.arange(n)
-    return np.argpartition(-np.asarray(features.scores, np.float32), limit - 1)[:limit]
+    return np.argpartition(-np.asarray(scores, np.float32), limit - 1)[:limit]
 
 
-def index_vectors(features: Features, max_per_tile: int) -> np.ndarray:
-    """The rows of one tile's features that its index holds: the strongest ``max_per_tile``, float32."""
-    desc = np.asarray(features.descriptors, np.float32)
-    return np.ascontiguousarray(desc[strongest(features, max_per_tile)])
+def index_vectors(scores: np.ndarray, descriptors: np.ndarray, max_per_tile: int) -> np.ndarray:
+    """The rows of one tile's descriptors that its index holds: the strongest ``max_per_tile``, float32."""
+    desc = np.asarray(descriptors, np.float32)
+    return np.ascontiguousarray(desc[strongest_rows(scores, max_per_tile)])
 
 
 def _cache_stat(path: Path) -> tuple[int, int]:
@@ -215,7 +220,8 @@ def build_index(
             )
         size, mtime = _cache_stat(path)
         digest = sha256_file(path)
-        desc = index_vectors(load(tile), cfg.max_per_tile)
+        feats = load(tile)
+        desc = index_vectors(feats.scores, feats.descriptors, cfg.max_per_tile)
         if desc.ndim != 2:
             raise MapFormatError(f"tile {tile.id}: descriptors have shape {desc.shape}")
         if desc.shape[0]:
@@ -270,16 +276,19 @@ def split_index(index: Any) -> tuple[bytes, bytes] | None:
     return faiss.serialize_index(empty).tobytes(), buf.getvalue()
 
 
-def join_index(trained: bytes, lists: np.ndarray, vectors: Iterable[np.ndarray]) -> Any:
-    """The index :func:`split_index` split, with ``vectors`` (chunks, in vector order) re-encoded into it."""
+def join_index(trained: bytes, lists: np.ndarray, vectors: Iterable[np.ndarray], batch: int = 1 << 16) -> Any:
+    """The index :func:`split_index` split, with ``vectors`` (chunks, in vector order) re-encoded into it
+    (``batch`` vectors per FAISS call: each call has a fixed cost, ~4 ms on 2 cores)."""
     faiss = _faiss()
     index = faiss.deserialize_index(np.frombuffer(trained, np.uint8))
     ivf = index if isinstance(index, faiss.IndexIVF) else None
     done = 0
-    for chunk in vectors:
-        x = np.ascontiguousarray(chunk, np.float32)
-        if not len(x):
-            continue
+    pending: list[np.ndarray] = []
+
+    def flush() -> None:
+        nonlocal done
+        x = np.ascontiguousarray(np.concatenate(pending) if len(pending) > 1 else pending[0], np.float32)
+        pending.clear()
         if ivf is None:
             index.add(x)
         else:
@@ -288,6 +297,14 @@ def join_index(trained: bytes, lists: np.ndarray, vectors: Iterable[np.ndarray])
             assign = np.ascontiguousarray(lists[done: done + len(x)], np.int64)
             ivf.add_core(len(x), faiss.swig_ptr(x), None, faiss.swig_ptr(assign))
         done += len(x)
+
+    for chunk in vectors:
+        if len(chunk):
+            pending.append(chunk)
+        if sum(len(c) for c in pending) >= batch:
+            flush()
+    if pending:
+        flush()
     if ivf is not None and done != len(lists):
         raise StaleIndexError(f"{INDEX_LISTS} names {len(lists)} vectors, the caches give {done}")
     return index
@@ -295,12 +312,11 @@ def join_index(trained: bytes, lists: np.ndarray, vectors: Iterable[np.ndarray])
 
 def cached_index_vectors(folder: MapFolder, meta: IndexMeta) -> Iterable[np.ndarray]:
     """Each indexed tile's index vectors, read from its cache (as :func:`build_index` took them)."""
-    from wildnav.features.cache import load_cache_file
+    from wildnav.features.cache import read_scored_descriptors
 
     per_tile = int(meta.settings.get("max_per_tile", IndexConfig.max_per_tile))
     for t in meta.tiles:
-        feats, _ = load_cache_file(folder.cache_path(meta.conf, t.id), folder)
-        vec = index_vectors(feats, per_tile)
+        vec = index_vectors(*read_scored_descriptors(folder.cache_path(meta.conf, t.id), folder), per_tile)
         if len(vec) != t.count or (len(vec) and vec.shape[1] != meta.dim):
             raise StaleIndexError(f"cache of tile {t.id} gives {len(vec)} index vectors, {INDEX_META} names {t.count}")
         yield vec

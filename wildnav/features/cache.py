@@ -190,6 +190,23 @@ def read_cache_arrays(path: Path, folder: MapFolder | None = None) -> tuple[dict
     return data, meta
 
 
+def read_scored_descriptors(path: Path, folder: MapFolder | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A cache file's scores (float32) and descriptors (decoded as :func:`load_cache_file` decodes them), its
+    other arrays left unread (what a bundle's tile index is re-encoded from); any fault is a
+    :class:`CacheCorruptError`."""
+    try:
+        source: Any = path if folder is None else io.BytesIO(folder.read_bytes(path))
+        with np.load(source, allow_pickle=False) as z:
+            scores, desc = z["scores"], z["descriptors"]
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        raise CacheCorruptError(f"feature cache {path} is unreadable ({exc.__class__.__name__}: {exc})") from exc
+    if desc.ndim != 2 or scores.shape != (desc.shape[0],) or desc.dtype.name not in DESCRIPTOR_DTYPES:
+        raise CacheCorruptError(f"feature cache {path} has inconsistent arrays")
+    return scores.astype(np.float32), decode_descriptors(desc)
+
+
 def load_cache_file(path: Path, folder: MapFolder | None = None) -> tuple[Features, dict[str, Any]]:
     """Read and structurally check one cache file (descriptors decoded to float32); any fault is a
     :class:`CacheCorruptError`.
