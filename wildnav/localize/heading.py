@@ -22,16 +22,28 @@ from wildnav.metadata import PhotoMetadata
 #: Rotations of the pre-search tried as headings before the full search (best ranked first). See bench "real".
 HEADING_CANDIDATES = 2
 
+#: The pre-search's canvas budget (px; the localizer's own is ``max_work_pixels``, 160,000): ranking a rotation
+#: needs fewer keypoints than fitting a homography. Measured on the 60 views without heading of bench "real"
+#: (native, fine, degraded, low and nometa maps of four areas): the same status for every view at 160,000 and
+#: 40,000 px (57 fixes; an error changed by 1.25 m at most, where another rotation won) and 16 % less CPU
+#: (272 -> 227 s in all).
+PRESEARCH_MAX_WORK_PIXELS = 40_000
+
 
 def rank_rotations(coarse: Any, image: np.ndarray, meta: PhotoMetadata | None, prior: Prior | None = None,
                    ) -> list[tuple[float, float]]:  # fmt: skip
     """``(rotation_deg, best tile score)`` of every rotation of the search, seen on the ``coarse`` level's
-    localizer, best first (rotations without usable keypoints are left out)."""
+    localizer within :data:`PRESEARCH_MAX_WORK_PIXELS`, best first (rotations without usable keypoints are left
+    out)."""
     candidates = coarse.candidate_tiles(prior)
     if not candidates:
         return []
+    views = coarse.views
+    cap = views.config.max_work_pixels
+    budget = min(cap, PRESEARCH_MAX_WORK_PIXELS) if cap else PRESEARCH_MAX_WORK_PIXELS
+    planner = replace(views, config=replace(views.config, max_work_pixels=budget))
     out = []
-    for view in coarse.plan_views(image, meta):
+    for view in planner.plan(image, meta):
         feats = coarse.extract_view(view)
         if len(feats) < 4:
             continue
