@@ -32,6 +32,7 @@ of ``VIEW_BOX_M`` (the fine map's extent). Conditions:
   0.4 m/px (written with rasterio into ``bench/out/real/degraded/``, georeferencing and mask kept);
 * ``low``: views from 40 m (same perturbations) over a central ``LOW_BOX_M`` square built at 0.15 m;
 * ``nometa``: the native views with altitude and focal length removed from the metadata as well;
+* ``fine-nometa``: the same views and metadata against the ``fine`` map (a 120 m photo covers ~0.9 tile widths);
 * ``repro``: the issue's reproducible case, ``ontario-rural.tif`` built at ``--gsd 0.2`` and 20 views of
   ``wildnav simulate --path random --count 20 --altitude 220 --photometric strong --seed 5``;
 * ``cross``: the real UAV photo of ``cross-acquisition/`` (with and without its focal length) against maps
@@ -68,7 +69,7 @@ from bench.common import WRONG_M, load_note, metres, pct, record  # noqa: E402
 
 REAL = Path(os.environ.get("WILDNAV_SHARED_DATA", ROOT.parent / "shared" / "data")) / "real"
 OUT = ROOT / "bench" / "out" / "real"
-CONDITIONS = ("native", "fine", "degraded", "low", "nometa", "repro", "cross")
+CONDITIONS = ("native", "fine", "degraded", "low", "nometa", "fine-nometa", "repro", "cross")
 MULTI_EXTRACTOR = ("degraded", "cross")  # conditions measured with every extractor of --extractors
 EXTRACTORS = ("aliked", "disk", "sift", "superpoint")
 CAMERA = "h20t"
@@ -468,7 +469,7 @@ def _plan(areas: list[str], conditions: list[str], extractors: list[str]) -> lis
 def _map_for(area: str, cond: str, source: Path) -> MapSpec:
     if cond in ("native", "nometa"):
         return MapSpec(area, "native", source)
-    if cond == "fine":
+    if cond in ("fine", "fine-nometa"):
         return MapSpec(area, f"gsd{FINE_GSD}", source, FINE_GSD, VIEW_BOX_M)
     if cond == "low":
         return MapSpec(area, f"gsd{LOW_GSD}", source, LOW_GSD, LOW_BOX_M)
@@ -534,7 +535,7 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
                       levels=level_costs(spec, info, ext))
             for p in vs.photos:
                 row.photos.append(localize_photo(loc, p, truth_for(p.name, vs.truth), no_heading=vs.no_heading[p.name],
-                                                 no_meta=cond == "nometa"))
+                                                 no_meta=cond.endswith("nometa")))
             row.load = os.getloadavg()[0]
             rows.append(row)
             if on_row:
