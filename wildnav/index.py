@@ -655,11 +655,24 @@ def indexed_localizer(
     fresh one is saved, else rank exhaustively; False: rank exhaustively. With the index, tile caches are
     read lazily (bounded memory). Where the map holds other pyramid levels of the extractor (and
     ``levels``: True, or a list naming some of them), the result is a :class:`wildnav.levels.LevelledLocalizer`
-    over them. Returns the
-    localizer and a one-line note on the ranking used.
+    over them. ``extractor`` ``"aliked+disk"`` names a combination
+    (:class:`wildnav.localize.fallback.FallbackLocalizer`: a photo the first cannot fix goes to the next). Returns
+    the localizer and a one-line note on the ranking used.
     """
     from wildnav.levels import LevelledLocalizer, level_names
     from wildnav.localize import load_extractor
+    from wildnav.localize.fallback import SEPARATOR, FallbackLocalizer
+
+    if isinstance(extractor, str) and SEPARATOR in extractor:
+        names = [n.strip() for n in extractor.split(SEPARATOR) if n.strip()]
+        if len(names) < 2:
+            from wildnav.errors import InvalidInputError
+
+            raise InvalidInputError(f"--extractor {extractor!r}: name two extractors or more, e.g. aliked+disk")
+        built = [indexed_localizer(map_dir, n, device, use_index, levels=levels, **conf) for n in names]
+        notes = "; ".join(f"{n}: {note}" for n, (_, note) in zip(names, built, strict=True))
+        return (FallbackLocalizer([loc for loc, _ in built], names),
+                f"extractors {', then '.join(names)} (the next one on a no_fix); {notes}")
 
     folder = open_map(map_dir)
     manifest = folder.load()

@@ -28,7 +28,8 @@ def run(
         [], "--photos", help="Photo files or folders (JPEG/MPO, PNG, TIFF): --photos A B C or repeated."
     ),
     out: Path = typer.Option(..., "--out", help="Results CSV (written atomically, updated after every photo)."),
-    extractor: str = typer.Option("aliked", "--extractor", help="Feature configuration of the map's caches."),
+    extractor: str = typer.Option("aliked", "--extractor", help="Feature configuration of the map's caches; "
+                                  "A+B (e.g. aliked+disk): a photo A cannot fix is tried with B (the map needs both)."),
     truth: Path | None = typer.Option(
         None, "--truth", help="Truth CSV filename,latitude,longitude (or the original photo_metadata.csv)."
     ),

@@ -1,0 +1,79 @@
+"""A named combination of extractors: localize with the first; a photo it cannot fix goes to the next.
+
+``wildnav run --extractor aliked+disk`` (:func:`wildnav.index.indexed_localizer`) needs the map's caches of every
+extractor named (``tilegen features --map M --extractor disk`` adds them). A photo that the first extractor fixes
+costs what it costs alone; only its ``no_fix`` photos pay for the next one. Measured in bench/RESULTS.md
+("real"): on colorado-forest's degraded map ALIKED misses one view of 10, which DISK fixes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from wildnav.localize.result import LocalizationResult, Prior
+    from wildnav.metadata import PhotoMetadata
+
+#: What separates the extractors of a combination in an ``--extractor`` value.
+SEPARATOR = "+"
+
+
+class FallbackLocalizer:
+    """Localizers of one map with different extractors, used as one: ``localize`` tries them in order until one
+    gives a fix; every other attribute is the first one's."""
+
+    def __init__(self, localizers: list[Any], names: list[str]) -> None:
+        if len(localizers) < 2 or len(localizers) != len(names):
+            raise ValueError("a FallbackLocalizer needs two localizers or more, one name each")
+        self.first = localizers[0]
+        self.chain = list(zip(names, localizers, strict=True))
+
+    def __getattr__(self, name: str) -> Any:
+        if name in ("first", "chain"):  # not set yet (unpickling, a failed __init__)
+            raise AttributeError(name)
+        return getattr(self.first, name)
+
+    @property
+    def decode_long_side(self) -> int:
+        """The size a photo is decoded at: the largest that any of the extractors needs."""
+        return max(int(loc.decode_long_side) for _, loc in self.chain)
+
+    def localize(
+        self,
+        image_or_path: np.ndarray | str | Path,
+        metadata: PhotoMetadata | None = None,
+        prior: Prior | None = None,
+        *,
+        filename: str | None = None,
+    ) -> LocalizationResult:
+        """The first fix of the chain (``extra["extractor"]`` names whose), else the first extractor's no_fix."""
+        if isinstance(image_or_path, (str, Path)):
+            from wildnav.errors import ImageReadError
+            from wildnav.photos import load_photo
+
+            try:
+                image, file_meta = load_photo(image_or_path, min_long_side=self.decode_long_side)
+            except ImageReadError:  # the first localizer answers with its no_fix:unreadable_image
+                return self.first.localize(image_or_path, metadata, prior, filename=filename)
+            metadata = metadata or file_meta
+            filename = filename or Path(image_or_path).name
+        else:
+            image = np.asarray(image_or_path)
+        first: LocalizationResult | None = None
+        spent = 0.0
+        for name, loc in self.chain:
+            result = loc.localize(image, metadata, prior, filename=filename)
+            spent += result.time_s or 0.0
+            result.extra["extractor"] = name
+            if first is None:
+                first = result
+            if result.is_fix:
+                result.time_s = spent
+                return result
+        assert first is not None
+        first.time_s = spent
+        first.extra["tried"] = [name for name, _ in self.chain]
+        return first
