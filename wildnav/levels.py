@@ -195,18 +195,13 @@ class LevelledLocalizer:
     ) -> LocalizationResult:
         """:meth:`Localizer.localize` at the photo's level (while the footprint is unknown: the base level, then
         the others from the finest, until one fixes); ``extra["level"]`` names the cache level used."""
-        if isinstance(image_or_path, (str, Path)):
-            from wildnav.errors import ImageReadError
-            from wildnav.photos import load_photo
+        from wildnav.errors import ImageReadError
+        from wildnav.photos import photo_input
 
-            try:
-                image, file_meta = load_photo(image_or_path, min_long_side=self.base.decode_long_side)
-            except ImageReadError:  # the base level answers with its no_fix:unreadable_image
-                return self.base.localize(image_or_path, metadata, prior, filename=filename)
-            metadata = metadata or file_meta
-            filename = filename or Path(image_or_path).name
-        else:
-            image = np.asarray(image_or_path)
+        try:
+            image, metadata, filename = photo_input(image_or_path, metadata, filename, self.base.decode_long_side)
+        except ImageReadError:  # the base level answers with its no_fix:unreadable_image
+            return self.base.localize(image_or_path, metadata, prior, filename=filename)
         level = self.level_for(image.shape, metadata)
         if level is not None and metadata is not None and metadata.heading_deg is None:
             found = self._by_heading_presearch(level, image, metadata, prior, filename)

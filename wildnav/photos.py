@@ -57,6 +57,17 @@ def order_by_capture_time(paths: Iterable[Path]) -> list[Path]:
     return [p for _, p in timed + untimed]
 
 
+def photo_input(
+    image_or_path: np.ndarray | str | Path, metadata: PhotoMetadata | None, filename: str | None, min_long_side: int
+) -> tuple[np.ndarray, PhotoMetadata | None, str | None]:
+    """What a localizer works on, from what it was given: ``(image, metadata, filename)``; a path is decoded (its
+    own metadata used when none is given). An unreadable file raises :class:`ImageReadError`."""
+    if not isinstance(image_or_path, (str, Path)):
+        return np.asarray(image_or_path), metadata, filename
+    image, file_meta = load_photo(image_or_path, min_long_side=min_long_side)
+    return image, metadata or file_meta, filename or Path(image_or_path).name
+
+
 def load_photo(path: str | Path, *, min_long_side: int | None = None) -> tuple[np.ndarray, PhotoMetadata]:
     """Decode a photo (JPEG, DJI MPO -> first frame, PNG, TIFF) to HxWx3 uint8 RGB, with its metadata.
 

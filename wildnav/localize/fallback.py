@@ -50,18 +50,13 @@ class FallbackLocalizer:
         filename: str | None = None,
     ) -> LocalizationResult:
         """The first fix of the chain (``extra["extractor"]`` names whose), else the first extractor's no_fix."""
-        if isinstance(image_or_path, (str, Path)):
-            from wildnav.errors import ImageReadError
-            from wildnav.photos import load_photo
+        from wildnav.errors import ImageReadError
+        from wildnav.photos import photo_input
 
-            try:
-                image, file_meta = load_photo(image_or_path, min_long_side=self.decode_long_side)
-            except ImageReadError:  # the first localizer answers with its no_fix:unreadable_image
-                return self.first.localize(image_or_path, metadata, prior, filename=filename)
-            metadata = metadata or file_meta
-            filename = filename or Path(image_or_path).name
-        else:
-            image = np.asarray(image_or_path)
+        try:
+            image, metadata, filename = photo_input(image_or_path, metadata, filename, self.decode_long_side)
+        except ImageReadError:  # the first localizer answers with its no_fix:unreadable_image
+            return self.first.localize(image_or_path, metadata, prior, filename=filename)
         first: LocalizationResult | None = None
         spent = 0.0
         for name, loc in self.chain:
