@@ -23,8 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-import numpy as np
-
 from tilegen import __version__
 from wildnav.atomic import atomic_path
 from wildnav.bundle import (
@@ -288,15 +286,14 @@ def _index_members(folder: MapFolder, conf: str, meta: Any, faiss_path: Path) ->
     once re-encoding the vectors from the caches has given the folder's index byte for byte; else as it is."""
     import faiss
 
-    from wildnav.index import INDEX_LISTS, INDEX_TRAINED, cached_index_vectors, join_index, split_index
+    from wildnav.index import INDEX_LISTS, INDEX_TRAINED, index_sha256, rejoin_index, split_index
 
     whole = _file_member(f"features/{conf}/{faiss_path.name}", faiss_path)
     parts = split_index(faiss.read_index(str(faiss_path)))
     if parts is None:
         return [whole], whole.sha256
     trained, lists = parts
-    rebuilt = join_index(trained, np.load(io.BytesIO(lists)), cached_index_vectors(folder, meta))
-    if hashlib.sha256(faiss.serialize_index(rebuilt)).hexdigest() != whole.sha256:
+    if index_sha256(rejoin_index(folder, meta, trained, lists)) != whole.sha256:
         log.warning("%s: re-encoding from the caches does not give this index; packing its codes", faiss_path)
         return [whole], whole.sha256
     return [_data_member(f"features/{conf}/{INDEX_TRAINED}", trained),

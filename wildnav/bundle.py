@@ -399,11 +399,8 @@ def _content_problems(folder: MapFolder, manifest: MapManifest, info: BundleInfo
 
 def _check_rebuilt_index(folder: MapFolder, meta: Any, entry: dict[str, Any]) -> None:
     """Raise unless the index re-encoded from the caches is the one packed (sha256 in ``bundle.json``)."""
-    import faiss
-
-    from wildnav.index import INDEX_LISTS, INDEX_TRAINED, StaleIndexError, index_paths, load_compact
+    from wildnav.index import INDEX_LISTS, INDEX_TRAINED, StaleIndexError, index_paths, index_sha256, load_compact
 
     d = index_paths(folder, meta.conf)[0].parent
-    index = load_compact(folder, meta, d / INDEX_TRAINED, d / INDEX_LISTS)
-    if hashlib.sha256(faiss.serialize_index(index)).hexdigest() != entry.get("index_sha256"):
+    if index_sha256(load_compact(folder, meta, d / INDEX_TRAINED, d / INDEX_LISTS)) != entry.get("index_sha256"):
         raise StaleIndexError("the index re-encoded from the caches differs from the one packed (sha256)")

@@ -31,6 +31,7 @@ gives the packed index byte for byte (``tilegen pack`` checks it, and records th
 
 from __future__ import annotations
 
+import hashlib
 import io
 import logging
 import math
@@ -255,24 +256,23 @@ def split_index(index: Any) -> tuple[bytes, bytes] | None:
     """An index as (trained, lists): the serialized index emptied of its vectors, and the inverted list of
     every vector (``.npy`` bytes; empty for a flat index). None for an index of another kind."""
     faiss = _faiss()
-    ivf = index if isinstance(index, faiss.IndexIVF) else None
-    if ivf is None and not isinstance(index, faiss.IndexFlat):
-        return None
-    assign = np.full(index.ntotal, -1, np.int64)
-    if ivf is not None:
-        for lst in range(ivf.nlist):
-            n = ivf.invlists.list_size(lst)
+    if isinstance(index, faiss.IndexIVF):
+        assign = np.full(index.ntotal, -1, np.int64)
+        for lst in range(index.nlist):
+            n = index.invlists.list_size(lst)
             if n:
-                assign[faiss.rev_swig_ptr(ivf.invlists.get_ids(lst), n)] = lst
+                assign[faiss.rev_swig_ptr(index.invlists.get_ids(lst), n)] = lst
         if (assign < 0).any():
             return None  # ids that are not 0..ntotal-1 (never written by build_index)
+        lists = assign.astype(np.uint16 if index.nlist <= 65536 else np.int64)
+    elif isinstance(index, faiss.IndexFlat):
+        lists = np.zeros(0, np.uint16)
+    else:
+        return None
     empty = faiss.deserialize_index(faiss.serialize_index(index))
     empty.reset()
     buf = io.BytesIO()
-    if ivf is None:
-        np.save(buf, np.zeros(0, np.uint16))
-    else:
-        np.save(buf, assign.astype(np.uint16 if ivf.nlist <= 65536 else np.int64))
+    np.save(buf, lists)
     return faiss.serialize_index(empty).tobytes(), buf.getvalue()
 
 
@@ -282,13 +282,14 @@ def join_index(trained: bytes, lists: np.ndarray, vectors: Iterable[np.ndarray],
     faiss = _faiss()
     index = faiss.deserialize_index(np.frombuffer(trained, np.uint8))
     ivf = index if isinstance(index, faiss.IndexIVF) else None
-    done = 0
+    done = waiting = 0
     pending: list[np.ndarray] = []
 
     def flush() -> None:
-        nonlocal done
+        nonlocal done, waiting
         x = np.ascontiguousarray(np.concatenate(pending) if len(pending) > 1 else pending[0], np.float32)
         pending.clear()
+        waiting = 0
         if ivf is None:
             index.add(x)
         else:
@@ -301,13 +302,26 @@ def join_index(trained: bytes, lists: np.ndarray, vectors: Iterable[np.ndarray],
     for chunk in vectors:
         if len(chunk):
             pending.append(chunk)
-        if sum(len(c) for c in pending) >= batch:
+            waiting += len(chunk)
+        if waiting >= batch:
             flush()
     if pending:
         flush()
     if ivf is not None and done != len(lists):
         raise StaleIndexError(f"{INDEX_LISTS} names {len(lists)} vectors, the caches give {done}")
     return index
+
+
+def rejoin_index(folder: MapFolder, meta: IndexMeta, trained: bytes, lists_npy: bytes) -> Any:
+    """The index :func:`split_index` gave as ``trained`` and ``lists_npy``, its vectors read again from the
+    caches of ``folder`` that ``meta`` indexes."""
+    lists = np.load(io.BytesIO(lists_npy), allow_pickle=False)
+    return join_index(trained, lists, cached_index_vectors(folder, meta))
+
+
+def index_sha256(index: Any) -> str:
+    """sha256 of an index as FAISS writes it (what ``index.faiss`` holds)."""
+    return hashlib.sha256(_faiss().serialize_index(index)).hexdigest()
 
 
 def cached_index_vectors(folder: MapFolder, meta: IndexMeta) -> Iterable[np.ndarray]:
@@ -361,9 +375,7 @@ def load_compact(folder: MapFolder, meta: IndexMeta, trained_path: Path, lists_p
     """A bundle's index without codes (:data:`INDEX_TRAINED`, :data:`INDEX_LISTS`), its vectors re-encoded from
     the caches (checked by :func:`check_index` first)."""
     try:
-        trained = folder.read_bytes(trained_path)
-        lists = np.load(io.BytesIO(folder.read_bytes(lists_path)), allow_pickle=False)
-        index = join_index(trained, lists, cached_index_vectors(folder, meta))
+        index = rejoin_index(folder, meta, folder.read_bytes(trained_path), folder.read_bytes(lists_path))
     except BundleError:
         raise  # a damaged member is refused by name (so is a damaged cache: CacheCorruptError)
     except (RuntimeError, ValueError) as exc:

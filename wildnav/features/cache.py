@@ -147,25 +147,32 @@ def save_features(path: Path, features: Features, metadata: dict[str, Any], desc
     return path
 
 
+def _read_npz(path: Path, folder: MapFolder | None, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The arrays ``keys`` of one cache file (read through ``folder`` when given); a missing file raises
+    :class:`FileNotFoundError`, any other fault a :class:`CacheCorruptError`."""
+    try:
+        source: Any = path if folder is None else io.BytesIO(folder.read_bytes(path))
+        with np.load(source, allow_pickle=False) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise CacheCorruptError(f"feature cache {path} lacks {', '.join(missing)}")
+            return {k: z[k] for k in keys}
+    except (CacheCorruptError, FileNotFoundError):
+        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        raise CacheCorruptError(f"feature cache {path} is unreadable ({exc.__class__.__name__}: {exc})") from exc
+
+
 def read_cache_arrays(path: Path, folder: MapFolder | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """One cache file's arrays as stored (descriptors int8, float16 or float32) and its metadata, checked for
     structure; any fault is a :class:`CacheCorruptError`.
 
     ``folder``: read ``path`` through that map's member access (a bundle read in place); default the file system.
     """
+    data = _read_npz(path, folder, ARRAY_KEYS)
     try:
-        source: Any = path if folder is None else io.BytesIO(folder.read_bytes(path))
-        with np.load(source, allow_pickle=False) as z:
-            missing = [k for k in ARRAY_KEYS if k not in z.files]
-            if missing:
-                raise CacheCorruptError(f"feature cache {path} lacks {', '.join(missing)}")
-            data = {k: z[k] for k in ARRAY_KEYS}
         meta = json.loads(str(data["metadata"]))
-    except CacheCorruptError:
-        raise
-    except FileNotFoundError:
-        raise
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+    except ValueError as exc:  # json.JSONDecodeError included
         raise CacheCorruptError(f"feature cache {path} is unreadable ({exc.__class__.__name__}: {exc})") from exc
     kps, scores, desc, size = data["keypoints"], data["scores"], data["descriptors"], data["image_size"]
     n = kps.shape[0] if kps.ndim == 2 else -1
@@ -194,14 +201,8 @@ def read_scored_descriptors(path: Path, folder: MapFolder | None = None) -> tupl
     """A cache file's scores (float32) and descriptors (decoded as :func:`load_cache_file` decodes them), its
     other arrays left unread (what a bundle's tile index is re-encoded from); any fault is a
     :class:`CacheCorruptError`."""
-    try:
-        source: Any = path if folder is None else io.BytesIO(folder.read_bytes(path))
-        with np.load(source, allow_pickle=False) as z:
-            scores, desc = z["scores"], z["descriptors"]
-    except FileNotFoundError:
-        raise
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
-        raise CacheCorruptError(f"feature cache {path} is unreadable ({exc.__class__.__name__}: {exc})") from exc
+    data = _read_npz(path, folder, ("scores", "descriptors"))
+    scores, desc = data["scores"], data["descriptors"]
     if desc.ndim != 2 or scores.shape != (desc.shape[0],) or desc.dtype.name not in DESCRIPTOR_DTYPES:
         raise CacheCorruptError(f"feature cache {path} has inconsistent arrays")
     return scores.astype(np.float32), decode_descriptors(desc)
