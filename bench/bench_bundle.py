@@ -270,10 +270,10 @@ def main() -> int:
                     help="measure only these rows (repeatable); the table also shows the rows saved by earlier runs")
     ap.add_argument("--no-record", action="store_true", help="do not update bench/RESULTS.md")
     ap.add_argument("--table-only", action="store_true", help="rewrite the table from the saved rows only")
-    ap.add_argument("--descriptor-dtype", choices=["int8", "float16"], default=None,
-                    help="cache precision of the maps built and measured (default: the registry's, int8); float16 "
-                         "rows are saved apart, as the 'before' of the int8 change (a later int8 run converts the "
-                         "same maps' caches in place, without re-extraction)")
+    ap.add_argument("--descriptor-dtype", choices=["int4", "int8", "float16"], default=None,
+                    help="cache precision of the maps built and measured (default: the registry's, int4); rows of "
+                         "another precision are saved apart, as the 'before' of a precision change (a later run at "
+                         "a lower precision converts the same maps' caches in place, without re-extraction)")
     ap.add_argument("--probe", nargs=4, metavar=("MAP", "PHOTOS", "THREADS", "CSV"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.probe:
@@ -284,11 +284,12 @@ def main() -> int:
     from wildnav.features.registry import CONFS
     from wildnav.simulate import simulate_flight
 
+    default_dtype = CONFS[CONF]["descriptor_dtype"]
     if args.descriptor_dtype:
         os.environ[PRECISION_ENV] = args.descriptor_dtype
         set_precision(args.descriptor_dtype)
     dtype = CONFS[CONF]["descriptor_dtype"]
-    suffix = "" if dtype == "int8" else f"-{dtype}"
+    suffix = "" if dtype == default_dtype else f"-{dtype}"
 
     OUT.mkdir(parents=True, exist_ok=True)
     saved = OUT / "rows"

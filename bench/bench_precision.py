@@ -1,20 +1,24 @@
-"""Cache descriptor precision (int8 vs float16) on real imagery: the matches, and `wildnav run`'s fixes.
+"""Cache descriptor precision (a higher one against a lower: int8 vs int4, float16 vs int8) on real imagery: the
+matches, and `wildnav run`'s fixes.
 
-Run: ``.venv/bin/python bench/bench_precision.py [--areas ontario-rural] [--conditions native,fine,degraded,cross]
-[--extractors aliked]`` (or ``python -m bench precision``). It prints two tables and writes them into
-bench/RESULTS.md, section "precision".
+Run: ``.venv/bin/python bench/bench_precision.py [--precisions int8,int4] [--areas ontario-rural] [--conditions
+native,fine,degraded,cross] [--extractors aliked]`` (or ``python -m bench precision``). It prints two tables and
+writes them into bench/RESULTS.md, section "precision" (``--precisions float16,int8``, the first comparison) or
+"precision HIGH -> LOW".
 
 The maps, views and degraded rasters are the real-imagery benchmark's (bench/bench_real.py), read from
 ``--source`` (default ``bench/out/real``) and never written: each map the plan needs is copied twice under
-``bench/out/precision/``, once kept as it is (float16 caches, the format before int8) and once converted to int8
-by ``tilegen features`` (:func:`wildnav.features.mapjob.compute_map_features`, no re-extraction: the same
-keypoints, the descriptors re-encoded) with its tile index rebuilt. Then:
+``bench/out/precision/``, once kept as it is (its caches must be at the higher precision: the maps bench_real
+built before the lower one became a default) and once converted to the lower one by ``tilegen features``
+(:func:`wildnav.features.mapjob.compute_map_features`, no re-extraction: the same keypoints, the descriptors
+re-encoded) with its tile index rebuilt. int4 applies to ALIKED only (the registry's choice). Then:
 
 * **descriptors**: the 10 most valid real tiles of the area's native map, each against a warped copy of itself (rotation
   20 deg, scale 0.8, perspective, brightness): the copy's float32 descriptors rounded each way (as extraction
-  rounds them), the tile's cached float16 ones and their int8 encoding; per precision the nearest tile
+  rounds them: int8 for int4), the tile's cached ones and their lower encoding; per precision the nearest tile
   descriptor of every copy descriptor, the mutual nearest neighbours (MNN) with Lowe ratio 0.9 and LightGlue's
-  matches, with how many are correct (the true homography, 3 px), and the share of float16's that int8 keeps;
+  matches, with how many are correct (the true homography, 3 px), and the share of the higher's that the lower
+  keeps;
 * **end to end**: ``bench_real.run_real`` (what `wildnav run` runs: tile index, pyramid levels) in one process
   per precision over the two copies, with the registry's configurations set to that precision; inliers are
   the localizer's homography inliers per photo.
@@ -42,7 +46,8 @@ if str(ROOT) not in sys.path:
 from bench import bench_real  # noqa: E402
 
 OUT = ROOT / "bench" / "out" / "precision"
-DTYPES = ("float16", "int8")
+DTYPES = ["int8", "int4"]  # (higher, lower): --precisions
+MODELS = {"int4": ("aliked",)}  # the models a precision is measured for (default: aliked, disk and sift)
 
 
 def set_precision(dtype: str) -> None:
@@ -50,7 +55,7 @@ def set_precision(dtype: str) -> None:
     from wildnav.features.registry import CONFS
 
     for conf in CONFS.values():
-        if conf["model"] in ("aliked", "disk", "sift"):
+        if conf["model"] in MODELS.get(dtype, ("aliked", "disk", "sift")):
             conf["descriptor_dtype"] = dtype
 
 
@@ -83,9 +88,9 @@ def _source_map(source: Path, rel: Path) -> Path:
 
 
 def prepare(source: Path, areas: list[str], conditions: list[str], views: int) -> None:
-    """Copy the maps the plan needs (and the views and degraded rasters) from ``source`` into the float16 tree, then
-    that tree into the int8 tree, whose caches are converted and indexes rebuilt (in a child process)."""
-    f16, i8 = OUT / "float16", OUT / "int8"
+    """Copy the maps the plan needs (and the views and degraded rasters) from ``source`` into the higher precision's
+    tree, then that tree into the lower one's, whose caches are converted and indexes rebuilt (in a child process)."""
+    f16, i8 = OUT / DTYPES[0], OUT / DTYPES[1]
     for sub in ("views", "degraded"):
         if not (f16 / sub).is_dir() and (source / sub).is_dir():
             shutil.copytree(source / sub, f16 / sub, symlinks=False)
@@ -95,7 +100,7 @@ def prepare(source: Path, areas: list[str], conditions: list[str], views: int) -
             src = _source_map(source, m)
             shutil.rmtree(f16 / m, ignore_errors=True)
             shutil.copytree(src, f16 / m, symlinks=False)
-            print(f"[float16] {m} <- {src}", flush=True)
+            print(f"[{DTYPES[0]}] {m} <- {src}", flush=True)
     for area in areas:  # render (once) the views the runs use, so both trees hold the same ones
         bench_real.ensure_views(area, bench_real.areas_available()[area], "main", views)
     for sub in ("views", "degraded"):
@@ -105,12 +110,14 @@ def prepare(source: Path, areas: list[str], conditions: list[str], views: int) -
         if not (i8 / m / "map.json").is_file():
             shutil.rmtree(i8 / m, ignore_errors=True)
             shutil.copytree(f16 / m, i8 / m, symlinks=False)
-    subprocess.run([sys.executable, __file__, "--convert", *[str(i8 / m) for m in maps]], check=True,
+    subprocess.run([sys.executable, __file__, "--precisions", ",".join(DTYPES), "--convert",
+                    *[str(i8 / m) for m in maps]], check=True,
                    env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
 def convert(map_dirs: list[str]) -> None:
-    """Child: convert each map's caches of every configuration it holds to int8, rebuild the indexes it had."""
+    """Child: convert each map's caches of every configuration it holds to the lower precision, rebuild the
+    indexes it had."""
     from tilegen.cli.index import build_map_index
     from wildnav.features import get_extractor
     from wildnav.features.mapjob import compute_map_features
@@ -118,19 +125,19 @@ def convert(map_dirs: list[str]) -> None:
     from wildnav.index import index_paths
     from wildnav.mapfolder import load_map
 
-    set_precision("int8")
+    set_precision(DTYPES[1])
     for d in map_dirs:
         folder, manifest = load_map(d)
         for conf in sorted(p.name for p in (folder.root / "features").iterdir() if p.is_dir()):
-            if conf not in CONFS or CONFS[conf]["model"] not in ("aliked", "disk", "sift"):
+            if conf not in CONFS or CONFS[conf]["model"] not in MODELS.get(DTYPES[1], ("aliked", "disk", "sift")):
                 continue
             t0 = time.perf_counter()
             rep = compute_map_features(folder, manifest, get_extractor(conf))
             if rep.converted:
                 had_index = index_paths(folder, conf)[0].is_file()
                 note = build_map_index(folder.root, conf, progress=False) if had_index else "no index"
-                print(f"[int8] {Path(d).name} {conf}: {len(rep.converted)} converted, {len(rep.computed)} computed "
-                      f"in {time.perf_counter() - t0:.1f} s; {note}", flush=True)
+                print(f"[{DTYPES[1]}] {Path(d).name} {conf}: {len(rep.converted)} converted, "
+                      f"{len(rep.computed)} computed in {time.perf_counter() - t0:.1f} s; {note}", flush=True)
             manifest = folder.load()
 
 
@@ -179,17 +186,18 @@ def _correct(pairs: set[tuple[int, int]], warped_kp: np.ndarray, tile_kp: np.nda
 def descriptor_level(area: str, tiles: int = 10, conf: str = "aliked") -> dict[str, Any]:
     """Each of ``tiles`` real tiles (native map) against a warped copy of itself (rotation 20 deg, scale 0.8,
     perspective, brightness change): nearest neighbours, MNN+ratio and LightGlue matches, and which of them are
-    correct (true homography, 3 px), with the tile's cached float16 descriptors and their int8 encoding (the
-    warped copy's float32 descriptors rounded the same way, as extraction rounds them)."""
+    correct (true homography, 3 px), with the tile's cached descriptors (higher precision) and their lower
+    encoding (the warped copy's float32 descriptors rounded as extraction rounds them)."""
     from wildnav.features import get_extractor
     from wildnav.features.base import Features
     from wildnav.features.cache import load_cache_file, read_tile_image, read_tile_mask
-    from wildnav.features.precision import round_descriptors
+    from wildnav.features.precision import extraction_precision, round_descriptors
     from wildnav.features.synthetic import warp_homography, warped_copy
     from wildnav.mapfolder import load_map
 
-    set_precision("float16")
-    bench_real.OUT = OUT / "float16"
+    hi, lo = DTYPES
+    set_precision(hi)
+    bench_real.OUT = OUT / hi
     source = bench_real.areas_available()[area]
     folder, manifest = load_map(bench_real._map_for(area, "native", source).folder)
     raw = get_extractor(conf, overrides={"descriptor_dtype": "float32"})
@@ -200,21 +208,22 @@ def descriptor_level(area: str, tiles: int = 10, conf: str = "aliked") -> dict[s
         image, _ = read_tile_image(folder, tile)
         h = warp_homography(image.shape[1], image.shape[0], angle_deg=20.0, scale=0.8, perspective=1e-4)
         warped = raw.extract(warped_copy(image, h, gain=1.2, bias=10.0))
-        if conf == "aliked":  # the map's own float16 cache
+        if conf == "aliked":  # the map's own cache (higher precision)
             t16, _ = load_cache_file(folder.cache_path("aliked", tile.id))
-        else:  # the map has no cache of it: what a float16 cache would hold
+        else:  # the map has no cache of it: what a cache of the higher precision would hold
             t16 = raw.extract(image, mask=read_tile_mask(folder, tile) if tile.valid_fraction < 1 else None)
+            t16 = Features(t16.keypoints, t16.scores, round_descriptors(t16.descriptors, hi), t16.image_size)
         got: dict[str, dict[str, Any]] = {}
         for dtype in DTYPES:
-            pf = Features(warped.keypoints, warped.scores, round_descriptors(warped.descriptors, dtype),
-                          warped.image_size)
+            pf = Features(warped.keypoints, warped.scores,
+                          round_descriptors(warped.descriptors, extraction_precision(dtype)), warped.image_size)
             tf = Features(t16.keypoints, t16.scores, round_descriptors(t16.descriptors, dtype), t16.image_size)
             lg = {(int(i), int(j)) for i, j in matcher.match(pf, tf).indices}
             mnn = _mnn(pf.descriptors, tf.descriptors)
             got[dtype] = {"nn": (pf.descriptors @ tf.descriptors.T).argmax(1), "mnn": mnn, "lg": lg,
                           "mnn_ok": _correct(mnn, warped.keypoints, t16.keypoints, h),
                           "lg_ok": _correct(lg, warped.keypoints, t16.keypoints, h)}
-        a, b = got["float16"], got["int8"]
+        a, b = got[hi], got[lo]
         row = {"nn_same": float((a["nn"] == b["nn"]).mean())}
         for k in ("mnn", "lg", "mnn_ok", "lg_ok"):
             row[f"{k}_16"], row[f"{k}_8"] = len(a[k]), len(b[k])
@@ -232,9 +241,10 @@ def _stats(photos: list[dict[str, Any]]) -> tuple[int, float | None, int]:
 
 def format_tables(desc: list[dict[str, Any]], runs: dict[str, dict[str, Any]]) -> str:
     m = statistics.mean
-    lines = ["| area | tiles | same nearest neighbour | MNN+ratio 0.9: float16 -> int8 (correct) | float16's kept | "
-             "matcher (LightGlue; sift: its MNN, ratio 0.8): float16 -> int8 (correct) | "
-             "float16's kept (of the correct) |",
+    hi, lo = DTYPES
+    lines = [f"| area | tiles | same nearest neighbour | MNN+ratio 0.9: {hi} -> {lo} (correct) | {hi}'s kept | "
+             f"matcher (LightGlue; sift: its MNN, ratio 0.8): {hi} -> {lo} (correct) | "
+             f"{hi}'s kept (of the correct) |",
              "|---|---|---|---|---|---|---|"]
     for d in desc:
         if d["pairs"]:
@@ -242,10 +252,10 @@ def format_tables(desc: list[dict[str, Any]], runs: dict[str, dict[str, Any]]) -
                          f"({m(d['mnn_ok_16']):.0f}) -> {m(d['mnn_8']):.0f} ({m(d['mnn_ok_8']):.0f}) | "
                          f"{m(d['mnn_kept']):.1%} | {m(d['lg_16']):.0f} ({m(d['lg_ok_16']):.0f}) -> {m(d['lg_8']):.0f} "
                          f"({m(d['lg_ok_8']):.0f}) | {m(d['lg_kept']):.1%} ({m(d['lg_ok_kept']):.1%}) |")
-    lines += ["", "| area | condition | extractor | map | views | fixes float16 / int8 | <=10 m float16 / int8 | "
-              "median error m float16 / int8 | mean inliers float16 / int8 | same status | largest error change "
+    lines += ["", f"| area | condition | extractor | map | views | fixes {hi} / {lo} | <=10 m {hi} / {lo} | "
+              f"median error m {hi} / {lo} | mean inliers {hi} / {lo} | same status | largest error change "
               "(fixed by both) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    a, b = runs["float16"]["rows"], runs["int8"]["rows"]
+    a, b = runs[hi]["rows"], runs[lo]["rows"]
     for ra, rb in zip(a, b, strict=True):
         fa, ma, ta = _stats(ra["photos"])
         fb, mb, tb = _stats(rb["photos"])
@@ -263,6 +273,8 @@ def format_tables(desc: list[dict[str, Any]], runs: dict[str, dict[str, Any]]) -
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--precisions", default=",".join(DTYPES),
+                    help="HIGH,LOW: the precision the source maps hold and the one they are converted to")
     ap.add_argument("--areas", default="ontario-rural")
     ap.add_argument("--conditions", default="native,fine,degraded,cross")
     ap.add_argument("--extractors", default="aliked", help="comma list; the first runs every condition")
@@ -279,6 +291,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--convert", nargs="+", help=argparse.SUPPRESS)
     ap.add_argument("--child", nargs=2, metavar=("DTYPE", "JSON"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    global OUT
+    DTYPES[:] = [p for p in args.precisions.split(",") if p]
+    if len(DTYPES) != 2 or DTYPES[0] == DTYPES[1]:
+        ap.error("--precisions takes two different precisions, HIGH,LOW")
+    OUT = OUT / "-".join(DTYPES)
     if args.convert:
         convert(args.convert)
         return 0
@@ -310,26 +327,29 @@ def main(argv: list[str] | None = None) -> int:
                 and json.loads(out_json.read_text()).get("args") == [areas, conditions, extractors, args.views]):
             runs[dtype] = json.loads(out_json.read_text())
             continue
-        cmd = [sys.executable, __file__, "--child", dtype, str(out_json), "--areas", args.areas, "--conditions",
+        cmd = [sys.executable, __file__, "--precisions", args.precisions, "--child", dtype, str(out_json), "--areas",
+               args.areas, "--conditions",
                args.conditions, "--extractors", args.extractors, "--views", str(args.views)]
         subprocess.run(cmd, check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
         runs[dtype] = json.loads(out_json.read_text())
     text = format_tables(desc, runs)
     runs_note = "; ".join(f"{d} run {runs[d]['seconds']:.0f} s at load average {runs[d]['load'][0]:.1f}-"
                           f"{runs[d]['load'][1]:.1f}" for d in DTYPES)
-    note = (f"`.venv/bin/python bench/bench_precision.py --areas {args.areas} --conditions {args.conditions} "
+    hi, lo = DTYPES
+    note = (f"`.venv/bin/python bench/bench_precision.py --precisions {args.precisions} --areas {args.areas} "
+            f"--conditions {args.conditions} "
             f"--extractors {args.extractors} --descriptor-extractors {args.descriptor_extractors} --descriptor-tiles "
             f"{args.descriptor_tiles}` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, on "
             f"{os.cpu_count()} shared cores; {runs_note}). The maps, views and degraded rasters are bench_real's "
-            "(copied from bench/out/real, never written there). Each map is copied twice: one copy keeps its "
-            "float16 caches (the format before int8), the other is converted to int8 by `tilegen features` (the "
+            f"(copied from bench/out/real, never written there). Each map is copied twice: one copy keeps its "
+            f"{hi} caches, the other is converted to {lo} by `tilegen features` (the "
             "same keypoints, the descriptors re-encoded, no re-extraction) and gets its tile indexes rebuilt.\n\n"
             "- **Descriptors** (first table): the 10 most valid tiles of the native map, each matched against a "
             "warped copy of itself (rotation 20 deg, scale 0.8, perspective, brightness). The copy's float32 "
             "descriptors are rounded each way, as extraction rounds them. Per precision: the nearest tile "
             "descriptor of every copy descriptor, mutual nearest neighbours with Lowe ratio 0.9, and LightGlue's "
-            "matches, with how many are correct (true homography, 3 px) and the share of float16's matches that "
-            "int8 keeps (means per tile). Other extractors than aliked: `--descriptor-tiles` tiles, whose float16 "
+            f"matches, with how many are correct (true homography, 3 px) and the share of {hi}'s matches that "
+            f"{lo} keeps (means per tile). Other extractors than aliked: `--descriptor-tiles` tiles, whose {hi} "
             "features are extracted here (the native map caches aliked only).\n"
             "- **End to end** (second table): `bench_real.run_real` (what `wildnav run` runs: tile index, pyramid "
             "levels) over each copy, in one process per precision. Inliers are the localizer's homography inliers "
@@ -338,7 +358,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_record:
         from bench.results_md import record_section
 
-        record_section("precision", f"{note}\n\n{text}" + (f"\n\n{args.remark}" if args.remark else ""))
+        section = "precision" if DTYPES == ["float16", "int8"] else f"precision {hi} -> {lo}"
+        record_section(section, f"{note}\n\n{text}" + (f"\n\n{args.remark}" if args.remark else ""))
     return 0
 
 

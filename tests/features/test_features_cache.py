@@ -9,6 +9,7 @@ import pytest
 
 from wildnav.errors import CacheCorruptError, CacheMismatchError, ImageReadError
 from wildnav.features import get_extractor
+from wildnav.features.base import Features
 from wildnav.features.cache import (
     CacheMissingError,
     load_cache_file,
@@ -18,6 +19,7 @@ from wildnav.features.cache import (
     verify_caches,
     write_tile_features,
 )
+from wildnav.features.precision import round_descriptors
 
 
 def _equal(a, b):
@@ -33,14 +35,16 @@ def test_cache_round_trip_is_bit_exact(map_factory, aliked):
     path = write_tile_features(folder, tile, aliked)
     assert path == folder.cache_path("aliked", tile.id) and path.is_file()
     cached = read_tile_features(folder, tile, aliked)
-    _equal(cached, aliked.extract(*_tile_image(folder, tile)))
+    fresh = aliked.extract(*_tile_image(folder, tile))  # int8 precision (a photo's); the cache keeps 4 bits
+    _equal(cached, Features(fresh.keypoints, fresh.scores, round_descriptors(fresh.descriptors, "int4"),
+                            fresh.image_size))
     assert tile.keypoints["aliked"] == len(cached) > 50
     _, meta = load_cache_file(path)
     assert meta["config_hash"] == aliked.config_hash and meta["tile_sha256"] == tile.sha256
     assert meta["weights_sha256"] == aliked.weights_sha256 and len(aliked.weights_sha256) == 64
     assert meta["conf"] == aliked.conf and meta["extractor"] == "aliked"
     with np.load(path, allow_pickle=False) as z:
-        assert z["descriptors"].dtype == np.int8
+        assert z["descriptors"].dtype == np.uint8 and z["descriptors"].shape == (len(cached), 64)  # int4
 
 
 def _tile_image(folder, tile):

@@ -1,4 +1,4 @@
-"""int8 cache descriptors: encoding, round trips, and float16 caches (the format before) read, refused, converted."""
+"""int8 and int4 cache descriptors: encoding, round trips, and caches of a higher precision read, refused, converted."""
 
 from __future__ import annotations
 
@@ -21,7 +21,13 @@ from wildnav.features.cache import (
     verify_caches,
     write_tile_features,
 )
-from wildnav.features.precision import decode_descriptors, encode_descriptors, round_descriptors
+from wildnav.features.precision import (
+    decode_descriptors,
+    encode_descriptors,
+    extraction_precision,
+    round_descriptors,
+    stored_precision,
+)
 
 
 def _unit(n: int, d: int = 128, seed: int = 0) -> np.ndarray:
@@ -47,6 +53,68 @@ def test_int8_encoding_is_close_unit_norm_and_idempotent():
     assert round_descriptors(np.zeros((0, 128), np.float32), "int8").shape == (0, 128)
     with pytest.raises(ValueError, match="int8, float16, float32"):
         encode_descriptors(d, "uint8")
+
+
+def test_int4_packs_two_codes_a_byte_and_is_the_int8_code_requantized():
+    d = _unit(500, seed=1)
+    q = encode_descriptors(d, "int4")
+    assert q.dtype == np.uint8 and q.shape == (500, 64) and stored_precision(q) == "int4"
+    codes = np.stack([(q >> 4).astype(int) - 8, (q & 15).astype(int) - 8], axis=2).reshape(500, 128)
+    assert codes.min() >= -7 and codes.max() <= 7 and (np.abs(codes).max(axis=1) == 7).all()  # peak -> 7
+    back = decode_descriptors(q)
+    assert back.dtype == np.float32 and back.shape == (500, 128)
+    np.testing.assert_allclose(np.linalg.norm(back, axis=1), 1.0, atol=1e-6)
+    cos = (back * d).sum(axis=1)
+    assert cos.mean() > 0.99 and cos.min() > 0.98  # measured on real ALIKED descriptors: mean 0.993
+    np.testing.assert_allclose(back, codes / np.linalg.norm(codes, axis=1, keepdims=True), atol=1e-7)
+    r = round_descriptors(d, "int4")
+    assert np.array_equal(round_descriptors(r, "int4"), r)  # re-encoding a cache's descriptors changes nothing
+    # an int8 (or float16) cache converted to int4 == int4 straight from the extractor's float32
+    assert np.array_equal(encode_descriptors(round_descriptors(d, "int8"), "int4"), q)
+    assert np.array_equal(encode_descriptors(d.astype(np.float16).astype(np.float32), "int4"), q)
+    # a code is rounded half away from zero in integers: the int8 code 9 of a peak 127 is 9*7/127 = 0.496 -> 0
+    q8 = np.zeros((1, 128), np.float32)
+    q8[0, :3] = [127, 9, -10]  # -10*7/127 = -0.551 -> -1
+    c = decode_descriptors(encode_descriptors(q8 / np.linalg.norm(q8), "int4"))
+    np.testing.assert_allclose(c[0, :3] * np.linalg.norm([7, 0, -1]), [7, 0, -1], atol=1e-6)
+    assert not c[0, 3:].any()
+    z = round_descriptors(np.zeros((2, 128), np.float32), "int4")
+    assert z.shape == (2, 128) and not z.any()
+    assert round_descriptors(np.zeros((0, 128), np.float32), "int4").shape == (0, 128)
+    with pytest.raises(ValueError, match="even dimension"):
+        encode_descriptors(_unit(3, d=7), "int4")
+    # photos are matched at int8 against int4 caches; every other precision extracts at its own
+    assert [extraction_precision(p) for p in ("int4", "int8", "float16")] == ["int8", "int8", "float16"]
+
+
+def test_int8_caches_convert_to_int4_as_a_fresh_int4_extraction_writes_them(tmp_path):
+    folder, manifest = make_map(tmp_path / "m", rows=1, cols=2)
+    old = get_extractor("sift", threads=2)
+    new = get_extractor("sift", threads=2, overrides={"descriptor_dtype": "int4"})
+    for t in manifest.tiles:
+        write_tile_features(folder, t, old)
+    update_features_summary(folder, manifest, old)
+    tile = manifest.tiles[0]
+    with pytest.raises(CacheConvertibleError, match="holds int8 descriptors where configuration sift stores int4"):
+        read_tile_features(folder, tile, new)
+    from wildnav.features.cache import convert_tile_cache
+
+    fresh_folder, fresh_manifest = make_map(tmp_path / "fresh", rows=1, cols=2)
+    for t, ft in zip(manifest.tiles, fresh_manifest.tiles, strict=True):
+        convert_tile_cache(folder, t, new)
+        write_tile_features(fresh_folder, ft, new)
+        conv = read_tile_features(folder, t, new)
+        ref = read_tile_features(fresh_folder, ft, new)
+        for key in ("keypoints", "scores", "descriptors"):
+            assert np.array_equal(getattr(conv, key), getattr(ref, key)), key
+        with np.load(folder.cache_path("sift", t.id)) as z:
+            assert z["descriptors"].dtype == np.uint8 and z["descriptors"].shape == (len(conv), 64)
+    # extraction itself (what a photo gets) rounds to int8, not to the caches' 4 bits
+    from wildnav.features.cache import read_tile_image
+
+    photo = new.extract(read_tile_image(folder, tile)[0]).descriptors
+    assert np.array_equal(round_descriptors(photo, "int8"), photo)
+    assert not np.array_equal(round_descriptors(photo, "int4"), photo)
 
 
 def _old_map(tmp_path, name="m"):

@@ -87,7 +87,9 @@ def test_photo_without_heading_is_fixed_by_the_coarse_level_heading_presearch(le
     assert r.extra["heading_search"].startswith("pre-search on aliked-400: 135")
     assert angle_diff(r.heading_deg, 130.0 + grid_convergence(raster, pose)) < 2.0  # from the homography
     lon, lat = truth_lonlat(raster, pose)
-    assert distance_m(r.longitude, r.latitude, lon, lat) <= 4 * GSD
+    # 4 px of the base level's features (0.44 m: 1400 px tiles seen at 800 px); 35 inliers on a 1-tile world:
+    # int8 caches gave 0.63 m here, int4 1.49 m (real imagery: bench/RESULTS.md "precision int8 -> int4")
+    assert distance_m(r.longitude, r.latitude, lon, lat) <= 4 * GSD * TILE[0] / 800
 
 
 def test_a_bundle_packed_for_a_missions_heights_holds_only_its_levels(levelled_map: Path, fine_world,

@@ -1,13 +1,14 @@
 """Per-tile feature caches: ``features/<conf>/<tile-id>.npz``, written atomically, validated on every read.
 
 Each ``.npz`` holds ``keypoints`` (N, 2) float32 (original tile pixels, corner-origin), ``scores`` (N,) float32,
-``descriptors`` (N, D) in the configuration's ``descriptor_dtype`` (int8, float16 or float32: the array's
-dtype says which, see :mod:`wildnav.features.precision`), ``image_size`` (2,) int32 ``(w, h)`` and ``metadata``:
-a JSON string with the extractor name, its full configuration, the configuration hash, the weight file sha256,
-the wildnav version and the tile's sha256. Caches are data: they load with ``allow_pickle=False``.
+``descriptors`` in the configuration's ``descriptor_dtype`` ((N, D) int8, float16 or float32, or int4 packed as
+(N, D/2) uint8: the array's dtype says which, see :mod:`wildnav.features.precision`), ``image_size`` (2,) int32
+``(w, h)`` and ``metadata``: a JSON string with the extractor name, its full configuration, the configuration
+hash, the weight file sha256, the wildnav version and the tile's sha256. Caches are data: they load with
+``allow_pickle=False``.
 
-A cache that differs from its configuration only by a higher descriptor precision (a float16 cache of an int8
-configuration: caches made before int8 became the default) is *convertible*: :func:`convert_tile_cache`
+A cache that differs from its configuration only by a higher descriptor precision (a float16 or int8 cache of an
+int4 configuration: caches made before int4 became the default) is *convertible*: :func:`convert_tile_cache`
 re-encodes its stored descriptors, which gives the bytes a new extraction would (no model run).
 """
 
@@ -29,7 +30,7 @@ from wildnav import __version__
 from wildnav.atomic import atomic_open
 from wildnav.errors import CacheCorruptError, CacheMismatchError, ImageReadError
 from wildnav.features.base import Features
-from wildnav.features.precision import DESCRIPTOR_DTYPES, decode_descriptors, encode_descriptors
+from wildnav.features.precision import PRECISION_RANK, decode_descriptors, encode_descriptors, stored_precision
 from wildnav.features.registry import CACHE_FORMAT_VERSION, CONFS, config_hash, resolve_conf
 from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
 
@@ -59,9 +60,6 @@ class CacheProblem:
         return f"{self.conf}/{self.tile}: {self.kind}: {self.message}"
 
 
-_PRECISION_RANK = {"int8": 0, "float16": 1, "float32": 2}
-
-
 def convertible_from(meta: dict[str, Any], conf: dict[str, Any]) -> str | None:
     """The stored precision of a cache (``meta``) that ``conf`` can convert without extracting again: same
     configuration but ``descriptor_dtype``, stored at a higher precision. None when it is not that case."""
@@ -69,7 +67,7 @@ def convertible_from(meta: dict[str, Any], conf: dict[str, Any]) -> str | None:
     if not isinstance(stored, dict) or config_hash(stored) != meta.get("config_hash"):
         return None
     src, dst = stored.get("descriptor_dtype"), conf.get("descriptor_dtype")
-    if src not in _PRECISION_RANK or dst not in _PRECISION_RANK or _PRECISION_RANK[src] <= _PRECISION_RANK[dst]:
+    if src not in PRECISION_RANK or dst not in PRECISION_RANK or PRECISION_RANK[src] <= PRECISION_RANK[dst]:
         return None
     rest = ("descriptor_dtype", "matcher")
     same = {k: v for k, v in stored.items() if k not in rest} == {k: v for k, v in conf.items() if k not in rest}
@@ -164,7 +162,7 @@ def _read_npz(path: Path, folder: MapFolder | None, keys: tuple[str, ...]) -> di
 
 
 def read_cache_arrays(path: Path, folder: MapFolder | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """One cache file's arrays as stored (descriptors int8, float16 or float32) and its metadata, checked for
+    """One cache file's arrays as stored (descriptors int4, int8, float16 or float32) and its metadata, checked for
     structure; any fault is a :class:`CacheCorruptError`.
 
     ``folder``: read ``path`` through that map's member access (a bundle read in place); default the file system.
@@ -184,16 +182,17 @@ def read_cache_arrays(path: Path, folder: MapFolder | None = None) -> tuple[dict
         or scores.shape != (n,)
         or desc.ndim != 2
         or desc.shape[0] != n
-        or desc.dtype.name not in DESCRIPTOR_DTYPES
+        or stored_precision(desc) is None
         or size.shape != (2,)
         or meta.get("num_keypoints", n) != n
     ):
         raise CacheCorruptError(f"feature cache {path} has inconsistent arrays")
     conf = meta.get("conf")
     declared = conf.get("descriptor_dtype") if isinstance(conf, dict) else None
-    if declared is not None and declared != desc.dtype.name:
-        raise CacheCorruptError(f"feature cache {path} stores {desc.dtype.name} descriptors where its configuration "
-                                f"says {declared}")
+    stored = stored_precision(desc)
+    if declared is not None and declared != stored:
+        raise CacheCorruptError(f"feature cache {path} stores {stored} descriptors where its configuration says "
+                                f"{declared}")
     return data, meta
 
 
@@ -203,7 +202,7 @@ def read_scored_descriptors(path: Path, folder: MapFolder | None = None) -> tupl
     :class:`CacheCorruptError`."""
     data = _read_npz(path, folder, ("scores", "descriptors"))
     scores, desc = data["scores"], data["descriptors"]
-    if desc.ndim != 2 or scores.shape != (desc.shape[0],) or desc.dtype.name not in DESCRIPTOR_DTYPES:
+    if desc.ndim != 2 or scores.shape != (desc.shape[0],) or stored_precision(desc) is None:
         raise CacheCorruptError(f"feature cache {path} has inconsistent arrays")
     return scores.astype(np.float32), decode_descriptors(desc)
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from wildnav.errors import InvalidInputError
 from wildnav.features.base import Features, Matches
-from wildnav.features.precision import round_descriptors
+from wildnav.features.precision import extraction_precision, round_descriptors
 from wildnav.features.registry import config_hash, resolve_conf
 from wildnav.procs import THREADS_ENV
 
@@ -96,7 +96,8 @@ class Extractor(ABC):
 
     ``extract`` returns keypoints in ORIGINAL image pixels, corner-origin (the centre of the top-left pixel is
     ``(0.5, 0.5)``, as in a raster's affine transform), sorted by decreasing score, with L2-normalised float32
-    descriptors rounded to ``conf["descriptor_dtype"]`` so that a cache round-trip is bit-exact.
+    descriptors rounded to ``conf["descriptor_dtype"]`` so that a cache round-trip is bit-exact (int4
+    configurations: to int8, see :func:`~wildnav.features.precision.extraction_precision`).
     """
 
     descriptor_dim: int = 128
@@ -151,7 +152,7 @@ class Extractor(ABC):
         order = np.argsort(-scores, kind="stable")[: int(self.conf["max_keypoints"])]
         kps, scores, desc = kps[order], scores[order], desc[order]
         desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
-        desc = round_descriptors(desc, self.conf["descriptor_dtype"])
+        desc = round_descriptors(desc, extraction_precision(self.conf["descriptor_dtype"]))
         return Features(kps.astype(np.float32), scores, np.ascontiguousarray(desc), (w, h))
 
     def _valid_at(self, mask: np.ndarray, kps: np.ndarray) -> np.ndarray:

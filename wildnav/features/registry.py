@@ -25,8 +25,8 @@ COMMON_KEYS: dict[str, str] = {
     "detection_threshold": "minimum detection score (model-specific scale; <= 0: top-k only)",
     "nms_radius": "non-maximum suppression radius in model-input pixels",
     "mask_margin": "drop keypoints closer than this many ORIGINAL pixels to masked (nodata) pixels",
-    "descriptor_dtype": "int8 | float16 | float32: cache precision (descriptors are rounded to it at extraction; "
-    "int8: one scale per unit descriptor, wildnav.features.precision)",
+    "descriptor_dtype": "int4 | int8 | float16 | float32: cache precision (descriptors are rounded to it at "
+    "extraction, int4's to int8; int8 and int4: one scale per unit descriptor, wildnav.features.precision)",
     "matcher": "matcher settings (not part of the cache hash)",
 }
 MODEL_KEYS: dict[str, dict[str, str]] = {
@@ -68,7 +68,7 @@ CONFS: dict[str, dict[str, Any]] = {
         "detection_threshold": 0.2,
         "nms_radius": 2,
         "mask_margin": 8,
-        "descriptor_dtype": "int8",  # measured: bench/RESULTS.md "bundle"
+        "descriptor_dtype": "int4",  # measured on real imagery: bench/RESULTS.md "precision" (int4)
         "matcher": {
             "type": "lightglue",
             "features": "aliked",
