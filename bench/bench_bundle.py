@@ -321,7 +321,7 @@ def main() -> int:
         for name in ("ontario-rural", "changhua-urban"):
             keep(f"real-{name}", measure_real(name))
     order = ["map40", "map1000", "map1000-copies", "real-ontario-rural", "real-changhua-urban"]
-    keys = [f"{k}{sfx}" for k in order for sfx in ("-float16", "")]
+    keys = [f"{k}{sfx}" for k in order for sfx in ("-float16", "-int8", "")]
     rows = [json.loads((saved / f"{k}.json").read_text()) for k in keys if (saved / f"{k}.json").is_file()]
     when = sorted(r.get("when", "?") for r in rows)
     note = (f"Measured {when[0]} to {when[-1]} on {os.cpu_count()} CPU cores shared with other jobs (the load "
