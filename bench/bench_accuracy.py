@@ -153,6 +153,10 @@ def build_map_measured(spec: MapSpec, extractor: str, rebuild: bool) -> BuildInf
     map_dir = OUT / spec.name / "map"
     info_path = OUT / spec.name / "build.json"
     if not rebuild and info_path.is_file() and (map_dir / "map.json").is_file():
+        # caches of a higher precision than today's configuration (made before it changed) are converted, as
+        # `tilegen features` converts them (no re-extraction; nothing to do when they are current)
+        subprocess.run([sys.executable, "-m", "tilegen", "features", "--map", str(map_dir), "--extractor", extractor,
+                        "--no-progress"], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
         info = BuildInfo(**{**json.loads(info_path.read_text()), "cached": True})
         return info
     code = (

@@ -178,3 +178,20 @@ def test_a_cache_whose_descriptors_contradict_its_configuration_is_corrupt(tmp_p
     np.savez(path, **arrays)
     with pytest.raises(CacheCorruptError, match="stores float16 descriptors where its configuration says int8"):
         load_cache_file(path)
+
+
+def test_a_bundle_of_older_caches_is_refused_with_the_steps_that_fix_it(tmp_path, monkeypatch):
+    """A bundle packed before a precision change: its caches cannot be converted in the read-only .wnav, so the
+    message says to convert the map folder and pack it again."""
+    from tilegen.bundle import pack
+    from wildnav.bundle import BundleFolder
+    from wildnav.features.registry import CONFS
+
+    folder, _, _ = _old_map(tmp_path)
+    with monkeypatch.context() as m:
+        m.setitem(CONFS["sift"], "descriptor_dtype", "float16")  # the wildnav that packed it
+        pack(folder.root, tmp_path / "old.wnav", extractors=["sift"], tiles="none", measure=False)
+    bundle = BundleFolder(tmp_path / "old.wnav")
+    with pytest.raises(CacheConvertibleError, match=r"`tilegen features --map maps/NAME --extractor sift` on the "
+                       r"map folder old\.wnav was packed from, then `tilegen pack` it again \(a bundle is read-only\)"):
+        read_tile_features(bundle, bundle.load().tiles[0], get_extractor("sift", threads=2))

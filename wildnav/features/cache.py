@@ -74,14 +74,24 @@ def convertible_from(meta: dict[str, Any], conf: dict[str, Any]) -> str | None:
     return str(src) if same else None
 
 
+def _on_map(folder: MapFolder, command: str) -> str:
+    """``command`` (a ``tilegen features`` call) for ``folder``; a bundle is read-only: run it on the map folder the
+    bundle was packed from, then pack again."""
+    if getattr(folder, "read_only", False):
+        return (f"`{command.format(map='maps/NAME')}` on the map folder {folder.root.name} was packed from, then "
+                f"`tilegen pack` it again (a bundle is read-only)")
+    return f"`{command.format(map=folder.root)}`"
+
+
 def convert_hint(folder: MapFolder, conf_name: str) -> str:
     """The command that converts a map's caches to ``conf_name``'s descriptor precision (no re-extraction)."""
-    return f"`tilegen features --map {folder.root} --extractor {conf_name}`"
+    return _on_map(folder, f"tilegen features --map {{map}} --extractor {conf_name}")
 
 
 def recompute_hint(folder: MapFolder, conf_name: str, overwrite: bool = True) -> str:
     """The command that recomputes a map's caches for ``conf_name``."""
-    return f"`tilegen features --map {folder.root} --extractor {conf_name}{' --overwrite' if overwrite else ''}`"
+    flag = " --overwrite" if overwrite else ""
+    return _on_map(folder, f"tilegen features --map {{map}} --extractor {conf_name}{flag}")
 
 
 def read_tile_image(folder: MapFolder, tile: TileRecord) -> tuple[np.ndarray, np.ndarray]:
