@@ -655,10 +655,15 @@ ORDER = {c: i for i, c in enumerate(CONDITIONS)}
 
 
 def _rows_dir(options: Any, views: int, repro_views: int) -> Path:
-    """Where each row of a run is saved: one folder per (localizer options, view counts); the cross rows (two
-    photos whatever the view counts) in the folder of view counts 0."""
+    """Where each row of a run is saved: one folder per (localizer options, view counts, cache precision of each
+    extractor: rows of caches at another precision are never merged); the cross rows (two photos whatever the
+    view counts) in the folder of view counts 0."""
+    from wildnav.features.registry import CONFS
+
     opts = asdict(options) if hasattr(options, "__dataclass_fields__") else dict(options or {})
-    return OUT / "rows" / _key({"options": opts, "views": views, "repro_views": repro_views, "level_rule": 1})
+    precision = {name: CONFS[name]["descriptor_dtype"] for name in ("aliked", "disk", "sift", "superpoint")}
+    return OUT / "rows" / _key({"options": opts, "views": views, "repro_views": repro_views, "level_rule": 1,
+                                "precision": precision})
 
 
 def save_row(folder: Path, cross_folder: Path, row: Row) -> None:
