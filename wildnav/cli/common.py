@@ -16,10 +16,24 @@ F = TypeVar("F", bound=Callable[..., Any])
 EXIT_FAILURE = 1
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes each record to ``sys.stderr`` as it is when the record is emitted, not the stream of set-up time (a
+    command run in-process, e.g. by a test runner, must not leave the root logger bound to a closed stream)."""
+
+    @property
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value: Any) -> None:
+        pass
+
+
 def setup_logging(verbose: int = 0, quiet: int = 0) -> None:
     """Log to stderr at WARNING, INFO with -v, DEBUG with -vv, ERROR with -q."""
     level = max(logging.DEBUG, logging.WARNING - 10 * verbose + 10 * quiet)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr, force=True)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", handlers=[_StderrHandler()],
+                        force=True)
 
 
 def cli_errors(func: F) -> F:
