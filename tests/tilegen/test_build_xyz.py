@@ -316,10 +316,13 @@ def test_killed_build_resumes_byte_identical(tmp_path: Path, tile_server: TileSe
     assert MapFolder(out).load().complete
     np.testing.assert_equal(len(MapFolder(out).load().tiles), len(ref_h))
 
-    # Ctrl-C: exit 130, whole tiles only, a manifest listing what is missing; a re-run completes it
+    # Ctrl-C: exit 130, whole tiles only, a manifest listing what is missing; a re-run completes it. Its own
+    # empty cache: from the first build's (now full) cache the rest of the map renders faster than the signal
+    # lands, and the build exits 0
     tile_server.delay = 0.08
     out2 = tmp_path / "map2"
-    proc = subprocess.Popen([*base, "-o", str(out2)], stderr=subprocess.PIPE, text=True)
+    interrupted = [*base[:-1], str(tmp_path / "cache2")]
+    proc = subprocess.Popen([*interrupted, "-o", str(out2)], stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and not (
         (out2 / "tiles").is_dir() and len(list((out2 / "tiles").glob("r*.tif"))) >= 2
@@ -334,5 +337,5 @@ def test_killed_build_resumes_byte_identical(tmp_path: Path, tile_server: TileSe
     assert not m2.complete and m2.missing
     assert all(sha256_file(out2 / t.file) == ref_h[Path(t.file).name] for t in m2.tiles)
     tile_server.delay = 0.0
-    assert subprocess.run([*base, "-o", str(out2)], capture_output=True, timeout=120).returncode == 0
+    assert subprocess.run([*interrupted, "-o", str(out2)], capture_output=True, timeout=120).returncode == 0
     assert {p.name: sha256_file(p) for p in (out2 / "tiles").iterdir()} == ref_h
