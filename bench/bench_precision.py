@@ -110,7 +110,8 @@ def prepare(source: Path, areas: list[str], conditions: list[str], views: int) -
         if not (i8 / m / "map.json").is_file():
             shutil.rmtree(i8 / m, ignore_errors=True)
             shutil.copytree(f16 / m, i8 / m, symlinks=False)
-    subprocess.run([sys.executable, __file__, "--precisions", ",".join(DTYPES), "--convert",
+    subprocess.run([sys.executable, __file__, "--precisions", ",".join(DTYPES), "--models",
+                    ",".join(MODELS.get(DTYPES[1], ())), "--convert",
                     *[str(i8 / m) for m in maps]], check=True,
                    env={**os.environ, "PYTHONPATH": str(ROOT)})
 
@@ -275,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--precisions", default=",".join(DTYPES),
                     help="HIGH,LOW: the precision the source maps hold and the one they are converted to")
+    ap.add_argument("--models", default="",
+                    help="models converted to LOW, comma list (default: aliked for int4, else aliked, disk, sift)")
     ap.add_argument("--areas", default="ontario-rural")
     ap.add_argument("--conditions", default="native,fine,degraded,cross")
     ap.add_argument("--extractors", default="aliked", help="comma list; the first runs every condition")
@@ -295,7 +298,9 @@ def main(argv: list[str] | None = None) -> int:
     DTYPES[:] = [p for p in args.precisions.split(",") if p]
     if len(DTYPES) != 2 or DTYPES[0] == DTYPES[1]:
         ap.error("--precisions takes two different precisions, HIGH,LOW")
-    OUT = OUT / "-".join(DTYPES)
+    if args.models:
+        MODELS[DTYPES[1]] = tuple(m for m in args.models.split(",") if m)
+    OUT = OUT / "-".join(DTYPES + ([args.models.replace(",", "+")] if args.models else []))
     if args.convert:
         convert(args.convert)
         return 0
@@ -327,7 +332,8 @@ def main(argv: list[str] | None = None) -> int:
                 and json.loads(out_json.read_text()).get("args") == [areas, conditions, extractors, args.views]):
             runs[dtype] = json.loads(out_json.read_text())
             continue
-        cmd = [sys.executable, __file__, "--precisions", args.precisions, "--child", dtype, str(out_json), "--areas",
+        cmd = [sys.executable, __file__, "--precisions", args.precisions, "--models", args.models, "--child", dtype,
+               str(out_json), "--areas",
                args.areas, "--conditions",
                args.conditions, "--extractors", args.extractors, "--views", str(args.views)]
         subprocess.run(cmd, check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
