@@ -322,7 +322,12 @@ def test_killed_build_resumes_byte_identical(tmp_path: Path, tile_server: TileSe
     tile_server.delay = 0.08
     out2 = tmp_path / "map2"
     interrupted = [*base[:-1], str(tmp_path / "cache2")]
-    proc = subprocess.Popen([*interrupted, "-o", str(out2)], stderr=subprocess.PIPE, text=True)
+    # as from a terminal: a runner started in the background (`cmd &`, nohup) has SIGINT ignored, its children
+    # inherit that, and Python then installs no KeyboardInterrupt handler
+    code = ("import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "runpy.run_module('tilegen', run_name='__main__', alter_sys=True)")
+    with_sigint = [sys.executable, "-c", code, *interrupted[3:]]
+    proc = subprocess.Popen([*with_sigint, "-o", str(out2)], stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and not (
         (out2 / "tiles").is_dir() and len(list((out2 / "tiles").glob("r*.tif"))) >= 2
