@@ -365,6 +365,7 @@ def main(argv: list[str] | None = None) -> int:
         from bench.results_md import record_section
 
         section = "precision" if DTYPES == ["float16", "int8"] else f"precision {hi} -> {lo}"
+        section += f" ({args.models})" if args.models else ""
         record_section(section, f"{note}\n\n{text}" + (f"\n\n{args.remark}" if args.remark else ""))
     return 0
 

@@ -88,7 +88,7 @@ CONFS: dict[str, dict[str, Any]] = {
         "detection_threshold": 0.0,
         "nms_radius": 2,
         "mask_margin": 8,
-        "descriptor_dtype": "int8",
+        "descriptor_dtype": "int8",  # int4 measured, not kept: bench/RESULTS.md "precision int8 -> int4 (disk)"
         "matcher": {
             "type": "lightglue",
             "features": "disk",
