@@ -47,7 +47,8 @@ from bench import bench_real  # noqa: E402
 
 OUT = ROOT / "bench" / "out" / "precision"
 DTYPES = ["int8", "int4"]  # (higher, lower): --precisions
-MODELS = {"int4": ("aliked",)}  # the models a precision is measured for (default: aliked, disk and sift)
+DEFAULT_MODELS = ("aliked", "disk", "sift")
+MODELS = {"int4": ("aliked",)}  # the models a precision is measured for (else DEFAULT_MODELS)
 
 
 def set_precision(dtype: str) -> None:
@@ -55,7 +56,7 @@ def set_precision(dtype: str) -> None:
     from wildnav.features.registry import CONFS
 
     for conf in CONFS.values():
-        if conf["model"] in MODELS.get(dtype, ("aliked", "disk", "sift")):
+        if conf["model"] in MODELS.get(dtype, DEFAULT_MODELS):
             conf["descriptor_dtype"] = dtype
 
 
@@ -130,7 +131,7 @@ def convert(map_dirs: list[str]) -> None:
     for d in map_dirs:
         folder, manifest = load_map(d)
         for conf in sorted(p.name for p in (folder.root / "features").iterdir() if p.is_dir()):
-            if conf not in CONFS or CONFS[conf]["model"] not in MODELS.get(DTYPES[1], ("aliked", "disk", "sift")):
+            if conf not in CONFS or CONFS[conf]["model"] not in MODELS.get(DTYPES[1], DEFAULT_MODELS):
                 continue
             t0 = time.perf_counter()
             rep = compute_map_features(folder, manifest, get_extractor(conf))

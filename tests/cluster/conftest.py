@@ -37,16 +37,8 @@ CLUSTER_CONFIG = {
 def dask_cluster() -> Iterator[object]:
     """A real LocalCluster: 2 worker processes (with nannies), 1 thread each, small memory; one per module."""
     distributed = pytest.importorskip("distributed")
-    import logging
-
     import dask
 
-    # distributed's handler holds the sys.stderr of its import: under pytest, one test's capture stream, which
-    # is closed when the scheduler thread logs later ("--- Logging error --- I/O operation on closed file").
-    for handler in logging.getLogger("distributed").handlers:
-        if isinstance(handler, logging.StreamHandler):
-            handler.setStream(sys.__stderr__)
-            handler.setLevel(logging.WARNING)
     with dask.config.set(CLUSTER_CONFIG):
         cluster = distributed.LocalCluster(
             n_workers=2,

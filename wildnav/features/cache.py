@@ -77,7 +77,7 @@ def convertible_from(meta: dict[str, Any], conf: dict[str, Any]) -> str | None:
 def _on_map(folder: MapFolder, command: str) -> str:
     """``command`` (a ``tilegen features`` call) for ``folder``; a bundle is read-only: run it on the map folder the
     bundle was packed from, then pack again."""
-    if getattr(folder, "read_only", False):
+    if folder.read_only:
         return (f"`{command.format(map='maps/NAME')}` on the map folder {folder.root.name} was packed from, then "
                 f"`tilegen pack` it again (a bundle is read-only)")
     return f"`{command.format(map=folder.root)}`"
@@ -183,6 +183,7 @@ def read_cache_arrays(path: Path, folder: MapFolder | None = None) -> tuple[dict
     except ValueError as exc:  # json.JSONDecodeError included
         raise CacheCorruptError(f"feature cache {path} is unreadable ({exc.__class__.__name__}: {exc})") from exc
     kps, scores, desc, size = data["keypoints"], data["scores"], data["descriptors"], data["image_size"]
+    stored = stored_precision(desc)
     n = kps.shape[0] if kps.ndim == 2 else -1
     if (
         not isinstance(meta, dict)
@@ -192,14 +193,13 @@ def read_cache_arrays(path: Path, folder: MapFolder | None = None) -> tuple[dict
         or scores.shape != (n,)
         or desc.ndim != 2
         or desc.shape[0] != n
-        or stored_precision(desc) is None
+        or stored is None
         or size.shape != (2,)
         or meta.get("num_keypoints", n) != n
     ):
         raise CacheCorruptError(f"feature cache {path} has inconsistent arrays")
     conf = meta.get("conf")
     declared = conf.get("descriptor_dtype") if isinstance(conf, dict) else None
-    stored = stored_precision(desc)
     if declared is not None and declared != stored:
         raise CacheCorruptError(f"feature cache {path} stores {stored} descriptors where its configuration says "
                                 f"{declared}")

@@ -68,7 +68,7 @@ CONFS: dict[str, dict[str, Any]] = {
         "detection_threshold": 0.2,
         "nms_radius": 2,
         "mask_margin": 8,
-        "descriptor_dtype": "int4",  # measured on real imagery: bench/RESULTS.md "precision" (int4)
+        "descriptor_dtype": "int4",  # measured on real imagery: bench/RESULTS.md "precision int8 -> int4"
         "matcher": {
             "type": "lightglue",
             "features": "aliked",
