@@ -73,7 +73,7 @@ def write_raster(path: Path, cols: int, rows: int) -> Path:
 
 
 def tile_hashes(map_dir: Path) -> dict[str, str]:
-    from wildnav.mapfolder import MapFolder
+    from wildnav.mapformat import MapFolder
 
     return {t.id: t.sha256 for t in MapFolder(map_dir).load().tiles}
 

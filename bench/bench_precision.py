@@ -125,7 +125,7 @@ def convert(map_dirs: list[str]) -> None:
     from wildnav.features.mapjob import compute_map_features
     from wildnav.features.registry import CONFS
     from wildnav.index import index_paths
-    from wildnav.mapfolder import load_map
+    from wildnav.mapformat import load_map
 
     set_precision(DTYPES[1])
     for d in map_dirs:
@@ -195,7 +195,7 @@ def descriptor_level(area: str, tiles: int = 10, conf: str = "aliked") -> dict[s
     from wildnav.features.cache import load_cache_file, read_tile_image, read_tile_mask
     from wildnav.features.precision import extraction_precision, round_descriptors
     from wildnav.features.synthetic import warp_homography, warped_copy
-    from wildnav.mapfolder import load_map
+    from wildnav.mapformat import load_map
 
     hi, lo = DTYPES
     set_precision(hi)

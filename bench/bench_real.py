@@ -193,7 +193,7 @@ def ensure_map(spec: MapSpec, extractors: list[str]) -> dict[str, Any]:
     from tilegen.cli.index import build_map_index
     from wildnav.features import get_extractor
     from wildnav.features.mapjob import compute_map_features
-    from wildnav.mapfolder import MapFolder
+    from wildnav.mapformat import MapFolder
 
     folder = MapFolder(spec.folder)
     info_path = spec.folder / "bench_build.json"

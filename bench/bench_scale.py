@@ -47,7 +47,7 @@ from affine import Affine
 from rasterio.windows import Window
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's wildnav/tilegen, not an installed one
-from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, tile_id
+from wildnav.mapformat import MapFolder, MapManifest, TileRecord, tile_id
 
 log = logging.getLogger("bench.scale")
 

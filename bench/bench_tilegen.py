@@ -180,7 +180,7 @@ def features_pool(timeout_s: float = 1800.0) -> list[tuple[str, str, dict[str, o
     """``tilegen build --features aliked`` with the default workers vs ``--workers 1`` (CLI subprocesses)."""
     import shutil
 
-    from wildnav.mapfolder import MapFolder, sha256_file
+    from wildnav.mapformat import MapFolder, sha256_file
 
     raster = OUT / "world_7700x4800.tif"  # real texture (the sine raster above has no ALIKED keypoints)
     if not raster.is_file():

@@ -7,7 +7,7 @@ from affine import Affine
 
 from wildnav.errors import MapFormatError
 from wildnav.geo import LngLatBbox, to_lonlat
-from wildnav.mapfolder import CSV_COLUMNS, MapFolder, MapManifest, TileRecord, load_map, settings_hash, tile_id
+from wildnav.mapformat import CSV_COLUMNS, MapFolder, MapManifest, TileRecord, load_map, settings_hash, tile_id
 
 
 def _manifest() -> MapManifest:

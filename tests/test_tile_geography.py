@@ -9,7 +9,7 @@ from pyproj import Geod, Transformer
 
 from wildnav.errors import MapFormatError
 from wildnav.geo import LngLatBbox, pixel_to_map
-from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, tile_id
+from wildnav.mapformat import MapFolder, MapManifest, TileRecord, tile_id
 from wildnav.prior import SearchDisc, tiles_in_disc
 
 CRS = "EPSG:32635"

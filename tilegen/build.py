@@ -34,15 +34,7 @@ from tilegen.xyz import expand_env, output_tile_xyz, render_remote
 from wildnav.atomic import is_partial, write_text_atomic
 from wildnav.errors import InvalidInputError, MapMismatchError, SourceError, WildnavError
 from wildnav.geo import LngLatBbox, utm_crs_for, validate_bbox, xyz_ground_gsd, zoom_for_gsd
-from wildnav.mapfolder import (
-    ATTRIBUTION_NAME,
-    MapFolder,
-    MapManifest,
-    TileRecord,
-    settings_hash,
-    sha256_file,
-    tile_id,
-)
+from wildnav.mapformat import ATTRIBUTION_NAME, MapFolder, MapManifest, TileRecord, settings_hash, sha256_file, tile_id
 from wildnav.procs import THREADS_ENV, die_with_parent, pool_context, threads_per_worker
 
 log = logging.getLogger(__name__)

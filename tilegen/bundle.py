@@ -25,21 +25,25 @@ from typing import Any
 
 from tilegen import __version__
 from wildnav.atomic import atomic_path
-from wildnav.bundle import (
+from wildnav.errors import BundleError, InvalidInputError, WildnavError
+from wildnav.mapformat import (
+    ATTRIBUTION_NAME,
     BUNDLE_MANIFEST,
+    CSV_NAME,
     FIXED_MTIME,
     FIXED_MTIME_NS,
+    MANIFEST_NAME,
     PREVIEWS_DIR,
     SUMS_NAME,
     TILE_MODES,
-    BundleError,
     BundleFolder,
     BundleInfo,
+    MapFolder,
+    MapManifest,
     is_bundle_file,
+    sha256_file,
     sums_text,
 )
-from wildnav.errors import InvalidInputError, WildnavError
-from wildnav.mapfolder import ATTRIBUTION_NAME, CSV_NAME, MANIFEST_NAME, MapFolder, MapManifest, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -186,7 +190,7 @@ def make_preview(folder: MapFolder, tile: Any, max_side: int = PREVIEW_MAX_SIDE)
     """A small JPEG of a tile (nodata black), deterministic bytes (no metadata)."""
     from PIL import Image
 
-    from wildnav.imagery import read_tile_rgb
+    from wildnav.mapformat import read_tile_rgb
 
     rgb, valid = read_tile_rgb(folder, tile, max_side=max_side)
     rgb = rgb.copy()

@@ -466,7 +466,7 @@ def run_tile_task_shared(task: TileTask) -> TileResult:
     (a worker that joined after the start-up check, on a machine without the mount, would otherwise write its
     tiles into a local folder of the same name)."""
     from tilegen.build import run_tile_task
-    from wildnav.mapfolder import MANIFEST_NAME
+    from wildnav.mapformat import MANIFEST_NAME
 
     if not (Path(task.map_dir) / MANIFEST_NAME).is_file():
         import socket

@@ -17,7 +17,7 @@ from rasterio.warp import transform_bounds
 
 from wildnav.errors import InvalidInputError
 from wildnav.geo import LngLatBbox
-from wildnav.mapfolder import tile_id
+from wildnav.mapformat import tile_id
 
 # pixel edges closer than this fraction of a pixel to a grid line are treated as on it (float noise: a double
 # carries ~1e-9 px at 1e7 px from the origin). 1e-3 was too coarse: a bbox edge 5.6e-4 px past a grid line

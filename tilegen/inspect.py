@@ -13,7 +13,7 @@ from rasterio.errors import RasterioError
 
 from wildnav.atomic import is_partial
 from wildnav.geo import GEOD
-from wildnav.mapfolder import MapFolder, MapManifest, sha256_file
+from wildnav.mapformat import MapFolder, MapManifest, sha256_file
 
 log = logging.getLogger(__name__)
 

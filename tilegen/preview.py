@@ -12,7 +12,7 @@ from rasterio.enums import Resampling
 
 from wildnav.atomic import atomic_path
 from wildnav.errors import InvalidInputError
-from wildnav.mapfolder import MapFolder, TileRecord, tile_id
+from wildnav.mapformat import MapFolder, TileRecord, tile_id
 
 OUTLINE = (255, 210, 0)
 MISSING = (230, 40, 40)

@@ -32,9 +32,17 @@ from pathlib import Path
 from typing import Any
 
 from tilegen.bundle import Member, plan_bundle
-from wildnav.bundle import FIXED_MTIME, FIXED_MTIME_NS, SUMS_NAME, BundleError, BundleFolder, is_bundle_file, parse_sums
-from wildnav.errors import InvalidInputError, WildnavError
-from wildnav.mapfolder import MANIFEST_NAME, sha256_file
+from wildnav.errors import BundleError, InvalidInputError, WildnavError
+from wildnav.mapformat import (
+    FIXED_MTIME,
+    FIXED_MTIME_NS,
+    MANIFEST_NAME,
+    SUMS_NAME,
+    BundleFolder,
+    is_bundle_file,
+    parse_sums,
+    sha256_file,
+)
 
 log = logging.getLogger(__name__)
 
@@ -136,7 +144,7 @@ def _recover_local(dest: Path) -> None:
 def push_local(members: list[Member], dest: Path, *, progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
                on_member: Callable[[Member], None] | None = None) -> PushReport:
     """Push ``members`` to the local or mounted folder ``dest`` (see the module docstring)."""
-    from wildnav.bundle import verify_bundle
+    from tilegen.verify import verify_bundle
 
     dest = dest.expanduser().absolute()
     if dest.exists() and not dest.is_dir():

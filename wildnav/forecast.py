@@ -33,8 +33,7 @@ from wildnav.atomic import atomic_open, atomic_path
 from wildnav.errors import InvalidInputError, MapFormatError
 from wildnav.exif_writer import DroneTags, write_drone_jpeg
 from wildnav.geo import WGS84, distance_m, pixel_to_map, transformer
-from wildnav.imagery import require_full_imagery
-from wildnav.mapfolder import MapFolder, open_map
+from wildnav.mapformat import MapFolder, open_map, require_full_imagery
 from wildnav.photometric import LEVELS, apply_photometric, draw_params
 from wildnav.simulate import CAMERA_IDENTITY, FLIGHT_START, GeoSource, ViewPose, render_view, resolve_camera
 

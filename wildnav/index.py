@@ -46,16 +46,22 @@ import numpy as np
 from wildnav.atomic import atomic_path, write_json_atomic
 from wildnav.errors import BundleError, CacheMismatchError, MapFormatError
 from wildnav.features.base import Features
-from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, open_map, sha256_file
+from wildnav.mapformat import (
+    INDEX_FILE,
+    INDEX_LISTS,
+    INDEX_META,
+    INDEX_TRAINED,
+    MapFolder,
+    MapManifest,
+    TileRecord,
+    open_map,
+    sha256_file,
+)
 
 log = logging.getLogger(__name__)
 
 INDEX_FORMAT = "wildnav-tile-index"
 INDEX_VERSION = 1
-INDEX_FILE = "index.faiss"
-INDEX_META = "index.json"
-INDEX_TRAINED = "index.trained.faiss"  # a bundle's index without codes: the trained, empty index
-INDEX_LISTS = "index.lists.npy"  # ... and the inverted list of each vector (empty for a flat index)
 
 FeatureLoader = Callable[[TileRecord], Features]
 

@@ -39,7 +39,7 @@ def _save(fig: Any, path: Path) -> Path:
 
 def _overview(ax: Any, localizer: Any, max_px: int = 160) -> None:
     """Draw the map's tiles (downsampled; a bundle's previews when it has no GeoTIFFs) in map-CRS coordinates."""
-    from wildnav.imagery import imagery_kind, no_imagery_message, read_tile_rgb
+    from wildnav.mapformat import imagery_kind, no_imagery_message, read_tile_rgb
 
     tiles = localizer.manifest.tiles
     if tiles:  # the whole map in view (imshow alone would leave the axes at the last tile's extent)
@@ -182,7 +182,7 @@ def make_plots(
     out_dir: str | Path, results: Sequence[LocalizationResult], localizer: Any, photo_paths: Sequence[Path]
 ) -> list[Path]:
     """Write every figure of a run into ``out_dir``; returns the files written."""
-    from wildnav.imagery import imagery_kind, no_imagery_message, read_tile_rgb
+    from wildnav.mapformat import imagery_kind, no_imagery_message, read_tile_rgb
     from wildnav.photos import load_photo
 
     out = Path(out_dir)

@@ -2,7 +2,7 @@
 
 A :class:`SearchDisc` is a centre (lat, lon) and a radius in metres. Only tiles whose footprint polygon
 (its four corners from ``map.json``) meets the disc are ranked: the map answers that
-(:meth:`wildnav.mapfolder.MapManifest.tiles_meeting_disc`). Along a flight, :class:`SearchPlanner` centres the
+(:meth:`wildnav.mapformat.MapManifest.tiles_meeting_disc`). Along a flight, :class:`SearchPlanner` centres the
 disc on the last fix and grows its radius with the time since that fix times a maximum speed; after ``max_misses``
 photos in a row without a fix it falls back to a cold start (the whole map) until the next fix.
 """
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from wildnav.errors import InvalidInputError
 from wildnav.geo import local_transformer
-from wildnav.mapfolder import MapManifest
+from wildnav.mapformat import MapManifest
 
 __all__ = ["SearchDisc", "SearchPlanner", "local_transformer", "map_centre", "parse_prior", "tiles_in_disc"]
 

@@ -11,7 +11,9 @@ from pathlib import Path
 import pytest
 from bundlekit import flip_byte, tilegen
 
-from wildnav.bundle import BUNDLE_MANIFEST, FIXED_MTIME_NS, SUMS_NAME, BundleError, BundleFolder, verify_bundle
+from tilegen.verify import verify_bundle
+from wildnav.errors import BundleError
+from wildnav.mapformat import BUNDLE_MANIFEST, FIXED_MTIME_NS, SUMS_NAME, BundleFolder
 
 
 def _pack(map_dir: Path, out: Path, *extra: str) -> Path:
@@ -31,7 +33,7 @@ def _loaded_index_bytes(map_path: Path) -> bytes:
 
     from wildnav.features import get_extractor
     from wildnav.index import TileIndex
-    from wildnav.mapfolder import open_map
+    from wildnav.mapformat import open_map
 
     folder = open_map(map_path)
     index = TileIndex.load(folder, folder.load(), "sift", get_extractor("sift").config_hash)
@@ -163,7 +165,7 @@ def test_an_extractor_is_packed_with_its_pyramid_levels(tmp_path: Path) -> None:
 
     from tilegen.bundle import resolve_extractors
     from wildnav.errors import InvalidInputError
-    from wildnav.mapfolder import MapFolder
+    from wildnav.mapformat import MapFolder
 
     for conf in ("aliked", "aliked-400", "sift"):
         (tmp_path / "features" / conf).mkdir(parents=True)
@@ -198,7 +200,7 @@ def test_an_ivf_index_travels_without_its_codes(map_copy: Path, tmp_path: Path) 
     from wildnav.features import get_extractor
     from wildnav.features.cache import read_tile_features
     from wildnav.index import IndexConfig, build_index
-    from wildnav.mapfolder import open_map
+    from wildnav.mapformat import open_map
 
     folder = open_map(map_copy)
     manifest = folder.load()

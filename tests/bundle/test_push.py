@@ -15,7 +15,8 @@ import pytest
 from bundlekit import tilegen
 
 from tilegen.push import PushError, push
-from wildnav.bundle import SUMS_NAME, verify_bundle
+from tilegen.verify import verify_bundle
+from wildnav.mapformat import SUMS_NAME
 
 
 class CutError(Exception):

@@ -23,7 +23,7 @@ from tilegen.cluster import ClusterError, ClusterExecutor, semaphore_name, unins
 from tilegen.inspect import verify_map
 from wildnav.atomic import is_partial
 from wildnav.geo import LngLatBbox
-from wildnav.mapfolder import MapFolder, sha256_file
+from wildnav.mapformat import MapFolder, sha256_file
 
 TILE = (256, 200)
 

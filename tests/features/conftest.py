@@ -16,7 +16,7 @@ from featkit import TILE_H, TILE_W, make_map
 
 from wildnav.features import Extractor, get_extractor
 from wildnav.features.synthetic import textured_image, warp_homography, warped_copy
-from wildnav.mapfolder import MapFolder, MapManifest
+from wildnav.mapformat import MapFolder, MapManifest
 
 
 @pytest.fixture(scope="session")

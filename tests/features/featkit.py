@@ -11,7 +11,7 @@ from rasterio.enums import ColorInterp
 
 from wildnav.features.synthetic import textured_image
 from wildnav.geo import LngLatBbox
-from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, sha256_file, tile_id
+from wildnav.mapformat import MapFolder, MapManifest, TileRecord, sha256_file, tile_id
 
 TILE_W, TILE_H = 480, 400
 CRS = "EPSG:32635"

@@ -184,8 +184,8 @@ def test_a_bundle_of_older_caches_is_refused_with_the_steps_that_fix_it(tmp_path
     """A bundle packed before a precision change: its caches cannot be converted in the read-only .wnav, so the
     message says to convert the map folder and pack it again."""
     from tilegen.bundle import pack
-    from wildnav.bundle import BundleFolder
     from wildnav.features.registry import CONFS
+    from wildnav.mapformat import BundleFolder
 
     folder, _, _ = _old_map(tmp_path)
     with monkeypatch.context() as m:

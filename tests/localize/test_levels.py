@@ -13,7 +13,7 @@ from wildnav.features.registry import feature_levels
 from wildnav.geo import distance_m
 from wildnav.index import indexed_localizer
 from wildnav.levels import LevelledLocalizer, map_levels
-from wildnav.mapfolder import MapFolder
+from wildnav.mapformat import MapFolder
 
 GSD = 0.25
 TILE = (1400, 1200)  # production tiles: ALIKED sees them at 800 px, its coarse level at 400 px

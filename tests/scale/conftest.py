@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from scalekit import make_map
 
-from wildnav.mapfolder import MapFolder
+from wildnav.mapformat import MapFolder
 
 
 @pytest.fixture()

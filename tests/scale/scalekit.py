@@ -14,7 +14,7 @@ from affine import Affine
 
 from wildnav.features.base import Features
 from wildnav.geo import LngLatBbox, to_lonlat
-from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, tile_id
+from wildnav.mapformat import MapFolder, MapManifest, TileRecord, tile_id
 
 CRS = "EPSG:32635"  # UTM 35N (Helsinki region, like the paper's flights)
 ORIGIN = (385_000.0, 6_672_000.0)  # top-left of the map, metres

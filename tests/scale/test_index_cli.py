@@ -12,7 +12,7 @@ from tilegen.cli import app as tilegen_app
 from wildnav.features import get_extractor
 from wildnav.features.base import Features
 from wildnav.index import IndexRanker, LazyTileFeatures, StaleIndexError, TileIndex, index_paths
-from wildnav.mapfolder import load_map
+from wildnav.mapformat import load_map
 from wildnav.prior import SearchDisc, tiles_in_disc
 
 

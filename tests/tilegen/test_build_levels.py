@@ -18,7 +18,7 @@ from tilegen.cli import app
 from wildnav.camera import camera_preset
 from wildnav.errors import InvalidInputError
 from wildnav.levels import MIN_WORK_SIDE, levels_for_flights, map_levels, pick_level
-from wildnav.mapfolder import MapFolder
+from wildnav.mapformat import MapFolder
 
 TILE = (1400, 1200)
 runner = CliRunner()

@@ -16,7 +16,7 @@ from tilegen.build import build_map, plan_build
 from tilegen.cli import app
 from wildnav.errors import InvalidInputError, MapMismatchError, SourceError
 from wildnav.geo import LngLatBbox, pixel_to_lonlat, pixel_to_map, to_lonlat, transformer
-from wildnav.mapfolder import CSV_COLUMNS, MapFolder, sha256_file
+from wildnav.mapformat import CSV_COLUMNS, MapFolder, sha256_file
 
 SMALL = (256, 200)
 runner = CliRunner()

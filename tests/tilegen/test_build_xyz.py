@@ -22,7 +22,7 @@ from tilegen.build import build_map, plan_build
 from tilegen.cli import app
 from wildnav.errors import InvalidInputError
 from wildnav.geo import LngLatBbox, pixel_to_lonlat, xyz_ground_gsd
-from wildnav.mapfolder import MapFolder, sha256_file
+from wildnav.mapformat import MapFolder, sha256_file
 
 BBOX = LngLatBbox(24.9400, 60.1700, 24.9472, 60.1736)  # ~400 x 400 m in Helsinki
 BBOX_TEXT = ",".join(str(v) for v in BBOX)

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from tilegen.build import build_map
 from tilegen.cli import app
-from wildnav.mapfolder import MapFolder
+from wildnav.mapformat import MapFolder
 
 SMALL = (256, 200)
 runner = CliRunner()

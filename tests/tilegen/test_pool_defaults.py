@@ -19,7 +19,7 @@ import psutil
 import pytest
 from tgkit import make_raster
 
-from wildnav.mapfolder import MapFolder, sha256_file
+from wildnav.mapformat import MapFolder, sha256_file
 
 TILE = "400x300"
 FEATURES = ("--features", "aliked")

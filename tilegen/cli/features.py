@@ -41,7 +41,7 @@ def features(
     from wildnav.features.mapjob import compute_map_features
     from wildnav.index import index_paths
     from wildnav.levels import map_levels
-    from wildnav.mapfolder import load_map
+    from wildnav.mapformat import load_map
 
     folder, manifest = load_map(map_dir)
     failed: dict[str, str] = {}

@@ -17,7 +17,7 @@ def build_map_index(map_dir: Path, extractor: str, *, rebuild: bool = False, pro
     from wildnav.features import get_extractor
     from wildnav.features.cache import read_tile_features
     from wildnav.index import IndexConfig, StaleIndexError, TileIndex, build_index, index_paths
-    from wildnav.mapfolder import load_map
+    from wildnav.mapformat import load_map
 
     folder, manifest = load_map(map_dir)
     ext = get_extractor(extractor)

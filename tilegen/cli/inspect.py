@@ -67,7 +67,8 @@ def verify(
     A bundle (file or unpacked folder): every member against SHA256SUMS, nothing missing or extra, the caches
     and index it holds; the faulty member is named.
     """
-    from wildnav.bundle import BUNDLE_MANIFEST, SUMS_NAME, verify_bundle
+    from tilegen.verify import verify_bundle
+    from wildnav.mapformat import BUNDLE_MANIFEST, SUMS_NAME
 
     if map_dir.is_file() or (map_dir / SUMS_NAME).is_file() or (map_dir / BUNDLE_MANIFEST).is_file():
         info, bproblems = verify_bundle(map_dir, check_caches=not no_caches)
@@ -111,7 +112,7 @@ def preview(
     typer.echo(str(path))
     if density:
         from wildnav.features.density import keypoint_density_png
-        from wildnav.mapfolder import load_map
+        from wildnav.mapformat import load_map
 
         typer.echo(str(keypoint_density_png(*load_map(map_dir), density, path.with_name(f"density_{density}.png"))))
 

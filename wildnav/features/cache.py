@@ -32,7 +32,7 @@ from wildnav.errors import CacheCorruptError, CacheMismatchError, ImageReadError
 from wildnav.features.base import Features
 from wildnav.features.precision import PRECISION_RANK, decode_descriptors, encode_descriptors, stored_precision
 from wildnav.features.registry import CACHE_FORMAT_VERSION, CONFS, config_hash, resolve_conf
-from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
+from wildnav.mapformat import MapFolder, MapManifest, TileRecord
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ import numpy as np
 from wildnav.atomic import atomic_path
 from wildnav.errors import CacheCorruptError, InvalidInputError
 from wildnav.features.cache import load_cache_file
-from wildnav.mapfolder import MapFolder, MapManifest
+from wildnav.mapformat import MapFolder, MapManifest
 
 log = logging.getLogger(__name__)
 

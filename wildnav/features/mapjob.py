@@ -17,7 +17,7 @@ from wildnav.features.cache import (
     update_features_summary,
     write_tile_features,
 )
-from wildnav.mapfolder import MapFolder, MapManifest
+from wildnav.mapformat import MapFolder, MapManifest
 
 log = logging.getLogger(__name__)
 

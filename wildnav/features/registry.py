@@ -12,7 +12,7 @@ from typing import Any
 
 from wildnav.errors import InvalidInputError
 from wildnav.features.precision import DESCRIPTOR_DTYPES
-from wildnav.mapfolder import settings_hash
+from wildnav.mapformat import settings_hash
 
 CACHE_FORMAT_VERSION = 1
 

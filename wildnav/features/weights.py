@@ -18,7 +18,7 @@ from pathlib import Path
 
 from wildnav.atomic import atomic_path
 from wildnav.errors import SourceError, WeightsError
-from wildnav.mapfolder import sha256_file
+from wildnav.mapformat import sha256_file
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ Per photo (:meth:`Localizer.localize`), one module per stage, each with its own 
 3. :mod:`~wildnav.localize.verification`: matcher and robust homography (``cv2.USAC_MAGSAC``) per pair, the
    acceptance checks of :mod:`wildnav.acceptance`; :mod:`~wildnav.localize.position` places the ground point
    under the camera (recorded attitude or the homography's pose) with its 1-sigma; the tile turns it into
-   latitude/longitude (:meth:`wildnav.mapfolder.TileRecord.pixel_to_lonlat`).
+   latitude/longitude (:meth:`wildnav.mapformat.TileRecord.pixel_to_lonlat`).
 4. :mod:`~wildnav.localize.decision`: early stop, the best accepted hypothesis against the best disagreeing
    one, and a calibrated confidence (:mod:`wildnav.confidence`); below ``min_confidence`` the status is
    ``no_fix:low_confidence`` and the best guess is kept in the result.

@@ -19,7 +19,7 @@ from wildnav.localize.config import DecisionConfig
 from wildnav.localize.ranking import TileScore
 from wildnav.localize.result import FIX, LocalizationResult, MatchDetail, Prior
 from wildnav.localize.verification import Hypothesis
-from wildnav.mapfolder import TileRecord
+from wildnav.mapformat import TileRecord
 
 #: A skipped candidate and the proxy of its second ratio (its rank score / the fix's; None: it agrees).
 Skipped = tuple[TileScore, float | None]

@@ -29,7 +29,7 @@ from wildnav.localize.result import LocalizationResult, Prior
 from wildnav.localize.verification import Hypothesis, Verifier
 from wildnav.localize.views import View, ViewPlanner, camera_for, extract_view, feature_gsd_m
 from wildnav.localize.views import ground_gsd_m as photo_ground_gsd_m
-from wildnav.mapfolder import MapFolder, MapManifest, TileRecord, open_map
+from wildnav.mapformat import MapFolder, MapManifest, TileRecord, open_map
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
 

@@ -20,7 +20,7 @@ from wildnav.acceptance import project
 from wildnav.camera import CameraModel
 from wildnav.geo import map_to_pixel
 from wildnav.localize.config import PositionConfig
-from wildnav.mapfolder import TileRecord
+from wildnav.mapformat import TileRecord
 from wildnav.pose import focal_from_homography, perspective_tilt_deg, pose_from_homography
 
 

@@ -24,7 +24,7 @@ from wildnav.localize.config import VerificationConfig
 from wildnav.localize.position import PositionEstimator
 from wildnav.localize.ranking import coarse_windows
 from wildnav.localize.views import View
-from wildnav.mapfolder import TileRecord
+from wildnav.mapformat import TileRecord
 
 
 @dataclass

@@ -18,7 +18,7 @@ import numpy as np
 from wildnav.camera import CameraModel, CameraPose, footprint
 from wildnav.features.base import Features
 from wildnav.localize.config import ViewConfig
-from wildnav.mapfolder import MapManifest
+from wildnav.mapformat import MapManifest
 from wildnav.metadata import PhotoMetadata
 
 

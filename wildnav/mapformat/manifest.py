@@ -1,13 +1,4 @@
-"""The map folder: the on-disk contract between ``tilegen`` (writer) and ``wildnav`` (reader).
-
-Layout (format ``wildnav-map`` version 1, specified in the README)::
-
-    maps/NAME/
-      map.json               manifest (this module's MapManifest)
-      map.csv                original wildnav layout (CSV_COLUMNS)
-      ATTRIBUTION.txt
-      tiles/<tile-id>.tif    RGB GeoTIFF with an internal mask band (nodata is masked, never black)
-      features/<conf>/<tile-id>.npz
+"""The manifest (``map.json``) and its tile records: what a map holds and where each tile lies on Earth.
 
 Tile ids are ``r{row:04d}_c{col:04d}`` in the output grid (row 0 at the north edge).
 """
@@ -18,42 +9,22 @@ import csv
 import hashlib
 import io
 import json
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 from affine import Affine
 from pyproj import CRS
 
-from wildnav.atomic import write_json_atomic, write_text_atomic
 from wildnav.errors import MapFormatError
 from wildnav.geo import LngLatBbox, local_transformer, lonlat_to_pixel, pixel_to_lonlat, quads_meet_disc
-
-MAP_FORMAT = "wildnav-map"
-MAP_FORMAT_VERSION = 1
-MANIFEST_NAME = "map.json"
-CSV_NAME = "map.csv"
-ATTRIBUTION_NAME = "ATTRIBUTION.txt"
-TILES_DIR = "tiles"
-FEATURES_DIR = "features"
-CSV_COLUMNS = ("Filename", "Top_left_lat", "Top_left_lon", "Bottom_right_lat", "Bottom_right_long")
-CORNER_NAMES = ("top_left", "top_right", "bottom_right", "bottom_left")
+from wildnav.mapformat.names import CORNER_NAMES, CSV_COLUMNS, MANIFEST_NAME, MAP_FORMAT, MAP_FORMAT_VERSION
 
 
 def tile_id(row: int, col: int) -> str:
     """The id of the output tile at grid ``row``, ``col``."""
     return f"r{row:04d}_c{col:04d}"
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def settings_hash(settings: dict[str, Any]) -> str:
@@ -276,103 +247,6 @@ class MapManifest:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise MapFormatError(f"malformed {MANIFEST_NAME}: {exc!r}") from exc
-
-
-class MapFolder:
-    """A map folder on disk: paths of its parts and its manifest.
-
-    Readers go through the member methods (:meth:`open_file`, :meth:`read_bytes`, :meth:`file_stat`,
-    :meth:`is_file`, :meth:`is_dir`), so that a flight bundle read in place (:class:`wildnav.bundle.BundleFolder`)
-    serves the same code paths as a folder.
-    """
-
-    read_only = False  # True for a map that cannot be written to (a bundle file)
-
-    def __init__(self, root: str | Path) -> None:
-        self.root = Path(root)
-
-    # -- member access (overridden by a bundle read in place) -----------------------------------------------
-    def open_file(self, path: Path) -> IO[bytes]:
-        """Open a file of the map (a path under :attr:`root`) for binary reading."""
-        return open(path, "rb")
-
-    def read_bytes(self, path: Path) -> bytes:
-        with self.open_file(path) as fh:
-            return fh.read()
-
-    def file_stat(self, path: Path) -> tuple[int, int]:
-        """(size in bytes, mtime in ns) of a file of the map; FileNotFoundError when absent."""
-        st = path.stat()
-        return st.st_size, st.st_mtime_ns
-
-    def file_sha256(self, path: Path) -> str:
-        return sha256_file(path)
-
-    def is_file(self, path: Path) -> bool:
-        return path.is_file()
-
-    def is_dir(self, path: Path) -> bool:
-        return path.is_dir()
-
-    def iter_files(self, folder: Path, pattern: str = "*") -> Iterator[Path]:
-        """The files directly in ``folder`` (under :attr:`root`) matching ``pattern``, sorted."""
-        return iter(sorted(p for p in folder.glob(pattern) if p.is_file())) if folder.is_dir() else iter(())
-
-    @property
-    def manifest_path(self) -> Path:
-        return self.root / MANIFEST_NAME
-
-    @property
-    def tiles_dir(self) -> Path:
-        return self.root / TILES_DIR
-
-    def exists(self) -> bool:
-        return self.manifest_path.is_file()
-
-    def tile_path(self, tile: TileRecord | str) -> Path:
-        if isinstance(tile, TileRecord):
-            return self.root / tile.file
-        return self.tiles_dir / f"{tile}.tif"
-
-    def features_dir(self, conf_name: str) -> Path:
-        return self.root / FEATURES_DIR / conf_name
-
-    def cache_path(self, conf_name: str, tid: str) -> Path:
-        return self.features_dir(conf_name) / f"{tid}.npz"
-
-    def load(self) -> MapManifest:
-        """Read and validate ``map.json``; raise :class:`MapFormatError` with a clear message."""
-        if not self.root.is_dir():
-            raise MapFormatError(f"map folder {self.root} does not exist")
-        if not self.manifest_path.is_file():
-            raise MapFormatError(f"{self.root} is not a map folder: {MANIFEST_NAME} is missing")
-        try:
-            data = json.loads(self.manifest_path.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
-            raise MapFormatError(f"cannot read {self.manifest_path}: {exc}") from exc
-        return MapManifest.from_json(data)
-
-    def save(self, manifest: MapManifest) -> None:
-        """Write ``map.json`` and ``map.csv`` atomically."""
-        write_json_atomic(self.manifest_path, manifest.to_json())
-        write_text_atomic(self.root / CSV_NAME, map_csv_text(manifest))
-
-
-def open_map(root: str | Path) -> MapFolder:
-    """A map folder, or a flight bundle file (``.wnav``) read in place."""
-    path = Path(root)
-    if path.is_file():
-        from wildnav.bundle import BundleFolder, is_bundle_file
-
-        if is_bundle_file(path):
-            return BundleFolder(path)
-    return MapFolder(path)
-
-
-def load_map(root: str | Path) -> tuple[MapFolder, MapManifest]:
-    """Open a map folder (or a ``.wnav`` bundle file) and read its manifest."""
-    folder = open_map(root)
-    return folder, folder.load()
 
 
 def map_csv_text(manifest: MapManifest) -> str:

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from wildnav.errors import ImageReadError, MapFormatError
-from wildnav.mapfolder import MapFolder, MapManifest, TileRecord
-
-PREVIEWS_DIR = "previews"
+from wildnav.mapformat.folder import MapFolder
+from wildnav.mapformat.manifest import MapManifest, TileRecord
+from wildnav.mapformat.names import PREVIEWS_DIR
 
 
 def preview_path(folder: MapFolder, tile: TileRecord | str) -> Path:
