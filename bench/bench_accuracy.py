@@ -20,9 +20,8 @@ exposure, gamma, colour cast, cloud shadows, blur, noise, JPEG 60-85) and ``stro
 constant 12 deg compass bias). All views have 2.5 deg tilt noise that the metadata does not record.
 
 Times are medians over photos, split into read+rotate (decode + north-up view), extract, rank, match
-(LightGlue over the top tiles) and geometry (RANSAC, acceptance, position: the rest of the call). The
-localizer does not report stage times, so they are measured by wrapping its methods on this process's
-instance (``plan_views``, ``extract_view``, ``ranker``, ``matcher.match``) without changing its code. The
+(verification: the coarse window, LightGlue over the top tiles and the homography) and geometry (decision and
+the rest of the call), from the localizer's own ``stage_s``. The
 original algorithm (``wildnav.baseline.BaselineLocalizer``: every tile re-extracted and matched for every
 photo, same extractor and matcher) runs on the first ``--baseline-photos`` photos of the ``mild`` flight in
 the same run; the ratio is its median time over ours on those same photos.
@@ -44,7 +43,6 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -183,57 +181,25 @@ def build_map_measured(spec: MapSpec, extractor: str, rebuild: bool) -> BuildInf
 
 
 # ---------------------------------------------------------------------------------------------------------
-# timing the localizer's stages without changing it
+# the localizer's stage times (its own ``stage_s``)
 # ---------------------------------------------------------------------------------------------------------
 
 
-class StageClock:
-    """Wraps a Localizer instance's stage methods; ``current`` collects seconds per stage for one call."""
-
-    def __init__(self, loc: Any) -> None:
-        self.current: dict[str, float] | None = None
-        loc.plan_views = self._wrap(loc.plan_views, "read+rotate")
-        loc.extract_view = self._wrap(loc.extract_view, "extract")
-        loc.ranker = self._wrap(loc.ranker, "rank")
-        clock = self
-
-        class _TimedMatcher:
-            def __init__(self, inner: Any) -> None:
-                self._inner = inner
-
-            def match(self, *a: Any, **k: Any) -> Any:
-                return clock._timed(self._inner.match, "match", *a, **k)
-
-            def __getattr__(self, name: str) -> Any:
-                return getattr(self._inner, name)
-
-        loc.matcher = _TimedMatcher(loc.matcher)
-
-    def _timed(self, fn: Callable[..., Any], stage: str, *a: Any, **k: Any) -> Any:
-        t0 = time.perf_counter()
-        try:
-            return fn(*a, **k)
-        finally:
-            if self.current is not None:
-                self.current[stage] = self.current.get(stage, 0.0) + time.perf_counter() - t0
-
-    def _wrap(self, fn: Callable[..., Any], stage: str) -> Callable[..., Any]:
-        return lambda *a, **k: self._timed(fn, stage, *a, **k)
-
-
-def localize_timed(loc: Any, clock: StageClock, path: Path) -> tuple[Any, dict[str, float], float]:
-    """One photo through the localizer (decode timed as part of read+rotate)."""
+def localize_timed(loc: Any, path: Path) -> tuple[Any, dict[str, float], float]:
+    """One photo through the localizer, with the seconds of each stage: decode and the views as read+rotate, then
+    the localizer's own ``stage_s`` (extract, rank, and verify as "match": matcher and homography), the rest as
+    geometry (decision, position)."""
     from wildnav.photos import load_photo
 
-    clock.current = {}
     t0 = time.perf_counter()
     image, meta = load_photo(path)
-    clock.current["read+rotate"] = time.perf_counter() - t0
+    decode = time.perf_counter() - t0
     res = loc.localize(image, meta, filename=path.name)
     total = time.perf_counter() - t0
-    st = clock.current
-    clock.current = None
-    st["geometry"] = max(0.0, total - sum(st.get(s, 0.0) for s in STAGES if s != "geometry"))
+    own = res.extra.get("stage_s", {})
+    st = {"read+rotate": decode + own.get("views", 0.0), "extract": own.get("extract", 0.0),
+          "rank": own.get("rank", 0.0), "match": own.get("verify", 0.0)}
+    st["geometry"] = max(0.0, total - sum(st.values()))
     return res, st, total
 
 
@@ -245,15 +211,14 @@ def localize_timed(loc: Any, clock: StageClock, path: Path) -> tuple[Any, dict[s
 def evaluate(spec: MapSpec, extractor: str, baseline_photos: int, conditions: list[str],
              seed: int) -> tuple[list[Row], dict[str, Any]]:
     from wildnav.baseline import BaselineLocalizer
-    from wildnav.localize import Localizer
+    from wildnav.localize import single_localizer
     from wildnav.results import read_truth, score, truth_for
     from wildnav.simulate import TRUTH_NAME, simulate_flight
     from wildnav.simulate import read_truth as read_sim_truth
 
     map_dir = OUT / spec.name / "map"
-    loc = Localizer(map_dir, extractor)
-    base = BaselineLocalizer(loc)  # shares the extractor/matcher objects; created before the clock wraps them
-    clock = StageClock(loc)
+    loc = single_localizer(map_dir, extractor)
+    base = BaselineLocalizer(loc)  # shares the extractor/matcher objects
     rows: list[Row] = []
     speed: dict[str, Any] = {"tiles": len(loc.tiles), "ours": [], "baseline": [], "baseline_fix50": 0,
                              "baseline_n": 0}
@@ -269,7 +234,7 @@ def evaluate(spec: MapSpec, extractor: str, baseline_photos: int, conditions: li
                   stages={s: [] for s in STAGES})
         errs = []
         for i, p in enumerate(photos):
-            res, st, total = localize_timed(loc, clock, p)
+            res, st, total = localize_timed(loc, p)
             score(res, truth_for(p.name, truth))
             row.times.append(total)
             for s in STAGES:

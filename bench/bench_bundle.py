@@ -328,7 +328,7 @@ def main() -> int:
             "average during each run in brackets; the runs' times are upper bounds, see the scale and localize "
             "sections for unshared timings). `.venv/bin/python bench/bench_bundle.py` (real rows: "
             "`../shared/data/real/areas`, skipped when absent). Load = opening the .wnav file in place and loading "
-            "its manifest and tile index (`indexed_localizer`, model loading excluded; best of 3). Peak RSS = VmHWM "
+            "its manifest and tile index (`build_localizer`, model loading excluded; best of 3). Peak RSS = VmHWM "
             "of a fresh `wildnav run --map NAME.wnav` process (torch and the ALIKED model included); s/photo = "
             "median `time_s` of the results. map1000's 946 distractor tiles are distinct real tiles (the real "
             "areas and other generator worlds, see the scale section), hard-linked once from their own maps and "

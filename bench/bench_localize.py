@@ -107,7 +107,7 @@ def main() -> int:
     from wildnav.baseline import BaselineLocalizer
     from wildnav.features import configure_threads
     from wildnav.geo import distance_m
-    from wildnav.localize import Localizer, localize_file
+    from wildnav.localize import localize_file, single_localizer
     from wildnav.localize.ranking import mutual_nn_counts
     from wildnav.metadata import read_photo_metadata
 
@@ -115,7 +115,7 @@ def main() -> int:
     world, map_dir = build_map_once()
     photos = make_photos(world, args.photos)
     t0 = time.perf_counter()
-    loc = Localizer(map_dir, "aliked")
+    loc = single_localizer(map_dir, "aliked")
     load_s = time.perf_counter() - t0
     localize_file(loc, photos[0][0])  # warm-up (first LightGlue call builds its graph)
     global LOAD0

@@ -162,8 +162,9 @@ class MapSpec:
 
 
 def spec_levels(spec: MapSpec, manifest: Any, base: str) -> list[str]:
-    """The cache levels of ``base`` that ``tilegen build --features base`` writes for this map (wildnav.levels)."""
-    from wildnav.levels import DEFAULT_ALTITUDE_M, DEFAULT_CAMERA, levels_for_flights
+    """The cache levels of ``base`` that ``tilegen build --features base`` writes for this map
+    (wildnav.features.pyramid)."""
+    from wildnav.features.pyramid import DEFAULT_ALTITUDE_M, DEFAULT_CAMERA, levels_for_flights
 
     return levels_for_flights(base, manifest.gsd_m, (manifest.tile_width, manifest.tile_height),
                               spec.altitude or DEFAULT_ALTITUDE_M, spec.camera or DEFAULT_CAMERA)
@@ -402,11 +403,10 @@ def make_localizer(map_dir: Path, extractor: str, options: Any, levels: list[str
     """The localizer under test, as ``wildnav run`` makes it (tile index, pyramid levels): ``options`` is a
     ``LocalizerConfig``, a dict of its fields, or None; ``levels``: only these of the levels the map holds
     (those ``tilegen build`` would write; a cached map may hold more from earlier runs)."""
-    from wildnav.index import indexed_localizer
-    from wildnav.localize import LocalizerConfig
+    from wildnav.localize import LocalizerConfig, build_localizer
 
     conf = {"config": options} if isinstance(options, LocalizerConfig) else dict(options or {})
-    return indexed_localizer(map_dir, extractor, levels=levels if levels is not None else True, **conf)[0]
+    return build_localizer(map_dir, extractor, levels=levels if levels is not None else True, **conf)[0]
 
 
 def _sigma(res: Any, loc: Any) -> float | None:
@@ -595,8 +595,9 @@ def format_table(rows: list[Row]) -> str:
                    f"{'' if r.load is None else f', load {r.load:.1f}'} |")
     costs = [r for r in rows if r.levels]
     if costs:
-        out += ["", "Cache levels of each map (those `tilegen build --features` writes for it: wildnav.levels; build "
-                "s/tile measured when the level was added, load average then) and the levels the photos used:", "",
+        out += ["", "Cache levels of each map (those `tilegen build --features` writes for it: "
+                "wildnav.features.pyramid; build s/tile measured when the level was added, load average then) and "
+                "the levels the photos used:", "",
                 "| area | condition | map | level | build s/tile | tile caches MB/tile | photos matched on it |",
                 "|---" * 7 + "|"]
         seen = set()

@@ -364,24 +364,21 @@ class CachedExtraction:
 
 
 def make_localizer(folder: MapFolder, *, index: bool, lazy: bool) -> tuple[Any, Any]:
-    """A Localizer on ``folder``; with ``index`` its ranker is the FAISS IndexRanker."""
+    """A Localizer on ``folder`` as the factory builds it (:mod:`wildnav.localize.factory`): with ``index`` its
+    ranker shortlists through the map's tile index (built first when missing), as ``wildnav run --index`` does;
+    without, it ranks exhaustively (the caches read lazily with ``lazy``). Returns it and its ranker (None
+    without an index)."""
     from wildnav.features import get_extractor
-    from wildnav.index import IndexRanker, LazyTileFeatures, load_or_build
-    from wildnav.localize import Localizer
+    from wildnav.features.tilestore import LazyTileFeatures
+    from wildnav.localize.factory import level_localizer, single_localizer
 
     ext = get_extractor(CONF)
     manifest = folder.load()
-    feats = LazyTileFeatures(folder, manifest, ext) if lazy else None
-    loc = Localizer(folder.root, ext, tile_features=feats)
-    ranker = None
     if index:
-        from wildnav.features.cache import read_tile_features
-
-        tindex = load_or_build(folder, manifest, ext.name, ext.config_hash,
-                               loader=lambda tile: read_tile_features(folder, tile, ext))
-        ranker = IndexRanker(tindex, loc.tile_features)
-        loc.ranker = ranker
-    return loc, ranker
+        loc, _ = level_localizer(folder, manifest, ext, True, {})
+        return loc, loc.ranker
+    feats = LazyTileFeatures(folder, manifest, ext) if lazy else None
+    return single_localizer(folder.root, ext, tile_features=feats), None
 
 
 def run_config(loc: Any, photos: list, cache: CachedExtraction, *, prior_mode: bool = False) -> list[dict[str, Any]]:
@@ -563,7 +560,7 @@ def main() -> None:
         featureless += not textured
         for label, rk in (("40", rk40), ("1000", rk1000)):
             t0 = time.perf_counter()
-            ranked = rk.index.rank(feats, top_k=10)
+            ranked = rk.tile_index.rank(feats, top_k=10)
             rank_times[label].append(time.perf_counter() - t0)
             if label == "1000":
                 ids = [t for t, _ in ranked]
@@ -576,7 +573,7 @@ def main() -> None:
         if n_recall < 3:  # the exhaustive mutual-NN ranking of issue 4 over every tile, for comparison
             for label, loc in (("40", loc40), ("1000", loc1000)):
                 t0 = time.perf_counter()
-                loc.exhaustive(feats, list(loc.tiles))
+                loc.ranker.exact(feats, list(loc.tiles))
                 exhaustive[label].append(time.perf_counter() - t0)
         n_recall += 1
         log.info("recall view %s: true %s, ranked %s", name, sorted(true_tiles), ids[:3])

@@ -116,8 +116,9 @@ def result_fields(res: Any) -> dict[str, Any]:
 def record_demo(out: Path, threads: int) -> int:
     """``wildnav demo`` in a fresh folder (child process, the checkout's code); copies its results.csv."""
     with tempfile.TemporaryDirectory(prefix="wildnav-demo-") as tmp:
-        cmd = [sys.executable, "-c", "from wildnav.cli import main; main()", "demo", "--out", tmp, "--no-plots",
-               "--threads", str(threads)]
+        code = ("import wildnav; print('wildnav imported from', wildnav.__file__, flush=True); "
+                "from wildnav.cli import main; main()")
+        cmd = [sys.executable, "-c", code, "demo", "--out", tmp, "--no-plots", "--threads", str(threads)]
         with (out / "demo.log").open("w") as log:
             subprocess.run(cmd, cwd=ROOT, check=True, stdout=log, stderr=subprocess.STDOUT)
         shutil.copyfile(Path(tmp) / "results.csv", out / FILES["demo"])

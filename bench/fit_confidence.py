@@ -63,14 +63,14 @@ def collect(extractor: str, n_views: int, seed: int = 5) -> list[dict]:
     from wildnav.camera import CameraModel, CameraPose
     from wildnav.features import configure_threads
     from wildnav.geo import distance_m
-    from wildnav.localize import Localizer
+    from wildnav.localize import single_localizer
     from wildnav.metadata import PhotoMetadata
 
     configure_threads(2)
     OUT.mkdir(parents=True, exist_ok=True)
     world, map_dir = build(extractor, OUT)
     raster = Raster.open(world)
-    loc = Localizer(map_dir, extractor, **json.loads(os.environ.get("WILDNAV_LOCALIZER_CONF", "{}")))
+    loc = single_localizer(map_dir, extractor, **json.loads(os.environ.get("WILDNAV_LOCALIZER_CONF", "{}")))
     cam = CameraModel.from_diagonal_fov(PHOTO[0], PHOTO[1], 80.0)
     f35 = cam.fx / np.hypot(*PHOTO) * np.hypot(36, 24)
     rng = np.random.default_rng(seed)

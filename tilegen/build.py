@@ -19,20 +19,18 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from affine import Affine
 from pyproj import CRS
 
 import tilegen
 from tilegen.grid import OutputGrid, bbox_to_crs, crs_to_bbox, intersects, make_grid
 from tilegen.http import DEFAULT_CACHE_DIR, FetchConfig, install_process_limiters
 from tilegen.providers import Provider, load_providers
-from tilegen.render import render_raster
 from tilegen.sources import SourceSpec, native_ground_gsd, parse_source, raster_bounds_in
-from tilegen.tiffio import write_tile_tiff
-from tilegen.xyz import expand_env, output_tile_xyz, render_remote
+from tilegen.tiletask import TileResult, TileTask, features_complete, run_tile_task
+from tilegen.xyz import expand_env, output_tile_xyz
 from wildnav.atomic import is_partial, write_text_atomic
-from wildnav.errors import InvalidInputError, MapMismatchError, SourceError, WildnavError
+from wildnav.errors import InvalidInputError, MapMismatchError, WildnavError
+from wildnav.features.registry import resolve_conf
 from wildnav.geo import LngLatBbox, utm_crs_for, validate_bbox, xyz_ground_gsd, zoom_for_gsd
 from wildnav.mapformat import ATTRIBUTION_NAME, MapFolder, MapManifest, TileRecord, settings_hash, sha256_file, tile_id
 from wildnav.procs import THREADS_ENV, die_with_parent, pool_context, threads_per_worker
@@ -47,44 +45,6 @@ RESAMPLING_DEFAULT = "bilinear"
 
 
 # ----------------------------------------------------------------------------------------------- values
-@dataclass(frozen=True)
-class TileTask:
-    """Everything a worker in any process needs to render and write one output tile (no live objects)."""
-
-    map_dir: str
-    tile_id: str
-    row: int
-    col: int
-    width: int
-    height: int
-    transform: tuple[float, float, float, float, float, float]
-    crs: str
-    sources: tuple[SourceSpec, ...]
-    raster_files: tuple[tuple[int, ...], ...]  # per source: indexes of its files touching this tile
-    zoom: int | None
-    resampling: str
-    fetch: FetchConfig
-    features: str = "none"
-    copyright: str = ""
-    source_tiles: int = 0
-    src_nodata: float | None = None  # remote source tiles this tile needs (planning estimate)
-    levels: tuple[str, ...] = ()  # the cache levels of ``features`` to write (wildnav.levels.map_levels)
-
-
-@dataclass
-class TileResult:
-    """What ``run_tile_task`` did with one tile."""
-
-    tile_id: str
-    status: str  # "written", "empty" (no valid pixel, nothing written) or "missing" (a source failed)
-    record: TileRecord | None = None
-    message: str = ""
-    fetched: int = 0
-    from_cache: int = 0
-    holes: int = 0
-    seconds: float = 0.0
-
-
 @dataclass
 class BuildPlan:
     """The planned build: grid, tasks, and the settings that define the map."""
@@ -160,30 +120,11 @@ def _union_bbox(specs: Iterable[SourceSpec]) -> LngLatBbox:
     )  # fmt: skip
 
 
-def _features_api() -> Any:
-    """The ``wildnav.features`` modules once the features package provides its cache API, else None."""
-    try:
-        from wildnav import features as feat_mod
-        from wildnav.features import cache as cache_mod
-    except ImportError:
-        return None
-    if not (hasattr(feat_mod, "get_extractor") and hasattr(cache_mod, "write_tile_features")):
-        return None
-    return feat_mod, cache_mod
-
-
 def _check_features(name: str) -> str:
     name = (name or "none").lower()
     if name == "none":
         return name
-    api = _features_api()
-    if api is None:
-        raise InvalidInputError(
-            f"--features {name}: feature extraction is not available in this install yet; use --features none"
-        )
-    feat_mod, _ = api
-    if hasattr(feat_mod, "resolve_conf"):
-        feat_mod.resolve_conf(name)  # unknown names raise InvalidInputError with the known ones
+    resolve_conf(name)  # unknown names raise InvalidInputError with the known ones
     return name
 
 
@@ -219,8 +160,8 @@ def plan_build(
     """Work out the output grid and one task per output tile; reads only raster headers, fetches nothing.
 
     ``altitude`` (low, high metres above ground) and ``camera`` (a preset of ``wildnav.camera``) are the
-    flights the map is for (default: ``wildnav.levels.DEFAULT_ALTITUDE_M``, ``DEFAULT_CAMERA``): they pick
-    which cache levels of ``features`` are written (``wildnav.levels.levels_for_flights``), unless ``levels``
+    flights the map is for (default: ``wildnav.features.pyramid.DEFAULT_ALTITUDE_M``, ``DEFAULT_CAMERA``): they pick
+    which cache levels of ``features`` are written (``wildnav.features.pyramid.levels_for_flights``), unless ``levels``
     names them. They are stored in the settings (``levels``) but not hashed: the tiles do not depend on them.
     """
     if not sources:
@@ -394,7 +335,7 @@ def map_settings_hash(settings: dict[str, Any]) -> str:
 def _flights(altitude: tuple[float, float] | None, camera: str | None) -> dict[str, Any]:
     """The flights a map is for, as stored in its settings (checked: a bad value is an InvalidInputError)."""
     from wildnav.camera import CAMERA_PRESETS
-    from wildnav.levels import DEFAULT_ALTITUDE_M, DEFAULT_CAMERA
+    from wildnav.features.pyramid import DEFAULT_ALTITUDE_M, DEFAULT_CAMERA
 
     lo, hi = altitude if altitude is not None else DEFAULT_ALTITUDE_M
     if not (0 < lo <= hi):
@@ -423,106 +364,9 @@ def _plan_levels(
                 f"possible: {', '.join(possible)}"
             )
         return tuple(lv for lv in possible if lv == features or lv in levels)
-    from wildnav.levels import levels_for_flights
+    from wildnav.features.pyramid import levels_for_flights
 
     return tuple(levels_for_flights(features, gsd, tile_size, tuple(flights["altitude_m"]), flights["camera"]))
-
-
-# ----------------------------------------------------------------------------------------------- one tile
-def run_tile_task(task: TileTask) -> TileResult:
-    """Render, write and describe one output tile. Pure and picklable: safe in any worker process.
-
-    Raises only for fatal source errors (e.g. a server that forbids access); a tile that cannot be
-    completed because some source tiles failed comes back with status ``"missing"``.
-    """
-    t0 = time.perf_counter()
-    transform = Affine(*task.transform)
-    folder = MapFolder(task.map_dir)
-    rgb = np.zeros((3, task.height, task.width), np.uint8)
-    valid = np.zeros((task.height, task.width), bool)
-    stats = {"fetched": 0, "from_cache": 0, "holes": 0}
-    for spec, file_idx in zip(task.sources, task.raster_files, strict=True):
-        if spec.kind == "raster":
-            if not file_idx:
-                continue
-            files = [spec.files[i] for i in file_idx]
-            s_rgb, s_valid = render_raster(
-                files, task.crs, transform, task.width, task.height, task.resampling, task.src_nodata
-            )
-        else:
-            try:
-                s_rgb, s_valid, st = render_remote(
-                    spec, task.zoom, task.crs, transform, task.width, task.height, task.resampling, task.fetch
-                )
-            except SourceError as exc:
-                if getattr(exc, "fatal", False):
-                    raise
-                return TileResult(task.tile_id, "missing", message=str(exc), seconds=time.perf_counter() - t0)
-            for k in stats:
-                stats[k] += st.get(k, 0)
-        if not valid.any():
-            rgb, valid = s_rgb, s_valid
-        else:
-            fill = s_valid & ~valid
-            np.copyto(rgb, s_rgb, where=fill[None])
-            valid |= fill
-        if valid.all():
-            break
-    path = folder.tile_path(task.tile_id)
-    frac = float(valid.mean())
-    if frac == 0.0:
-        path.unlink(missing_ok=True)
-        return TileResult(task.tile_id, "empty", seconds=time.perf_counter() - t0, **stats)
-    write_tile_tiff(
-        path, rgb, valid, transform, task.crs, description=f"wildnav map tile {task.tile_id}", copyright=task.copyright
-    )
-    record = TileRecord(
-        id=task.tile_id,
-        file=str(path.relative_to(folder.root)),
-        row=task.row,
-        col=task.col,
-        width=task.width,
-        height=task.height,
-        transform=task.transform,
-        corners=TileRecord.corners_for(transform, task.crs, task.width, task.height),
-        valid_fraction=round(frac, 6),
-        sha256=sha256_file(path),
-    )
-    if task.features != "none":
-        _write_features(folder, record, task.features, rgb, valid, task.levels)
-    return TileResult(task.tile_id, "written", record=record, seconds=time.perf_counter() - t0, **stats)
-
-
-def _feature_levels(name: str, levels: Sequence[str]) -> list[str]:
-    """The configurations ``--features name`` writes: the planned ``levels`` (a task of an older plan: ``name``)."""
-    return list(levels) or [name]
-
-
-def _write_features(
-    folder: MapFolder, record: TileRecord, name: str, rgb: np.ndarray, valid: np.ndarray, levels: Sequence[str] = ()
-) -> None:
-    """Compute and cache the tile's features at every planned level of ``name`` (sets ``record.keypoints``)."""
-    feat_mod, cache_mod = _features_api()
-    image = np.ascontiguousarray(rgb.transpose(1, 2, 0))
-    for level in _feature_levels(name, levels):
-        cache_mod.write_tile_features(folder, record, feat_mod.get_extractor(level), image, mask=valid)
-
-
-def _features_complete(folder: MapFolder, record: TileRecord, features: str, levels: Sequence[str] = ()) -> bool:
-    """Whether a tile's feature caches for ``features`` (every planned level) are present and valid for this tile (a
-    cache stored at a higher descriptor precision than the configuration's is converted first, without
-    re-extraction)."""
-    if features == "none":
-        return True
-    feat_mod, cache_mod = _features_api()
-    for level in _feature_levels(features, levels):
-        extractor = feat_mod.get_extractor(level)
-        status = cache_mod.cache_status(folder, record, extractor)
-        if status == "convertible":
-            cache_mod.convert_tile_cache(folder, record, extractor)
-        elif status != "ok":
-            return False
-    return True
 
 
 # ----------------------------------------------------------------------------------------------- orchestration
@@ -621,7 +465,7 @@ def _manifest(plan: BuildPlan, records: dict[str, TileRecord], missing: list[str
 
 def _tile_is_complete(folder: MapFolder, rec: TileRecord, features: str, levels: Sequence[str] = ()) -> bool:
     path = folder.tile_path(rec)
-    return path.is_file() and sha256_file(path) == rec.sha256 and _features_complete(folder, rec, features, levels)
+    return path.is_file() and sha256_file(path) == rec.sha256 and features_complete(folder, rec, features, levels)
 
 
 def _run_serial(tasks: list[TileTask]) -> Iterator[TileResult]:

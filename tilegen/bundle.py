@@ -148,7 +148,7 @@ def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Ite
                        flights: tuple[tuple[float, float], str | None] | None = None) -> list[str]:
     """The extractor confs to pack: the ones asked for (else ``aliked``, else the map's only one), each with the
     pyramid levels of it that the map records; with ``flights`` (altitude range, camera preset), only the levels
-    photos of those flights are matched on (:func:`wildnav.levels.levels_for_flights`)."""
+    photos of those flights are matched on (:func:`wildnav.features.pyramid.levels_for_flights`)."""
     on_disk = {p.name for p in (folder.root / "features").glob("*") if p.is_dir()}
     have = sorted(on_disk)  # caches present (a conf only listed in map.json has none to pack)
     wanted = sorted(set(extractors or []))
@@ -169,10 +169,10 @@ def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Ite
                                     f"`tilegen features --map {folder.root} --extractor {conf}`")
     from wildnav.features.registry import feature_levels
 
-    # the coarser pyramid levels the map records go with their base: `wildnav run` uses them (wildnav.levels)
+    # the coarser pyramid levels the map records go with their base: `wildnav run` uses them (wildnav.features.pyramid)
     levels = {lvl for conf in wanted for lvl in feature_levels(conf, fine=True)[1:] if lvl in manifest.features}
     if flights is not None:
-        from wildnav.levels import DEFAULT_CAMERA, levels_for_flights
+        from wildnav.features.pyramid import DEFAULT_CAMERA, levels_for_flights
 
         altitude, camera = flights
         size = (manifest.tile_width, manifest.tile_height)
@@ -367,19 +367,37 @@ def folder_bytes(root: Path) -> int:
 
 
 def measure_load(bundle: Path, conf: str) -> tuple[float, str]:
-    """Seconds ``wildnav run`` takes to open ``bundle`` and load its ``conf`` caches/index (model not included)."""
-    from wildnav.features.registry import feature_levels
-    from wildnav.index import indexed_localizer
-    from wildnav.localize import load_extractor
+    """Seconds ``wildnav run`` takes to open ``bundle`` and read what it needs at start, and the ranking it gets:
+    for each pyramid level of ``conf`` the bundle holds, its tile index (the caches are then read lazily), else
+    every cache (exhaustive ranking). The models are loaded first, outside the timing."""
+    from wildnav.features import get_extractor
+    from wildnav.features.pyramid import level_names
+    from wildnav.features.tilestore import load_tile_features
+    from wildnav.index import StaleIndexError, TileIndex
+    from wildnav.mapformat import open_map
 
     for name in feature_levels(conf, fine=True):  # models load once per process: load them first, outside the timing
         with contextlib.suppress(WildnavError, KeyError, ValueError):
-            load_extractor(name)
+            get_extractor(name)
     t0 = time.perf_counter()
-    loc, note = indexed_localizer(bundle, conf, "cpu", None, warm_up=False)
+    folder = open_map(bundle)
+    manifest = folder.load()
+    notes = []
+    for name in level_names(manifest, conf):
+        if not folder.is_dir(folder.features_dir(name)):
+            continue
+        ext = get_extractor(name)
+        try:
+            TileIndex.load(folder, manifest, name, ext.config_hash)
+            notes.append("ranking: tile index")
+        except StaleIndexError:
+            load_tile_features(folder, manifest, ext)
+            notes.append("ranking: exhaustive")
     dt = time.perf_counter() - t0
-    del loc
-    return dt, note.split(" (")[0]
+    close = getattr(folder, "close", None)
+    if close is not None:
+        close()
+    return dt, notes[0] if notes else "no caches"
 
 
 def pack(

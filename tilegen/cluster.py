@@ -38,12 +38,10 @@ import threading
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from tilegen.tiletask import TileResult, TileTask, run_tile_task
 from wildnav.errors import InvalidInputError, WildnavError
-
-if TYPE_CHECKING:
-    from tilegen.build import TileResult, TileTask
 
 logger = logging.getLogger(__name__)
 
@@ -406,7 +404,7 @@ def run_on_executor(
     at most ``max_in_flight`` submitted (default: the executor's ``max_in_flight()``, else 8). The first task error
     is raised after the remaining submitted tasks are cancelled."""
     if fn is None:
-        from tilegen.build import run_tile_task as fn
+        fn = run_tile_task
     it = iter(tasks)
     pending: set[cf.Future[Any]] = set()
     try:
@@ -465,7 +463,6 @@ def run_tile_task_shared(task: TileTask) -> TileResult:
     """Run a tile task that writes into the shared map folder, after checking this worker really sees that folder
     (a worker that joined after the start-up check, on a machine without the mount, would otherwise write its
     tiles into a local folder of the same name)."""
-    from tilegen.build import run_tile_task
     from wildnav.mapformat import MANIFEST_NAME
 
     if not (Path(task.map_dir) / MANIFEST_NAME).is_file():
@@ -490,7 +487,6 @@ def run_tile_task_shipped(task: TileTask) -> ShippedTile:
     """Run a tile task into a scratch folder on the worker and return the files' bytes instead of leaving them."""
     import tempfile
 
-    from tilegen.build import run_tile_task
     from wildnav.atomic import is_partial
 
     with tempfile.TemporaryDirectory(prefix="tilegen-task-") as tmp:

@@ -131,7 +131,7 @@ def run_forecast(
     on_point: Callable[[ForecastPoint], None] | None = None,
 ) -> ForecastReport:
     """Simulate and localize one view per grid point; write the GeoTIFF, PNG and CSVs next to ``out_tif``."""
-    from wildnav.localize import Localizer, localize_file
+    from wildnav.localize import localize_file, single_localizer
 
     if photometric not in LEVELS:
         raise InvalidInputError(f"--photometric must be one of {', '.join(LEVELS)}, got {photometric!r}")
@@ -154,7 +154,7 @@ def run_forecast(
     focal_35 = round(cam.fx / math.hypot(cam.width, cam.height) * math.hypot(36.0, 24.0))
     t_start = time.perf_counter()
     if localizer is None:
-        localizer = Localizer(folder.root, extractor)
+        localizer = single_localizer(folder.root, extractor)
     points: list[ForecastPoint] = []
     with GeoSource(folder.root) as source:
         transform, rows, cols, spacing, notes = _grid(source, spacing_m, max_points)

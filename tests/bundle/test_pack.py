@@ -173,7 +173,8 @@ def test_an_extractor_is_packed_with_its_pyramid_levels(tmp_path: Path) -> None:
     folder = MapFolder(tmp_path)
     assert resolve_extractors(manifest, folder, None) == ["aliked", "aliked-400"]  # type: ignore[arg-type]
     assert resolve_extractors(manifest, folder, ["sift"]) == ["sift"]  # type: ignore[arg-type]
-    # packed for a mission's heights: only the levels its photos are matched on (wildnav.levels.levels_for_flights)
+    # packed for a mission's heights: only the levels its photos are matched on
+    # (wildnav.features.pyramid.levels_for_flights)
     for conf in ("aliked-native",):
         (tmp_path / "features" / conf).mkdir(parents=True)
     fine = SimpleNamespace(features={"aliked": {}, "aliked-native": {}, "aliked-400": {}}, gsd_m=0.15,

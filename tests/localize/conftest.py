@@ -58,13 +58,13 @@ def aliked_map(world, raster, loc_dir) -> Path:
 
 @pytest.fixture(scope="session")
 def sift_localizer(sift_map):
-    from wildnav.localize import Localizer
+    from wildnav.localize import single_localizer
 
-    return Localizer(sift_map, "sift")
+    return single_localizer(sift_map, "sift")
 
 
 @pytest.fixture(scope="session")
 def aliked_localizer(aliked_map):
-    from wildnav.localize import Localizer
+    from wildnav.localize import single_localizer
 
-    return Localizer(aliked_map, "aliked")
+    return single_localizer(aliked_map, "aliked")

@@ -9,10 +9,11 @@ import pytest
 from localize_synth import Raster, render_view, truth_lonlat
 from test_localize import CAM, angle_diff, grid_convergence, meta_for, pose_at
 
+from wildnav.features.pyramid import map_levels
 from wildnav.features.registry import feature_levels
 from wildnav.geo import distance_m
-from wildnav.index import indexed_localizer
-from wildnav.levels import LevelledLocalizer, map_levels
+from wildnav.localize import build_localizer
+from wildnav.localize.levels import LevelledLocalizer
 from wildnav.mapformat import MapFolder
 
 GSD = 0.25
@@ -57,7 +58,7 @@ def test_build_writes_the_levels_asked_for_and_records_them(levelled_map: Path) 
 def test_large_footprint_uses_the_coarse_level_and_is_fixed(levelled_map: Path, fine_world, tmp_path: Path) -> None:
     _, raster = fine_world
     # a small canvas budget (40k px instead of 160k) puts a 1-tile world's views where a real fine map's are
-    loc, note = indexed_localizer(levelled_map, "aliked", use_index=False, max_work_pixels=40_000)
+    loc, note = build_localizer(levelled_map, "aliked", use_index=False, max_work_pixels=40_000)
     assert isinstance(loc, LevelledLocalizer) and "aliked-400" in note
     # a ~200 m wide footprint on a 0.25 m map, 45 deg from north: a rotated canvas of ~320k px of base-level
     # features, a 2.8x shrink to fit the 40k px budget (MAX_LEVEL_SHRINK 2.5); 1.4x on the coarse level
@@ -78,7 +79,7 @@ def test_large_footprint_uses_the_coarse_level_and_is_fixed(levelled_map: Path, 
 
 def test_photo_without_heading_is_fixed_by_the_coarse_level_heading_presearch(levelled_map: Path, fine_world) -> None:
     _, raster = fine_world
-    loc, _ = indexed_localizer(levelled_map, "aliked", use_index=False)
+    loc, _ = build_localizer(levelled_map, "aliked", use_index=False)
     pose = pose_at(raster, 0.45, 0.55, 60.0, 130.0)  # 130 deg: 5 deg off the nearest rotation of the search
     meta = meta_for(pose, heading=False)
     assert loc.level_for((CAM.height, CAM.width), meta).extractor.name == "aliked"
@@ -107,7 +108,7 @@ def test_a_bundle_packed_for_a_missions_heights_holds_only_its_levels(levelled_m
     with zipfile.ZipFile(mission.path) as zf:
         assert not [n for n in zf.namelist() if n.startswith("features/aliked-400/")]
     assert mission.size_bytes < 0.8 * every.size_bytes
-    loc, note = indexed_localizer(mission.path, "aliked", use_index=False)
+    loc, note = build_localizer(mission.path, "aliked", use_index=False)
     assert not isinstance(loc, LevelledLocalizer) and "aliked-400" not in note
     pose = pose_at(raster, 0.5, 0.5, 55.0, 20.0)
     r = loc.localize(render_view(raster, CAM, pose), meta_for(pose))

@@ -8,7 +8,7 @@ from localize_synth import GSD, Raster, map_bbox, render_view, truth_lonlat
 
 from wildnav.camera import CameraModel, CameraPose
 from wildnav.geo import GEOD, distance_m, to_lonlat
-from wildnav.localize import Localizer, Prior, make_view
+from wildnav.localize import Localizer, Prior, make_view, single_localizer
 from wildnav.metadata import PhotoMetadata
 
 CAM = CameraModel.from_diagonal_fov(640, 480, 80.0)
@@ -89,7 +89,7 @@ def test_sift_many_views_within_two_gsd(sift_localizer: Localizer, raster: Raste
 
 def test_unknown_heading_is_searched_and_reported(aliked_localizer: Localizer, aliked_map, raster: Raster):
     # a 90 degree search step keeps the test short (the default is 45); the caches are shared, not reloaded
-    loc = Localizer(aliked_map, "aliked", tile_features=aliked_localizer.tile_features, rotation_step_deg=90.0)
+    loc = single_localizer(aliked_map, "aliked", tile_features=aliked_localizer.tile_features, rotation_step_deg=90.0)
     pose = pose_at(raster, 0.28, 0.5, 100.0, 187.0)
     img = render_view(raster, CAM, pose)
     r = loc.localize(img, meta_for(pose, heading=False))
@@ -179,7 +179,7 @@ def test_real_orthophoto_in_a_national_grid(shared_rasters, tmp_path_factory):
     bbox = map_bbox(raster, fraction=0.995)
     report = build_map([str(src)], out, bbox=bbox, gsd=0.5, tile_size=(320, 256), features="sift")
     assert report.complete
-    loc = Localizer(out, "sift")
+    loc = single_localizer(out, "sift")
     assert loc.manifest.crs != raster.crs  # reprojected by tilegen
     cam = CameraModel.from_diagonal_fov(480, 360, 80.0)
     rng = np.random.default_rng(4)

@@ -7,14 +7,13 @@ from pathlib import Path
 import pytest
 
 from wildnav.errors import InvalidInputError
-from wildnav.index import indexed_localizer
-from wildnav.localize import localize_file
+from wildnav.localize import build_localizer, localize_file
 from wildnav.localize.fallback import FallbackLocalizer
 
 
 def test_a_photo_the_first_cannot_fix_is_fixed_by_the_next(sift_map: Path, sift_flight: list[Path]) -> None:
-    never, _ = indexed_localizer(sift_map, "sift", min_confidence=1.01)  # no confidence reaches 1.01: no fix
-    plain, _ = indexed_localizer(sift_map, "sift")
+    never, _ = build_localizer(sift_map, "sift", min_confidence=1.01)  # no confidence reaches 1.01: no fix
+    plain, _ = build_localizer(sift_map, "sift")
     chain = FallbackLocalizer([never, plain], ["strict", "sift"])
     alone = localize_file(plain, sift_flight[0])
     assert alone.is_fix
@@ -28,7 +27,7 @@ def test_a_photo_the_first_cannot_fix_is_fixed_by_the_next(sift_map: Path, sift_
 
 
 def test_extractor_combinations_by_name(sift_map: Path) -> None:
-    loc, note = indexed_localizer(sift_map, "sift+sift")
+    loc, note = build_localizer(sift_map, "sift+sift")
     assert isinstance(loc, FallbackLocalizer) and "sift, then sift" in note
     with pytest.raises(InvalidInputError, match="two extractors"):
-        indexed_localizer(sift_map, "sift+")
+        build_localizer(sift_map, "sift+")

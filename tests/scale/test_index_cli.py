@@ -11,7 +11,9 @@ from typer.testing import CliRunner
 from tilegen.cli import app as tilegen_app
 from wildnav.features import get_extractor
 from wildnav.features.base import Features
-from wildnav.index import IndexRanker, LazyTileFeatures, StaleIndexError, TileIndex, index_paths
+from wildnav.features.tilestore import LazyTileFeatures
+from wildnav.index import StaleIndexError, TileIndex, index_paths
+from wildnav.localize.factory import level_localizer
 from wildnav.mapformat import load_map
 from wildnav.prior import SearchDisc, tiles_in_disc
 
@@ -51,8 +53,9 @@ def test_prior_restricts_the_tiles_searched(sift_map: Path):
     ext = get_extractor("sift")
     runner = CliRunner()
     assert runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift"]).exit_code == 0
-    feats = LazyTileFeatures(folder, manifest, ext)
-    ranker = IndexRanker(TileIndex.load(folder, manifest, "sift", ext.config_hash), feats, exact_below=4)
+    loc, note = level_localizer(folder, manifest, ext, True, {"index_exact_below": 4, "warm_up": False})
+    ranker, feats = loc.ranker, loc.tile_features
+    assert note.startswith("ranking: tile index") and isinstance(feats, LazyTileFeatures)
     target = manifest.tiles[len(manifest.tiles) // 2]
     photo = feats[target.id]
     # Cold start: the whole map is searched through the index.

@@ -1,6 +1,6 @@
 """The level rule: which feature pyramid levels `tilegen build` writes, from the flights the map is for.
 
-One rule (wildnav.levels.pick_level) picks a photo's level at flight time and, run over the flights a map is
+One rule (wildnav.features.pyramid.pick_level) picks a photo's level at flight time and, run over the flights a map is
 for, the levels written at build time. Planning only (no feature is extracted here): cheap.
 """
 
@@ -17,7 +17,7 @@ from tilegen.build import build_map, plan_build
 from tilegen.cli import app
 from wildnav.camera import camera_preset
 from wildnav.errors import InvalidInputError
-from wildnav.levels import MIN_WORK_SIDE, levels_for_flights, map_levels, pick_level
+from wildnav.features.pyramid import MIN_WORK_SIDE, levels_for_flights, map_levels, pick_level
 from wildnav.mapformat import MapFolder
 
 TILE = (1400, 1200)

@@ -13,8 +13,8 @@ from tilegen.build import DEFAULT_MAX_SOURCE_TILES, build_map, plan_build
 from tilegen.cli.app import app
 from wildnav.cli.common import cli_errors
 from wildnav.errors import InvalidInputError
+from wildnav.features.pyramid import parse_altitude_range
 from wildnav.geo import parse_bbox
-from wildnav.levels import parse_altitude_range
 
 EXIT_INCOMPLETE = 2
 

@@ -25,7 +25,7 @@ CAMERA_HELP = "Camera preset of the mission, with --altitude (default mavic3; h2
 
 def _flights(altitude: str | None, camera: str | None) -> tuple[tuple[float, float], str | None] | None:
     from wildnav.errors import InvalidInputError
-    from wildnav.levels import parse_altitude_range
+    from wildnav.features.pyramid import parse_altitude_range
 
     if altitude is None:
         if camera is not None:

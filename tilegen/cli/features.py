@@ -39,8 +39,8 @@ def features(
     from tilegen.cli.index import build_map_index
     from wildnav.features import get_extractor
     from wildnav.features.mapjob import compute_map_features
+    from wildnav.features.pyramid import map_levels
     from wildnav.index import index_paths
-    from wildnav.levels import map_levels
     from wildnav.mapformat import load_map
 
     folder, manifest = load_map(map_dir)

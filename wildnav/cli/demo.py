@@ -75,7 +75,7 @@ def run_demo(
 ) -> DemoReport:
     """Run the four demo steps into ``out``; a re-run reuses the world and resumes the map build."""
     from tilegen.build import build_map
-    from wildnav.localize import Localizer, localize_file
+    from wildnav.localize import localize_file, single_localizer
     from wildnav.photos import order_by_capture_time
     from wildnav.results import read_truth, score, summarize, truth_for, write_geojson, write_results_csv
     from wildnav.simulate import TRUTH_NAME, simulate_flight
@@ -125,13 +125,13 @@ def run_demo(
     t0 = time.perf_counter()
     echo("[4/4] localize: wildnav run against the map's cached features ...")
     try:
-        localizer = Localizer(map_dir, extractor)
+        localizer = single_localizer(map_dir, extractor)
     except CacheMismatchError as exc:  # caches from an older extractor configuration
         echo(f"      {exc}; rebuilding the map")
         t1 = time.perf_counter()
         report = build(True)
         timings["map"] += time.perf_counter() - t1
-        localizer = Localizer(map_dir, extractor)
+        localizer = single_localizer(map_dir, extractor)
     truth = read_truth(flight / TRUTH_NAME)
     paths = order_by_capture_time(sorted(flight.glob("DJI_*.JPG")))
     results = []

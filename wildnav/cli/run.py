@@ -135,11 +135,11 @@ def run(
 
         configure_threads(threads)
     from wildnav.follow import follow_folder, photo_line
-    from wildnav.index import indexed_localizer
+    from wildnav.localize import build_localizer
     from wildnav.prior import SearchDisc, map_centre
     from wildnav.tracking import FlightTracker, capture_seconds, prior_disc
 
-    localizer, ranking_note = indexed_localizer(
+    localizer, ranking_note = build_localizer(
         map_dir, extractor, device, use_index, min_confidence=min_confidence, top_k=top_k
     )
     source_note = f", following {follow}" if follow else f", frames from {camera} at {rate:g} Hz" if camera else ""

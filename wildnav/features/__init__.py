@@ -6,7 +6,8 @@
 """
 
 from wildnav.features.base import Features, Matches
-from wildnav.features.extractor import Extractor, Matcher, clear_extractor_cache, configure_threads, get_extractor
+from wildnav.features.extractor import Extractor, Matcher, configure_threads
+from wildnav.features.loading import clear_extractor_cache, get_extractor
 from wildnav.features.registry import CONFS, config_hash, resolve_conf
 
 __all__ = [

@@ -25,6 +25,13 @@ class Features:
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])
 
+    def strongest(self, limit: int, among: np.ndarray | None = None) -> np.ndarray:
+        """Row indices of the ``limit`` highest-scoring keypoints (of the rows ``among``, default all), best first;
+        equal scores keep their row order. Extraction stores features best first, so on them this is a prefix."""
+        rows = np.arange(len(self)) if among is None else np.asarray(among)
+        order = np.argsort(-np.asarray(self.scores[rows], np.float32), kind="stable")
+        return rows[order[:limit]] if limit > 0 else rows[order]
+
     def subset(self, index: np.ndarray) -> Features:
         """The features at ``index`` (integer indices or a boolean mask), same image."""
         return Features(self.keypoints[index], self.scores[index], self.descriptors[index], self.image_size)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import threading
@@ -16,13 +15,12 @@ import numpy as np
 from wildnav.errors import InvalidInputError
 from wildnav.features.base import Features, Matches
 from wildnav.features.precision import extraction_precision, round_descriptors
-from wildnav.features.registry import config_hash, resolve_conf
+from wildnav.features.registry import config_hash
 from wildnav.procs import THREADS_ENV
 
 log = logging.getLogger(__name__)
 
-_LOCK = threading.RLock()
-_EXTRACTORS: dict[tuple[str, str, str, str], Extractor] = {}
+MODEL_LOCK = threading.RLock()  # guards the loaded models and their matchers (wildnav.features.loading)
 
 
 def resolve_device(device: str = "cpu") -> str:
@@ -124,7 +122,7 @@ class Extractor(ABC):
 
     def matcher(self) -> Matcher:
         """This configuration's matcher (built once)."""
-        with _LOCK:
+        with MODEL_LOCK:
             if self._matcher is None:
                 self._matcher = self._make_matcher()
             return self._matcher
@@ -164,64 +162,3 @@ class Extractor(ABC):
         xi = np.clip(kps[:, 0].astype(int), 0, mask.shape[1] - 1)
         yi = np.clip(kps[:, 1].astype(int), 0, mask.shape[0] - 1)
         return valid[yi, xi]
-
-
-def _build(name: str, conf: dict[str, Any], device: str, weights: str | Path | None) -> Extractor:
-    model = conf["model"]
-    if model == "aliked":
-        from wildnav.features.aliked import AlikedExtractor
-
-        return AlikedExtractor(name, conf, device, weights)
-    if model == "disk":
-        from wildnav.features.disk import DiskExtractor
-
-        return DiskExtractor(name, conf, device, weights)
-    if model == "superpoint":
-        from wildnav.features.superpoint import SuperPointExtractor
-
-        return SuperPointExtractor(name, conf, device, weights)
-    from wildnav.features.sift import SiftExtractor
-
-    return SiftExtractor(name, conf, device, weights)
-
-
-def _weights_key(conf: dict[str, Any], weights: str | Path | None) -> str:
-    """The weight file a configuration would load now (explicit, env variable, user cache, bundled)."""
-    from wildnav.features.weights import find_weights, weights_key_for
-
-    key = weights_key_for(conf)
-    path = find_weights(key, weights) if key else (Path(weights) if weights else None)
-    return str(path.expanduser().resolve()) if path is not None else ""
-
-
-def get_extractor(
-    name: str = "aliked",
-    device: str = "cpu",
-    weights: str | Path | None = None,
-    *,
-    overrides: dict[str, Any] | None = None,
-    threads: int | None = None,
-) -> Extractor:
-    """The extractor of configuration ``name`` on ``device``, loaded once per process.
-
-    ``weights`` replaces the default weight file; ``overrides`` changes configuration keys (unknown keys are
-    an error; the cache folder stays ``name`` but the configuration hash changes); ``threads`` (or
-    ``$WILDNAV_NUM_THREADS``) sets the CPU thread count.
-    """
-    configure_threads(threads)
-    conf = resolve_conf(name, overrides)
-    dev = resolve_device(device)
-    key = (name, dev, _weights_key(conf, weights), json.dumps(conf, sort_keys=True))
-    with _LOCK:
-        ext = _EXTRACTORS.get(key)
-        if ext is None:
-            ext = _build(name, conf, dev, weights)
-            _EXTRACTORS[key] = ext
-            log.info("loaded %r", ext)
-        return ext
-
-
-def clear_extractor_cache() -> None:
-    """Forget every loaded model (tests)."""
-    with _LOCK:
-        _EXTRACTORS.clear()

@@ -145,7 +145,7 @@ CONFS: dict[str, dict[str, Any]] = {
 # whose footprint is small next to the base level's feature scale (a low flight, a coarse map) has too few
 # working pixels there, and matches the ``<name>-native`` level (the tile's own pixels, ``max_side`` 0).
 # ``tilegen build --features NAME`` writes the levels the flights the map is for need, and ``wildnav run`` picks
-# one per photo, both by the rule of wildnav.levels.
+# one per photo, both by the rule of wildnav.features.pyramid.
 LEVEL_SIDES: dict[str, tuple[int, ...]] = {"aliked": (400,), "disk": (400,), "superpoint": (512,)}
 for _base, _sides in LEVEL_SIDES.items():
     for _side in _sides:
@@ -155,7 +155,8 @@ for _base, _sides in LEVEL_SIDES.items():
 
 def feature_levels(name: str, tile_side: int | None = None, *, fine: bool = False) -> list[str]:
     """The configurations a map built with ``--features name`` holds: ``name`` first, then its coarser levels
-    (and, with ``fine``, the ``<name>-native`` level a map may also hold; wildnav.levels picks which are built).
+    (and, with ``fine``, the ``<name>-native`` level a map may also hold; wildnav.features.pyramid picks which are
+    built).
 
     With ``tile_side`` (the tiles' longer side, px), only the levels that see such a tile at another scale than
     ``name`` does (a 320 px tile is seen at 320 px by ``aliked``, ``aliked-400`` and ``aliked-native``).

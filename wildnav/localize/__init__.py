@@ -26,16 +26,21 @@ import os
 # in the environment wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+from wildnav.localize.base import PhotoLocalizer, localize_file
 from wildnav.localize.config import (
     DecisionConfig,
     LocalizerConfig,
     PositionConfig,
     RankingConfig,
+    ShortlistConfig,
     VerificationConfig,
     ViewConfig,
 )
-from wildnav.localize.localizer import Localizer, load_extractor, load_tile_features, localize_file
-from wildnav.localize.ranking import DEFAULT_RANK_MIN_SIMILARITY, RANK_MIN_SIMILARITY
+from wildnav.localize.factory import build_localizer, load_extractor, single_localizer
+from wildnav.localize.fallback import FallbackLocalizer
+from wildnav.localize.levels import LevelledLocalizer
+from wildnav.localize.localizer import Localizer
+from wildnav.localize.ranking import DEFAULT_RANK_MIN_SIMILARITY, RANK_MIN_SIMILARITY, TileRanker
 from wildnav.localize.result import FIX, LocalizationResult, MatchDetail, Prior
 from wildnav.localize.verification import Hypothesis
 from wildnav.localize.views import View, canvas_scale_cap, make_view
@@ -45,20 +50,26 @@ __all__ = [
     "FIX",
     "RANK_MIN_SIMILARITY",
     "DecisionConfig",
+    "FallbackLocalizer",
     "Hypothesis",
+    "LevelledLocalizer",
     "LocalizationResult",
     "Localizer",
     "LocalizerConfig",
     "MatchDetail",
+    "PhotoLocalizer",
     "PositionConfig",
     "Prior",
     "RankingConfig",
+    "ShortlistConfig",
+    "TileRanker",
     "VerificationConfig",
     "View",
     "ViewConfig",
+    "build_localizer",
     "canvas_scale_cap",
     "load_extractor",
-    "load_tile_features",
     "localize_file",
     "make_view",
+    "single_localizer",
 ]

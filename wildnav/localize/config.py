@@ -1,7 +1,7 @@
 """The localizer's options, one group per stage (docs "wildnav run" explains each).
 
 ``LocalizerConfig.from_kwargs(top_k=5, ransac_px=3)`` takes the flat option names (what ``--options``, the
-benchmarks and ``Localizer(**conf)`` pass) and routes each to its group; ``config.top_k`` reads one back.
+benchmarks and ``single_localizer(**conf)`` pass) and routes each to its group; ``config.top_k`` reads one back.
 Every name is unique across the groups.
 """
 
@@ -12,15 +12,16 @@ from typing import Any
 
 from wildnav.acceptance import AcceptanceConfig
 from wildnav.errors import InvalidInputError
+from wildnav.features.pyramid import GSD_FACTOR, MAX_WORK_PIXELS, MAX_WORK_SIDE
 
 
 @dataclass(frozen=True)
 class ViewConfig:
     """Views: how the photo is rotated and scaled before extraction (:mod:`wildnav.localize.views`)."""
 
-    gsd_factor: float = 1.0  # working photo GSD = tile-feature GSD x gsd_factor
-    max_work_side: int = 1024  # cap on the working photo's long side (px)
-    max_work_pixels: int = 160_000  # cap on the rotated working canvas (px, black corners included; 0: none)
+    gsd_factor: float = GSD_FACTOR  # working photo GSD = tile-feature GSD x gsd_factor
+    max_work_side: int = MAX_WORK_SIDE  # cap on the working photo's long side (px)
+    max_work_pixels: int = MAX_WORK_PIXELS  # cap on the rotated working canvas (px, black corners included; 0: none)
     unknown_scale_fractions: tuple[float, ...] = (0.35, 0.7)  # working long side / tile long side
     rotation_step_deg: float = 45.0  # rotation search step when the heading is unknown
     border_px: int = 4  # drop keypoints this close to the rotated photo's border
@@ -37,6 +38,14 @@ class RankingConfig:
     rank_low_similarity: float = 0.5  # weak mutual neighbours also count, x rank_low_weight (ranking.tile_scores)
     rank_low_weight: float = 0.3
     rank_fallback_ratio: float | None = 0.9  # when no tile passes the floors: Lowe-ratio mutual neighbours (None: off)
+
+
+@dataclass(frozen=True)
+class ShortlistConfig:
+    """Shortlist: the tile index in front of the exact ranking, on large candidate sets (:mod:`wildnav.index`)."""
+
+    index_shortlist: int = 10  # tiles the index passes to the exact ranking (at least top_k)
+    index_exact_below: int = 64  # candidate sets up to this size (a prior disc, tracking) skip the index
 
 
 @dataclass(frozen=True)
@@ -90,6 +99,7 @@ class DecisionConfig:
 GROUPS: dict[str, type] = {
     "views": ViewConfig,
     "ranking": RankingConfig,
+    "shortlist": ShortlistConfig,
     "verification": VerificationConfig,
     "position": PositionConfig,
     "decision": DecisionConfig,
@@ -104,6 +114,7 @@ class LocalizerConfig:
 
     views: ViewConfig = field(default_factory=ViewConfig)
     ranking: RankingConfig = field(default_factory=RankingConfig)
+    shortlist: ShortlistConfig = field(default_factory=ShortlistConfig)
     verification: VerificationConfig = field(default_factory=VerificationConfig)
     position: PositionConfig = field(default_factory=PositionConfig)
     decision: DecisionConfig = field(default_factory=DecisionConfig)

@@ -1,7 +1,7 @@
 """A named combination of extractors: localize with the first; a photo it cannot fix goes to the next.
 
-``wildnav run --extractor aliked+disk`` (:func:`wildnav.index.indexed_localizer`) needs the map's caches of every
-extractor named (``tilegen features --map M --extractor disk`` adds them). A photo that the first extractor fixes
+``wildnav run --extractor aliked+disk`` (:func:`wildnav.localize.factory.build_localizer`) needs the map's caches of
+every extractor named (``tilegen features --map M --extractor disk`` adds them). A photo that the first extractor fixes
 costs what it costs alone; only its ``no_fix`` photos pay for the next one. Measured in bench/RESULTS.md
 ("real"): on colorado-forest's degraded map ALIKED misses one view of 10, which DISK fixes.
 """
@@ -9,32 +9,30 @@ costs what it costs alone; only its ``no_fix`` photos pay for the next one. Meas
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from wildnav.localize.result import LocalizationResult, Prior
-    from wildnav.metadata import PhotoMetadata
+from wildnav.errors import ImageReadError
+from wildnav.localize.base import PhotoLocalizer
+from wildnav.localize.result import LocalizationResult, Prior
+from wildnav.metadata import PhotoMetadata
+from wildnav.photos import photo_input
 
 #: What separates the extractors of a combination in an ``--extractor`` value.
 SEPARATOR = "+"
 
 
-class FallbackLocalizer:
+class FallbackLocalizer(PhotoLocalizer):
     """Localizers of one map with different extractors, used as one: ``localize`` tries them in order until one
-    gives a fix; every other attribute is the first one's."""
+    gives a fix; the map, tiles, configuration and extractor are the first one's."""
 
-    def __init__(self, localizers: list[Any], names: list[str]) -> None:
+    def __init__(self, localizers: list[PhotoLocalizer], names: list[str]) -> None:
         if len(localizers) < 2 or len(localizers) != len(names):
             raise ValueError("a FallbackLocalizer needs two localizers or more, one name each")
         self.first = localizers[0]
         self.chain = list(zip(names, localizers, strict=True))
-
-    def __getattr__(self, name: str) -> Any:
-        if name in ("first", "chain"):  # not set yet (unpickling, a failed __init__)
-            raise AttributeError(name)
-        return getattr(self.first, name)
+        self.folder, self.manifest, self.tiles = self.first.folder, self.first.manifest, self.first.tiles
+        self.config, self.extractor, self.load_time_s = self.first.config, self.first.extractor, self.first.load_time_s
 
     @property
     def decode_long_side(self) -> int:
@@ -50,9 +48,6 @@ class FallbackLocalizer:
         filename: str | None = None,
     ) -> LocalizationResult:
         """The first fix of the chain (``extra["extractor"]`` names whose), else the first extractor's no_fix."""
-        from wildnav.errors import ImageReadError
-        from wildnav.photos import photo_input
-
         try:
             image, metadata, filename = photo_input(image_or_path, metadata, filename, self.decode_long_side)
         except ImageReadError:  # the first localizer answers with its no_fix:unreadable_image

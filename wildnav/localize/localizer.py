@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -21,82 +21,58 @@ import numpy as np
 from wildnav.camera import nadir_pixel
 from wildnav.errors import ImageReadError, InvalidInputError, MapFormatError
 from wildnav.features.base import Features
+from wildnav.index import TileIndex
+from wildnav.localize.base import PhotoLocalizer
 from wildnav.localize.config import LocalizerConfig
 from wildnav.localize.decision import Skipped, decide, skippable
 from wildnav.localize.position import PositionEstimator
-from wildnav.localize.ranking import DescriptorIndex, ExhaustiveRanker, TileScore, min_similarity_for
+from wildnav.localize.ranking import TileRanker, TileScore, min_similarity_for
 from wildnav.localize.result import LocalizationResult, Prior
 from wildnav.localize.verification import Hypothesis, Verifier
 from wildnav.localize.views import View, ViewPlanner, camera_for, extract_view, feature_gsd_m
 from wildnav.localize.views import ground_gsd_m as photo_ground_gsd_m
-from wildnav.mapformat import MapFolder, MapManifest, TileRecord, open_map
+from wildnav.mapformat import MapFolder, MapManifest, TileRecord
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
 
 log = logging.getLogger(__name__)
 
 
-def load_extractor(name: str, device: str = "cpu") -> Any:
-    """The shared extractor from :mod:`wildnav.features` (loaded once per process)."""
-    from wildnav.features import get_extractor
-
-    return get_extractor(name, device=device)
-
-
-def load_tile_features(folder: MapFolder, manifest: MapManifest, extractor: Any) -> dict[str, Features]:
-    """All tiles' cached features (validated); a missing cache set is one clear error naming the fix."""
-    from wildnav.features.cache import load_map_features, recompute_hint
-
-    if not folder.is_dir(folder.features_dir(extractor.name)):
-        raise MapFormatError(
-            f"map {folder.root} has no feature caches for extractor {extractor.name!r}; compute them with "
-            f"{recompute_hint(folder, extractor.name, overwrite=False)}"
-        )
-    return load_map_features(folder, manifest, extractor)
-
-
-class Localizer:
-    """Localize photos against one map folder with one extractor (loaded once)."""
+class Localizer(PhotoLocalizer):
+    """Localize photos against one cache level of a map with one extractor (built by
+    :mod:`wildnav.localize.factory`, which loads the map, the extractor and the caches)."""
 
     def __init__(
         self,
-        map_dir: str | Path,
-        extractor: str | Any = "aliked",
-        device: str = "cpu",
+        folder: MapFolder,
+        manifest: MapManifest,
+        extractor: Any,
+        tile_features: Mapping[str, Features],
+        config: LocalizerConfig | None = None,
         *,
-        tile_features: dict[str, Features] | None = None,
+        index: TileIndex | None = None,
         photo_extractor: Any = None,
-        **conf: Any,
     ) -> None:
-        """``conf``: flat options of :class:`LocalizerConfig` (or ``config=`` one). ``photo_extractor`` (default:
-        ``extractor``) describes the photos: the base configuration of a pyramid level (``wildnav.levels``),
-        whose smaller ``max_side`` must not shrink the pre-scaled working photo."""
-        self.folder = open_map(map_dir)
-        self.manifest = self.folder.load()
-        if not self.manifest.tiles:
-            raise MapFormatError(f"map {map_dir} has no tiles")
-        config: LocalizerConfig = conf.pop("config", None) or LocalizerConfig.from_kwargs(**conf)
-        self.extractor = load_extractor(extractor, device) if isinstance(extractor, str) else extractor
+        """``tile_features``: the level's cached features by tile id (possibly lazy). ``index``: the map's tile index
+        of this level, put in front of the exact ranking (:class:`TileRanker`). ``photo_extractor`` (default:
+        ``extractor``) describes the photos: the base configuration of a pyramid level, whose smaller ``max_side``
+        must not shrink the pre-scaled working photo."""
+        if not manifest.tiles:
+            raise MapFormatError(f"map {folder.root} has no tiles")
+        self.folder, self.manifest = folder, manifest
+        self.extractor = extractor
         self.matcher = self.extractor.matcher()
         self.photo_extractor = photo_extractor or self.extractor
-        t0 = time.perf_counter()
-        given = tile_features is not None
-        self.tile_features = tile_features if given else load_tile_features(self.folder, self.manifest, self.extractor)
-        self.tiles: dict[str, TileRecord] = {t.id: t for t in self.manifest.tiles if t.id in self.tile_features}
+        self.tile_features = tile_features
+        self.tile_index = index
+        self.tiles: dict[str, TileRecord] = {t.id: t for t in manifest.tiles if t.id in tile_features}
         conf_of = getattr(self.extractor, "conf", {})
         self.rotation_invariant = bool(conf_of.get("rotation_invariant", False)) or str(
             self.extractor.name
         ).startswith("sift")
         self.matcher_type = str(conf_of.get("matcher", {}).get("type", "lightglue"))
-        self.config = config  # builds the stages
-        #: ranks candidate tiles for a photo's features (replaced by the tile index on large maps)
-        self.ranker: Callable[[Features, Sequence[str]], list[TileScore]] = self.exhaustive
-        if not given:  # features given by the caller (possibly lazy): build the dense index on first use
-            _ = self.exhaustive.index
-        self.load_time_s = time.perf_counter() - t0
-        if config.warm_up:
-            self.warm_up()
-        log.info("map %s: %d tiles, caches loaded in %.2f s", map_dir, len(self.tiles), self.load_time_s)
+        self.load_time_s = 0.0  # set by the factory: the caches' load
+        self.config = config or LocalizerConfig()  # builds the stages
 
     @property
     def config(self) -> LocalizerConfig:
@@ -108,14 +84,12 @@ class Localizer:
     def config(self, config: LocalizerConfig) -> None:
         self._config = config
         self.rank_min_similarity = min_similarity_for(self.extractor, config.ranking)
-        old = getattr(self, "exhaustive", None)
-        self.exhaustive = ExhaustiveRanker(
-            self.tile_features, list(self.tiles), config.ranking, self.rank_min_similarity
-        )
+        old = getattr(self, "ranker", None)
+        #: ranks candidate tiles for a photo's features (exact scores; the tile index shortlists on large sets)
+        self.ranker = TileRanker(self.tile_features, list(self.tiles), config.ranking, self.rank_min_similarity,
+                                 index=self.tile_index, shortlist=config.shortlist)  # fmt: skip
         if old is not None and old.config.rank_tile_keypoints == config.ranking.rank_tile_keypoints:
-            self.exhaustive._index = old._index
-        if getattr(self, "ranker", None) is old and old is not None:
-            self.ranker = self.exhaustive
+            self.ranker.reuse_descriptors(old)
         self.views = ViewPlanner(
             config.views, feature_gsd_m(self.manifest, self.extractor), self.manifest.gsd_m,
             max(self.manifest.tile_width, self.manifest.tile_height), self.rotation_invariant,
@@ -139,11 +113,6 @@ class Localizer:
             log.debug("warm-up failed: %s", exc)
 
     # -- the stages, as the localizer runs them ---------------------------------------------------------------
-    @property
-    def index(self) -> DescriptorIndex:
-        """The dense descriptor stack of the exhaustive ranker (built once)."""
-        return self.exhaustive.index
-
     @property
     def feature_gsd_m(self) -> float:
         """Ground size of one pixel of the image the tile features were detected in (metres)."""
@@ -272,30 +241,3 @@ def _to_photo_pixels(result: LocalizationResult, factor: float) -> None:
     """Express a result's photo-side points in full-size photo pixels (the photo was decoded ``1/factor``)."""
     if result.detail is not None:
         result.detail.photo_points = result.detail.photo_points * factor
-
-
-def localize_file(
-    localizer: Localizer,
-    path: str | Path,
-    *,
-    heading_offset_deg: float = 0.0,
-    prior: Prior | None = None,
-    fill_metadata: Callable[[PhotoMetadata], PhotoMetadata] | None = None,
-) -> LocalizationResult:
-    """One photo file: read it and its metadata, apply the heading offset, localize. Never raises for the photo.
-
-    ``fill_metadata`` may complete the photo's metadata before localization (e.g. from autopilot telemetry)."""
-    t0 = time.perf_counter()
-    try:
-        image, meta = load_photo(path, min_long_side=localizer.decode_long_side)
-    except ImageReadError as exc:
-        return LocalizationResult(Path(path).name, "no_fix:unreadable_image", message=str(exc))
-    if fill_metadata is not None:
-        meta = fill_metadata(meta)
-    if heading_offset_deg:
-        meta = meta.with_heading_offset(heading_offset_deg)
-    result = localizer.localize(image, meta, prior, filename=Path(path).name)
-    result.time_s = time.perf_counter() - t0
-    # recorded for scoring only (the estimate never reads the photo's GPS)
-    result.extra["exif_latitude"], result.extra["exif_longitude"] = meta.latitude, meta.longitude
-    return result

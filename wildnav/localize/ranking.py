@@ -3,21 +3,23 @@
 :func:`rank_tiles` scores every candidate tile by the number of mutual nearest neighbours between the
 photo's descriptors and the tile's strongest cached descriptors, in one batched matrix product (chunked
 over tiles to bound memory). It takes the candidate tile ids explicitly, so a prior region or a global
-index can narrow or replace the candidate set without touching the localization loop.
-:class:`ExhaustiveRanker` is the stage the localizer calls by default; the tile index
-(:class:`wildnav.index.IndexRanker`) is the other ranker, for large maps.
+index can narrow the candidate set without touching the localization loop. :class:`TileRanker` is the stage the
+localizer calls: the exact scores of :func:`tile_scores` (driven by :class:`RankingConfig`), with the map's tile
+index (:class:`wildnav.index.TileIndex`) as a shortlist in front of them on large candidate sets
+(:class:`~wildnav.localize.config.ShortlistConfig`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from wildnav.features.base import Features
-from wildnav.localize.config import RankingConfig
+from wildnav.index import TileIndex
+from wildnav.localize.config import RankingConfig, ShortlistConfig
 
 #: Lowe ratio of the fallback ranking (:func:`tile_scores`), and the weight of its counts (below any count that
 #: passes the similarity floors). See bench/RESULTS.md "real".
@@ -64,7 +66,7 @@ class DescriptorIndex:
             f = tile_features[tid]
             if len(f) == 0:
                 continue
-            order = np.argsort(-np.asarray(f.scores, np.float32), kind="stable")[:k]
+            order = f.strongest(k)
             d = np.asarray(f.descriptors[order], np.float32)
             self.stack[i, : len(order)] = d
             self.counts[i] = len(order)
@@ -183,15 +185,22 @@ def rank_tiles(
     """Score the ``candidates`` tiles for ``photo`` (:func:`tile_scores`); best first. Unknown ids are ignored."""
     if len(photo) == 0 or not candidates:
         return [TileScore(t, 0.0) for t in candidates]
-    order = np.argsort(-np.asarray(photo.scores, np.float32), kind="stable")[:max_photo_keypoints]
-    desc = np.asarray(photo.descriptors[order], np.float32)
     pos = [index.position[t] for t in candidates if t in index.position]
-    counts = tile_scores(
-        desc, index.stack[pos], min_similarity=min_similarity, low_similarity=low_similarity,
-        low_weight=low_weight, fallback_ratio=fallback_ratio,
+    return score_stack(
+        photo, [index.tile_ids[i] for i in pos], index.stack[pos], max_photo_keypoints=max_photo_keypoints,
+        min_similarity=min_similarity, low_similarity=low_similarity, low_weight=low_weight,
+        fallback_ratio=fallback_ratio,
     )  # fmt: skip
-    scores = [TileScore(index.tile_ids[i], float(c)) for i, c in zip(pos, counts, strict=True)]
-    return sorted(scores, key=lambda s: -s.score)
+
+
+def score_stack(
+    photo: Features, tile_ids: Sequence[str], stack: np.ndarray, *, max_photo_keypoints: int, **floors: Any
+) -> list[TileScore]:
+    """:func:`tile_scores` of the tiles ``tile_ids`` of ``stack`` for the photo's strongest descriptors, best first
+    (``floors``: the keyword options of :func:`tile_scores`)."""
+    desc = np.asarray(photo.descriptors[photo.strongest(max_photo_keypoints)], np.float32)
+    counts = tile_scores(desc, stack, **floors)
+    return sorted((TileScore(t, float(c)) for t, c in zip(tile_ids, counts, strict=True)), key=lambda s: -s.score)
 
 
 class CoarseWindow(NamedTuple):
@@ -228,7 +237,7 @@ def coarse_windows(
 
     if len(photo) < min_inliers or len(tile) < min_inliers:
         return None
-    order = np.argsort(-np.asarray(photo.scores, np.float32), kind="stable")[:max_photo_keypoints]
+    order = photo.strongest(max_photo_keypoints)
     p = np.asarray(photo.descriptors[order], np.float32)
     t = np.asarray(tile.descriptors, np.float32)
     sim = p @ t.T
@@ -261,31 +270,89 @@ def coarse_windows(
     return CoarseWindow(photo_keep, tile_keep, order[mutual], nn_p[mutual])
 
 
-class ExhaustiveRanker:
-    """Ranks every candidate tile against the dense stack of the tiles' strongest cached descriptors."""
+class TileRanker:
+    """The ranking stage: ``(photo_features, candidate_ids) -> list[TileScore]``, best first.
+
+    Every score is exact (:func:`tile_scores` over each tile's ``rank_tile_keypoints`` strongest cached
+    descriptors, as :class:`RankingConfig` says). Without a tile ``index`` the tiles' descriptors are one dense
+    stack (:class:`DescriptorIndex`, built on first use: the features may be lazy). With one, the features are
+    read lazily (a large map), each tile's strongest descriptors are kept in a bounded cache, and a candidate set
+    of more than ``index_exact_below`` tiles is first shortlisted by the index to ``index_shortlist`` tiles (at
+    least ``top_k``).
+    """
+
+    MAX_CACHED_TILES = 256  # with an index: tiles whose strongest descriptors are kept (flight memory is bounded)
 
     def __init__(
-        self, tile_features: Mapping[str, Features], tile_ids: Sequence[str], config: RankingConfig,
+        self,
+        tile_features: Mapping[str, Features],
+        tile_ids: Sequence[str],
+        config: RankingConfig,
         min_similarity: float,
-    ) -> None:  # fmt: skip
+        *,
+        index: TileIndex | None = None,
+        shortlist: ShortlistConfig | None = None,
+    ) -> None:
         self.tile_features = tile_features
         self.tile_ids = list(tile_ids)
         self.config = config
         self.min_similarity = min_similarity
-        self._index: DescriptorIndex | None = None
+        self.tile_index = index
+        self.shortlist = shortlist or ShortlistConfig()
+        self._dense: DescriptorIndex | None = None
+        self._strong: dict[str, np.ndarray] = {}
+        self.last_searched = 0  # tiles the last call considered (for benchmarks and tests)
 
     @property
     def index(self) -> DescriptorIndex:
-        """The dense descriptor stack (built on first use: the features may be lazy)."""
-        if self._index is None:
+        """The dense descriptor stack of the tiles (built on first use)."""
+        if self._dense is None:
             feats = {tid: self.tile_features[tid] for tid in self.tile_ids}
-            self._index = DescriptorIndex(feats, max_keypoints=self.config.rank_tile_keypoints)
-        return self._index
+            self._dense = DescriptorIndex(feats, max_keypoints=self.config.rank_tile_keypoints)
+        return self._dense
 
-    def __call__(self, photo: Features, candidates: Sequence[str]) -> list[TileScore]:
+    def reuse_descriptors(self, other: TileRanker) -> None:
+        """Take ``other``'s descriptor stacks (the same tiles and ``rank_tile_keypoints``): a new configuration
+        need not read them again."""
+        self._dense, self._strong = other._dense, other._strong
+
+    def _tile_descriptors(self, tid: str) -> np.ndarray:
+        d = self._strong.get(tid)
+        if d is None:
+            f = self.tile_features[tid]
+            d = np.asarray(f.descriptors, np.float32)[f.strongest(self.config.rank_tile_keypoints)]
+            if len(self._strong) >= self.MAX_CACHED_TILES:
+                self._strong.clear()
+            self._strong[tid] = d
+        return d
+
+    def _stack(self, tiles: Sequence[str]) -> tuple[list[str], np.ndarray]:
+        """The known ones of ``tiles`` and their (T, K, D) stack of strongest descriptors (with an index)."""
+        known = [t for t in tiles if t in self.tile_features]
+        descs = [self._tile_descriptors(t) for t in known]
+        dim = descs[0].shape[1] if descs and descs[0].ndim == 2 else 1
+        stack = np.zeros((len(known), max([1, *(len(d) for d in descs)]), dim), np.float32)
+        for i, d in enumerate(descs):
+            stack[i, : len(d)] = d
+        return known, stack
+
+    def exact(self, photo: Features, tiles: Sequence[str]) -> list[TileScore]:
+        """Exact scores of ``tiles`` (unknown ids ignored), best first."""
         cfg = self.config
-        return rank_tiles(
-            photo, candidates, self.index, max_photo_keypoints=cfg.rank_photo_keypoints,
-            min_similarity=self.min_similarity, low_similarity=cfg.rank_low_similarity,
-            low_weight=cfg.rank_low_weight, fallback_ratio=cfg.rank_fallback_ratio,
-        )  # fmt: skip
+        floors = {"min_similarity": self.min_similarity, "low_similarity": cfg.rank_low_similarity,
+                  "low_weight": cfg.rank_low_weight, "fallback_ratio": cfg.rank_fallback_ratio}
+        if self.tile_index is None:
+            return rank_tiles(photo, tiles, self.index, max_photo_keypoints=cfg.rank_photo_keypoints, **floors)
+        if len(photo) == 0 or not tiles:
+            return [TileScore(t, 0.0) for t in tiles]
+        known, stack = self._stack(tiles)
+        return score_stack(photo, known, stack, max_photo_keypoints=cfg.rank_photo_keypoints, **floors)
+
+    def __call__(self, photo: Features, candidates: Collection[str]) -> list[TileScore]:
+        cand = list(candidates)
+        self.last_searched = len(cand)
+        if self.tile_index is None or len(cand) <= self.shortlist.index_exact_below:
+            return self.exact(photo, cand)
+        allowed = None if len(cand) >= len(self.tile_index) else cand
+        top = max(self.shortlist.index_shortlist, self.config.top_k)
+        return self.exact(photo, [t for t, _ in self.tile_index.rank(photo, top_k=top, allowed=allowed)])

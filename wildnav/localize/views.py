@@ -17,6 +17,7 @@ import numpy as np
 
 from wildnav.camera import CameraModel, CameraPose, footprint
 from wildnav.features.base import Features
+from wildnav.features.pyramid import canvas_scale_cap
 from wildnav.localize.config import ViewConfig
 from wildnav.mapformat import MapManifest
 from wildnav.metadata import PhotoMetadata
@@ -73,16 +74,6 @@ def make_view(
     return View(
         rotation_deg, scale, m_rot @ m_scale, np.ascontiguousarray(work), valid, expected_scale, scale_known, (w0, h0)
     )
-
-
-def canvas_scale_cap(width: int, height: int, rotation_deg: float, max_pixels: int) -> float:
-    """The largest scale at which a ``width`` x ``height`` photo rotated by ``rotation_deg`` fits a canvas of
-    ``max_pixels`` (the extractor's cost grows with the canvas, black corners included); inf when no cap."""
-    if max_pixels <= 0:
-        return math.inf
-    t = math.radians(rotation_deg)
-    c, s = abs(math.cos(t)), abs(math.sin(t))
-    return math.sqrt(max_pixels / ((width * c + height * s) * (width * s + height * c)))
 
 
 def filter_border(features: Features, valid: np.ndarray, border_px: int) -> Features:

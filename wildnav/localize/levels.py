@@ -1,0 +1,109 @@
+"""The pyramid at flight time: several cache levels of one map used as one localizer.
+
+:class:`LevelledLocalizer` matches each photo on the level :func:`wildnav.features.pyramid.pick_level` picks from
+its metadata (the rule and its measurements are in :mod:`wildnav.features.pyramid`). A photo whose footprint is
+unknown is tried on the base level, then on the others from the finest, until one gives a fix; a photo without a
+heading first has its rotations ranked on the next coarser level (:mod:`wildnav.localize.heading`).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from wildnav.errors import ImageReadError
+from wildnav.features.pyramid import pick_level
+from wildnav.localize.base import PhotoLocalizer
+from wildnav.localize.heading import HEADING_CANDIDATES, rank_rotations, with_heading
+from wildnav.localize.localizer import Localizer
+from wildnav.localize.result import LocalizationResult, Prior
+from wildnav.metadata import PhotoMetadata
+from wildnav.photos import photo_input
+
+
+class LevelledLocalizer(PhotoLocalizer):
+    """Several :class:`~wildnav.localize.Localizer` s over one map, one per cache level, used as one:
+    ``localize`` picks the level per photo; the map, tiles, configuration and extractor are the base level's."""
+
+    def __init__(self, levels: list[Localizer]) -> None:
+        if not levels:
+            raise ValueError("a LevelledLocalizer needs at least one level")
+        self.base = levels[0]
+        self.levels = sorted(levels, key=lambda loc: loc.feature_gsd_m)  # finest first
+        self.folder, self.manifest, self.tiles = self.base.folder, self.base.manifest, self.base.tiles
+        self.config, self.extractor, self.load_time_s = self.base.config, self.base.extractor, self.base.load_time_s
+
+    @property
+    def decode_long_side(self) -> int:
+        """The base level's (every level describes the photo with the base configuration)."""
+        return self.base.decode_long_side
+
+    def level_for(self, image_shape: tuple[int, ...], meta: PhotoMetadata | None) -> Localizer | None:
+        """The level for a photo of ``image_shape`` (rows, cols, ...) with ``meta``; None when its ground
+        footprint is unknown (then every level may be needed)."""
+        base = self.base
+        h0, w0 = int(image_shape[0]), int(image_shape[1])
+        ground_gsd = base.ground_gsd_m(w0, h0, meta)
+        if ground_gsd is None:
+            return None
+        heading = meta.heading_deg if meta is not None else None
+        rotation = heading if heading is not None else 45.0  # unknown: the widest canvas of the search
+        i = pick_level(ground_gsd, (w0, h0), rotation, [lv.feature_gsd_m for lv in self.levels],
+                       self.levels.index(base), base.config)  # fmt: skip
+        return self.levels[i]
+
+    def localize(
+        self,
+        image_or_path: np.ndarray | str | Path,
+        metadata: PhotoMetadata | None = None,
+        prior: Prior | None = None,
+        *,
+        filename: str | None = None,
+    ) -> LocalizationResult:
+        """:meth:`Localizer.localize` at the photo's level (while the footprint is unknown: the base level, then
+        the others from the finest, until one fixes); ``extra["level"]`` names the cache level used."""
+        try:
+            image, metadata, filename = photo_input(image_or_path, metadata, filename, self.base.decode_long_side)
+        except ImageReadError:  # the base level answers with its no_fix:unreadable_image
+            return self.base.localize(image_or_path, metadata, prior, filename=filename)
+        level = self.level_for(image.shape, metadata)
+        if level is not None and metadata is not None and metadata.heading_deg is None:
+            found = self._by_heading_presearch(level, image, metadata, prior, filename)
+            if found is not None:
+                return found
+        tried = [level] if level is not None else sorted(self.levels, key=lambda loc: loc is not self.base)
+        best: LocalizationResult | None = None
+        for loc in tried:
+            result = loc.localize(image, metadata, prior, filename=filename)
+            result.extra["level"] = loc.extractor.name
+            if best is None or (result.is_fix, result.confidence) > (best.is_fix, best.confidence):
+                best = result
+            if result.is_fix:
+                break
+        assert best is not None
+        return best
+
+    def _by_heading_presearch(
+        self, level: Localizer, image: np.ndarray, metadata: PhotoMetadata, prior: Prior | None, filename: str | None
+    ) -> LocalizationResult | None:
+        """A photo without a heading: its rotations ranked on the next coarser level
+        (:func:`wildnav.localize.heading.rank_rotations`), then localized on ``level`` with the best ones as its
+        heading; the fix, or None (then the full rotation search runs)."""
+        i = self.levels.index(level)
+        if i + 1 >= len(self.levels) or level.rotation_invariant:
+            return None
+        t0 = time.perf_counter()
+        ranked = rank_rotations(self.levels[i + 1], image, metadata, prior)
+        for rotation, score in ranked[:HEADING_CANDIDATES]:
+            if score <= 0:
+                break
+            result = level.localize(image, with_heading(metadata, rotation), prior, filename=filename)
+            if result.is_fix:
+                result.extra["level"] = level.extractor.name
+                coarse = self.levels[i + 1].extractor.name
+                result.extra["heading_search"] = f"pre-search on {coarse}: {rotation:.0f} deg"
+                result.time_s = time.perf_counter() - t0
+                return result
+        return None
