@@ -335,9 +335,10 @@ def _lonlat(crs: str, e: float, n: float) -> tuple[float, float]:
 
 
 def _tiles_containing(manifest: MapManifest, lon: float, lat: float) -> set[str]:
-    from wildnav.prior import SearchDisc, tiles_in_disc
+    from wildnav.localize import Prior
+    from wildnav.prior import tiles_in_disc
 
-    return set(tiles_in_disc(manifest, SearchDisc(lat, lon, 0.01)))
+    return set(tiles_in_disc(manifest, Prior(lat, lon, 0.01)))
 
 
 class CachedExtraction:
@@ -385,7 +386,6 @@ def run_config(loc: Any, photos: list, cache: CachedExtraction, *, prior_mode: b
     """Localize ``photos`` (name, image, meta, truth (lon, lat), t); prior_mode: FlightTracker prior + gate."""
     from wildnav.accuracy import result_sigma_m
     from wildnav.geo import distance_m
-    from wildnav.localize import Prior
     from wildnav.prior import tiles_in_disc
     from wildnav.tracking import FlightTracker
 
@@ -398,7 +398,7 @@ def run_config(loc: Any, photos: list, cache: CachedExtraction, *, prior_mode: b
         if prior_mode:
             disc = tracker.prior_for(t)
             if disc is not None:
-                prior = Prior(disc.lat, disc.lon, disc.radius_m, predicted=tracker.prediction(t))
+                prior = replace(disc, predicted=tracker.prediction(t))
                 searched = len(tiles_in_disc(loc.manifest, disc))
         before = cache.seconds.get(name, 0.0)
         t0 = time.perf_counter()

@@ -40,9 +40,10 @@ elif sys.path[0] != str(ROOT):
     sys.path.remove(str(ROOT))
     sys.path.insert(0, str(ROOT))
 
-# The default bench_real scope (the after-run must use the same): every area, the conditions below.
-REAL_CONDITIONS = ("native", "fine", "degraded", "low", "nometa", "fine-nometa", "repro", "cross")
-REAL_VIEWS = 10
+# The default bench_real scope (the after-run must use the same): every area, these conditions (bench_real's all
+# but fine-nometa and repro), 6 views each (bench_real's default 10): about 45 min on 2 shared cores, maps built.
+REAL_CONDITIONS = ("native", "fine", "degraded", "low", "nometa", "cross")
+REAL_VIEWS = 6
 REAL_REPRO_VIEWS = 20
 FILES = {"demo": "demo_results.csv", "real": "real_rows.csv", "accuracy": "accuracy_rows.csv"}
 KEYS = {  # the columns that name a row of each file
@@ -187,9 +188,9 @@ def record_accuracy(out: Path, argv: list[str]) -> int:
 
     timed = ba.localize_timed
 
-    def localize_timed(loc: Any, clock: Any, path: Path) -> Any:
-        res, st, total = timed(loc, clock, path)
-        row("ours", path, res, total, dict(st))
+    def localize_timed(*a: Any, **k: Any) -> Any:  # (loc, clock, path) or (loc, path): whatever bench_accuracy's
+        res, st, total = timed(*a, **k)
+        row("ours", next(v for v in (*a, *k.values()) if isinstance(v, Path)), res, total, dict(st))
         return res, st, total
 
     evaluate = ba.evaluate
@@ -202,10 +203,12 @@ def record_accuracy(out: Path, argv: list[str]) -> int:
     base_cls = wb.BaselineLocalizer
 
     class Baseline(base_cls):  # type: ignore[misc,valid-type]
-        def localize(self, path: Any, *a: Any, **k: Any) -> Any:
+        def localize(self, image_or_path: Any, *a: Any, **k: Any) -> Any:
             t0 = time.perf_counter()
-            res = super().localize(path, *a, **k)
-            row("baseline", Path(path), res, time.perf_counter() - t0, None)
+            res = super().localize(image_or_path, *a, **k)
+            if not isinstance(image_or_path, (str, Path)):
+                raise RuntimeError("bench_accuracy's baseline was given an image, not a path: its row has no name")
+            row("baseline", Path(image_or_path), res, time.perf_counter() - t0, None)
             return res
 
     ba.localize_timed, ba.evaluate, wb.BaselineLocalizer = localize_timed, evaluate_, Baseline
@@ -255,18 +258,25 @@ def cmd_record(args: argparse.Namespace) -> int:
         "dirty": _git("status", "--porcelain", "--untracked-files=no").splitlines(),
         "command": shlex.join([sys.executable, *sys.argv]), "threads": args.threads,
         "caches_at_start": caches, "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-        "durations_s": {}, "rows": {},
+        "args": vars(args), "durations_s": {}, "rows": {},
     }
+    prev = json.loads((out / "record.json").read_text()) if (out / "record.json").is_file() else {}
+    skipped = {"demo": args.skip_demo, "real": args.skip_real, "accuracy": args.skip_accuracy}
+    kept = [n for n in FILES if skipped[n] and n in prev.get("rows", {})]
+    if kept:  # files of an earlier record into the same folder, kept: its record alongside
+        info.update(kept_from_earlier=kept, earlier_record=prev)
+        info["rows"] = {n: prev["rows"][n] for n in kept}
+        info["durations_s"] = {n: prev["durations_s"][n] for n in kept if n in prev.get("durations_s", {})}
     accuracy_argv = ["--threads", str(args.threads), *shlex.split(args.accuracy_args)]
-    parts: list[tuple[str, bool, Callable[[], int]]] = [
-        ("demo", args.skip_demo, lambda: record_demo(out, args.threads)),
-        ("real", args.skip_real, lambda: record_real(
+    parts: list[tuple[str, Callable[[], int]]] = [
+        ("demo", lambda: record_demo(out, args.threads)),
+        ("real", lambda: record_real(
             out, _split(args.real_areas) or None, _split(args.real_conditions), args.real_views,
             args.real_repro_views, _split(args.real_extractors) or None)),
-        ("accuracy", args.skip_accuracy, lambda: record_accuracy(out, accuracy_argv)),
+        ("accuracy", lambda: record_accuracy(out, accuracy_argv)),
     ]
-    for name, skip, fn in parts:
-        if skip:
+    for name, fn in parts:
+        if skipped[name]:
             continue
         t0 = time.perf_counter()
         print(f"record {name} ...", flush=True)

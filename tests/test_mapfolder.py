@@ -1,13 +1,23 @@
 """The map-folder contract: manifest round trip, validation, map.csv layout."""
 
 import json
+from pathlib import Path
 
 import pytest
 from affine import Affine
 
 from wildnav.errors import MapFormatError
 from wildnav.geo import LngLatBbox, to_lonlat
-from wildnav.mapformat import CSV_COLUMNS, MapFolder, MapManifest, TileRecord, load_map, settings_hash, tile_id
+from wildnav.mapformat import (
+    CSV_COLUMNS,
+    MapFolder,
+    MapManifest,
+    TileRecord,
+    load_map,
+    open_map,
+    settings_hash,
+    tile_id,
+)
 
 
 def _manifest() -> MapManifest:
@@ -96,3 +106,36 @@ def test_missing_folder_and_manifest_are_clear_errors(tmp_path):
     (tmp_path / "map.json").write_text("{not json")
     with pytest.raises(MapFormatError, match="cannot read"):
         load_map(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("content", "name", "found"),
+    [
+        (b"not a zip at all", "x.wnav", "not a ZIP archive"),
+        (b"PK\x03\x04" + b"\0" * 26 + b"other.txt", "x.wnav", "a ZIP archive without bundle.json first"),
+        (b"\xff\xd8\xff\xe0 a JPEG", "photo.jpg", "not a ZIP archive (tilegen pack makes a .wnav bundle file)"),
+    ],
+)
+def test_a_file_that_is_not_a_bundle_is_named_for_what_it_is(tmp_path, content, name, found):
+    path = tmp_path / name
+    path.write_bytes(content)
+    with pytest.raises(MapFormatError) as exc:
+        open_map(path)
+    assert str(exc.value) == f"{path} is a file but not a wildnav flight bundle: {found}"
+    assert "does not exist" not in str(exc.value)
+
+
+def test_cli_names_a_corrupt_bundle_in_one_error_line(tmp_path):
+    import subprocess
+    import sys
+
+    bad = tmp_path / "field.wnav"
+    bad.write_bytes(b"\0" * 4096)
+    photo = tmp_path / "p.jpg"
+    photo.write_bytes(b"\xff\xd8\xff")
+    wildnav = str(Path(sys.executable).with_name("wildnav"))
+    res = subprocess.run([wildnav, "run", "--map", str(bad), "--photos", str(photo), "--out", str(tmp_path / "r.csv")],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert res.returncode != 0
+    errors = [line for line in res.stderr.splitlines() if line.startswith("error:")]
+    assert errors == [f"error: {bad} is a file but not a wildnav flight bundle: not a ZIP archive"], res.stderr

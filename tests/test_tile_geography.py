@@ -9,8 +9,9 @@ from pyproj import Geod, Transformer
 
 from wildnav.errors import MapFormatError
 from wildnav.geo import LngLatBbox, pixel_to_map
+from wildnav.localize import Prior
 from wildnav.mapformat import MapFolder, MapManifest, TileRecord, tile_id
-from wildnav.prior import SearchDisc, tiles_in_disc
+from wildnav.prior import tiles_in_disc
 
 CRS = "EPSG:32635"
 GSD = 0.5
@@ -65,7 +66,7 @@ def test_manifest_disc_query_agrees_with_every_tile_and_the_prior_module():
         radius = float(rng.uniform(5, 400))
         ids = m.tiles_meeting_disc(lat, lon, radius)
         assert ids == [t.id for t in m.tiles if t.meets_disc(lat, lon, radius)]
-        assert ids == tiles_in_disc(m, SearchDisc(lat, lon, radius))
+        assert ids == tiles_in_disc(m, Prior(lat, lon, radius))
 
 
 def test_tiles_get_the_crs_from_their_manifest_and_it_is_not_stored_per_tile(tmp_path):

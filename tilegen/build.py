@@ -22,15 +22,20 @@ from typing import Any
 from pyproj import CRS
 
 import tilegen
+from tilegen.cluster import cluster_results
 from tilegen.grid import OutputGrid, bbox_to_crs, crs_to_bbox, intersects, make_grid
 from tilegen.http import DEFAULT_CACHE_DIR, FetchConfig, install_process_limiters
 from tilegen.providers import Provider, load_providers
 from tilegen.sources import SourceSpec, native_ground_gsd, parse_source, raster_bounds_in
-from tilegen.tiletask import TileResult, TileTask, features_complete, run_tile_task
+from tilegen.tiletask import TileResult, TileTask, feature_levels_of, features_complete, run_tile_task
 from tilegen.xyz import expand_env, output_tile_xyz
 from wildnav.atomic import is_partial, write_text_atomic
+from wildnav.camera import CAMERA_PRESETS
 from wildnav.errors import InvalidInputError, MapMismatchError, WildnavError
-from wildnav.features.registry import resolve_conf
+from wildnav.features import get_extractor
+from wildnav.features.cache import features_summary
+from wildnav.features.pyramid import DEFAULT_ALTITUDE_M, DEFAULT_CAMERA, levels_for_flights
+from wildnav.features.registry import feature_levels, resolve_conf
 from wildnav.geo import LngLatBbox, utm_crs_for, validate_bbox, xyz_ground_gsd, zoom_for_gsd
 from wildnav.mapformat import ATTRIBUTION_NAME, MapFolder, MapManifest, TileRecord, settings_hash, sha256_file, tile_id
 from wildnav.procs import THREADS_ENV, die_with_parent, pool_context, threads_per_worker
@@ -334,8 +339,6 @@ def map_settings_hash(settings: dict[str, Any]) -> str:
 
 def _flights(altitude: tuple[float, float] | None, camera: str | None) -> dict[str, Any]:
     """The flights a map is for, as stored in its settings (checked: a bad value is an InvalidInputError)."""
-    from wildnav.camera import CAMERA_PRESETS
-    from wildnav.features.pyramid import DEFAULT_ALTITUDE_M, DEFAULT_CAMERA
 
     lo, hi = altitude if altitude is not None else DEFAULT_ALTITUDE_M
     if not (0 < lo <= hi):
@@ -352,7 +355,6 @@ def _plan_levels(
     """The cache levels ``--features`` writes: ``levels`` when given (checked), else the rule's for ``flights``."""
     if features == "none":
         return ()
-    from wildnav.features.registry import feature_levels
 
     possible = feature_levels(features, max(tile_size), fine=True)
     if levels:
@@ -364,7 +366,6 @@ def _plan_levels(
                 f"possible: {', '.join(possible)}"
             )
         return tuple(lv for lv in possible if lv == features or lv in levels)
-    from wildnav.features.pyramid import levels_for_flights
 
     return tuple(levels_for_flights(features, gsd, tile_size, tuple(flights["altitude_m"]), flights["camera"]))
 
@@ -456,10 +457,9 @@ def _manifest(plan: BuildPlan, records: dict[str, TileRecord], missing: list[str
         tiles=[records[k] for k in sorted(records)],
     )
     if plan.features != "none":
-        feat_mod, cache_mod = _features_api()
-        for level in _feature_levels(plan.features, plan.levels):
-            extractor = feat_mod.get_extractor(level)
-            manifest.features[extractor.name] = cache_mod.features_summary(manifest, extractor)
+        for level in feature_levels_of(plan.features, plan.levels):
+            extractor = get_extractor(level)
+            manifest.features[extractor.name] = features_summary(manifest, extractor)
     return manifest
 
 
@@ -625,7 +625,6 @@ def build_map(
     failed: dict[str, str] = {}
     try:
         if scheduler is not None or getattr(executor, "is_cluster", False):
-            from tilegen.cluster import cluster_results  # dask is imported only here
 
             results = cluster_results(
                 todo, scheduler=scheduler, executor=executor, n_workers=workers, write=cluster_write

@@ -1,4 +1,4 @@
-"""``tilegen pack`` / ``tilegen unpack``: flight bundles (format in :mod:`wildnav.bundle`).
+"""``tilegen pack`` / ``tilegen unpack``: flight bundles (format in :mod:`wildnav.mapformat.bundle`).
 
 :func:`plan_bundle` lists what a bundle of a map holds (names, sizes, sha256, where each member's bytes come
 from) without writing anything; :func:`pack` writes it as one deterministic ZIP file (fixed mtimes and
@@ -26,6 +26,24 @@ from typing import Any
 from tilegen import __version__
 from wildnav.atomic import atomic_path
 from wildnav.errors import BundleError, InvalidInputError, WildnavError
+from wildnav.features import get_extractor
+from wildnav.features.cache import verify_caches
+from wildnav.features.pyramid import DEFAULT_CAMERA, level_names, levels_for_flights
+from wildnav.features.registry import feature_levels, level_base
+from wildnav.features.tilestore import load_tile_features
+from wildnav.index import (
+    INDEX_LISTS,
+    INDEX_META,
+    INDEX_TRAINED,
+    IndexMeta,
+    StaleIndexError,
+    TileIndex,
+    check_index,
+    index_paths,
+    index_sha256,
+    rejoin_index,
+    split_index,
+)
 from wildnav.mapformat import (
     ATTRIBUTION_NAME,
     BUNDLE_MANIFEST,
@@ -41,6 +59,8 @@ from wildnav.mapformat import (
     MapFolder,
     MapManifest,
     is_bundle_file,
+    open_map,
+    read_tile_rgb,
     sha256_file,
     sums_text,
 )
@@ -153,7 +173,6 @@ def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Ite
     have = sorted(on_disk)  # caches present (a conf only listed in map.json has none to pack)
     wanted = sorted(set(extractors or []))
     if not wanted:
-        from wildnav.features.registry import level_base
 
         bases = sorted({level_base(c) for c in have})
         if "aliked" in have:
@@ -167,12 +186,10 @@ def resolve_extractors(manifest: MapManifest, folder: MapFolder, extractors: Ite
         if conf not in have:
             raise InvalidInputError(f"map {folder.root} has no {conf} feature caches; compute them with "
                                     f"`tilegen features --map {folder.root} --extractor {conf}`")
-    from wildnav.features.registry import feature_levels
 
     # the coarser pyramid levels the map records go with their base: `wildnav run` uses them (wildnav.features.pyramid)
     levels = {lvl for conf in wanted for lvl in feature_levels(conf, fine=True)[1:] if lvl in manifest.features}
     if flights is not None:
-        from wildnav.features.pyramid import DEFAULT_CAMERA, levels_for_flights
 
         altitude, camera = flights
         size = (manifest.tile_width, manifest.tile_height)
@@ -190,7 +207,6 @@ def make_preview(folder: MapFolder, tile: Any, max_side: int = PREVIEW_MAX_SIDE)
     """A small JPEG of a tile (nodata black), deterministic bytes (no metadata)."""
     from PIL import Image
 
-    from wildnav.mapformat import read_tile_rgb
 
     rgb, valid = read_tile_rgb(folder, tile, max_side=max_side)
     rgb = rgb.copy()
@@ -212,8 +228,6 @@ def plan_bundle(
 ) -> BundlePlan:
     """Everything a bundle of ``map_dir`` would hold; raise before anything is written when the map cannot be
     packed (incomplete map, missing or bad caches, a stale index, a tile file that differs from ``map.json``)."""
-    from wildnav.features.cache import verify_caches
-    from wildnav.index import INDEX_META, IndexMeta, StaleIndexError, check_index, index_paths
 
     if tiles not in TILE_MODES:
         raise InvalidInputError(f"--tiles must be one of {', '.join(TILE_MODES)}, got {tiles!r}")
@@ -290,7 +304,6 @@ def _index_members(folder: MapFolder, conf: str, meta: Any, faiss_path: Path) ->
     once re-encoding the vectors from the caches has given the folder's index byte for byte; else as it is."""
     import faiss
 
-    from wildnav.index import INDEX_LISTS, INDEX_TRAINED, index_sha256, rejoin_index, split_index
 
     whole = _file_member(f"features/{conf}/{faiss_path.name}", faiss_path)
     parts = split_index(faiss.read_index(str(faiss_path)))
@@ -370,11 +383,6 @@ def measure_load(bundle: Path, conf: str) -> tuple[float, str]:
     """Seconds ``wildnav run`` takes to open ``bundle`` and read what it needs at start, and the ranking it gets:
     for each pyramid level of ``conf`` the bundle holds, its tile index (the caches are then read lazily), else
     every cache (exhaustive ranking). The models are loaded first, outside the timing."""
-    from wildnav.features import get_extractor
-    from wildnav.features.pyramid import level_names
-    from wildnav.features.tilestore import load_tile_features
-    from wildnav.index import StaleIndexError, TileIndex
-    from wildnav.mapformat import open_map
 
     for name in feature_levels(conf, fine=True):  # models load once per process: load them first, outside the timing
         with contextlib.suppress(WildnavError, KeyError, ValueError):

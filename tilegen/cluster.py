@@ -40,8 +40,13 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+import tilegen
+from tilegen import http
+from tilegen.http import DEFAULT_CACHE_DIR
 from tilegen.tiletask import TileResult, TileTask, run_tile_task
+from wildnav.atomic import is_partial, write_bytes_atomic
 from wildnav.errors import InvalidInputError, WildnavError
+from wildnav.mapformat import MANIFEST_NAME
 
 logger = logging.getLogger(__name__)
 
@@ -136,7 +141,6 @@ def install_cluster_limiters() -> None:
         if not _installed:
             from distributed import get_worker
 
-            from tilegen import http
 
             worker = get_worker()
             http.set_limiter_factory(
@@ -149,7 +153,6 @@ def uninstall_cluster_limiters() -> None:
     """Go back to this process's own per-host limiters (threading semaphores); the next cluster task reinstalls."""
     global _installed
     with _installed_lock:
-        from tilegen import http
 
         http.set_limiter_factory(None)
         _installed = False
@@ -172,7 +175,6 @@ def _run_on_worker(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
 
 
 def _worker_info() -> dict[str, Any]:
-    import tilegen
 
     return {"pid": os.getpid(), "version": tilegen.__version__}
 
@@ -272,7 +274,6 @@ class ClusterExecutor(cf.Executor):
     def check_workers(self, map_dir: str | Path | None, inputs: Sequence[str] = ()) -> None:
         """Every worker runs this tilegen version, sees ``map_dir`` (a shared filesystem; None: not needed) and the
         ``inputs`` (source rasters)."""
-        import tilegen
 
         self.wait_for_workers(1)
         try:
@@ -439,7 +440,6 @@ def portable_tasks(tasks: Sequence[TileTask]) -> list[TileTask]:
             resolved[id(spec)] = dataclasses.replace(spec, files=files) if spec.files else spec
         return resolved[id(spec)]
 
-    from tilegen.http import DEFAULT_CACHE_DIR
 
     out = []
     for task in tasks:
@@ -463,7 +463,6 @@ def run_tile_task_shared(task: TileTask) -> TileResult:
     """Run a tile task that writes into the shared map folder, after checking this worker really sees that folder
     (a worker that joined after the start-up check, on a machine without the mount, would otherwise write its
     tiles into a local folder of the same name)."""
-    from wildnav.mapformat import MANIFEST_NAME
 
     if not (Path(task.map_dir) / MANIFEST_NAME).is_file():
         import socket
@@ -487,7 +486,6 @@ def run_tile_task_shipped(task: TileTask) -> ShippedTile:
     """Run a tile task into a scratch folder on the worker and return the files' bytes instead of leaving them."""
     import tempfile
 
-    from wildnav.atomic import is_partial
 
     with tempfile.TemporaryDirectory(prefix="tilegen-task-") as tmp:
         result = run_tile_task(dataclasses.replace(task, map_dir=tmp))
@@ -504,7 +502,6 @@ def _write_shipped(shipped: ShippedTile, map_dir: Path) -> Any:
     """Write a shipped tile's files atomically under ``map_dir`` after checking the tile's checksum."""
     import hashlib
 
-    from wildnav.atomic import write_bytes_atomic
 
     result = shipped.result
     record = getattr(result, "record", None)
@@ -528,7 +525,6 @@ WRITE_MODES = ("workers", "client")
 
 def sweep_partials(map_dir: Path) -> int:
     """Remove the temp files that killed tasks left in the map folder's tiles/ and features/; return how many."""
-    from wildnav.atomic import is_partial
 
     removed = 0
     for sub in ("tiles", "features"):

@@ -29,6 +29,7 @@ import requests
 from PIL import Image
 
 import tilegen
+from tilegen.sources import _redact
 from wildnav.atomic import write_bytes_atomic
 from wildnav.errors import SourceError
 
@@ -324,6 +325,5 @@ class TileClient:
 
 
 def _short(url: str) -> str:
-    from tilegen.sources import _redact
 
     return _redact(url)

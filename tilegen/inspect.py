@@ -12,6 +12,7 @@ from pyproj import CRS
 from rasterio.errors import RasterioError
 
 from wildnav.atomic import is_partial
+from wildnav.features.cache import verify_caches
 from wildnav.geo import GEOD
 from wildnav.mapformat import MapFolder, MapManifest, sha256_file
 
@@ -83,12 +84,8 @@ def map_summary(root: str | Path) -> dict[str, Any]:
     }
 
 
-def _cache_problems(folder: MapFolder, manifest: MapManifest) -> list[Problem] | None:
-    """Feature-cache problems from the features package's verifier, or None when it is not installed."""
-    try:
-        from wildnav.features.cache import verify_caches
-    except ImportError:
-        return None
+def _cache_problems(folder: MapFolder, manifest: MapManifest) -> list[Problem]:
+    """Feature-cache problems from the features package's verifier."""
     return [
         Problem(f"cache-{p.kind}", p.tile, p.message)  # type: ignore[attr-defined]
         for p in verify_caches(folder, manifest)

@@ -1,7 +1,7 @@
 """``tilegen push``: send a map's flight bundle to the drone, resumably, verified, without breaking the old map.
 
 The destination ``DEST`` (a local or mounted path, or ``[user@]host:path`` over ssh) receives an *unpacked*
-bundle (the members of :mod:`wildnav.bundle`, checksum list included), so that only missing or changed members
+bundle (the members of :mod:`wildnav.mapformat.bundle`, checksum list included), so that only missing or changed members
 travel. On the far side, beside ``DEST``:
 
 * ``.NAME.push/`` is the staging folder. Members are written into it (each one atomically), unchanged members
@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from tilegen.bundle import Member, plan_bundle
+from tilegen.verify import verify_bundle
 from wildnav.errors import BundleError, InvalidInputError, WildnavError
 from wildnav.mapformat import (
     FIXED_MTIME,
@@ -144,7 +145,6 @@ def _recover_local(dest: Path) -> None:
 def push_local(members: list[Member], dest: Path, *, progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
                on_member: Callable[[Member], None] | None = None) -> PushReport:
     """Push ``members`` to the local or mounted folder ``dest`` (see the module docstring)."""
-    from tilegen.verify import verify_bundle
 
     dest = dest.expanduser().absolute()
     if dest.exists() and not dest.is_dir():

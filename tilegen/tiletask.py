@@ -126,7 +126,7 @@ def run_tile_task(task: TileTask) -> TileResult:
     return TileResult(task.tile_id, "written", record=record, seconds=time.perf_counter() - t0, **stats)
 
 
-def _feature_levels(name: str, levels: Sequence[str]) -> list[str]:
+def feature_levels_of(name: str, levels: Sequence[str]) -> list[str]:
     """The configurations ``--features name`` writes: the planned ``levels`` (a task of an older plan: ``name``)."""
     return list(levels) or [name]
 
@@ -136,7 +136,7 @@ def _write_features(
 ) -> None:
     """Compute and cache the tile's features at every planned level of ``name`` (sets ``record.keypoints``)."""
     image = np.ascontiguousarray(rgb.transpose(1, 2, 0))
-    for level in _feature_levels(name, levels):
+    for level in feature_levels_of(name, levels):
         write_tile_features(folder, record, get_extractor(level), image, mask=valid)
 
 
@@ -146,7 +146,7 @@ def features_complete(folder: MapFolder, record: TileRecord, features: str, leve
     re-extraction)."""
     if features == "none":
         return True
-    for level in _feature_levels(features, levels):
+    for level in feature_levels_of(features, levels):
         extractor = get_extractor(level)
         status = cache_status(folder, record, extractor)
         if status == "convertible":

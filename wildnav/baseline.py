@@ -19,6 +19,7 @@ import numpy as np
 
 from wildnav.acceptance import project
 from wildnav.camera import nadir_pixel
+from wildnav.features.cache import read_tile_image
 from wildnav.localize import FIX, LocalizationResult, Localizer
 from wildnav.localize.views import camera_for
 from wildnav.metadata import PhotoMetadata
@@ -41,7 +42,6 @@ class BaselineLocalizer:
     def localize(
         self, image_or_path: np.ndarray | str | Path, metadata: PhotoMetadata | None = None, *, filename: str = "photo"
     ) -> LocalizationResult:
-        from wildnav.features.cache import read_tile_image
 
         t0 = time.perf_counter()
         if isinstance(image_or_path, (str, Path)):

@@ -33,6 +33,7 @@ from wildnav.atomic import atomic_open, atomic_path
 from wildnav.errors import InvalidInputError, MapFormatError
 from wildnav.exif_writer import DroneTags, write_drone_jpeg
 from wildnav.geo import WGS84, distance_m, pixel_to_map, transformer
+from wildnav.localize import localize_file, single_localizer
 from wildnav.mapformat import MapFolder, open_map, require_full_imagery
 from wildnav.photometric import LEVELS, apply_photometric, draw_params
 from wildnav.simulate import CAMERA_IDENTITY, FLIGHT_START, GeoSource, ViewPose, render_view, resolve_camera
@@ -131,7 +132,6 @@ def run_forecast(
     on_point: Callable[[ForecastPoint], None] | None = None,
 ) -> ForecastReport:
     """Simulate and localize one view per grid point; write the GeoTIFF, PNG and CSVs next to ``out_tif``."""
-    from wildnav.localize import localize_file, single_localizer
 
     if photometric not in LEVELS:
         raise InvalidInputError(f"--photometric must be one of {', '.join(LEVELS)}, got {photometric!r}")

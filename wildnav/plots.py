@@ -14,6 +14,8 @@ from wildnav.atomic import atomic_path
 from wildnav.errors import ImageReadError
 from wildnav.geo import from_lonlat
 from wildnav.localize import LocalizationResult
+from wildnav.mapformat import imagery_kind, no_imagery_message, read_tile_rgb
+from wildnav.photos import load_photo
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +41,6 @@ def _save(fig: Any, path: Path) -> Path:
 
 def _overview(ax: Any, localizer: Any, max_px: int = 160) -> None:
     """Draw the map's tiles (downsampled; a bundle's previews when it has no GeoTIFFs) in map-CRS coordinates."""
-    from wildnav.mapformat import imagery_kind, no_imagery_message, read_tile_rgb
 
     tiles = localizer.manifest.tiles
     if tiles:  # the whole map in view (imshow alone would leave the axes at the last tile's extent)
@@ -182,8 +183,6 @@ def make_plots(
     out_dir: str | Path, results: Sequence[LocalizationResult], localizer: Any, photo_paths: Sequence[Path]
 ) -> list[Path]:
     """Write every figure of a run into ``out_dir``; returns the files written."""
-    from wildnav.mapformat import imagery_kind, no_imagery_message, read_tile_rgb
-    from wildnav.photos import load_photo
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,7 @@
 """Prior-driven search: which tiles to rank, given a prior disc or the last fixes of a flight.
 
-A :class:`SearchDisc` is a centre (lat, lon) and a radius in metres. Only tiles whose footprint polygon
-(its four corners from ``map.json``) meets the disc are ranked: the map answers that
+A search disc (:class:`wildnav.localize.Prior`) is a centre (lat, lon) and a radius in metres. Only tiles whose
+footprint polygon (its four corners from ``map.json``) meets the disc are ranked: the map answers that
 (:meth:`wildnav.mapformat.MapManifest.tiles_meeting_disc`). Along a flight, :class:`SearchPlanner` centres the
 disc on the last fix and grows its radius with the time since that fix times a maximum speed; after ``max_misses``
 photos in a row without a fix it falls back to a cold start (the whole map) until the next fix.
@@ -12,39 +12,13 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-from wildnav.errors import InvalidInputError
 from wildnav.geo import local_transformer
+from wildnav.localize.result import Prior
 from wildnav.mapformat import MapManifest
 
-__all__ = ["SearchDisc", "SearchPlanner", "local_transformer", "map_centre", "parse_prior", "tiles_in_disc"]
+__all__ = ["SearchPlanner", "local_transformer", "map_centre", "tiles_in_disc"]
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class SearchDisc:
-    """Where to look: ground within ``radius_m`` of ``(lat, lon)``."""
-
-    lat: float
-    lon: float
-    radius_m: float
-
-    def __str__(self) -> str:
-        return f"{self.lat:.6f},{self.lon:.6f},{self.radius_m:.0f}"
-
-
-def parse_prior(text: str) -> SearchDisc:
-    """Parse ``"LAT,LON,RADIUS_M"``."""
-    parts = [p for p in text.replace(",", " ").split() if p]
-    try:
-        lat, lon, radius = (float(p) for p in parts)
-    except ValueError:
-        raise InvalidInputError(f"--prior must be LAT,LON,RADIUS_M (three numbers), got {text!r}") from None
-    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
-        raise InvalidInputError(f"--prior centre {lat},{lon} is not a valid latitude,longitude")
-    if not radius > 0:
-        raise InvalidInputError(f"--prior radius must be positive metres, got {radius}")
-    return SearchDisc(lat, lon, radius)
 
 
 def map_centre(manifest: MapManifest) -> tuple[float, float]:
@@ -52,9 +26,9 @@ def map_centre(manifest: MapManifest) -> tuple[float, float]:
     return manifest.centre()
 
 
-def tiles_in_disc(manifest: MapManifest, disc: SearchDisc) -> list[str]:
+def tiles_in_disc(manifest: MapManifest, disc: Prior) -> list[str]:
     """Ids of the tiles whose footprint intersects ``disc`` (manifest order): :meth:`MapManifest.tiles_meeting_disc`."""
-    return manifest.tiles_meeting_disc(disc.lat, disc.lon, disc.radius_m)
+    return manifest.tiles_meeting_disc(disc.latitude, disc.longitude, disc.radius_m)
 
 
 @dataclass
@@ -71,7 +45,7 @@ class SearchPlanner:
     min_radius_m: float = 150.0
     max_misses: int = 3
     photo_interval_s: float = 2.0
-    prior: SearchDisc | None = None
+    prior: Prior | None = None
     _last: tuple[float, float, float, float] | None = None  # lat, lon, t, sigma
     _misses: int = 0
     _clock: float = 0.0
@@ -79,7 +53,7 @@ class SearchPlanner:
     def _time(self, t: float | None) -> float:
         return t if t is not None else self._clock + self.photo_interval_s
 
-    def region(self, t: float | None = None) -> SearchDisc | None:
+    def region(self, t: float | None = None) -> Prior | None:
         """The disc to search for a photo taken at ``t`` (seconds), or ``None`` for the whole map."""
         if self._misses >= self.max_misses:
             return None
@@ -87,7 +61,7 @@ class SearchPlanner:
             return self.prior
         lat, lon, t0, sigma = self._last
         dt = max(0.0, self._time(t) - t0)
-        return SearchDisc(lat, lon, max(self.min_radius_m, 3.0 * sigma) + self.max_speed_mps * dt)
+        return Prior(lat, lon, max(self.min_radius_m, 3.0 * sigma) + self.max_speed_mps * dt)
 
     def record_fix(self, lat: float, lon: float, t: float | None = None, sigma_m: float = 0.0) -> None:
         """A photo at ``t`` was localized (and accepted) at ``(lat, lon)``."""

@@ -36,7 +36,7 @@ from wildnav.camera import CameraModel, CameraPose, camera_preset, footprint, im
 from wildnav.errors import InvalidInputError, MapFormatError, SourceError
 from wildnav.exif_writer import DroneTags, write_drone_jpeg
 from wildnav.geo import GEOD, WGS84, transformer
-from wildnav.mapformat import MANIFEST_NAME, MapFolder
+from wildnav.mapformat import MANIFEST_NAME, MapFolder, is_bundle_file, require_full_imagery
 from wildnav.photometric import LEVELS, apply_photometric, draw_params
 
 log = logging.getLogger(__name__)
@@ -77,7 +77,6 @@ class GeoSource:
                 manifest = folder.load()
                 if not manifest.tiles:
                     raise MapFormatError(f"map {self.path} has no tiles")
-                from wildnav.mapformat import require_full_imagery
 
                 require_full_imagery(folder, manifest, "rendering views from a map (simulate --map, forecast)")
                 self._datasets = [rasterio.open(folder.tile_path(t)) for t in manifest.tiles]
@@ -85,7 +84,6 @@ class GeoSource:
             else:
                 if not self.path.is_file():
                     raise SourceError(f"raster {self.path} does not exist")
-                from wildnav.mapformat import is_bundle_file
 
                 if is_bundle_file(self.path):
                     raise MapFormatError(

@@ -13,15 +13,19 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pyproj import Transformer
 
+from wildnav.accuracy import result_sigma_m
+from wildnav.errors import WildnavError
 from wildnav.geo import local_transformer
-from wildnav.prior import SearchDisc, SearchPlanner
+from wildnav.localize import Prior
+from wildnav.metadata import read_photo_metadata
+from wildnav.prior import SearchPlanner
 
 log = logging.getLogger(__name__)
 
@@ -163,7 +167,7 @@ class FlightTracker:
     track: bool = True
     max_speed_mps: float = 25.0
     max_misses: int = 3
-    prior: SearchDisc | None = None
+    prior: Prior | None = None
     use_fixes_as_prior: bool = True
     time_resolution_s: float = 1.0  # of the capture times (EXIF: 1 s; live frames stamped on arrival: finer)
     origin: tuple[float, float] | None = None  # (lat, lon) of the track's local frame (default: the first fix)
@@ -181,7 +185,7 @@ class FlightTracker:
             track._proj = local_transformer(*self.origin)
         return track
 
-    def prior_for(self, t: float | None) -> SearchDisc | None:
+    def prior_for(self, t: float | None) -> Prior | None:
         assert self._planner is not None
         if not self.use_fixes_as_prior:
             return self.prior
@@ -196,7 +200,6 @@ class FlightTracker:
         return self._track.predicted_lonlat(t)
 
     def process(self, result: Any, t: float | None) -> Any:
-        from wildnav.accuracy import result_sigma_m
 
         assert self._planner is not None and self._track is not None
         sigma = result_sigma_m(result, self.gsd_m)
@@ -226,8 +229,6 @@ class FlightTracker:
 
 def capture_seconds(path: str | Path) -> float | None:
     """The photo's capture time (EXIF DateTimeOriginal) as POSIX seconds, or None when unknown/unreadable."""
-    from wildnav.errors import WildnavError
-    from wildnav.metadata import read_photo_metadata
 
     try:
         dt = read_photo_metadata(path).datetime_original
@@ -244,6 +245,5 @@ def prior_disc(tracker: FlightTracker | None, t: float | None, fallback: Any = N
     disc = tracker.prior_for(t)
     if disc is None:
         return None
-    from wildnav.localize import Prior
 
-    return Prior(disc.lat, disc.lon, disc.radius_m, predicted=tracker.prediction(t))
+    return replace(disc, predicted=tracker.prediction(t))

@@ -26,7 +26,7 @@ from rasterio.windows import Window
 
 from wildnav.atomic import atomic_path
 from wildnav.errors import InvalidInputError
-from wildnav.geo import from_lonlat
+from wildnav.geo import from_lonlat, utm_crs_for
 
 log = logging.getLogger(__name__)
 
@@ -478,7 +478,6 @@ def generate_world(
         raise InvalidInputError(f"world GSD must be in [0.01, 10] m/px, got {gsd_m}")
     crs_obj = CRS.from_user_input(crs) if crs is not None else None
     if crs_obj is None:
-        from wildnav.geo import utm_crs_for
 
         crs_obj = utm_crs_for(*origin_lonlat)
     if not crs_obj.is_projected:

@@ -12,7 +12,7 @@ from test_localize import CAM, angle_diff, grid_convergence, meta_for, pose_at
 from wildnav.features.pyramid import map_levels
 from wildnav.features.registry import feature_levels
 from wildnav.geo import distance_m
-from wildnav.localize import build_localizer
+from wildnav.localize import PhotoLocalizer, build_localizer
 from wildnav.localize.levels import LevelledLocalizer
 from wildnav.mapformat import MapFolder
 
@@ -75,6 +75,18 @@ def test_large_footprint_uses_the_coarse_level_and_is_fixed(levelled_map: Path, 
     bad = tmp_path / "broken.jpg"
     bad.write_bytes(b"\xff\xd8 not a jpeg")
     assert loc.localize(bad).status == "no_fix:unreadable_image"  # never raises for a bad photo
+    assert loc.localize_file(bad).status == "no_fix:unreadable_image"
+
+
+def test_the_levelled_localizer_is_a_photo_localizer_without_forwarding(levelled_map: Path) -> None:
+    loc, _ = build_localizer(levelled_map, "aliked", use_index=False)
+    assert isinstance(loc, LevelledLocalizer) and isinstance(loc, PhotoLocalizer)
+    assert "__getattr__" not in vars(LevelledLocalizer)
+    base = loc.base
+    assert (loc.folder, loc.manifest, loc.tiles, loc.config) == (base.folder, base.manifest, base.tiles, base.config)
+    assert loc.extractor.name == "aliked" and loc.decode_long_side == base.decode_long_side
+    with pytest.raises(AttributeError):
+        _ = loc.verifier  # a level's own stage is not the pyramid's
 
 
 def test_photo_without_heading_is_fixed_by_the_coarse_level_heading_presearch(levelled_map: Path, fine_world) -> None:

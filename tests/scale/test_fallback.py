@@ -23,7 +23,11 @@ def test_a_photo_the_first_cannot_fix_is_fixed_by_the_next(sift_map: Path, sift_
     first_only = FallbackLocalizer([never, never], ["strict", "strict-again"]).localize(sift_flight[0])
     assert not first_only.is_fix and first_only.extra["tried"] == ["strict", "strict-again"]
     assert chain.decode_long_side == max(never.decode_long_side, plain.decode_long_side)
-    assert chain.manifest is never.manifest  # every other attribute is the first one's
+    assert chain.manifest is never.manifest  # the map, tiles, config and extractor are the first one's
+    assert (chain.tiles, chain.config, chain.extractor) == (never.tiles, never.config, never.extractor)
+    assert "__getattr__" not in vars(FallbackLocalizer)
+    with pytest.raises(AttributeError):
+        _ = chain.ranker  # no forwarding: a stage of the first localizer is not the chain's
 
 
 def test_extractor_combinations_by_name(sift_map: Path) -> None:

@@ -13,9 +13,10 @@ from wildnav.features import get_extractor
 from wildnav.features.base import Features
 from wildnav.features.tilestore import LazyTileFeatures
 from wildnav.index import StaleIndexError, TileIndex, index_paths
+from wildnav.localize import Prior
 from wildnav.localize.factory import level_localizer
 from wildnav.mapformat import load_map
-from wildnav.prior import SearchDisc, tiles_in_disc
+from wildnav.prior import tiles_in_disc
 
 
 def test_tilegen_index_builds_then_is_up_to_date_then_rebuilds_stale(sift_map: Path):
@@ -64,7 +65,7 @@ def test_prior_restricts_the_tiles_searched(sift_map: Path):
     # A prior disc around the tile's centre: only the tiles meeting the disc are ranked.
     lat = float(np.mean([c[0] for c in target.corners.values()]))
     lon = float(np.mean([c[1] for c in target.corners.values()]))
-    near = tiles_in_disc(manifest, SearchDisc(lat, lon, 20.0))
+    near = tiles_in_disc(manifest, Prior(lat, lon, 20.0))
     assert target.id in near and len(near) < len(manifest.tiles)
     ranked = ranker(photo, near)
     assert ranker.last_searched == len(near)

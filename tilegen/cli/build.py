@@ -11,6 +11,7 @@ import typer
 
 from tilegen.build import DEFAULT_MAX_SOURCE_TILES, build_map, plan_build
 from tilegen.cli.app import app
+from tilegen.cli.index import build_map_index
 from wildnav.cli.common import cli_errors
 from wildnav.errors import InvalidInputError
 from wildnav.features.pyramid import parse_altitude_range
@@ -171,7 +172,6 @@ def build(
         )
         raise typer.Exit(EXIT_INCOMPLETE)
     if plan.features != "none" and report.complete:  # the global tile index over the caches (issue 6)
-        from tilegen.cli.index import build_map_index
         for level in plan.levels:
             typer.echo(build_map_index(out, level, progress=not quiet), err=True)
 

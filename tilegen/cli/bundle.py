@@ -7,8 +7,14 @@ from pathlib import Path
 
 import typer
 
+from tilegen.bundle import pack as do_pack
+from tilegen.bundle import parse_size
+from tilegen.bundle import unpack as do_unpack
 from tilegen.cli.app import app
+from tilegen.push import push as do_push
 from wildnav.cli.common import cli_errors
+from wildnav.errors import InvalidInputError
+from wildnav.features.pyramid import parse_altitude_range
 
 
 def _bar(desc: str, unit: str):  # type: ignore[no-untyped-def]
@@ -24,8 +30,6 @@ CAMERA_HELP = "Camera preset of the mission, with --altitude (default mavic3; h2
 
 
 def _flights(altitude: str | None, camera: str | None) -> tuple[tuple[float, float], str | None] | None:
-    from wildnav.errors import InvalidInputError
-    from wildnav.features.pyramid import parse_altitude_range
 
     if altitude is None:
         if camera is not None:
@@ -51,8 +55,6 @@ def pack(
     camera: str | None = typer.Option(None, "--camera", help=CAMERA_HELP),
 ) -> None:
     """Pack what flight needs (manifest, caches, index; imagery as asked) into one checksummed, deterministic file."""
-    from tilegen.bundle import pack as do_pack
-    from tilegen.bundle import parse_size
 
     limit = parse_size(max_size) if max_size else None
     report = do_pack(map_dir, out, extractors=extractor, tiles=tiles, max_size=limit, measure=load_check,
@@ -68,7 +70,6 @@ def unpack(
     out: Path = typer.Option(..., "--out", "-o", help="New folder to create; it appears complete or not at all."),
 ) -> None:
     """Extract a bundle into a new folder, checking every member's sha256; a damaged member is named and refused."""
-    from tilegen.bundle import unpack as do_unpack
 
     path = do_unpack(bundle, out, progress=_bar("unpack", "member"))
     typer.echo(f"{path}: unpacked and verified")
@@ -90,7 +91,6 @@ def push(
 
     The old map on the drone stays usable if the push is cut; running the same push again resumes it.
     """
-    from tilegen.push import push as do_push
 
     r = do_push(source, dest, extractors=extractor, tiles=tiles, ssh=ssh, progress=_bar("push", "member"),
                 flights=_flights(altitude, camera))

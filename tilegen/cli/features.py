@@ -8,8 +8,15 @@ from pathlib import Path
 import typer
 
 from tilegen.cli.app import app
+from tilegen.cli.index import build_map_index
 from wildnav.cli.common import cli_errors
 from wildnav.errors import ImageReadError
+from wildnav.features import get_extractor
+from wildnav.features.density import keypoint_density_png
+from wildnav.features.mapjob import compute_map_features
+from wildnav.features.pyramid import map_levels
+from wildnav.index import index_paths
+from wildnav.mapformat import load_map
 
 
 @app.command()
@@ -36,12 +43,6 @@ def features(
     Caches made with another configuration are refused unless --overwrite. An unreadable tile is reported and
     skipped; the rest is still cached (exit 1).
     """
-    from tilegen.cli.index import build_map_index
-    from wildnav.features import get_extractor
-    from wildnav.features.mapjob import compute_map_features
-    from wildnav.features.pyramid import map_levels
-    from wildnav.index import index_paths
-    from wildnav.mapformat import load_map
 
     folder, manifest = load_map(map_dir)
     failed: dict[str, str] = {}
@@ -62,7 +63,6 @@ def features(
             typer.echo(f"{ext.name} index: {build_map_index(folder.root, ext.name, progress=False)}")
     ext = get_extractor(extractor, device=device, weights=weights, threads=threads)
     if density is not None:
-        from wildnav.features.density import keypoint_density_png
 
         typer.echo(f"density overview: {keypoint_density_png(folder, manifest, ext.name, density)}")
     if failed:

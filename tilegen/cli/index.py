@@ -9,15 +9,15 @@ import typer
 
 from tilegen.cli.app import app
 from wildnav.cli.common import cli_errors
+from wildnav.features import get_extractor
+from wildnav.features.cache import read_tile_features
+from wildnav.index import IndexConfig, StaleIndexError, TileIndex, build_index, index_paths, set_threads
+from wildnav.mapformat import load_map
 
 
 def build_map_index(map_dir: Path, extractor: str, *, rebuild: bool = False, progress: bool = True,
                     max_per_tile: int | None = None) -> str:
     """Build ``map_dir``'s ``extractor`` tile index unless an up-to-date one is there; return a one-line summary."""
-    from wildnav.features import get_extractor
-    from wildnav.features.cache import read_tile_features
-    from wildnav.index import IndexConfig, StaleIndexError, TileIndex, build_index, index_paths
-    from wildnav.mapformat import load_map
 
     folder, manifest = load_map(map_dir)
     ext = get_extractor(extractor)
@@ -57,7 +57,6 @@ def index(
 
     The index is refused at flight time once a tile or cache changes; re-run this command then.
     """
-    from wildnav.index import set_threads
 
     set_threads(threads)
     typer.echo(build_map_index(map_dir, extractor, rebuild=rebuild, max_per_tile=max_per_tile))

@@ -13,7 +13,10 @@ from tilegen.cli.app import app
 from tilegen.inspect import map_summary, verify_map
 from tilegen.preview import render_preview
 from tilegen.providers import load_providers, user_config_path
+from tilegen.verify import verify_bundle
 from wildnav.cli.common import cli_errors
+from wildnav.features.density import keypoint_density_png
+from wildnav.mapformat import BUNDLE_MANIFEST, SUMS_NAME, load_map
 
 
 def _mb(n: int) -> str:
@@ -67,8 +70,6 @@ def verify(
     A bundle (file or unpacked folder): every member against SHA256SUMS, nothing missing or extra, the caches
     and index it holds; the faulty member is named.
     """
-    from tilegen.verify import verify_bundle
-    from wildnav.mapformat import BUNDLE_MANIFEST, SUMS_NAME
 
     if map_dir.is_file() or (map_dir / SUMS_NAME).is_file() or (map_dir / BUNDLE_MANIFEST).is_file():
         info, bproblems = verify_bundle(map_dir, check_caches=not no_caches)
@@ -111,8 +112,6 @@ def preview(
     path = render_preview(map_dir, out, max_px=size, labels=labels)
     typer.echo(str(path))
     if density:
-        from wildnav.features.density import keypoint_density_png
-        from wildnav.mapformat import load_map
 
         typer.echo(str(keypoint_density_png(*load_map(map_dir), density, path.with_name(f"density_{density}.png"))))
 

@@ -6,6 +6,8 @@ import typer
 
 from wildnav.cli.app import app
 from wildnav.cli.common import cli_errors
+from wildnav.errors import InvalidInputError
+from wildnav.features.weights import WEIGHTS, fetch_weights, find_weights, require_weights, user_model_dir
 
 models_app = typer.Typer(help="Feature-model weight files: list, locate, fetch.", no_args_is_help=True)
 app.add_typer(models_app, name="models")
@@ -14,8 +16,6 @@ ALIASES = {"aliked": "aliked-n16", "disk": "disk-depth"}
 
 
 def _key(name: str) -> str:
-    from wildnav.errors import InvalidInputError
-    from wildnav.features.weights import WEIGHTS
 
     key = ALIASES.get(name, name)
     if key not in WEIGHTS:
@@ -27,7 +27,6 @@ def _key(name: str) -> str:
 @cli_errors
 def list_models() -> None:
     """List every weight file wildnav knows, where it was found, and its licence."""
-    from wildnav.features.weights import WEIGHTS, find_weights, user_model_dir
 
     for key, spec in WEIGHTS.items():
         path = find_weights(key)
@@ -40,7 +39,6 @@ def list_models() -> None:
 @cli_errors
 def path(name: str = typer.Argument(..., help="Model key, e.g. aliked-n16, disk-depth, superpoint.")) -> None:
     """Print the path of a model's weight file (exit 1 with instructions when it is missing)."""
-    from wildnav.features.weights import require_weights
 
     typer.echo(str(require_weights(_key(name))))
 
@@ -55,7 +53,6 @@ def fetch(
     SuperPoint's official weights are licensed for NON-COMMERCIAL use only (Magic Leap); by fetching them you
     accept that licence. wildnav's default extractor, ALIKED, has no such restriction.
     """
-    from wildnav.features.weights import WEIGHTS, fetch_weights
 
     key = _key(name)
     if "non-commercial" in WEIGHTS[key].licence:

@@ -136,7 +136,7 @@ def run(
         configure_threads(threads)
     from wildnav.follow import follow_folder, photo_line
     from wildnav.localize import build_localizer
-    from wildnav.prior import SearchDisc, map_centre
+    from wildnav.prior import map_centre
     from wildnav.tracking import FlightTracker, capture_seconds, prior_disc
 
     localizer, ranking_note = build_localizer(
@@ -152,7 +152,7 @@ def run(
     track = live_source if track is None else track
     tracker = FlightTracker(
         localizer.manifest.gsd_m, track=track, max_speed_mps=max_speed,
-        prior=SearchDisc(search.latitude, search.longitude, search.radius_m) if search else None,
+        prior=search,
         time_resolution_s=0.01 if camera is not None else 1.0,  # frames are stamped on arrival, not by EXIF
         origin=map_centre(localizer.manifest),
     )  # fmt: skip

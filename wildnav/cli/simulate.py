@@ -9,6 +9,7 @@ import typer
 from wildnav.cli.app import app
 from wildnav.cli.common import cli_errors
 from wildnav.errors import InvalidInputError
+from wildnav.simulate import TRUTH_NAME, simulate_flight
 
 
 @app.command()
@@ -31,7 +32,6 @@ def simulate(
     seed: int = typer.Option(0, "--seed", help="Random seed (same seed -> same bytes)."),
 ) -> None:
     """Simulate a drone flight: pinhole photos over flat ground with DJI metadata and the true poses."""
-    from wildnav.simulate import TRUTH_NAME, simulate_flight
 
     if (raster is None) == (map_dir is None):
         raise InvalidInputError("give exactly one of --raster SOURCE.tif or --map maps/NAME")

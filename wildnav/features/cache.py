@@ -32,6 +32,7 @@ from wildnav.errors import CacheCorruptError, CacheMismatchError, ImageReadError
 from wildnav.features.base import Features
 from wildnav.features.precision import PRECISION_RANK, decode_descriptors, encode_descriptors, stored_precision
 from wildnav.features.registry import CACHE_FORMAT_VERSION, CONFS, config_hash, resolve_conf
+from wildnav.features.weights import find_weights, weights_key_for, weights_sha256
 from wildnav.mapformat import MapFolder, MapManifest, TileRecord
 
 log = logging.getLogger(__name__)
@@ -359,7 +360,6 @@ def expected_identity(conf_name: str) -> tuple[str, str | None] | None:
     conf = resolve_conf(conf_name)
     wsha: str | None = None
     try:
-        from wildnav.features.weights import find_weights, weights_key_for, weights_sha256
 
         key = weights_key_for(conf)
         if key is None:

@@ -16,6 +16,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from wildnav import __version__
 from wildnav.atomic import atomic_path
 from wildnav.errors import SourceError, WeightsError
 from wildnav.mapformat import sha256_file
@@ -159,7 +160,6 @@ def fetch_weights(key: str, *, timeout: float = 60.0) -> Path:
         return dest
     import requests
 
-    from wildnav import __version__
 
     log.info("downloading %s from %s", spec.filename, spec.url)
     try:

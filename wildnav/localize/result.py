@@ -14,7 +14,8 @@ FIX = "fix"
 
 @dataclass(frozen=True)
 class Prior:
-    """A search region: only tiles whose footprint meets this disc are ranked."""
+    """A search disc: ground within ``radius_m`` of ``(latitude, longitude)``; only tiles whose footprint meets it
+    are ranked (``wildnav run --prior``, or a flight track's search disc: :mod:`wildnav.prior`)."""
 
     latitude: float
     longitude: float
@@ -23,16 +24,21 @@ class Prior:
     # lands inside its gate needs no competing tile verified (DecisionConfig.early_stop_track_sigmas)
     predicted: tuple[float, float, float] | None = None
 
+    def __str__(self) -> str:
+        return f"{self.latitude:.6f},{self.longitude:.6f},{self.radius_m:.0f}"
+
     @classmethod
     def parse(cls, text: str) -> Prior:
-        """``"LAT,LON,RADIUS_M"``."""
+        """``"LAT,LON,RADIUS_M"`` (``--prior``)."""
         parts = [p for p in text.replace(",", " ").split() if p]
         try:
             lat, lon, radius = (float(p) for p in parts)
         except ValueError:
-            raise InvalidInputError(f"prior must be LAT,LON,RADIUS_M (3 numbers), got {text!r}") from None
-        if not (-90 <= lat <= 90 and -180 <= lon <= 180) or not radius > 0:
-            raise InvalidInputError(f"prior out of range (lat in [-90,90], lon in [-180,180], radius > 0): {text!r}")
+            raise InvalidInputError(f"--prior must be LAT,LON,RADIUS_M (three numbers), got {text!r}") from None
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            raise InvalidInputError(f"--prior centre {lat},{lon} is not a valid latitude,longitude")
+        if not radius > 0:
+            raise InvalidInputError(f"--prior radius must be positive metres, got {radius}")
         return cls(lat, lon, radius)
 
 

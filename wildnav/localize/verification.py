@@ -48,12 +48,12 @@ class Hypothesis:
     method: str | None = None  # "fast": the coarse window's mutual neighbours; "full": the full matcher
 
 
-def strongest(index: np.ndarray | None, n: int, cap: int) -> np.ndarray | None:
-    """The first ``cap`` of ``index`` (all ``n`` when None): features are score-sorted, so the strongest ones;
-    ``index`` itself when it is within the cap (``cap`` 0: no cap)."""
-    if not cap or (n if index is None else len(index)) <= cap:
-        return index
-    return (np.arange(n) if index is None else index)[:cap]
+def capped(features: Features, rows: np.ndarray | None, cap: int) -> np.ndarray | None:
+    """``rows`` of ``features`` (None: all) cut to their ``cap`` strongest (:meth:`Features.strongest`); unchanged
+    when within the cap (``cap`` 0: no cap)."""
+    if not cap or (len(features) if rows is None else len(rows)) <= cap:
+        return rows
+    return features.strongest(cap, among=rows)
 
 
 class Verifier:
@@ -120,8 +120,8 @@ class Verifier:
                 sub = np.flatnonzero(both.tile_keep)
             if cfg.photo_window and not both.photo_keep.all():
                 photo_sub = np.flatnonzero(both.photo_keep)
-        sub = strongest(sub, len(f1), cfg.match_tile_keypoints)
-        photo_sub = strongest(photo_sub, len(f0), cfg.match_photo_keypoints)
+        sub = capped(f1, sub, cfg.match_tile_keypoints)
+        photo_sub = capped(f0, photo_sub, cfg.match_photo_keypoints)
         if sub is not None:
             f1 = f1.subset(sub)
         if photo_sub is not None:
