@@ -7,7 +7,7 @@ import io
 import logging
 import sys
 
-from wildnav.cli.common import setup_logging
+from wildnav.clikit import setup_logging
 
 
 def test_records_after_the_setup_streams_closure_go_to_the_current_stderr(capsys) -> None:

@@ -8,7 +8,9 @@ import rasterio
 import rasterio.warp
 
 from wildnav.errors import InvalidInputError
-from wildnav.world import _plan_layout, _render_block, generate_world
+from wildnav.world import generate_world
+from wildnav.world.generate import _render_block
+from wildnav.world.layout import _plan_layout
 
 
 def test_world_is_a_tiled_georeferenced_geotiff(tiny_world):

@@ -12,7 +12,7 @@ import typer
 from tilegen.build import DEFAULT_MAX_SOURCE_TILES, build_map, plan_build
 from tilegen.cli.app import app
 from tilegen.cli.index import build_map_index
-from wildnav.cli.common import cli_errors
+from wildnav.clikit import cli_errors
 from wildnav.errors import InvalidInputError
 from wildnav.features.pyramid import parse_altitude_range
 from wildnav.geo import parse_bbox

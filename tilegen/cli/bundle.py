@@ -12,7 +12,7 @@ from tilegen.bundle import parse_size
 from tilegen.bundle import unpack as do_unpack
 from tilegen.cli.app import app
 from tilegen.push import push as do_push
-from wildnav.cli.common import cli_errors
+from wildnav.clikit import cli_errors
 from wildnav.errors import InvalidInputError
 from wildnav.features.pyramid import parse_altitude_range
 

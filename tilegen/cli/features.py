@@ -9,7 +9,7 @@ import typer
 
 from tilegen.cli.app import app
 from tilegen.cli.index import build_map_index
-from wildnav.cli.common import cli_errors
+from wildnav.clikit import cli_errors
 from wildnav.errors import ImageReadError
 from wildnav.features import get_extractor
 from wildnav.features.density import keypoint_density_png

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from tilegen.cli.app import app
-from wildnav.cli.common import cli_errors
+from wildnav.clikit import cli_errors
 from wildnav.features import get_extractor
 from wildnav.features.cache import read_tile_features
 from wildnav.index import IndexConfig, StaleIndexError, TileIndex, build_index, index_paths, set_threads

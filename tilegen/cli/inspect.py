@@ -14,7 +14,7 @@ from tilegen.inspect import map_summary, verify_map
 from tilegen.preview import render_preview
 from tilegen.providers import load_providers, user_config_path
 from tilegen.verify import verify_bundle
-from wildnav.cli.common import cli_errors
+from wildnav.clikit import cli_errors
 from wildnav.features.density import keypoint_density_png
 from wildnav.mapformat import BUNDLE_MANIFEST, SUMS_NAME, load_map
 

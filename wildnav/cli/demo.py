@@ -14,7 +14,7 @@ import typer
 
 from tilegen.build import build_map
 from wildnav.cli.app import app
-from wildnav.cli.common import cli_errors
+from wildnav.clikit import cli_errors
 from wildnav.errors import CacheMismatchError, InvalidInputError, MapMismatchError
 from wildnav.features import configure_threads
 from wildnav.localize import localize_file, single_localizer

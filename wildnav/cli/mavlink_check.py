@@ -7,7 +7,7 @@ import time
 import typer
 
 from wildnav.cli.app import app
-from wildnav.cli.common import EXIT_FAILURE, cli_errors
+from wildnav.clikit import EXIT_FAILURE, cli_errors
 from wildnav.mavlink import MavlinkLink
 
 

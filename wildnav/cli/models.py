@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from wildnav.cli.app import app
-from wildnav.cli.common import cli_errors
+from wildnav.clikit import cli_errors
 from wildnav.errors import InvalidInputError
 from wildnav.features.weights import WEIGHTS, fetch_weights, find_weights, require_weights, user_model_dir
 

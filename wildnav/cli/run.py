@@ -10,7 +10,7 @@ from typing import Any
 import typer
 
 from wildnav.cli.app import app
-from wildnav.cli.common import cli_errors
+from wildnav.clikit import cli_errors
 from wildnav.errors import InvalidInputError
 from wildnav.telemetry import MOUNTS
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from wildnav.cli.app import app
-from wildnav.cli.common import cli_errors
+from wildnav.clikit import cli_errors
 from wildnav.errors import InvalidInputError
 from wildnav.simulate import TRUTH_NAME, simulate_flight
 

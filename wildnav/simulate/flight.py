@@ -1,0 +1,186 @@
+"""A simulated flight: photos along a path, each rendered at its pose with photometric change, written as DJI-like
+JPEGs with ``truth.csv`` beside them (the package docstring, :mod:`wildnav.simulate`, explains the geometry)."""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wildnav.atomic import atomic_open
+from wildnav.camera import CameraModel, camera_preset
+from wildnav.errors import InvalidInputError
+from wildnav.exif_writer import DroneTags, write_drone_jpeg
+from wildnav.photometric import LEVELS, apply_photometric, draw_params
+from wildnav.simulate.paths import Waypoint, plan_path
+from wildnav.simulate.render import ViewPose, render_view
+from wildnav.simulate.source import GeoSource
+
+log = logging.getLogger(__name__)
+
+
+TRUTH_NAME = "truth.csv"
+TRUTH_COLUMNS = (
+    "filename", "latitude", "longitude", "altitude_m", "heading_deg", "pitch_deg", "roll_deg",
+    "recorded_heading_deg", "recorded_pitch_deg", "recorded_roll_deg", "center_latitude", "center_longitude",
+    "gsd_m", "valid_fraction", "photometric", "jpeg_quality",
+)
+# camera preset -> (EXIF make, EXIF model, physical focal length in mm)
+CAMERA_IDENTITY: dict[str, tuple[str, str, float]] = {
+    "h20t": ("DJI", "ZH20T", 4.5),
+    "h20t-small": ("DJI", "ZH20T", 4.5),
+    "mavic3": ("DJI", "L2D-20c", 12.29),
+    "phantom4": ("DJI", "FC6310", 8.8),
+}
+FLIGHT_START = datetime(2022, 6, 15, 10, 0, 0)
+
+
+
+
+@dataclass
+class SimulatedPhoto:
+    """One written photo and its true pose."""
+
+    path: Path
+    latitude: float
+    longitude: float
+    altitude_m: float
+    heading_deg: float
+    pitch_deg: float
+    roll_deg: float
+    recorded_heading_deg: float
+    recorded_pitch_deg: float
+    recorded_roll_deg: float
+    center_latitude: float
+    center_longitude: float
+    gsd_m: float
+    valid_fraction: float
+    photometric: str
+    jpeg_quality: int
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def truth_row(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("extra")
+        d["filename"] = self.path.name
+        d.pop("path")
+        return {k: (f"{v:.9f}" if k in ("latitude", "longitude", "center_latitude", "center_longitude")
+                    else f"{v:.4f}" if isinstance(v, float) else v) for k, v in d.items()}
+
+
+def resolve_camera(name: str, width: int | None) -> CameraModel:
+    """A preset camera, optionally resized to ``width`` pixels."""
+    return camera_preset(name, width=width if width else None)
+
+
+def simulate_flight(
+    raster_or_map: str | Path,
+    out_dir: str | Path,
+    *,
+    path: str = "lawnmower",
+    count: int = 15,
+    altitude_m: float = 120.0,
+    camera: str = "h20t",
+    width: int | None = 1024,
+    heading_noise_deg: float = 5.0,
+    heading_bias_deg: float = 0.0,
+    tilt_noise_deg: float = 2.5,
+    photometric: str = "mild",
+    seed: int = 0,
+    gps: bool = False,
+    record_tilt: bool = False,
+    ground_elevation_m: float = 25.0,
+    progress: bool = False,
+    waypoints: Sequence[Waypoint] | None = None,
+) -> list[SimulatedPhoto]:
+    """Simulate a flight over a raster or map folder; write ``DJI_0001.JPG``... and ``truth.csv`` in ``out_dir``.
+
+    The true heading follows the path; the recorded heading (XMP ``GimbalYawDegree``) adds a constant
+    ``heading_bias_deg`` and Gaussian noise of ``heading_noise_deg``. The true gimbal pitch/roll deviate
+    from nadir by Gaussian ``tilt_noise_deg``; the XMP records the commanded ``-90.00`` / ``+0.00`` unless
+    ``record_tilt``. ``gps`` adds the true position to EXIF GPS and the XMP.
+    """
+    if photometric not in LEVELS:
+        raise InvalidInputError(f"--photometric must be one of {', '.join(LEVELS)}, got {photometric!r}")
+    if not 1.0 <= altitude_m <= 5000.0:
+        raise InvalidInputError(f"--altitude must be in [1, 5000] m, got {altitude_m}")
+    if heading_noise_deg < 0 or tilt_noise_deg < 0:
+        raise InvalidInputError("--heading-noise and --tilt-noise must be >= 0")
+    if camera not in CAMERA_IDENTITY:
+        raise InvalidInputError(f"unknown camera {camera!r}; choose from {sorted(CAMERA_IDENTITY)}")
+    cam = resolve_camera(camera, width)
+    make, model, focal_mm = CAMERA_IDENTITY[camera]
+    focal_35 = round(cam.fx / math.hypot(cam.width, cam.height) * math.hypot(36.0, 24.0))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    photos: list[SimulatedPhoto] = []
+    with GeoSource(raster_or_map) as source:
+        wps = list(waypoints) if waypoints is not None else plan_path(
+            source, path, count, cam, altitude_m, tilt_noise_deg, seed)
+        it: Any = enumerate(wps)
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, total=len(wps), desc="simulate", unit="photo")
+        for i, wp in it:
+            rng = np.random.default_rng([seed, i, 7])
+            pitch = -90.0 + float(rng.normal(0, tilt_noise_deg)) if tilt_noise_deg else -90.0
+            roll = float(rng.normal(0, tilt_noise_deg)) if tilt_noise_deg else 0.0
+            alt = altitude_m if wp.altitude_m is None else wp.altitude_m
+            view = ViewPose(wp.lon, wp.lat, alt, wp.heading_deg, pitch, roll)
+            rendered = render_view(source, cam, view)
+            params = draw_params(photometric, rng)
+            image = apply_photometric(rendered.image, params, rendered.valid)
+            rec_heading = wp.heading_deg + heading_bias_deg + float(rng.normal(0, heading_noise_deg))
+            rec_pitch, rec_roll = (round(pitch, 1), round(roll, 1)) if record_tilt else (-90.0, 0.0)
+            tags = DroneTags(
+                make=make, model=model, focal_length_mm=focal_mm, focal_35mm=focal_35,
+                taken=FLIGHT_START + timedelta(seconds=3 * i + seed % 1000),
+                gimbal_yaw_deg=rec_heading, gimbal_pitch_deg=rec_pitch, gimbal_roll_deg=rec_roll,
+                flight_yaw_deg=rec_heading, flight_pitch_deg=float(rng.normal(0, 2.0)),
+                flight_roll_deg=float(rng.normal(0, 2.0)), relative_altitude_m=alt,
+                absolute_altitude_m=alt + ground_elevation_m,
+                latitude=wp.lat if gps else None, longitude=wp.lon if gps else None,
+            )
+            photo_path = out / f"DJI_{i + 1:04d}.JPG"
+            write_drone_jpeg(photo_path, image, tags, params.jpeg_quality)
+            photos.append(SimulatedPhoto(
+                path=photo_path, latitude=wp.lat, longitude=wp.lon, altitude_m=alt,
+                heading_deg=wp.heading_deg % 360, pitch_deg=pitch, roll_deg=roll,
+                recorded_heading_deg=rec_heading % 360, recorded_pitch_deg=rec_pitch, recorded_roll_deg=rec_roll,
+                center_latitude=rendered.center_lonlat[1], center_longitude=rendered.center_lonlat[0],
+                gsd_m=rendered.gsd_m, valid_fraction=float(rendered.valid.mean()), photometric=photometric,
+                jpeg_quality=params.jpeg_quality,
+            ))
+    write_truth(out / TRUTH_NAME, photos)
+    log.info("simulated %d photos in %s", len(photos), out)
+    return photos
+
+
+def write_truth(path: str | Path, photos: Sequence[SimulatedPhoto]) -> Path:
+    """``truth.csv``: one row per photo, columns :data:`TRUTH_COLUMNS`."""
+    with atomic_open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(TRUTH_COLUMNS), lineterminator="\n")
+        w.writeheader()
+        for p in photos:
+            w.writerow(p.truth_row())
+    return Path(path)
+
+
+def read_truth(path: str | Path) -> dict[str, dict[str, str]]:
+    """``truth.csv`` as ``{filename: row}``."""
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise InvalidInputError(f"cannot read truth file {path}: {exc}") from exc
+    if rows and not {"filename", "latitude", "longitude"} <= set(rows[0]):
+        raise InvalidInputError(f"{path} lacks the filename, latitude, longitude columns")
+    return {r["filename"]: r for r in rows}
