@@ -1,21 +1,25 @@
-"""``wildnav run``: localize drone photos against a map folder's cached features."""
+"""``wildnav run``: localize drone photos against a map folder's cached features (:mod:`wildnav.flight`)."""
 
 from __future__ import annotations
 
-import logging
-import time
 from pathlib import Path
-from typing import Any
 
 import typer
+from tqdm import tqdm
 
 from wildnav.cli.app import app
 from wildnav.cli.common import cli_errors
 from wildnav.errors import InvalidInputError
-from wildnav.telemetry import MOUNTS
+from wildnav.features import configure_threads
+from wildnav.flight import FlightOptions, FlightSession, MavlinkOptions, ProgressBar
 
-log = logging.getLogger(__name__)
-LINK_WAIT_S = 3.0  # with --mavlink: how long to wait for the autopilot's telemetry before the first photo
+
+def _echo(text: str, err: bool) -> None:
+    typer.echo(text, err=err)
+
+
+def _progress_bar(total: int) -> ProgressBar:
+    return tqdm(total=total, unit="photo", desc="localizing")
 
 
 @app.command(context_settings={"allow_extra_args": True})
@@ -82,204 +86,21 @@ def run(
                                             "focal_length_mm and sensor_width_mm."),
 ) -> None:
     """Localize drone photos against a map's cached features; write one CSV row per photo and a summary."""
-    from wildnav.framesource import Frame, FrameGrabber, frame_metadata, frames_at_rate, load_camera_spec, parse_source
-    from wildnav.live import LiveSession
-    from wildnav.localize import Prior, localize_file
-    from wildnav.photos import find_photos, order_by_capture_time
-    from wildnav.results import (
-        FORMATS,
-        LIVE_COLUMNS,
-        Truth,
-        read_truth,
-        score,
-        summarize,
-        truth_for,
-        write_geojson,
-        write_results_csv,
-    )
-
-    extra = list(ctx.args)
-    bad = [a for a in extra if a.startswith("-")]
+    bad = [a for a in ctx.args if a.startswith("-")]
     if bad:
         raise InvalidInputError(f"unknown option(s): {' '.join(bad)}")
-    if fmt not in FORMATS:
-        raise InvalidInputError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
-    if not 0.0 <= min_confidence <= 1.0:
-        raise InvalidInputError(f"--min-confidence must be in [0, 1], got {min_confidence}")
-    if mount not in MOUNTS:
-        raise InvalidInputError(f"--mount must be one of {', '.join(MOUNTS)}, got {mount!r}")
-    if not rate > 0:
-        raise InvalidInputError(f"--rate must be positive, got {rate}")
-    search = Prior.parse(prior) if prior else None
-    truth_table = read_truth(truth) if truth else {}
-    given = [*photos, *(Path(a) for a in extra)]
-    if camera is not None and (given or follow is not None):
-        raise InvalidInputError("--camera takes frames from a live source: give it without --photos or --follow")
-    live_source = follow is not None or camera is not None
-    paths = order_by_capture_time(find_photos(given)) if given or not live_source else []
-    if follow is not None and not follow.is_dir():
-        raise InvalidInputError(f"--follow {follow}: not a folder")
-    if not paths and not live_source:
-        raise InvalidInputError("no photos found (JPEG, MPO, PNG or TIFF files or folders of them)")
-    camera_spec = load_camera_spec(camera_model) if camera_model else None
-    if mavlink is not None:  # before the (slow) map load: a typo in the link is one error line at once
-        from wildnav.mavlink import MESSAGES, NO_FIX_POLICIES, parse_url
-
-        parse_url(mavlink)
-        if mavlink_no_fix not in NO_FIX_POLICIES:
-            raise InvalidInputError(f"--mavlink-no-fix must be one of {', '.join(NO_FIX_POLICIES)}")
-        if mavlink_message not in MESSAGES:
-            raise InvalidInputError(f"--mavlink-message must be one of {', '.join(MESSAGES)}")
-    if threads is not None:
-        from wildnav.features import configure_threads
-
-        configure_threads(threads)
-    from wildnav.follow import follow_folder, photo_line
-    from wildnav.index import indexed_localizer
-    from wildnav.prior import SearchDisc, map_centre
-    from wildnav.tracking import FlightTracker, capture_seconds, prior_disc
-
-    localizer, ranking_note = indexed_localizer(
-        map_dir, extractor, device, use_index, min_confidence=min_confidence, top_k=top_k
-    )
-    source_note = f", following {follow}" if follow else f", frames from {camera} at {rate:g} Hz" if camera else ""
-    typer.echo(
-        f"map {localizer.manifest.name}: {len(localizer.tiles)} tiles ({extractor} caches loaded in "
-        f"{localizer.load_time_s:.2f} s); {len(paths)} photos" + source_note,
-        err=True,
-    )
-    typer.echo(ranking_note, err=True)
-    track = live_source if track is None else track
-    tracker = FlightTracker(
-        localizer.manifest.gsd_m, track=track, max_speed_mps=max_speed,
-        prior=SearchDisc(search.latitude, search.longitude, search.radius_m) if search else None,
-        time_resolution_s=0.01 if camera is not None else 1.0,  # frames are stamped on arrival, not by EXIF
-        origin=map_centre(localizer.manifest),
+    link = None
+    if mavlink is not None:
+        link = MavlinkOptions(mavlink, no_fix=mavlink_no_fix, message=mavlink_message, gps_id=mavlink_gps_id,
+                              sysid=mavlink_sysid, compid=mavlink_compid, max_age_s=mavlink_max_age)  # fmt: skip
+    options = FlightOptions(
+        out=out, extractor=extractor, device=device, use_index=use_index, min_confidence=min_confidence,
+        top_k=top_k, fmt=fmt, truth=truth, prior=prior, heading_offset=heading_offset, geojson=geojson_path,
+        plots=plots, track=track, max_speed=max_speed, follow=follow, camera=camera, rate=rate,
+        follow_timeout=follow_timeout, camera_model=camera_model, mount=mount, mavlink=link,
     )  # fmt: skip
-    session = None
-    if mavlink is not None or camera is not None or camera_spec is not None:
-        link = None
-        if mavlink is not None:
-            import wildnav.accuracy  # noqa: F401  (imported now, not inside the first fix's latency)
-            from wildnav.mavlink import MavlinkLink
-            from wildnav.telemetry import Telemetry
-
-            link = MavlinkLink(
-                mavlink, telemetry=Telemetry(max_age_s=mavlink_max_age), source_system=mavlink_sysid,
-                source_component=mavlink_compid, gps_id=mavlink_gps_id, no_fix=mavlink_no_fix,
-                message=mavlink_message,
-            ).start()  # fmt: skip
-            typer.echo(f"mavlink {mavlink}: heartbeat 1 Hz, {mavlink_message} per photo", err=True)
-            if not link.wait_for_autopilot(LINK_WAIT_S):
-                typer.echo(f"warning: nothing heard from {mavlink} in {LINK_WAIT_S:g} s; going on without "
-                           "telemetry until it comes", err=True)  # fmt: skip
-        session = LiveSession(link, camera_spec, mount)
-    extra_columns = LIVE_COLUMNS if (mavlink is not None or camera is not None) else ()
-    grabber = None
-    if camera is not None:
-        grabber = FrameGrabber(parse_source(camera))
-        try:
-            grabber.start()
-        except BaseException:
-            if session is not None:
-                session.close()
-            raise
-        stream: Any = frames_at_rate(grabber, rate, idle_timeout_s=follow_timeout)
-    elif follow is not None:
-        stream = follow_folder(follow, idle_timeout_s=follow_timeout)
-    else:
-        stream = paths
-    if live_source:
-        progress = False  # one line per photo instead
-    done_paths = []
-    results = []
-    missing_truth = []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(paths), unit="photo", desc="localizing")
-
-    def save() -> None:
-        write_results_csv(out, results, fmt, corrected=bool(heading_offset), extra_columns=extra_columns)
-
-    try:
-        for item in stream:
-            arrival = time.monotonic()
-            if isinstance(item, Frame):
-                t = item.arrival_s if track else None
-                capture_s, arrival = item.arrival_s, item.arrival_mono
-                started = time.monotonic()
-                meta = frame_metadata(item, None)
-                if session is not None:
-                    meta = session.fill(meta, capture_s)
-                if heading_offset:
-                    meta = meta.with_heading_offset(heading_offset)
-                result = localizer.localize(item.image, meta, prior_disc(tracker, t, search) if track else search,
-                                            filename=item.name)  # fmt: skip
-                name = item.name
-            else:
-                path = item
-                t = capture_seconds(path) if track else None
-                capture_s = None  # the session takes it from the photo's metadata
-                started = None
-                fill = session.fill if session is not None else None
-                result = localize_file(localizer, path, heading_offset_deg=heading_offset,
-                                       prior=prior_disc(tracker, t, search) if track else search, fill_metadata=fill)
-                done_paths.append(path)
-                name = path.name
-            tracker.process(result, t)
-            if session is not None:
-                session.finish(result, arrival, started, capture_s)
-            meta_truth = None
-            lat, lon = result.extra.get("exif_latitude"), result.extra.get("exif_longitude")
-            if lat is not None and lon is not None:
-                meta_truth = Truth(lat, lon)
-            truth_row = truth_for(name, truth_table, None if truth else meta_truth)
-            if truth and truth_row is None:
-                missing_truth.append(name)
-            score(result, truth_row)
-            if result.status == "no_fix:unreadable_image":
-                typer.echo(f"warning: {result.message}", err=True)
-            results.append(result)
-            save()
-            if live_source:
-                typer.echo(photo_line(result))
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix_str(f"{name}: {result.status}")
-    except KeyboardInterrupt:
-        if not live_source:
-            raise
-        typer.echo("stopped (Ctrl-C)", err=True)
-    finally:
-        if bar is not None:
-            bar.close()
-        if grabber is not None:
-            grabber.stop()
-        if session is not None:
-            session.close()
-        if results:
-            save()
-    if session is not None and session.link is not None:
-        st = session.link.stats
-        typer.echo(
-            f"mavlink: sent {st.sent[mavlink_message]} {mavlink_message}, {st.sent['heartbeat']} heartbeats; "
-            f"received {sum(st.received.values())} messages; {st.dropped} dropped; {st.reconnects} reconnects",
-            err=True,
-        )
-    if grabber is not None:
-        typer.echo(f"camera: {grabber.frames_read} frames read, {grabber.frames_taken} localized", err=True)
-    if missing_truth:
-        shown = ", ".join(missing_truth[:5]) + (" ..." if len(missing_truth) > 5 else "")
-        typer.echo(f"warning: {len(missing_truth)} photo(s) have no row in {truth}: {shown}", err=True)
-    if geojson_path:
-        write_geojson(geojson_path, results)
-    if plots:
-        from wildnav.plots import make_plots
-
-        written = make_plots(plots, results, localizer, done_paths)
-        typer.echo(f"wrote {len(written)} figure(s) to {plots}", err=True)
-    for line in summarize(results).lines():
-        typer.echo(line)
-    typer.echo(f"results: {out}")
+    flight = FlightSession(map_dir, options, [*photos, *(Path(a) for a in ctx.args)], echo=_echo,
+                           progress=_progress_bar if progress else None)  # fmt: skip
+    if threads is not None:
+        configure_threads(threads)
+    flight.run()

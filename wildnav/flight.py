@@ -1,0 +1,371 @@
+"""A flight as a library API: photos or live frames in; fixes out to the results CSV, the track and the autopilot.
+
+:class:`FlightSession` is what ``wildnav run`` does after parsing its options::
+
+    session = FlightSession("maps/field", FlightOptions(extractor="sift", out="results.csv"), ["flight/"])
+    results = session.run()
+
+Per photo (:meth:`FlightSession.process`): the search disc (``prior`` or the track's), the localizer, the
+flight tracker, the live session (telemetry in, ``GPS_INPUT`` out), the score against the truth, and the
+results CSV rewritten. A live source (``follow``: a folder a camera writes into; ``camera``: OpenCV frames at
+``rate``) is followed until ``follow_timeout`` or Ctrl-C. At the end: GeoJSON, plots and the summary.
+
+Nothing is printed: the notes, warnings, per-photo lines and summary go to ``echo(text, err)`` (default: this
+module's logger at INFO level) and a progress bar only where ``progress`` makes one.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Protocol
+
+import wildnav.accuracy  # noqa: F401  (imported now, not inside the first fix's latency)
+from wildnav.errors import InvalidInputError
+from wildnav.follow import follow_folder, photo_line
+from wildnav.framesource import Frame, FrameGrabber, frame_metadata, frames_at_rate, load_camera_spec, parse_source
+from wildnav.index import indexed_localizer
+from wildnav.live import LiveSession
+from wildnav.localize import LocalizationResult, Prior, localize_file
+from wildnav.mavlink import MESSAGES, NO_FIX_POLICIES, MavlinkLink, parse_url
+from wildnav.photos import find_photos, order_by_capture_time
+from wildnav.plots import make_plots
+from wildnav.prior import SearchDisc, map_centre
+from wildnav.results import (
+    FORMATS,
+    LIVE_COLUMNS,
+    Summary,
+    Truth,
+    read_truth,
+    score,
+    summarize,
+    truth_for,
+    write_geojson,
+    write_results_csv,
+)
+from wildnav.telemetry import MOUNTS, Telemetry
+from wildnav.tracking import FlightTracker, capture_seconds, prior_disc
+
+log = logging.getLogger(__name__)
+LINK_WAIT_S = 3.0  # with a MAVLink link: how long to wait for the autopilot's telemetry before the first photo
+
+Echo = Callable[[str, bool], None]  # echo(text, err): err for notes and warnings (the CLI's stderr)
+
+
+class ProgressBar(Protocol):
+    """What :class:`FlightSession` calls on a progress bar (a ``tqdm`` bar has it)."""
+
+    def update(self, n: int = 1) -> Any: ...
+    def set_postfix_str(self, s: str = "") -> Any: ...
+    def close(self) -> Any: ...
+
+
+@dataclass(frozen=True)
+class MavlinkOptions:
+    """The MAVLink link (:class:`wildnav.mavlink.MavlinkLink`): a fix per photo out, telemetry in."""
+
+    url: str  # a pymavlink connection: udpout:127.0.0.1:14550, udpin:0.0.0.0:14551, tcp:HOST:PORT, /dev/ttyAMA0,921600
+    no_fix: str = "report"  # a no_fix sends GPS_INPUT fix_type 1 (report) or nothing (silent)
+    message: str = "gps_input"  # or global_position_sensor (PX4)
+    gps_id: int = 0
+    sysid: int = 1
+    compid: int = 191
+    max_age_s: float = 1.0  # telemetry further than this from a photo's capture time is not used
+
+
+@dataclass(frozen=True)
+class FlightOptions:
+    """Everything of a flight but the map and the photos (the options of ``wildnav run``, same defaults)."""
+
+    out: str | Path | None = None  # results CSV, rewritten atomically after every photo (None: not written)
+    extractor: str = "aliked"  # the map's feature caches; "A+B": a photo A cannot fix is tried with B
+    device: str = "cpu"
+    use_index: bool | None = None  # the map's tile index: True (build when missing), None (when fresh), False
+    min_confidence: float = 0.5
+    top_k: int = 3
+    fmt: str = "csv"  # csv or wildnav (the original layout)
+    truth: str | Path | None = None  # CSV filename,latitude,longitude; None: the photos' own EXIF GPS
+    prior: Prior | str | None = None  # search disc, or "LAT,LON,RADIUS_M"
+    heading_offset: float = 0.0
+    geojson: str | Path | None = None
+    plots: str | Path | None = None
+    track: bool | None = None  # None: on for a live source (follow, camera), off otherwise
+    max_speed: float = 25.0  # m/s
+    follow: str | Path | None = None  # a folder a camera writes into
+    camera: str | None = None  # OpenCV source: a device index, an rtsp:// URL, a video file
+    rate: float = 2.0  # camera frames per second taken
+    follow_timeout: float | None = None  # live source: stop after this many seconds without a new photo
+    camera_model: str | None = None  # preset or JSON file: camera of frames and of photos without one
+    mount: str = "fixed"  # fixed or gimbal
+    mavlink: MavlinkOptions | None = None
+
+    @property
+    def live(self) -> bool:
+        """Photos come from a live source (``follow`` or ``camera``)."""
+        return self.follow is not None or self.camera is not None
+
+
+def _log_echo(text: str, err: bool) -> None:
+    log.info("%s", text)
+
+
+class FlightSession:
+    """One flight: ``FlightSession(map_dir, options, photos).run()``, or a Python loop of :meth:`process`.
+
+    ``photos``: files or folders (expanded, in capture-time order); None with a live source or for
+    :meth:`process`. The options and inputs are checked here (:class:`~wildnav.errors.InvalidInputError`); the map
+    is loaded by :meth:`open`. As a context manager: ``open`` on entry; on exit the link, camera and CSV are
+    closed, and, without an exception, the GeoJSON, plots and summary are written.
+    """
+
+    def __init__(
+        self,
+        map_dir: str | Path,
+        options: FlightOptions | None = None,
+        photos: Iterable[str | Path] | None = None,
+        *,
+        echo: Echo | None = None,
+        progress: Callable[[int], ProgressBar] | None = None,
+    ) -> None:
+        o = self.options = options if options is not None else FlightOptions()
+        self.map_dir = map_dir
+        self._echo = echo if echo is not None else _log_echo
+        self._progress = progress
+        if o.fmt not in FORMATS:
+            raise InvalidInputError(f"--format must be one of {', '.join(FORMATS)}, got {o.fmt!r}")
+        if not 0.0 <= o.min_confidence <= 1.0:
+            raise InvalidInputError(f"--min-confidence must be in [0, 1], got {o.min_confidence}")
+        if o.mount not in MOUNTS:
+            raise InvalidInputError(f"--mount must be one of {', '.join(MOUNTS)}, got {o.mount!r}")
+        if not o.rate > 0:
+            raise InvalidInputError(f"--rate must be positive, got {o.rate}")
+        prior = o.prior
+        self.prior: Prior | None = Prior.parse(prior) if isinstance(prior, str) and prior else prior or None
+        self.truth: dict[str, Truth] = read_truth(o.truth) if o.truth else {}
+        given = list(photos) if photos is not None else []
+        if o.camera is not None and (given or o.follow is not None):
+            raise InvalidInputError("--camera takes frames from a live source: give it without --photos or --follow")
+        self.paths: list[Path] = []  # the photos given (with a follow folder: counted, not localized)
+        if given or (photos is not None and not o.live):
+            self.paths = order_by_capture_time(find_photos(given))
+        if o.follow is not None and not Path(o.follow).is_dir():
+            raise InvalidInputError(f"--follow {o.follow}: not a folder")
+        if not self.paths and photos is not None and not o.live:
+            raise InvalidInputError("no photos found (JPEG, MPO, PNG or TIFF files or folders of them)")
+        self.camera_spec = load_camera_spec(o.camera_model) if o.camera_model else None
+        if o.mavlink is not None:  # before the (slow) map load: a typo in the link is one error line at once
+            parse_url(o.mavlink.url)
+            if o.mavlink.no_fix not in NO_FIX_POLICIES:
+                raise InvalidInputError(f"--mavlink-no-fix must be one of {', '.join(NO_FIX_POLICIES)}")
+            if o.mavlink.message not in MESSAGES:
+                raise InvalidInputError(f"--mavlink-message must be one of {', '.join(MESSAGES)}")
+        self.track = o.live if o.track is None else o.track
+        self.results: list[LocalizationResult] = []
+        self.localizer: Any = None
+        self.tracker: FlightTracker | None = None
+        self.live_session: LiveSession | None = None
+        self.grabber: FrameGrabber | None = None
+        self._stream: Iterable[Path | Frame] = []
+        self._bar: ProgressBar | None = None
+        self._done_paths: list[Path] = []
+        self._missing_truth: list[str] = []
+        self._state = "new"  # new -> open -> closed -> finished
+
+    # -- the flight -------------------------------------------------------------------------------------------
+
+    def run(self) -> list[LocalizationResult]:
+        """Localize every photo (or the live source until its timeout or Ctrl-C); returns the results."""
+        with self:
+            try:
+                for item in self._stream:
+                    self.process(item)
+            except KeyboardInterrupt:
+                if not self.options.live:
+                    raise
+                self._echo("stopped (Ctrl-C)", True)
+        return self.results
+
+    def open(self) -> FlightSession:
+        """Load the map's localizer; make the tracker, the MAVLink link, the camera and the photo stream."""
+        if self._state != "new":
+            return self
+        o = self.options
+        localizer, ranking_note = indexed_localizer(
+            self.map_dir, o.extractor, o.device, o.use_index, min_confidence=o.min_confidence, top_k=o.top_k
+        )
+        self.localizer = localizer
+        source_note = (f", following {o.follow}" if o.follow else
+                       f", frames from {o.camera} at {o.rate:g} Hz" if o.camera else "")  # fmt: skip
+        self._echo(
+            f"map {localizer.manifest.name}: {len(localizer.tiles)} tiles ({o.extractor} caches loaded in "
+            f"{localizer.load_time_s:.2f} s); {len(self.paths)} photos" + source_note,
+            True,
+        )
+        self._echo(ranking_note, True)
+        search = self.prior
+        self.tracker = FlightTracker(
+            localizer.manifest.gsd_m, track=self.track, max_speed_mps=o.max_speed,
+            prior=SearchDisc(search.latitude, search.longitude, search.radius_m) if search else None,
+            time_resolution_s=0.01 if o.camera is not None else 1.0,  # frames are stamped on arrival, not by EXIF
+            origin=map_centre(localizer.manifest),
+        )  # fmt: skip
+        if o.mavlink is not None or o.camera is not None or self.camera_spec is not None:
+            self.live_session = LiveSession(self._start_link(), self.camera_spec, o.mount)
+        self._state = "open"
+        if o.camera is not None:
+            self.grabber = FrameGrabber(parse_source(o.camera))
+            try:
+                self.grabber.start()
+            except BaseException:
+                self.grabber = None
+                self._close()
+                raise
+            self._stream = frames_at_rate(self.grabber, o.rate, idle_timeout_s=o.follow_timeout)
+        elif o.follow is not None:
+            self._stream = follow_folder(o.follow, idle_timeout_s=o.follow_timeout)
+        else:
+            self._stream = self.paths
+        if self._progress is not None and not o.live:  # a live source prints one line per photo instead
+            self._bar = self._progress(len(self.paths))
+        return self
+
+    def _start_link(self) -> MavlinkLink | None:
+        m = self.options.mavlink
+        if m is None:
+            return None
+        link = MavlinkLink(
+            m.url, telemetry=Telemetry(max_age_s=m.max_age_s), source_system=m.sysid, source_component=m.compid,
+            gps_id=m.gps_id, no_fix=m.no_fix, message=m.message,
+        ).start()  # fmt: skip
+        self._echo(f"mavlink {m.url}: heartbeat 1 Hz, {m.message} per photo", True)
+        if not link.wait_for_autopilot(LINK_WAIT_S):
+            self._echo(f"warning: nothing heard from {m.url} in {LINK_WAIT_S:g} s; going on without telemetry "
+                       "until it comes", True)  # fmt: skip
+        return link
+
+    def process(self, item: str | Path | Frame) -> LocalizationResult:
+        """Localize one photo file or frame: track it, send it, score it, rewrite the CSV; returns its result."""
+        if self._state == "new":
+            self.open()
+        if self._state != "open" or self.tracker is None:
+            raise RuntimeError("the flight is closed")
+        o, session, search, track = self.options, self.live_session, self.prior, self.track
+        arrival = time.monotonic()
+        if isinstance(item, Frame):
+            t = item.arrival_s if track else None
+            capture_s, arrival = item.arrival_s, item.arrival_mono
+            started: float | None = time.monotonic()
+            meta = frame_metadata(item, None)
+            if session is not None:
+                meta = session.fill(meta, capture_s)
+            if o.heading_offset:
+                meta = meta.with_heading_offset(o.heading_offset)
+            result = self.localizer.localize(item.image, meta, prior_disc(self.tracker, t, search) if track else search,
+                                             filename=item.name)  # fmt: skip
+            name = item.name
+        else:
+            path = Path(item)
+            t = capture_seconds(path) if track else None
+            capture_s = None  # the session takes it from the photo's metadata
+            started = None
+            fill = session.fill if session is not None else None
+            result = localize_file(self.localizer, path, heading_offset_deg=o.heading_offset,
+                                   prior=prior_disc(self.tracker, t, search) if track else search, fill_metadata=fill)
+            self._done_paths.append(path)
+            name = path.name
+        self.tracker.process(result, t)
+        if session is not None:
+            session.finish(result, arrival, started, capture_s)
+        meta_truth = None
+        lat, lon = result.extra.get("exif_latitude"), result.extra.get("exif_longitude")
+        if lat is not None and lon is not None:
+            meta_truth = Truth(lat, lon)
+        truth_row = truth_for(name, self.truth, None if o.truth else meta_truth)
+        if o.truth and truth_row is None:
+            self._missing_truth.append(name)
+        score(result, truth_row)
+        if result.status == "no_fix:unreadable_image":
+            self._echo(f"warning: {result.message}", True)
+        self.results.append(result)
+        self._save()
+        if o.live:
+            self._echo(photo_line(result), False)
+        if self._bar is not None:
+            self._bar.update(1)
+            self._bar.set_postfix_str(f"{name}: {result.status}")
+        return result
+
+    def close(self) -> list[LocalizationResult]:
+        """End the flight: close the bar, camera and link, save the CSV; then GeoJSON, plots and the summary."""
+        self._close()
+        return self._finish()
+
+    def summary(self) -> Summary:
+        """The summary of the results so far (photos, fixes, errors against the truth, times, no_fix reasons)."""
+        return summarize(self.results)
+
+    def __enter__(self) -> FlightSession:
+        return self.open()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self._close()
+        if exc_type is None:
+            self._finish()
+
+    # -- internals --------------------------------------------------------------------------------------------
+
+    @property
+    def _extra_columns(self) -> Sequence[str]:
+        return LIVE_COLUMNS if (self.options.mavlink is not None or self.options.camera is not None) else ()
+
+    def _save(self) -> None:
+        o = self.options
+        if o.out is not None:
+            write_results_csv(o.out, self.results, o.fmt, corrected=bool(o.heading_offset),
+                              extra_columns=self._extra_columns)  # fmt: skip
+
+    def _close(self) -> None:
+        if self._state != "open":
+            return
+        self._state = "closed"
+        if self._bar is not None:
+            self._bar.close()
+        if self.grabber is not None:
+            self.grabber.stop()
+        if self.live_session is not None:
+            self.live_session.close()
+        if self.results:
+            self._save()
+
+    def _finish(self) -> list[LocalizationResult]:
+        if self._state != "closed":
+            return self.results
+        self._state = "finished"
+        o, echo = self.options, self._echo
+        if o.mavlink is not None and self.live_session is not None and self.live_session.link is not None:
+            st, message = self.live_session.link.stats, o.mavlink.message
+            echo(f"mavlink: sent {st.sent[message]} {message}, {st.sent['heartbeat']} heartbeats; received "
+                 f"{sum(st.received.values())} messages; {st.dropped} dropped; {st.reconnects} reconnects",
+                 True)  # fmt: skip
+        if self.grabber is not None:
+            echo(f"camera: {self.grabber.frames_read} frames read, {self.grabber.frames_taken} localized", True)
+        if self._missing_truth:
+            missing = self._missing_truth
+            shown = ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else "")
+            echo(f"warning: {len(missing)} photo(s) have no row in {o.truth}: {shown}", True)
+        if o.geojson:
+            write_geojson(o.geojson, self.results)
+        if o.plots:
+            written = make_plots(o.plots, self.results, self.localizer, self._done_paths)
+            echo(f"wrote {len(written)} figure(s) to {o.plots}", True)
+        for line in self.summary().lines():
+            echo(line, False)
+        if o.out is not None:
+            echo(f"results: {o.out}", False)
+        return self.results
