@@ -8,43 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from localize_synth import GSD, Raster, render_view, truth_lonlat, write_dji_jpeg
+from localize_synth import GSD
 from typer.testing import CliRunner
 
-from wildnav.camera import CameraModel, CameraPose
 from wildnav.cli import app
 from wildnav.results import RESULT_COLUMNS, WILDNAV_COLUMNS, read_truth
 
-CAM = CameraModel.from_diagonal_fov(640, 480, 80.0)
 runner = CliRunner()
-
-
-@pytest.fixture(scope="module")
-def flight(tmp_path_factory, raster: Raster) -> tuple[Path, Path, dict[str, tuple[float, float]]]:
-    """Four photos (three over the map, one outside it; 30 s apart, plausible speeds) with EXIF time and DJI XMP,
-    a corrupt file, a truth CSV."""
-    folder = tmp_path_factory.mktemp("flight")
-    poses = {
-        "p3.jpg": (0.22, 0.40, 100.0, 20.0, "2024:05:01 10:01:00"),
-        "p1.jpg": (0.30, 0.55, 90.0, 300.0, "2024:05:01 10:00:00"),
-        "p2.jpg": (0.40, 0.45, 110.0, 150.0, "2024:05:01 10:00:30"),
-        "p4.jpg": (0.88, 0.50, 100.0, 90.0, "2024:05:01 10:01:30"),
-    }
-    truth: dict[str, tuple[float, float]] = {}
-    for name, (fx, fy, alt, heading, when) in poses.items():
-        e, n = raster.xy(fx, fy)
-        pose = CameraPose(e, n, alt, heading, -88.0, 1.0)
-        write_dji_jpeg(folder / name, render_view(raster, CAM, pose), CAM, pose, when=when)
-        truth[name] = truth_lonlat(raster, pose)
-    (folder / "corrupt.jpg").write_bytes(b"\xff\xd8\xff\xe1 not really a jpeg")
-    truth_csv = folder.parent / "truth.csv"
-    with open(truth_csv, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["filename", "latitude", "longitude"])
-        for name, (lon, lat) in truth.items():
-            if name != "p2.jpg":  # a missing row
-                w.writerow([name, lat, lon])
-    return folder, truth_csv, truth
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
