@@ -9,8 +9,8 @@ import zipfile
 from pathlib import Path
 
 import pytest
-from bundlekit import flip_byte, tilegen
 
+from tests.bundle.bundlekit import flip_byte, tilegen
 from wildnav.bundle import BUNDLE_MANIFEST, FIXED_MTIME_NS, SUMS_NAME, BundleError, BundleFolder, verify_bundle
 
 

@@ -12,8 +12,8 @@ import time
 from pathlib import Path
 
 import pytest
-from bundlekit import tilegen
 
+from tests.bundle.bundlekit import tilegen
 from tilegen.push import PushError, push
 from wildnav.bundle import SUMS_NAME, verify_bundle
 

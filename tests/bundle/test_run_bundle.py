@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bundlekit import results_without_time, tilegen, wildnav
+
+from tests.bundle.bundlekit import results_without_time, tilegen, wildnav
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +80,7 @@ def test_run_refuses_a_corrupted_bundle(bundles: dict[str, Path], flight: list[P
                                         member: str) -> None:
     import shutil
 
-    from bundlekit import flip_byte
+    from tests.bundle.bundlekit import flip_byte
 
     bad = tmp_path / "bad.wnav"
     shutil.copyfile(bundles["none"], bad)

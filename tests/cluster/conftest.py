@@ -4,7 +4,6 @@ a small synthetic GeoTIFF and a loopback XYZ tile server that records its peak c
 from __future__ import annotations
 
 import io
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -17,13 +16,6 @@ import pytest
 import rasterio
 from PIL import Image
 from rasterio.transform import from_origin
-
-# `.venv/bin/pytest` (unlike `python -m pytest`) does not put the project root on sys.path, and the rootdir
-# conftest puts tests/ there instead, where tests/tilegen/ (no __init__.py) then shadows the tilegen package as
-# an empty namespace package. Any sys.path entry holding the real package wins over that, so append the root.
-_ROOT = str(Path(__file__).resolve().parents[2])
-if _ROOT not in sys.path:
-    sys.path.append(_ROOT)
 
 # Short semaphore lease timeouts so that leases held by a killed worker come back within seconds.
 CLUSTER_CONFIG = {

@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from docskit import ROOT, read_blocks, shell_commands
+from tests.docs.docskit import ROOT, read_blocks, shell_commands
 
 COMMAND_TIMEOUT_S = 120
 # commands whose result does not depend on the sandbox: run once per session however often the docs show them

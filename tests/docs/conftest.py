@@ -18,9 +18,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rasterio
-from blockrun import PageRun, PureCache, children_cpu_seconds, copy_sandbox, run_command, run_page, runnable_pages
-from docskit import ROOT, markdown_files
 from rasterio.windows import Window
+
+from tests.docs.blockrun import (
+    PageRun,
+    PureCache,
+    children_cpu_seconds,
+    copy_sandbox,
+    run_command,
+    run_page,
+    runnable_pages,
+)
+from tests.docs.docskit import ROOT, markdown_files
 
 BIN = Path(sys.executable).parent
 # Sandbox imagery: 1400 x 1200 px at 0.3 m (420 x 360 m) near Turku in its UTM zone (the CRS tilegen picks),

@@ -14,8 +14,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from blockrun import PageRun, runnable_pages
-from docskit import (
+
+from tests.docs.blockrun import PageRun, runnable_pages
+from tests.docs.docskit import (
     LANGS,
     ROOT,
     Block,

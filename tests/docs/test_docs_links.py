@@ -7,7 +7,8 @@ from pathlib import Path
 from urllib.parse import unquote
 
 import pytest
-from docskit import DOCS, ROOT, github_slug, heading_ids, markdown_files, mkdocs_slug, read_links
+
+from tests.docs.docskit import DOCS, ROOT, github_slug, heading_ids, markdown_files, mkdocs_slug, read_links
 
 README_MAX_LINES = 200
 IMAGE_MAX_BYTES = 300_000

@@ -6,8 +6,9 @@ import os
 from pathlib import Path
 
 import pytest
-from blockrun import PureCache, run_page
-from docskit import MarkdownError, read_blocks, shell_commands, synopsis_options
+
+from tests.docs.blockrun import PureCache, run_page
+from tests.docs.docskit import MarkdownError, read_blocks, shell_commands, synopsis_options
 
 
 def _page(tmp_path: Path, text: str) -> Path:

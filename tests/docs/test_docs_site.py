@@ -9,7 +9,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from docskit import ROOT
+
+from tests.docs.docskit import ROOT
 
 
 def test_site_builds_strict(tmp_path: Path) -> None:

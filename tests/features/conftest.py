@@ -2,18 +2,13 @@
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
-# ``tests/tilegen`` (a folder without __init__.py) would shadow the ``tilegen`` package as a namespace package
-# once pytest puts ``tests/`` on sys.path; make the project root win.
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
 import numpy as np
 import pytest
-from featkit import TILE_H, TILE_W, make_map
 
+from tests.features.featkit import TILE_H, TILE_W, make_map
 from wildnav.features import Extractor, get_extractor
 from wildnav.features.synthetic import textured_image, warp_homography, warped_copy
 from wildnav.mapfolder import MapFolder, MapManifest

@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 import pytest
-from featkit import make_map
 from typer.testing import CliRunner
 
+from tests.features.featkit import make_map
 from tilegen.cli import app as tilegen_app
 from wildnav.errors import CacheCorruptError, CacheMismatchError
 from wildnav.features import get_extractor

@@ -9,7 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from localize_synth import GSD, TILE, WORLD_SIZE, Raster, map_bbox
+
+from tests.localize.localize_synth import GSD, TILE, WORLD_SIZE, Raster, map_bbox
 
 
 @pytest.fixture(scope="session", autouse=True)

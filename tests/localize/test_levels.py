@@ -6,9 +6,9 @@ import json
 from pathlib import Path
 
 import pytest
-from localize_synth import Raster, render_view, truth_lonlat
-from test_localize import CAM, angle_diff, grid_convergence, meta_for, pose_at
 
+from tests.localize.localize_synth import Raster, render_view, truth_lonlat
+from tests.localize.test_localize import CAM, angle_diff, grid_convergence, meta_for, pose_at
 from wildnav.features.registry import feature_levels
 from wildnav.geo import distance_m
 from wildnav.index import indexed_localizer

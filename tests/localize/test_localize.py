@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from localize_synth import GSD, Raster, map_bbox, render_view, truth_lonlat
 
+from tests.localize.localize_synth import GSD, Raster, map_bbox, render_view, truth_lonlat
 from wildnav.camera import CameraModel, CameraPose
 from wildnav.geo import GEOD, distance_m, to_lonlat
 from wildnav.localize import Localizer, Prior, make_view

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from localize_synth import GSD, Raster, render_view, truth_lonlat, write_dji_jpeg
 from typer.testing import CliRunner
 
+from tests.localize.localize_synth import GSD, Raster, render_view, truth_lonlat, write_dji_jpeg
 from wildnav.camera import CameraModel, CameraPose
 from wildnav.cli import app
 from wildnav.results import RESULT_COLUMNS, WILDNAV_COLUMNS, read_truth

@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 import pytest
-from localize_synth import GSD, Raster, render_view, truth_lonlat
 from PIL import Image
 
+from tests.localize.localize_synth import GSD, Raster, render_view, truth_lonlat
 from wildnav.acceptance import project
 from wildnav.accuracy import result_sigma_m
 from wildnav.camera import CameraModel, CameraPose

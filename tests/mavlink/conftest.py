@@ -14,7 +14,7 @@ import pytest
 
 pytest.importorskip("pymavlink")
 
-from mavkit import VIDEO_FPS, VIDEO_S
+from tests.mavlink.mavkit import VIDEO_FPS, VIDEO_S
 
 
 @pytest.fixture(scope="session", autouse=True)

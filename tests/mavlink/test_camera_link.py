@@ -7,9 +7,9 @@ import threading
 import time
 from datetime import datetime
 
-from mavkit import VIDEO_FPS, VIDEO_S, AutopilotPeer
 from typer.testing import CliRunner
 
+from tests.mavlink.mavkit import VIDEO_FPS, VIDEO_S, AutopilotPeer
 from wildnav.cli import app as wildnav_app
 from wildnav.geo import distance_m
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import time
 
-from mavkit import AutopilotPeer, free_udp_port
 from typer.testing import CliRunner
 
+from tests.mavlink.mavkit import AutopilotPeer, free_udp_port
 from wildnav.cli import app as wildnav_app
 
 
@@ -46,7 +46,7 @@ def test_check_rejects_a_bad_url():
 
 
 def test_check_over_a_serial_port():
-    from mavkit import PtyAutopilot
+    from tests.mavlink.mavkit import PtyAutopilot
 
     with PtyAutopilot() as ap:
         res = CliRunner().invoke(wildnav_app, ["mavlink-check", f"{ap.device},115200", "--listen", "1"])

@@ -154,8 +154,7 @@ def test_track_of_frames_half_a_second_apart_has_the_true_speed():
 def test_a_tcp_link_reopens_by_itself_after_the_peer_restarts():
     import time
 
-    from mavkit import AutopilotPeer
-
+    from tests.mavlink.mavkit import AutopilotPeer
     from wildnav.mavlink import MavlinkLink
 
     def wait(cond, timeout_s):
@@ -185,8 +184,7 @@ def test_a_tcp_link_reopens_by_itself_after_the_peer_restarts():
 def test_global_position_sensor_for_px4():
     import time
 
-    from mavkit import AutopilotPeer
-
+    from tests.mavlink.mavkit import AutopilotPeer
     from wildnav.mavlink import MavlinkLink
 
     fix = LocalizationResult("a", "fix", latitude=60.1234567, longitude=22.7654321)

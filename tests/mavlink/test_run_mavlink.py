@@ -8,10 +8,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from mavkit import AutopilotPeer
 from PIL import Image
 from typer.testing import CliRunner
 
+from tests.mavlink.mavkit import AutopilotPeer
 from wildnav.cli import app as wildnav_app
 from wildnav.geo import distance_m
 from wildnav.mavlink import GPS_EPOCH_UNIX_S, GPS_LEAP_S, HDOP_UERE_M, SATELLITES_VISIBLE

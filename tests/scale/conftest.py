@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from scalekit import make_map
 
+from tests.scale.scalekit import make_map
 from wildnav.mapfolder import MapFolder
 
 

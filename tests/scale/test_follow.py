@@ -8,8 +8,8 @@ import time
 
 import numpy as np
 from PIL import Image
-from scalekit import write_in_two_halves
 
+from tests.scale.scalekit import write_in_two_halves
 from wildnav.follow import follow_folder, has_end_marker
 
 

@@ -7,9 +7,9 @@ import shutil
 import threading
 import time
 
-from scalekit import write_in_two_halves
 from typer.testing import CliRunner
 
+from tests.scale.scalekit import write_in_two_halves
 from wildnav.cli import app as wildnav_app
 from wildnav.results import RESULT_COLUMNS
 

@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 import pytest
-from scalekit import make_map, read_cache, unit, write_cache
 
+from tests.scale.scalekit import make_map, read_cache, unit, write_cache
 from wildnav.features.base import Features
 from wildnav.index import IndexConfig, StaleIndexError, TileIndex, build_index, index_paths, load_or_build
 

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import pytest
-from scalekit import CRS, GSD, ORIGIN, TILE_H, TILE_W, make_map
 
+from tests.scale.scalekit import CRS, GSD, ORIGIN, TILE_H, TILE_W, make_map
 from wildnav.errors import InvalidInputError
 from wildnav.geo import to_lonlat
 from wildnav.prior import SearchDisc, SearchPlanner, parse_prior, tiles_in_disc

@@ -3,23 +3,13 @@
 from __future__ import annotations
 
 import io
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-# This folder is named like the package: when pytest puts tests/ on sys.path (bare `pytest`, rootdir
-# conftest), ``import tilegen`` would resolve to this folder as a namespace package. Make the project
-# root win.
-_ROOT = str(Path(__file__).resolve().parents[2])
-if _ROOT not in sys.path:
-    sys.path.insert(0, _ROOT)
-if "tilegen" in sys.modules and getattr(sys.modules["tilegen"], "__file__", None) is None:
-    for _name in [m for m in sys.modules if m == "tilegen" or m.startswith("tilegen.")]:
-        del sys.modules[_name]
+import pytest
+from PIL import Image
 
-import pytest  # noqa: E402
-from PIL import Image  # noqa: E402
-from tgkit import SyntheticRaster, TileServer, make_raster, start_server  # noqa: E402
+from tests.tilegen.tgkit import SyntheticRaster, TileServer, make_raster, start_server
 
 
 @pytest.fixture

@@ -10,9 +10,9 @@ import json
 from pathlib import Path
 
 import pytest
-from tgkit import make_raster
 from typer.testing import CliRunner
 
+from tests.tilegen.tgkit import make_raster
 from tilegen.build import build_map, plan_build
 from tilegen.cli import app
 from wildnav.camera import camera_preset

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import rasterio
 from pyproj import CRS
-from tgkit import SyntheticRaster, make_raster
 from typer.testing import CliRunner
 
+from tests.tilegen.tgkit import SyntheticRaster, make_raster
 from tilegen.build import build_map, plan_build
 from tilegen.cli import app
 from wildnav.errors import InvalidInputError, MapMismatchError, SourceError

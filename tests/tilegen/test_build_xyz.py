@@ -14,10 +14,10 @@ import mercantile
 import numpy as np
 import pytest
 import rasterio
-from tgkit import TileServer
 from typer.testing import CliRunner
 
 import tilegen
+from tests.tilegen.tgkit import TileServer
 from tilegen.build import build_map, plan_build
 from tilegen.cli import app
 from wildnav.errors import InvalidInputError

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 import requests
-from tgkit import TileServer
 
 import tilegen
+from tests.tilegen.tgkit import TileServer
 from tilegen.http import (
     FatalSourceError,
     FetchConfig,

@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 import rasterio
 from PIL import Image
-from tgkit import SHARED_RASTERS, SyntheticRaster
 from typer.testing import CliRunner
 
+from tests.tilegen.tgkit import SHARED_RASTERS, SyntheticRaster
 from tilegen.build import build_map
 from tilegen.cli import app
 from wildnav.mapfolder import MapFolder

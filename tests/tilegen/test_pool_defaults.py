@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-from tgkit import make_raster
 
+from tests.tilegen.tgkit import make_raster
 from wildnav.mapfolder import MapFolder, sha256_file
 
 TILE = "400x300"
