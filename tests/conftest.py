@@ -1,4 +1,5 @@
-"""Project-wide test set-up: no network beyond loopback, and the optional real data in ../shared/data."""
+"""Project-wide test set-up: no network beyond loopback, the optional real data in ../shared/data, and the small
+synthetic world and SIFT map that tests/scale and tests/mavlink share (built once per session, tests/worldkit.py)."""
 
 from __future__ import annotations
 
@@ -7,10 +8,13 @@ import os
 import socket
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import psutil
 import pytest
+
+from tests.worldkit import assert_unchanged, build_sift_map, copy_map, make_world, tree_state
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("WILDNAV_SHARED_DATA", ROOT.parent / "shared" / "data"))
@@ -101,3 +105,26 @@ def shared_rasters(shared_data: Path) -> list[Path]:
     if not rasters:
         pytest.skip("no rasters in ../shared/data/rasters")
     return rasters
+
+
+@pytest.fixture(scope="session")
+def small_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 960 x 720 px synthetic world at 0.5 m/px (seed 4): tests/scale and tests/mavlink fly over it."""
+    return make_world(tmp_path_factory.mktemp("small_world") / "world.tif")
+
+
+@pytest.fixture(scope="session")
+def small_world_map(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """Its real map ``map``: 20 tiles of 320x240 px with SIFT caches and a tile index, built once by ``tilegen
+    build --features sift``. Shared, so never changed (checked when the session ends): a test that changes a map
+    takes ``small_world_map_copy``."""
+    out = build_sift_map(small_world, tmp_path_factory.mktemp("small_world_map") / "map")
+    before = tree_state(out)
+    yield out
+    assert_unchanged(out, before, "small_world_map_copy")
+
+
+@pytest.fixture()
+def small_world_map_copy(small_world_map: Path, tmp_path: Path) -> Path:
+    """A private copy of ``small_world_map`` (same name, mtimes kept, so its tile index stays fresh)."""
+    return copy_map(small_world_map, tmp_path / "maps" / small_world_map.name)

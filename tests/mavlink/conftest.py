@@ -1,8 +1,9 @@
-"""Fixtures for the MAVLink tests: a small SIFT map, three simulated photos, and a short video of a hover.
+"""Fixtures for the MAVLink tests: three simulated photos and a short video of a hover.
 
-The map is the scale tests' small world (960x720 px at 0.5 m/px, 320x240 tiles, SIFT caches, built by
-``tilegen build``); photos come from ``wildnav simulate`` (320 px wide, 80 m, no tilt so that an ATTITUDE of
-zero is the truth); the video repeats one simulated frame (a hover) for 5 s at 8 fps with cv2.VideoWriter.
+The map is the session's shared ``small_world_map`` (tests/conftest.py: the 960x720 px world at 0.5 m/px that
+tests/scale also uses, 320x240 tiles, SIFT caches, built by ``tilegen build``); photos come from ``wildnav
+simulate`` over ``small_world`` (320 px wide, 80 m, no tilt so that an ATTITUDE of zero is the truth); the video
+repeats one simulated frame (a hover) for 5 s at 8 fps with cv2.VideoWriter.
 """
 
 from __future__ import annotations
@@ -25,33 +26,12 @@ def _two_threads():
 
 
 @pytest.fixture(scope="session")
-def mav_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from wildnav.world import generate_world
-
-    root = tmp_path_factory.mktemp("mav_world")
-    return generate_world(root / "world.tif", size_px=(960, 720), gsd_m=0.5, seed=4, overviews=False)
-
-
-@pytest.fixture(scope="session")
-def mav_map(mav_world: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from typer.testing import CliRunner
-
-    from tilegen.cli import app as tilegen_app
-
-    out = tmp_path_factory.mktemp("mav_map") / "map"
-    res = CliRunner().invoke(tilegen_app, ["-q", "build", "--source", str(mav_world), "--out", str(out),
-                                           "--tile-size", "320x240", "--features", "sift", "--workers", "1"])
-    assert res.exit_code == 0, res.output
-    return out
-
-
-@pytest.fixture(scope="session")
-def mav_flight(mav_world: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[list[Path], dict[str, dict]]:
+def mav_flight(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[list[Path], dict[str, dict]]:
     """Three simulated photos (DJI XMP, capture times 3 s apart) and their truth rows by file name."""
     from wildnav.simulate import TRUTH_NAME, simulate_flight
 
     out = tmp_path_factory.mktemp("mav_shots")
-    shots = simulate_flight(mav_world, out, count=3, altitude_m=80.0, width=320, seed=1, tilt_noise_deg=0.0,
+    shots = simulate_flight(small_world, out, count=3, altitude_m=80.0, width=320, seed=1, tilt_noise_deg=0.0,
                             heading_noise_deg=0.0)
     truth = {r["filename"]: r for r in csv.DictReader((out / TRUTH_NAME).open())}
     return [Path(s.path) for s in shots], truth

@@ -28,12 +28,12 @@ def unix(iso: str) -> float:
     return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
 
 
-def test_camera_frames_at_a_rate_newest_only_with_telemetry(mav_map, hover_video, tmp_path):
+def test_camera_frames_at_a_rate_newest_only_with_telemetry(small_world_map, hover_video, tmp_path):
     video, truth = hover_video
     out = tmp_path / "r.csv"
     with AutopilotPeer(yaw_deg=float(truth["heading_deg"]), relative_alt_m=float(truth["altitude_m"])) as peer:
         t0 = time.time()
-        res = run_camera(mav_map, video, out, peer.url)
+        res = run_camera(small_world_map, video, out, peer.url)
         wall = time.time() - t0
         assert res.exit_code == 0, res.output
         time.sleep(0.2)
@@ -68,7 +68,7 @@ def test_camera_frames_at_a_rate_newest_only_with_telemetry(mav_map, hover_video
         assert abs(m.time_usec / 1e6 - unix(r["capture_time"])) < 0.002
 
 
-def test_lost_link_never_stops_localization_and_resumes_by_itself(mav_map, hover_video, tmp_path):
+def test_lost_link_never_stops_localization_and_resumes_by_itself(small_world_map, hover_video, tmp_path):
     video, truth = hover_video
     out = tmp_path / "r.csv"
     peer = AutopilotPeer(yaw_deg=float(truth["heading_deg"]), relative_alt_m=float(truth["altitude_m"])).start()
@@ -88,7 +88,7 @@ def test_lost_link_never_stops_localization_and_resumes_by_itself(mav_map, hover
     th = threading.Thread(target=outage)
     th.start()
     try:
-        res = run_camera(mav_map, video, out, peer.url)
+        res = run_camera(small_world_map, video, out, peer.url)
         th.join()
         time.sleep(0.2)
         after = [r for r in peer.messages("GPS_INPUT") if r.t > marks["up"]]

@@ -35,14 +35,14 @@ def settle(peer: AutopilotPeer, kind: str, n: int, timeout_s: float = 3.0) -> No
         time.sleep(0.02)
 
 
-def test_every_fix_arrives_once_in_order_with_the_csv_position(mav_map, mav_flight, tmp_path):
+def test_every_fix_arrives_once_in_order_with_the_csv_position(small_world_map, mav_flight, tmp_path):
     photos, truth = mav_flight
     blank = tmp_path / "blank.jpg"  # no texture: a no_fix, with a capture time after the flight
     Image.fromarray(np.full((240, 320, 3), 128, np.uint8)).save(blank, exif=Image.open(photos[-1]).getexif())
     out = tmp_path / "r.csv"
     with AutopilotPeer() as peer:
         time.sleep(0.1)
-        res = run(mav_map, out, "--photos", *map(str, photos), str(blank), "--mavlink", peer.url, "--track",
+        res = run(small_world_map, out, "--photos", *map(str, photos), str(blank), "--mavlink", peer.url, "--track",
                   "--max-speed", "80")
         assert res.exit_code == 0, res.output
         table = rows(out)
@@ -85,29 +85,29 @@ def test_every_fix_arrives_once_in_order_with_the_csv_position(mav_map, mav_flig
     assert beats and all(b.msg.type == 18 and b.msg.autopilot == 8 for b in beats)  # ONBOARD_CONTROLLER, INVALID
 
 
-def test_silent_no_fix_sends_nothing_and_no_mavlink_changes_nothing(mav_map, tmp_path):
+def test_silent_no_fix_sends_nothing_and_no_mavlink_changes_nothing(small_world_map, tmp_path):
     blank = tmp_path / "blank.png"
     Image.fromarray(np.full((240, 320, 3), 128, np.uint8)).save(blank)
     with AutopilotPeer() as peer:
-        res = run(mav_map, tmp_path / "r.csv", "--photos", str(blank), "--mavlink", peer.url,
+        res = run(small_world_map, tmp_path / "r.csv", "--photos", str(blank), "--mavlink", peer.url,
                   "--mavlink-no-fix", "silent")  # fmt: skip
         assert res.exit_code == 0, res.output
         time.sleep(0.3)
         assert peer.messages("GPS_INPUT") == []
         assert peer.messages("HEARTBEAT")  # the link itself was up
-    res = run(mav_map, tmp_path / "plain.csv", "--photos", str(blank))
+    res = run(small_world_map, tmp_path / "plain.csv", "--photos", str(blank))
     assert res.exit_code == 0, res.output
     assert tuple(next(csv.reader((tmp_path / "plain.csv").open()))) == RESULT_COLUMNS
 
 
-def test_telemetry_fills_what_a_photo_lacks(mav_map, mav_flight, tmp_path):
+def test_telemetry_fills_what_a_photo_lacks(small_world_map, mav_flight, tmp_path):
     photos, truth = mav_flight
     bare = tmp_path / "bare.png"  # the pixels only: no heading, attitude, height or capture time (mtime = now)
     Image.open(photos[1]).save(bare)
     t = truth[photos[1].name]
     with AutopilotPeer(yaw_deg=float(t["heading_deg"]), relative_alt_m=float(t["altitude_m"])) as peer:
         bare.touch()  # its capture time: telemetry comes once the run has loaded the map and started the link
-        res = run(mav_map, tmp_path / "r.csv", "--photos", str(bare), "--mavlink", peer.url,
+        res = run(small_world_map, tmp_path / "r.csv", "--photos", str(bare), "--mavlink", peer.url,
                   "--camera-model", "h20t", "--mavlink-max-age", "30")  # fmt: skip
         assert res.exit_code == 0, res.output
         got = peer.messages("GPS_INPUT")
@@ -120,12 +120,12 @@ def test_telemetry_fills_what_a_photo_lacks(mav_map, mav_flight, tmp_path):
     assert len(got) == 1 and got[0].msg.fix_type == 3
     assert got[0].msg.alt == 180.0 and not got[0].msg.ignore_flags & 1  # the autopilot's MSL altitude then
     # without an autopilot the same photo says so
-    res = run(mav_map, tmp_path / "n.csv", "--photos", str(bare), "--camera-model", "h20t")
+    res = run(small_world_map, tmp_path / "n.csv", "--photos", str(bare), "--camera-model", "h20t")
     assert res.exit_code == 0, res.output
     assert "heading_source" not in rows(tmp_path / "n.csv")[0]
 
 
-def test_bad_mavlink_and_camera_arguments_are_one_error_line(mav_map, mav_flight, tmp_path):
+def test_bad_mavlink_and_camera_arguments_are_one_error_line(small_world_map, mav_flight, tmp_path):
     photos, _ = mav_flight
     for args, message in (
         (["--photos", str(photos[0]), "--mavlink", "bogus"], "not a connection string"),
@@ -135,7 +135,7 @@ def test_bad_mavlink_and_camera_arguments_are_one_error_line(mav_map, mav_flight
         (["--camera", "0", "--photos", str(photos[0])], "without --photos"),
         (["--photos", str(photos[0]), "--camera-model", "nikon"], "not a preset"),
     ):
-        res = run(mav_map, tmp_path / "r.csv", *args)
+        res = run(small_world_map, tmp_path / "r.csv", *args)
         assert res.exit_code == 1, (args, res.output)
         assert "error: " in res.output and message in res.output, (args, res.output)
     assert not (tmp_path / "r.csv").exists()

@@ -48,7 +48,7 @@ def sitl(tmp_path, mav_flight):
             proc.kill()
 
 
-def test_sitl_heartbeat_and_gps_input_round_trip(sitl, mav_map, mav_flight, tmp_path):
+def test_sitl_heartbeat_and_gps_input_round_trip(sitl, small_world_map, mav_flight, tmp_path):
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
 
@@ -57,8 +57,8 @@ def test_sitl_heartbeat_and_gps_input_round_trip(sitl, mav_map, mav_flight, tmp_
     assert res.exit_code == 0, res.output
     assert "MAV_AUTOPILOT_ARDUPILOTMEGA" in res.stdout and "attitude: roll" in res.stdout
     out = tmp_path / "r.csv"
-    res = CliRunner().invoke(wildnav_app, ["run", "--map", str(mav_map), "--extractor", "sift", "--out", str(out),
-                                           "--no-progress", "--photos", str(photos[0]), "--mavlink", sitl])
+    res = CliRunner().invoke(wildnav_app, ["run", "--map", str(small_world_map), "--extractor", "sift", "--out",
+                                           str(out), "--no-progress", "--photos", str(photos[0]), "--mavlink", sitl])
     assert res.exit_code == 0, res.output
     row = next(csv.DictReader(out.open()))
     assert row["status"] == "fix"

@@ -1,4 +1,5 @@
-"""Fixtures for the scale/tracking tests (helpers in scalekit.py)."""
+"""Fixtures for the scale/tracking tests (helpers in scalekit.py). The real SIFT map is the session's shared
+``small_world_map`` (tests/conftest.py); its photos are simulated here."""
 
 from __future__ import annotations
 
@@ -16,33 +17,10 @@ def small_map(tmp_path: Path) -> MapFolder:
 
 
 @pytest.fixture(scope="session")
-def sift_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A small synthetic world raster (0.5 m/px)."""
-    from wildnav.world import generate_world
-
-    root = tmp_path_factory.mktemp("scale_world")
-    return generate_world(root / "world.tif", size_px=(960, 720), gsd_m=0.5, seed=4, overviews=False)
-
-
-@pytest.fixture(scope="session")
-def sift_map(sift_world: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A real map of 320x240 tiles with SIFT caches, built by ``tilegen build --features sift`` (which indexes it)."""
-    from typer.testing import CliRunner
-
-    from tilegen.cli import app as tilegen_app
-
-    out = tmp_path_factory.mktemp("scale_map") / "map"
-    res = CliRunner().invoke(tilegen_app, ["-q", "build", "--source", str(sift_world), "--out", str(out),
-                                           "--tile-size", "320x240", "--features", "sift", "--workers", "1"])
-    assert res.exit_code == 0, res.output
-    return out
-
-
-@pytest.fixture(scope="session")
-def sift_flight(sift_world: Path, tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
-    """Two simulated drone photos (JPEG with DJI XMP and capture times) over the world."""
+def sift_flight(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Two simulated drone photos (JPEG with DJI XMP and capture times) over the shared small world."""
     from wildnav.simulate import simulate_flight
 
-    shots = simulate_flight(sift_world, tmp_path_factory.mktemp("scale_shots"), count=2, altitude_m=80.0,
+    shots = simulate_flight(small_world, tmp_path_factory.mktemp("scale_shots"), count=2, altitude_m=80.0,
                             width=320, seed=1)
     return [Path(s.path) for s in shots]

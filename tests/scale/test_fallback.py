@@ -12,9 +12,9 @@ from wildnav.localize import localize_file
 from wildnav.localize.fallback import FallbackLocalizer
 
 
-def test_a_photo_the_first_cannot_fix_is_fixed_by_the_next(sift_map: Path, sift_flight: list[Path]) -> None:
-    never, _ = indexed_localizer(sift_map, "sift", min_confidence=1.01)  # no confidence reaches 1.01: no fix
-    plain, _ = indexed_localizer(sift_map, "sift")
+def test_a_photo_the_first_cannot_fix_is_fixed_by_the_next(small_world_map: Path, sift_flight: list[Path]) -> None:
+    never, _ = indexed_localizer(small_world_map, "sift", min_confidence=1.01)  # no confidence reaches 1.01: no fix
+    plain, _ = indexed_localizer(small_world_map, "sift")
     chain = FallbackLocalizer([never, plain], ["strict", "sift"])
     alone = localize_file(plain, sift_flight[0])
     assert alone.is_fix
@@ -27,8 +27,8 @@ def test_a_photo_the_first_cannot_fix_is_fixed_by_the_next(sift_map: Path, sift_
     assert chain.manifest is never.manifest  # every other attribute is the first one's
 
 
-def test_extractor_combinations_by_name(sift_map: Path) -> None:
-    loc, note = indexed_localizer(sift_map, "sift+sift")
+def test_extractor_combinations_by_name(small_world_map: Path) -> None:
+    loc, note = indexed_localizer(small_world_map, "sift+sift")
     assert isinstance(loc, FallbackLocalizer) and "sift, then sift" in note
     with pytest.raises(InvalidInputError, match="two extractors"):
-        indexed_localizer(sift_map, "sift+")
+        indexed_localizer(small_world_map, "sift+")

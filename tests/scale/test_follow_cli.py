@@ -14,8 +14,8 @@ from wildnav.cli import app as wildnav_app
 from wildnav.results import RESULT_COLUMNS
 
 
-def test_follow_processes_a_photo_written_while_running(sift_map, sift_flight, tmp_path):
-    map_dir, shots = sift_map, sift_flight
+def test_follow_processes_a_photo_written_while_running(small_world_map, sift_flight, tmp_path):
+    map_dir, shots = small_world_map, sift_flight
     inbox = tmp_path / "inbox"
     inbox.mkdir()
     shutil.copy(shots[0], inbox / shots[0].name)

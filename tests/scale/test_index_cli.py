@@ -16,7 +16,8 @@ from wildnav.mapfolder import load_map
 from wildnav.prior import SearchDisc, tiles_in_disc
 
 
-def test_tilegen_index_builds_then_is_up_to_date_then_rebuilds_stale(sift_map: Path):
+def test_tilegen_index_builds_then_is_up_to_date_then_rebuilds_stale(small_world_map_copy: Path):
+    sift_map = small_world_map_copy  # its index is deleted and a cache rewritten: a private copy of the map
     folder, manifest = load_map(sift_map)
     faiss_path, meta_path = index_paths(folder, "sift")
     assert faiss_path.is_file() and meta_path.is_file()  # `tilegen build --features sift` built it at the end
@@ -46,7 +47,8 @@ def test_tilegen_index_builds_then_is_up_to_date_then_rebuilds_stale(sift_map: P
     TileIndex.load(folder, manifest, "sift", ext.config_hash)
 
 
-def test_prior_restricts_the_tiles_searched(sift_map: Path):
+def test_prior_restricts_the_tiles_searched(small_world_map_copy: Path):
+    sift_map = small_world_map_copy  # `tilegen index` may write its index: a private copy of the map
     folder, manifest = load_map(sift_map)
     ext = get_extractor("sift")
     runner = CliRunner()
