@@ -9,8 +9,8 @@ import zipfile
 from pathlib import Path
 
 import pytest
-from bundlekit import flip_byte, tilegen
 
+from tests.bundle.bundlekit import flip_byte, tilegen
 from tilegen.verify import verify_bundle
 from wildnav.errors import BundleError
 from wildnav.mapformat import BUNDLE_MANIFEST, FIXED_MTIME_NS, SUMS_NAME, BundleFolder

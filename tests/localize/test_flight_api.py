@@ -6,7 +6,7 @@ import csv
 from pathlib import Path
 
 import pytest
-from localize_synth import GSD
+from tests.localize.localize_synth import GSD
 from typer.testing import CliRunner
 
 from wildnav.cli import app
