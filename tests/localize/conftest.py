@@ -11,7 +11,16 @@ from pathlib import Path
 
 import pytest
 
-from tests.localize.localize_synth import GSD, TILE, WORLD_SIZE, Raster, map_bbox, render_view, truth_lonlat, write_dji_jpeg
+from tests.localize.localize_synth import (
+    GSD,
+    TILE,
+    WORLD_SIZE,
+    Raster,
+    map_bbox,
+    render_view,
+    truth_lonlat,
+    write_dji_jpeg,
+)
 from wildnav.camera import CameraModel, CameraPose
 
 FLIGHT_CAM = CameraModel.from_diagonal_fov(640, 480, 80.0)

@@ -6,9 +6,9 @@ import csv
 from pathlib import Path
 
 import pytest
-from tests.localize.localize_synth import GSD
 from typer.testing import CliRunner
 
+from tests.localize.localize_synth import GSD
 from wildnav.cli import app
 from wildnav.errors import InvalidInputError
 from wildnav.flight import FlightOptions, FlightSession
