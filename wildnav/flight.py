@@ -28,6 +28,7 @@ import wildnav.accuracy  # noqa: F401  (imported now, not inside the first fix's
 from wildnav.errors import InvalidInputError
 from wildnav.follow import follow_folder, photo_line
 from wildnav.framesource import Frame, FrameGrabber, frame_metadata, frames_at_rate, load_camera_spec, parse_source
+from wildnav.gpsbridge import DEFAULT_RATE_HZ, BridgeConfig, GpsBridge
 from wildnav.live import LiveSession
 from wildnav.localize import LocalizationResult, Prior, build_localizer, localize_file
 from wildnav.mavlink import MESSAGES, NO_FIX_POLICIES, MavlinkLink, parse_url
@@ -46,6 +47,7 @@ from wildnav.results import (
     write_geojson,
     write_results_csv,
 )
+from wildnav.simcamera import DEFAULT_SIZE, SIMSTATE_HZ, SimCamera, camera_from_spec, is_sim_source
 from wildnav.telemetry import MOUNTS, Telemetry
 from wildnav.tracking import FlightTracker, capture_seconds, prior_disc
 
@@ -74,6 +76,9 @@ class MavlinkOptions:
     sysid: int = 1
     compid: int = 191
     max_age_s: float = 1.0  # telemetry further than this from a photo's capture time is not used
+    rate_hz: float | None = None  # GPS_INPUT rate between fixes (wildnav.gpsbridge); 0: one per photo;
+    # None: DEFAULT_RATE_HZ for a live source (follow, camera), one per photo for photo files
+    velocity: str = "autopilot"  # how the bridge propagates a fix: autopilot, track or none
 
 
 @dataclass(frozen=True)
@@ -95,7 +100,8 @@ class FlightOptions:
     track: bool | None = None  # None: on for a live source (follow, camera), off otherwise
     max_speed: float = 25.0  # m/s
     follow: str | Path | None = None  # a folder a camera writes into
-    camera: str | None = None  # OpenCV source: a device index, an rtsp:// URL, a video file
+    camera: str | None = None  # OpenCV source: a device index, an rtsp:// URL, a video file; sim:RASTER (SITL)
+    photometric: str = "mild"  # sim:RASTER frames: none, mild or strong photometric change
     rate: float = 2.0  # camera frames per second taken
     follow_timeout: float | None = None  # live source: stop after this many seconds without a new photo
     camera_model: str | None = None  # preset or JSON file: camera of frames and of photos without one
@@ -155,19 +161,28 @@ class FlightSession:
             raise InvalidInputError(f"--follow {o.follow}: not a folder")
         if not self.paths and photos is not None and not o.live:
             raise InvalidInputError("no photos found (JPEG, MPO, PNG or TIFF files or folders of them)")
-        self.camera_spec = load_camera_spec(o.camera_model) if o.camera_model else None
+        self.sim = is_sim_source(o.camera)
+        if self.sim and o.mavlink is None:
+            raise InvalidInputError("--camera sim:RASTER photographs the simulator's true pose: it needs --mavlink")
+        model = o.camera_model or ("h20t" if self.sim else None)  # sim frames: the demo's camera by default
+        self.camera_spec = load_camera_spec(model) if model else None
         if o.mavlink is not None:  # before the (slow) map load: a typo in the link is one error line at once
             parse_url(o.mavlink.url)
             if o.mavlink.no_fix not in NO_FIX_POLICIES:
                 raise InvalidInputError(f"--mavlink-no-fix must be one of {', '.join(NO_FIX_POLICIES)}")
             if o.mavlink.message not in MESSAGES:
                 raise InvalidInputError(f"--mavlink-message must be one of {', '.join(MESSAGES)}")
+            if o.mavlink.rate_hz:
+                BridgeConfig(rate_hz=o.mavlink.rate_hz, velocity=o.mavlink.velocity)  # checks both
+            elif o.mavlink.rate_hz is not None and o.mavlink.rate_hz < 0:
+                raise InvalidInputError(f"--mavlink-rate must be >= 0, got {o.mavlink.rate_hz:g}")
         self.track = o.live if o.track is None else o.track
         self.results: list[LocalizationResult] = []
         self.localizer: Any = None
         self.tracker: FlightTracker | None = None
         self.live_session: LiveSession | None = None
-        self.grabber: FrameGrabber | None = None
+        self.grabber: FrameGrabber | SimCamera | None = None
+        self.bridge: GpsBridge | None = None
         self._stream: Iterable[Path | Frame] = []
         self._bar: ProgressBar | None = None
         self._done_paths: list[Path] = []
@@ -213,10 +228,18 @@ class FlightSession:
             origin=map_centre(localizer.manifest),
         )  # fmt: skip
         if o.mavlink is not None or o.camera is not None or self.camera_spec is not None:
-            self.live_session = LiveSession(self._start_link(), self.camera_spec, o.mount)
+            link = self._start_link()
+            self.live_session = LiveSession(link, self.camera_spec, o.mount, bridge=self._start_bridge(link))
         self._state = "open"
         if o.camera is not None:
-            self.grabber = FrameGrabber(parse_source(o.camera))
+            link = self.live_session.link if self.live_session is not None else None
+            if self.sim and link is not None and self.camera_spec is not None:
+                cam = SimCamera(o.camera, camera_from_spec(self.camera_spec, DEFAULT_SIZE), link.telemetry,
+                                mount=o.mount, photometric=o.photometric)  # fmt: skip
+                link.listeners.append(cam.on_message)
+                self.grabber = cam
+            else:
+                self.grabber = FrameGrabber(parse_source(o.camera))
             try:
                 self.grabber.start()
             except BaseException:
@@ -239,12 +262,29 @@ class FlightSession:
         link = MavlinkLink(
             m.url, telemetry=Telemetry(max_age_s=m.max_age_s), source_system=m.sysid, source_component=m.compid,
             gps_id=m.gps_id, no_fix=m.no_fix, message=m.message,
+            extra_streams={"SIMSTATE": SIMSTATE_HZ} if self.sim else None,
         ).start()  # fmt: skip
-        self._echo(f"mavlink {m.url}: heartbeat 1 Hz, {m.message} per photo", True)
+        rate = self._bridge_rate()
+        self._echo(f"mavlink {m.url}: heartbeat 1 Hz, {m.message} " + (
+            f"at {rate:g} Hz (the newest fix propagated with the {m.velocity} velocity)" if rate else "per photo"),
+            True)  # fmt: skip
         if not link.wait_for_autopilot(LINK_WAIT_S):
             self._echo(f"warning: nothing heard from {m.url} in {LINK_WAIT_S:g} s; going on without telemetry "
                        "until it comes", True)  # fmt: skip
         return link
+
+    def _bridge_rate(self) -> float:
+        m = self.options.mavlink
+        if m is None or m.message != "gps_input":
+            return 0.0
+        return m.rate_hz if m.rate_hz is not None else DEFAULT_RATE_HZ if self.options.live else 0.0
+
+    def _start_bridge(self, link: MavlinkLink | None) -> GpsBridge | None:
+        m, rate = self.options.mavlink, self._bridge_rate()
+        if link is None or m is None or not rate:
+            return None
+        self.bridge = GpsBridge(link, BridgeConfig(rate_hz=rate, velocity=m.velocity), no_fix=m.no_fix).start()
+        return self.bridge
 
     def process(self, item: str | Path | Frame) -> LocalizationResult:
         """Localize one photo file or frame: track it, send it, score it, rewrite the CSV; returns its result."""
@@ -352,6 +392,9 @@ class FlightSession:
             echo(f"mavlink: sent {st.sent[message]} {message}, {st.sent['heartbeat']} heartbeats; received "
                  f"{sum(st.received.values())} messages; {st.dropped} dropped; {st.reconnects} reconnects",
                  True)  # fmt: skip
+        if self.bridge is not None:
+            echo(f"gps bridge: {self.bridge.sent} GPS_INPUT at {self.bridge.config.rate_hz:g} Hz "
+                 f"({self.bridge.sent_no_fix} of them NO_FIX)", True)  # fmt: skip
         if self.grabber is not None:
             echo(f"camera: {self.grabber.frames_read} frames read, {self.grabber.frames_taken} localized", True)
         if self._missing_truth:

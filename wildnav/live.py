@@ -48,6 +48,7 @@ class LiveSession:
     link: Any = None  # wildnav.mavlink.MavlinkLink
     camera_spec: dict[str, float] | None = None
     mount: str = "fixed"
+    bridge: Any = None  # wildnav.gpsbridge.GpsBridge: GPS_INPUT at the autopilot's rate instead of one per photo
     sources: dict[str, Sources] = field(default_factory=dict)
     captures: dict[str, float] = field(default_factory=dict)
 
@@ -78,9 +79,14 @@ class LiveSession:
         result.extra["capture_time"] = iso_utc(capture_s)
         if started_mono is not None:
             result.extra["frame_age_s"] = started_mono - arrival_mono
-        if self.link is not None and self.link.publish(result, capture_s):
+        if self.bridge is not None:
+            if self.bridge.update(result, capture_s):
+                result.extra["mavlink_latency_s"] = time.monotonic() - arrival_mono
+        elif self.link is not None and self.link.publish(result, capture_s):
             result.extra["mavlink_latency_s"] = time.monotonic() - arrival_mono
 
     def close(self) -> None:
+        if self.bridge is not None:
+            self.bridge.close()
         if self.link is not None:
             self.link.close()

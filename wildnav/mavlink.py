@@ -59,7 +59,8 @@ GPS_LEAP_S = 18  # GPS - UTC since 2017-01-01
 WEEK_MS = 604_800_000
 NO_FIX_POLICIES = ("report", "silent")
 MESSAGES = ("gps_input", "global_position_sensor")
-STREAM_RATES_HZ = {"ATTITUDE": 20.0, "GLOBAL_POSITION_INT": 10.0, "DISTANCE_SENSOR": 10.0, "ALTITUDE": 10.0}
+STREAM_RATES_HZ = {"ATTITUDE": 20.0, "GLOBAL_POSITION_INT": 10.0, "DISTANCE_SENSOR": 10.0, "ALTITUDE": 10.0,
+                   "SYSTEM_TIME": 1.0}
 URL_PREFIXES = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:")
 
 # GPS_INPUT_IGNORE_FLAGS
@@ -186,6 +187,7 @@ class MavlinkLink:
         request_streams: bool = True,
         heartbeat_period_s: float = HEARTBEAT_PERIOD_S,
         on_message: Callable[[Any], None] | None = None,
+        extra_streams: dict[str, float] | None = None,
     ) -> None:
         if no_fix not in NO_FIX_POLICIES:
             raise InvalidInputError(f"no-fix policy must be one of {', '.join(NO_FIX_POLICIES)}, got {no_fix!r}")
@@ -199,6 +201,8 @@ class MavlinkLink:
         self.request_streams = request_streams
         self.heartbeat_period_s = heartbeat_period_s
         self.on_message = on_message
+        self.listeners: list[Callable[[Any], None]] = []  # more message hooks (e.g. wildnav.simcamera)
+        self.stream_rates_hz = {**STREAM_RATES_HZ, **(extra_streams or {})}
         self.stats = LinkStats()
         self.autopilot: tuple[int, int] | None = None  # (sysid, compid) of the autopilot heard
         self._mavutil = import_mavutil()
@@ -265,7 +269,8 @@ class MavlinkLink:
             return False
         alt = self.telemetry.at("alt_msl", capture_unix_s)
         if self.message == "gps_input":
-            fields = gps_input_fields(result, capture_unix_s, gps_id=self.gps_id, alt_msl_m=alt[0] if alt else None)
+            fields = gps_input_fields(result, self.telemetry.autopilot_time(capture_unix_s), gps_id=self.gps_id,
+                                      alt_msl_m=alt[0] if alt else None)  # fmt: skip
             self._send("gps_input", fields)
             return True
         now = time.time()
@@ -282,6 +287,10 @@ class MavlinkLink:
         }  # fmt: skip
         self._send("global_position_sensor", fields)
         return True
+
+    def send_gps_input(self, fields: dict[str, Any]) -> None:
+        """Send ready-made ``GPS_INPUT`` fields now (:mod:`wildnav.gpsbridge` between fixes)."""
+        self._send("gps_input", {**fields, "gps_id": self.gps_id})
 
     def _enqueue(self, kind: str, fields: dict[str, Any]) -> None:
         while True:
@@ -330,7 +339,7 @@ class MavlinkLink:
 
     def _request_streams(self, sysid: int, compid: int) -> None:
         m = self._mavutil.mavlink
-        for name, hz in STREAM_RATES_HZ.items():
+        for name, hz in self.stream_rates_hz.items():
             msg_id = getattr(m, f"MAVLINK_MSG_ID_{name}")
             self._enqueue("command_long", {
                 "target_system": sysid, "target_component": compid, "command": m.MAV_CMD_SET_MESSAGE_INTERVAL,
@@ -423,6 +432,8 @@ class MavlinkLink:
         self._telemetry(kind, msg)
         if self.on_message is not None:
             self.on_message(msg)
+        for listener in self.listeners:
+            listener(msg)
 
     def _telemetry(self, kind: str, msg: Any) -> None:
         tel = self.telemetry
@@ -433,6 +444,9 @@ class MavlinkLink:
             t = tel.stamp(msg.time_boot_ms)
             tel.add("relative_alt", t, msg.relative_alt / 1000.0)
             tel.add("alt_msl", t, msg.alt / 1000.0)
+            tel.add("velocity", t, msg.vx / 100.0, msg.vy / 100.0)
+        elif kind == "SYSTEM_TIME":
+            tel.set_autopilot_clock(msg.time_unix_usec / 1e6, tel.stamp(msg.time_boot_ms))
         elif kind == "DISTANCE_SENSOR":
             if msg.orientation == self._mavutil.mavlink.MAV_SENSOR_ROTATION_PITCH_270 and (
                 msg.min_distance <= msg.current_distance <= msg.max_distance

@@ -11,7 +11,13 @@ follow the two clocks; an autopilot reboot resets it). Kinds kept (a bounded his
 * ``relative_alt``: height above home in m (``GLOBAL_POSITION_INT.relative_alt``);
 * ``alt_msl``: altitude above mean sea level in m (``GLOBAL_POSITION_INT.alt``; for ``GPS_INPUT.alt``);
 * ``range``: a downward rangefinder in m (``DISTANCE_SENSOR`` with orientation ``PITCH_270``, in range);
-* ``terrain``: height above terrain in m (``ALTITUDE.altitude_terrain`` when known).
+* ``terrain``: height above terrain in m (``ALTITUDE.altitude_terrain`` when known);
+* ``velocity``: the autopilot's own ground velocity north, east in m/s (``GLOBAL_POSITION_INT.vx, vy``: the
+  :mod:`wildnav.gpsbridge` propagates a fix with it between photos).
+
+The autopilot's clock (``SYSTEM_TIME.time_unix_usec``: GNSS time, or SITL's simulated clock) is kept as an
+offset from the wall clock (:meth:`Telemetry.autopilot_time`): the GPS week and milliseconds of a
+``GPS_INPUT`` follow it, so a simulator that runs faster or slower than real time still gets its own time.
 
 Matching
 --------
@@ -31,6 +37,7 @@ came from: ``xmp`` (the photo's metadata), ``mavlink`` or ``none``.
 from __future__ import annotations
 
 import bisect
+import itertools
 import math
 import threading
 import time
@@ -39,7 +46,7 @@ from dataclasses import dataclass, replace
 
 from wildnav.metadata import PhotoMetadata
 
-KINDS = ("attitude", "relative_alt", "alt_msl", "range", "terrain")
+KINDS = ("attitude", "relative_alt", "alt_msl", "range", "terrain", "velocity")
 SOURCES = ("xmp", "mavlink", "none")
 MOUNTS = ("fixed", "gimbal")
 DEFAULT_MAX_AGE_S = 1.0
@@ -70,6 +77,7 @@ class Telemetry:
         self._offset: float | None = None
         self._offset_at = 0.0
         self._last_boot = -1.0
+        self._clock: tuple[float, float] | None = None  # (autopilot unix s, wall s) of the newest SYSTEM_TIME
         self.counts: dict[str, int] = dict.fromkeys(KINDS, 0)
 
     # -- writing -----------------------------------------------------------------------------------------------
@@ -107,6 +115,38 @@ class Telemetry:
                 ts.append(t)
                 vs.append(tuple(values))
             self.counts[kind] += 1
+
+    def set_autopilot_clock(self, unix_s: float, wall_s: float) -> None:
+        """The autopilot's clock read ``unix_s`` at wall time ``wall_s`` (``SYSTEM_TIME``; 0 = not set: ignored)."""
+        if unix_s > 0:
+            with self._lock:
+                self._clock = (unix_s, wall_s)
+
+    def autopilot_time(self, wall_s: float) -> float:
+        """The autopilot's clock at wall time ``wall_s`` (the wall clock itself until a ``SYSTEM_TIME`` set it)."""
+        with self._lock:
+            clock = self._clock
+        return wall_s if clock is None else clock[0] + (wall_s - clock[1])
+
+    def displacement(self, t0: float, t1: float) -> tuple[float, float] | None:
+        """Metres north, east travelled from wall time ``t0`` to ``t1`` by the ``velocity`` samples (trapezoids;
+        the first and last samples held to the ends); None when no sample is within ``max_age_s`` of the span."""
+        if t1 <= t0:
+            return (0.0, 0.0)
+        with self._lock:
+            ts, vs = list(self._t["velocity"]), list(self._v["velocity"])
+        if not ts or ts[-1] < t0 - self.max_age_s or ts[0] > t1 + self.max_age_s:
+            return None
+        i, j = bisect.bisect_left(ts, t0), bisect.bisect_right(ts, t1)
+        pts = [(t, v) for t, v in zip(ts[i:j], vs[i:j], strict=True)]
+        before = vs[i - 1] if i > 0 else vs[0]
+        after = vs[j] if j < len(ts) else vs[-1]
+        pts = [(t0, pts[0][1] if pts else before), *pts, (t1, pts[-1][1] if pts else after)]
+        n = e = 0.0
+        for (ta, va), (tb, vb) in itertools.pairwise(pts):
+            n += (va[0] + vb[0]) / 2.0 * (tb - ta)
+            e += (va[1] + vb[1]) / 2.0 * (tb - ta)
+        return (n, e)
 
     # -- reading -----------------------------------------------------------------------------------------------
     def latest(self, kind: str) -> tuple[float, tuple[float, ...]] | None:

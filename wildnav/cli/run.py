@@ -76,10 +76,17 @@ def run(
                                        "(191 = onboard computer)."),
     mavlink_max_age: float = typer.Option(1.0, "--mavlink-max-age", min=0.0, help="Telemetry more than this many "
                                           "seconds from a photo's capture time is not used."),
+    mavlink_rate: float | None = typer.Option(None, "--mavlink-rate", min=0.0, help="GPS_INPUT per second, the "
+                                              "newest fix propagated between photos (ArduPilot wants >= 5); 0: one "
+                                              "per photo. Default: 5 with --follow/--camera, else one per photo."),
+    mavlink_velocity: str = typer.Option("autopilot", "--mavlink-velocity", help="How a fix is propagated between "
+                                         "photos: autopilot (its own ground velocity), track, or none."),
     mount: str = typer.Option("fixed", "--mount", help="fixed (camera strapped to the airframe, looking down, top "
                               "edge forward: telemetry attitude tilts it) or gimbal (kept at nadir)."),
     camera: str | None = typer.Option(None, "--camera", help="Localize frames from a live source through OpenCV: "
-                                      "a device index (0), an rtsp:// URL, or a video file (played in real time)."),
+                                      "a device index (0), an rtsp:// URL, or a video file (played in real time); "
+                                      "or sim:RASTER: frames rendered over RASTER at SITL's true pose (--mavlink)."),
+    photometric: str = typer.Option("mild", "--photometric", help="With --camera sim:RASTER: none, mild or strong."),
     rate: float = typer.Option(2.0, "--rate", help="With --camera: frames per second taken (newest frame only)."),
     camera_model: str | None = typer.Option(None, "--camera-model", help="Camera of --camera frames (and of photos "
                                             "without one): a preset (h20t, mavic3, ...) or a JSON file with "
@@ -92,12 +99,13 @@ def run(
     link = None
     if mavlink is not None:
         link = MavlinkOptions(mavlink, no_fix=mavlink_no_fix, message=mavlink_message, gps_id=mavlink_gps_id,
-                              sysid=mavlink_sysid, compid=mavlink_compid, max_age_s=mavlink_max_age)  # fmt: skip
+                              sysid=mavlink_sysid, compid=mavlink_compid, max_age_s=mavlink_max_age,
+                              rate_hz=mavlink_rate, velocity=mavlink_velocity)  # fmt: skip
     options = FlightOptions(
         out=out, extractor=extractor, device=device, use_index=use_index, min_confidence=min_confidence,
         top_k=top_k, fmt=fmt, truth=truth, prior=prior, heading_offset=heading_offset, geojson=geojson_path,
         plots=plots, track=track, max_speed=max_speed, follow=follow, camera=camera, rate=rate,
-        follow_timeout=follow_timeout, camera_model=camera_model, mount=mount, mavlink=link,
+        follow_timeout=follow_timeout, camera_model=camera_model, mount=mount, mavlink=link, photometric=photometric,
     )  # fmt: skip
     flight = FlightSession(map_dir, options, [*photos, *(Path(a) for a in ctx.args)], echo=_echo,
                            progress=_progress_bar if progress else None)  # fmt: skip

@@ -57,6 +57,9 @@ def configure_threads(threads: int | None = None) -> int | None:
     return threads
 
 
+MIN_IMAGE_PX = 16  # the smallest side an extractor takes
+
+
 def check_image(image: np.ndarray) -> np.ndarray:
     """Validate an HxWx3 (or HxW) uint8 image; return it as a contiguous HxWx3 uint8 array."""
     if not isinstance(image, np.ndarray):
@@ -65,7 +68,7 @@ def check_image(image: np.ndarray) -> np.ndarray:
         image = np.repeat(image[:, :, None], 3, axis=2)
     if image.ndim != 3 or image.shape[2] not in (3, 4) or image.dtype != np.uint8:
         raise InvalidInputError(f"image must be HxWx3 uint8 RGB, got shape {image.shape} dtype {image.dtype}")
-    if image.shape[0] < 16 or image.shape[1] < 16:
+    if image.shape[0] < MIN_IMAGE_PX or image.shape[1] < MIN_IMAGE_PX:
         raise InvalidInputError(f"image {image.shape[1]}x{image.shape[0]} is too small for feature extraction")
     return np.ascontiguousarray(image[:, :, :3])
 

@@ -21,6 +21,7 @@ import numpy as np
 from wildnav.camera import nadir_pixel
 from wildnav.errors import ImageReadError, InvalidInputError, MapFormatError
 from wildnav.features.base import Features
+from wildnav.features.extractor import MIN_IMAGE_PX
 from wildnav.index import TileIndex
 from wildnav.localize.base import PhotoLocalizer
 from wildnav.localize.config import LocalizerConfig
@@ -197,7 +198,14 @@ class Localizer(PhotoLocalizer):
         views = self.plan_views(image, meta)
         stages["views"] = time.perf_counter() - t
         ranked: list[tuple[View, TileScore]] = []
+        small = [v for v in views if min(v.image.shape[:2]) < MIN_IMAGE_PX]
+        if small and len(small) == len(views):  # the ground it covers is a few map pixels (a photo near the ground)
+            h, w = small[0].image.shape[:2]
+            return LocalizationResult(name, "no_fix:too_small", message=f"the photo covers {w}x{h} px of the map at "
+                                      "its resolution: too little ground to match")  # fmt: skip
         for view in views:
+            if min(view.image.shape[:2]) < MIN_IMAGE_PX:
+                continue
             t = time.perf_counter()
             feats = self.extract_view(view)
             stages["extract"] += time.perf_counter() - t

@@ -1,0 +1,356 @@
+"""GNSS-free flight in the loop: ArduPilot SITL flies an AUTO mission on wildnav's fixes alone (issue 20).
+
+    .venv/bin/python bench/bench_sitl.py --sitl PATH --instance N       # the demo world (makes demo/ first)
+    .venv/bin/python bench/bench_sitl.py --map MAP --raster RASTER ...   # any map and the imagery to render
+
+The loop (:mod:`wildnav.sitl`): SITL instance N at the map's location; ``wildnav run --camera sim:RASTER
+--mavlink tcp:...SERIAL1 --mavlink-gps-id 1`` renders each frame at SITL's true pose (SIMSTATE), localizes it
+and feeds GPS_INPUT as GPS2 at 5 Hz (wildnav.gpsbridge); the bench is the ground station on SERIAL0; SERIAL2
+stays free for an outside observer. Take-off on SITL's simulated GPS (GPS1) to the flight height, wildnav's
+fixes on GPS2 for a while, then GPS1 off (``SIM_GPS1_ENABLE`` 0) and an AUTO mission (a lawn-mower over the
+map and a transit back) flown and landed on wildnav alone.
+
+Written to ``--out`` (default bench/out/sitl/NAME): ``errors.csv`` (EKF and truth over time), ``fixes.csv``
+(wildnav's results), ``loop.png`` (truth, EKF and fixes over the map), ``summary.json``; with ``--record``, the
+"sitl" section of bench/RESULTS.md. Exit 0 only when the mission was flown to the end and the vehicle landed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import logging
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from wildnav.camera import camera_preset  # noqa: E402
+from wildnav.geo import WGS84, distance_m, transformer  # noqa: E402
+from wildnav.mapformat import MANIFEST_NAME  # noqa: E402
+from wildnav.simulate import GeoSource, flyable_rect, footprint_radius_m  # noqa: E402
+from wildnav.sitl import (  # noqa: E402
+    GNSS_LOSS_PARAMS,
+    LoopTimes,
+    Sitl,
+    SitlError,
+    Vehicle,
+    ekf_errors,
+    find_sitl,
+    gnss_off,
+    interpolate,
+    start_wildnav,
+    stop_process,
+    wait_gps2_fix,
+    wait_gps_ready,
+    wildnav_command,
+)
+
+log = logging.getLogger("bench.sitl")
+DEMO = ROOT / "demo"
+DEMO_MAP = DEMO / "maps" / "synthetic-finland"
+DEMO_WORLD = DEMO / "world.tif"
+CAMERA = "h20t"
+TILT_MARGIN_DEG = 10.0  # the camera's footprint, tilted this much, stays over the map
+
+
+def ensure_demo() -> None:
+    if (DEMO_MAP / MANIFEST_NAME).is_file() and DEMO_WORLD.is_file():
+        return
+    log.info("demo/ is absent: wildnav demo --out demo")
+    subprocess.run([sys.executable, "-c", "from wildnav.cli import main; main()", "demo", "--out", str(DEMO),
+                    "--no-plots"], check=True, cwd=ROOT)  # fmt: skip
+
+
+def plan_mission(raster: Path, altitude_m: float, legs: int) -> tuple[list[tuple[float, float]], Any, Any]:
+    """A lawn-mower of ``legs`` legs along the long side of the flyable rectangle, then a transit back to the
+    start: ``(lat, lon)`` waypoints, the local frame and the rectangle."""
+    cam = camera_preset(CAMERA, width=1024)
+    with GeoSource(raster) as src:
+        frame, (x0, y0, x1, y1) = flyable_rect(src, footprint_radius_m(cam, altitude_m, TILT_MARGIN_DEG))
+    if x1 <= x0 or y1 <= y0:
+        raise SitlError(f"{raster}: too small for a flight at {altitude_m:g} m")
+    pts: list[tuple[float, float]] = []
+    along_x = (x1 - x0) >= (y1 - y0)
+    for i in range(legs):
+        f = i / max(legs - 1, 1)
+        if along_x:
+            y = y0 + f * (y1 - y0)
+            a, b = ((x0, y), (x1, y)) if i % 2 == 0 else ((x1, y), (x0, y))
+        else:
+            x = x0 + f * (x1 - x0)
+            a, b = ((x, y0), (x, y1)) if i % 2 == 0 else ((x, y1), (x, y0))
+        pts += [a, b]
+    pts.append(pts[0])  # the transit back, across the pattern
+    lon, lat = transformer(frame, WGS84).transform([p[0] for p in pts], [p[1] for p in pts])
+    return list(zip(lat, lon, strict=True)), frame, (x0, y0, x1, y1)
+
+
+def path_length_m(wps: list[tuple[float, float]]) -> float:
+    return sum(distance_m(a[1], a[0], b[1], b[0]) for a, b in itertools.pairwise(wps))
+
+
+def read_fixes(path: Path) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def fix_errors(fixes: list[dict[str, str]], truth: list[tuple[float, float, float]]) -> list[dict[str, float]]:
+    """Each fix's error against the truth at its capture time, with its sigma."""
+    out = []
+    for r in fixes:
+        if r.get("status") != "fix" or not r.get("capture_time"):
+            continue
+        t = datetime.fromisoformat(r["capture_time"].replace("Z", "+00:00")).timestamp()
+        tr = interpolate(truth, t)
+        if tr is None:
+            continue
+        err = distance_m(float(r["longitude"]), float(r["latitude"]), tr[1], tr[0])
+        sigma = float(r["sigma_m"]) if r.get("sigma_m") else math.nan
+        out.append({"t": t, "error_m": err, "sigma_m": sigma, "lat": float(r["latitude"]),
+                    "lon": float(r["longitude"])})  # fmt: skip
+    return out
+
+
+def stats(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"n": 0, "rmse": math.nan, "mean": math.nan, "max": math.nan}
+    return {"n": len(values), "rmse": math.sqrt(sum(v * v for v in values) / len(values)),
+            "mean": sum(values) / len(values), "max": max(values)}  # fmt: skip
+
+
+def failsafes(gcs: Vehicle, times: LoopTimes) -> list[str]:
+    """Status texts that say failsafe or EKF trouble, and a LAND/RTL the mission did not ask for."""
+    bad = [f"{t - times.start:.0f} s: {text}" for t, text in gcs.record.texts
+           if any(w in text.lower() for w in ("failsafe", "ekf variance", "glitch", "lane switch"))]
+    end = times.mission_end or math.inf
+    for t, mode in gcs.record.modes:
+        if mode in (6, 9) and times.mission_start and times.mission_start < t < end:
+            bad.append(f"{t - times.start:.0f} s: mode {mode} (RTL/LAND) before the mission's end")
+    return bad
+
+
+def write_errors_csv(path: Path, gcs: Vehicle, times: LoopTimes) -> None:
+    r = gcs.record
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["t_s", "phase", "truth_latitude", "truth_longitude", "ekf_latitude", "ekf_longitude",
+                    "relative_alt_m", "error_m"])  # fmt: skip
+        for t, lat, lon, alt in r.ekf:
+            tr = interpolate(r.truth, t)
+            if tr is None or lat == 0.0:
+                continue
+            phase = ("gnss_on" if times.gnss_off is None or t < times.gnss_off else
+                     "mission" if times.mission_end is None or t <= times.mission_end else "landing")  # fmt: skip
+            w.writerow([f"{t - times.start:.2f}", phase, f"{tr[0]:.8f}", f"{tr[1]:.8f}", f"{lat:.8f}", f"{lon:.8f}",
+                        f"{alt:.1f}", f"{distance_m(lon, lat, tr[1], tr[0]):.3f}"])  # fmt: skip
+
+
+def plot_loop(path: Path, raster: Path, gcs: Vehicle, fixes: list[dict[str, float]], times: LoopTimes,
+              title: str) -> None:  # fmt: skip
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    r = gcs.record
+    with GeoSource(raster) as src:
+        left, bottom, right, top = src.bounds
+        step = max((right - left) / 900.0, src.res)
+        xs, ys = np.meshgrid(np.arange(left, right, step), np.arange(top, bottom, -step))
+        img, _, t = src.read(xs.ravel(), ys.ravel(), step / src.res)
+        to_map = transformer(WGS84, src.crs)
+        extent = (t.c, t.c + t.a * img.shape[1], t.f + t.e * img.shape[0], t.f)
+
+        def xy(lat: list[float], lon: list[float]) -> tuple[Any, Any]:
+            return to_map.transform(lon, lat)
+
+        fig, (ax, ax2) = plt.subplots(1, 2, figsize=(15, 6), gridspec_kw={"width_ratios": [1.4, 1]})
+        ax.imshow(img, extent=extent)
+        tt = [p for p in r.truth if p[1] != 0.0]
+        ax.plot(*xy([p[1] for p in tt], [p[2] for p in tt]), "-", color="white", lw=2.5, label="truth (SIMSTATE)")
+        ek = [p for p in r.ekf if p[1] != 0.0]
+        ax.plot(*xy([p[1] for p in ek], [p[2] for p in ek]), "-", color="tab:red", lw=1.2, label="EKF")
+        if fixes:
+            ax.plot(*xy([f["lat"] for f in fixes], [f["lon"] for f in fixes]), ".", color="yellow", ms=4,
+                    label="wildnav fixes")  # fmt: skip
+        ax.set_xlim(left, right)
+        ax.set_ylim(bottom, top)
+        ax.set_title(title)
+        ax.legend(loc="lower right", fontsize=8)
+        ax.set_xlabel("easting (m)")
+        ax.set_ylabel("northing (m)")
+    errs = ekf_errors(r, times.start, math.inf)
+    ax2.plot([e[0] - times.start for e in errs], [e[1] for e in errs], color="tab:red", lw=1, label="EKF error")
+    if fixes:
+        ax2.plot([f["t"] - times.start for f in fixes], [f["error_m"] for f in fixes], ".", ms=3, color="tab:olive",
+                 label="fix error")  # fmt: skip
+    for mark, name in ((times.gnss_off, "GNSS off"), (times.mission_end, "mission end")):
+        if mark:
+            ax2.axvline(mark - times.start, color="k", ls="--", lw=0.8)
+            ax2.text(mark - times.start, ax2.get_ylim()[1] * 0.95, name, fontsize=8)
+    ax2.set_xlabel("time (s)")
+    ax2.set_ylabel("horizontal error (m)")
+    ax2.set_ylim(0, max(8.0, min(30.0, max((e[1] for e in errs), default=8.0) * 1.1)))
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def monitor(gcs: Vehicle, times: LoopTimes, every_s: float = 10.0) -> bool:
+    """Log the state every ``every_s`` seconds; raise when the vehicle leaves AUTO before the mission's end."""
+    now = time.time()
+    r = gcs.record
+    if gcs.mode in (6, 9) and times.mission_end is None:
+        raise SitlError(f"the vehicle switched to {'RTL' if gcs.mode == 6 else 'LAND'} during the mission")
+    if now - getattr(gcs, "_logged", 0.0) >= every_s:
+        gcs._logged = now  # type: ignore[attr-defined]
+        err = ekf_errors(r, now - 2.0, now)
+        log.info("t %.0f s: mode %s, EKF flags 0x%x, GPS1 fix %s, GPS2 fix %s, EKF error %.1f m", now - times.start,
+                 gcs.mode, r.ekf_flags[-1][1] if r.ekf_flags else 0, r.gps1[-1][1] if r.gps1 else None,
+                 r.gps2[-1][1] if r.gps2 else None, err[-1][1] if err else math.nan)  # fmt: skip
+    return True
+
+
+def _raise(text: str) -> bool:
+    raise SitlError(text)
+
+
+def run_loop(args: argparse.Namespace) -> dict[str, Any]:
+    sitl_bin = Path(args.sitl) if args.sitl else find_sitl()
+    if sitl_bin is None or not sitl_bin.is_file():
+        raise SitlError("no ArduPilot SITL binary: give --sitl PATH or set WILDNAV_SITL")
+    if args.map is None:
+        ensure_demo()
+    map_dir = Path(args.map) if args.map else DEMO_MAP
+    raster = Path(args.raster) if args.raster else (DEMO_WORLD if args.map is None else map_dir)
+    name = args.name or map_dir.name
+    out = Path(args.out) if args.out else ROOT / "bench" / "out" / "sitl" / name
+    out.mkdir(parents=True, exist_ok=True)
+    wps, _, _ = plan_mission(raster, args.altitude, args.legs)
+    length = path_length_m(wps)
+    log.info("mission: %d waypoints, %.0f m at %g m/s, %g m above the ground", len(wps), length, args.speed,
+             args.altitude)  # fmt: skip
+    params = {**GNSS_LOSS_PARAMS, "WPNAV_SPEED": args.speed * 100.0}
+    times = LoopTimes(start=time.time())
+    summary: dict[str, Any] = {"map": str(map_dir), "raster": str(raster), "altitude_m": args.altitude,
+                               "speed_mps": args.speed, "frame_rate_hz": args.rate, "speedup": args.speedup,
+                               "instance": args.instance, "mission_m": round(length), "velocity": args.velocity}
+    with tempfile.TemporaryDirectory(prefix="wildnav-sitl-") as tmp:
+        sitl = Sitl(sitl_bin, home=(wps[0][0], wps[0][1], args.home_alt), workdir=tmp, instance=args.instance,
+                    params=params, speedup=args.speedup)  # fmt: skip
+        wildnav = None
+        fixes_csv = Path(tmp) / "fixes.csv"
+        with sitl, Vehicle(sitl.url(0)) as gcs:
+            try:
+                cmd = wildnav_command(map_dir, raster, sitl.url(1), fixes_csv, rate_hz=args.rate,
+                                      extra=["--mavlink-velocity", args.velocity, "--photometric", args.photometric,
+                                             "--extractor", args.extractor])  # fmt: skip
+                wildnav = start_wildnav(cmd, out / "wildnav.log")
+                gcs.alive = lambda: wildnav.poll() is None or _raise(f"wildnav run exited {wildnav.returncode}: "
+                                                                      f"see {out / 'wildnav.log'}")  # fmt: skip
+                gcs.alive = lambda: (monitor(gcs, times) and wildnav.poll() is None) or _raise(
+                    f"wildnav run exited {wildnav.returncode}: see {out / 'wildnav.log'}")  # fmt: skip
+                wait_gps_ready(gcs, timeout_s=120.0)
+                log.info("GPS1 ready, EKF using it (%.0f s)", time.time() - times.start)
+                gcs.set_mode("GUIDED")
+                gcs.arm()
+                gcs.takeoff(args.altitude)
+                times.airborne = time.time()
+                log.info("at %g m (%.0f s)", args.altitude, times.airborne - times.start)
+                wait_gps2_fix(gcs, 5.0, timeout_s=60.0)
+                gnss_off(gcs)
+                times.gnss_off = time.time()
+                log.info("GNSS off (%.0f s)", times.gnss_off - times.start)
+                last = gcs.upload_mission([(lat, lon, args.altitude) for lat, lon in wps])
+                gcs.start_mission()
+                times.mission_start = time.time()
+                gcs.alive = lambda: (monitor(gcs, times) and wildnav.poll() is None) or _raise(
+                    f"wildnav run exited {wildnav.returncode}: see {out / 'wildnav.log'}")  # fmt: skip
+                expected = length / args.speed
+                gcs.wait(lambda: any(seq >= last - 1 for _, seq in gcs.record.reached), expected * 2.5 + 120,
+                         "the mission's last waypoint")  # fmt: skip
+                times.mission_end = time.time()
+                log.info("mission flown (%.0f s after GNSS off)", times.mission_end - times.gnss_off)
+                gcs.wait(lambda: not gcs.armed, 240.0, "landing and disarming")
+                times.landed = time.time()
+            except (SitlError, KeyboardInterrupt) as exc:
+                summary["error"] = str(exc) or type(exc).__name__
+                log.error("%s", summary["error"])
+            finally:
+                stop_process(wildnav)
+            fixes = fix_errors(read_fixes(fixes_csv), gcs.record.truth)
+            if fixes_csv.is_file():
+                (out / "fixes.csv").write_bytes(fixes_csv.read_bytes())
+            write_errors_csv(out / "errors.csv", gcs, times)
+            off, end = times.gnss_off or math.inf, times.mission_end or times.landed or time.time()
+            mission = [e for _, e in ekf_errors(gcs.record, off, end)]
+            fix_in = [f for f in fixes if off <= f["t"] <= end]
+            covered = [f for f in fix_in if math.isfinite(f["sigma_m"]) and f["error_m"] <= 2 * f["sigma_m"]]
+            summary.update({
+                "flown_to_end": times.mission_end is not None and times.landed is not None,
+                "gnss_off_s": round(end - off, 1) if times.gnss_off else 0.0,
+                "ekf_error_gnss_off": {k: round(v, 2) for k, v in stats(mission).items()},
+                "fixes_gnss_off": len(fix_in),
+                "fix_rate_hz": round(len(fix_in) / (end - off), 2) if times.gnss_off and end > off else 0.0,
+                "fix_error": {k: round(v, 2) for k, v in stats([f["error_m"] for f in fix_in]).items()},
+                "fix_2sigma_coverage": round(len(covered) / len(fix_in), 3) if fix_in else math.nan,
+                "failsafes": failsafes(gcs, times),
+                "texts": [f"{t - times.start:.0f} s: {x}" for t, x in gcs.record.texts][-60:],
+                "timeline_s": {k: round(v - times.start, 1) for k, v in vars(times).items() if v and k != "start"},
+            })  # fmt: skip
+            try:
+                plot_loop(out / "loop.png", raster, gcs, fix_in, times,
+                          f"{name}: {args.altitude:g} m, {args.speed:g} m/s, frames {args.rate:g} Hz")
+            except Exception as exc:  # a plot must not lose the numbers
+                log.warning("plot failed: %s", exc)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sitl", help="the arducopter SITL binary (default: $WILDNAV_SITL, ../shared, PATH)")
+    ap.add_argument("--instance", type=int, default=0, help="SITL instance (-I N: ports 5760+10N...)")
+    ap.add_argument("--map", help="map folder (default: the demo's, made first when absent)")
+    ap.add_argument("--raster", help="imagery the camera photographs (default: the demo's world, or the map)")
+    ap.add_argument("--name", help="name of the run (default: the map's)")
+    ap.add_argument("--altitude", type=float, default=120.0, help="flight height above the ground (m)")
+    ap.add_argument("--speed", type=float, default=8.0, help="mission ground speed (m/s)")
+    ap.add_argument("--legs", type=int, default=3, help="lawn-mower legs")
+    ap.add_argument("--extractor", default="aliked", help="the map's feature configuration")
+    ap.add_argument("--rate", type=float, default=2.0, help="camera frames per second (at most: one at a time)")
+    ap.add_argument("--speedup", type=float, default=1.0, help="SITL speed-up (1: real time)")
+    ap.add_argument("--velocity", default="autopilot", help="how wildnav propagates a fix: autopilot, track, none")
+    ap.add_argument("--photometric", default="mild", help="none, mild or strong")
+    ap.add_argument("--home-alt", type=float, default=25.0, help="ground altitude AMSL at home (m)")
+    ap.add_argument("--out", help="output folder (default bench/out/sitl/NAME)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("wildnav.sitl").setLevel(logging.WARNING)
+    s = run_loop(args)
+    e = s.get("ekf_error_gnss_off", {})
+    print("| map | flown | GNSS off | mission | EKF RMSE | EKF max | fixes | fix RMSE | 2-sigma | failsafes |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    print(f"| {Path(s['map']).name} | {s.get('flown_to_end')} | {s.get('gnss_off_s')} s | {s['mission_m']} m | "
+          f"{e.get('rmse')} m | {e.get('max')} m | {s.get('fixes_gnss_off')} ({s.get('fix_rate_hz')} Hz) | "
+          f"{s.get('fix_error', {}).get('rmse')} m | {s.get('fix_2sigma_coverage')} | {len(s.get('failsafes', []))} |")
+    return 0 if s.get("flown_to_end") else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
