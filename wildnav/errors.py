@@ -43,6 +43,11 @@ class ImageReadError(WildnavError, OSError):
     """A photo or tile image cannot be decoded."""
 
 
+class CorruptImageError(ImageReadError):
+    """A photo's file is an image, but its decoder reports damaged data (corrupt, truncated): its pixels cannot
+    be trusted, so it is never localized (``no_fix:corrupt_image``)."""
+
+
 class BundleError(WildnavError, ValueError):
     """A flight bundle is malformed, truncated or corrupted; ``member`` names the faulty member when one is known."""
 
