@@ -30,6 +30,7 @@ from wildnav.follow import follow_folder, photo_line
 from wildnav.framesource import Frame, FrameGrabber, frame_metadata, frames_at_rate, load_camera_spec, parse_source
 from wildnav.live import LiveSession
 from wildnav.localize import LocalizationResult, Prior, build_localizer, localize_file
+from wildnav.localize.result import CORRUPT_IMAGE, UNREADABLE_IMAGE
 from wildnav.mavlink import MESSAGES, NO_FIX_POLICIES, MavlinkLink, parse_url
 from wildnav.photos import find_photos, order_by_capture_time
 from wildnav.plots import make_plots
@@ -287,7 +288,7 @@ class FlightSession:
         if o.truth and truth_row is None:
             self._missing_truth.append(name)
         score(result, truth_row)
-        if result.status == "no_fix:unreadable_image":
+        if result.status in (UNREADABLE_IMAGE, CORRUPT_IMAGE):  # one line naming the file and what is wrong
             self._echo(f"warning: {result.message}", True)
         self.results.append(result)
         self._save()

@@ -18,7 +18,7 @@ import numpy as np
 
 from wildnav.errors import ImageReadError
 from wildnav.localize.config import LocalizerConfig
-from wildnav.localize.result import LocalizationResult, Prior
+from wildnav.localize.result import LocalizationResult, Prior, unreadable_result
 from wildnav.mapformat import MapFolder, MapManifest, TileRecord
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
@@ -78,7 +78,7 @@ def localize_file(
     try:
         image, meta = load_photo(path, min_long_side=localizer.decode_long_side)
     except ImageReadError as exc:
-        return LocalizationResult(Path(path).name, "no_fix:unreadable_image", message=str(exc))
+        return unreadable_result(Path(path).name, exc, time.perf_counter() - t0)
     if fill_metadata is not None:
         meta = fill_metadata(meta)
     if heading_offset_deg:

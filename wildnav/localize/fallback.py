@@ -14,7 +14,7 @@ import numpy as np
 
 from wildnav.errors import ImageReadError
 from wildnav.localize.base import PhotoLocalizer
-from wildnav.localize.result import LocalizationResult, Prior
+from wildnav.localize.result import LocalizationResult, Prior, unreadable_result
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import photo_input
 
@@ -50,8 +50,8 @@ class FallbackLocalizer(PhotoLocalizer):
         """The first fix of the chain (``extra["extractor"]`` names whose), else the first extractor's no_fix."""
         try:
             image, metadata, filename = photo_input(image_or_path, metadata, filename, self.decode_long_side)
-        except ImageReadError:  # the first localizer answers with its no_fix:unreadable_image
-            return self.first.localize(image_or_path, metadata, prior, filename=filename)
+        except ImageReadError as exc:  # a file that does not decode: no_fix:unreadable_image or corrupt_image
+            return unreadable_result(filename or Path(str(image_or_path)).name, exc)
         first: LocalizationResult | None = None
         spent = 0.0
         for name, loc in self.chain:

@@ -18,7 +18,7 @@ from wildnav.features.pyramid import pick_level
 from wildnav.localize.base import PhotoLocalizer
 from wildnav.localize.heading import HEADING_CANDIDATES, rank_rotations, with_heading
 from wildnav.localize.localizer import Localizer
-from wildnav.localize.result import LocalizationResult, Prior
+from wildnav.localize.result import LocalizationResult, Prior, unreadable_result
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import photo_input
 
@@ -66,8 +66,8 @@ class LevelledLocalizer(PhotoLocalizer):
         the others from the finest, until one fixes); ``extra["level"]`` names the cache level used."""
         try:
             image, metadata, filename = photo_input(image_or_path, metadata, filename, self.base.decode_long_side)
-        except ImageReadError:  # the base level answers with its no_fix:unreadable_image
-            return self.base.localize(image_or_path, metadata, prior, filename=filename)
+        except ImageReadError as exc:  # a file that does not decode: no_fix:unreadable_image or corrupt_image
+            return unreadable_result(filename or Path(str(image_or_path)).name, exc)
         level = self.level_for(image.shape, metadata)
         if level is not None and metadata is not None and metadata.heading_deg is None:
             found = self._by_heading_presearch(level, image, metadata, prior, filename)

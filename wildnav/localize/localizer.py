@@ -27,7 +27,7 @@ from wildnav.localize.config import LocalizerConfig
 from wildnav.localize.decision import Skipped, decide, skippable
 from wildnav.localize.position import PositionEstimator
 from wildnav.localize.ranking import TileRanker, TileScore, min_similarity_for
-from wildnav.localize.result import LocalizationResult, Prior
+from wildnav.localize.result import LocalizationResult, Prior, unreadable_result
 from wildnav.localize.verification import Hypothesis, Verifier
 from wildnav.localize.views import View, ViewPlanner, camera_for, extract_view, feature_gsd_m
 from wildnav.localize.views import ground_gsd_m as photo_ground_gsd_m
@@ -166,9 +166,7 @@ class Localizer(PhotoLocalizer):
                     raise ImageReadError(f"expected an HxWx3 uint8 RGB image, got {image.shape} {image.dtype}")
                 image = np.ascontiguousarray(image[..., :3])
         except ImageReadError as exc:
-            return LocalizationResult(
-                name, "no_fix:unreadable_image", message=str(exc), time_s=time.perf_counter() - t0
-            )
+            return unreadable_result(name, exc, time.perf_counter() - t0)
         result = self._localize_image(image, metadata, prior, name)
         if metadata is not None and metadata.width and image.shape[1] != metadata.width:  # decoded at reduced size
             _to_photo_pixels(result, metadata.width / image.shape[1])

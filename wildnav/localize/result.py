@@ -7,9 +7,11 @@ from typing import Any
 
 import numpy as np
 
-from wildnav.errors import InvalidInputError
+from wildnav.errors import CorruptImageError, ImageReadError, InvalidInputError
 
 FIX = "fix"
+UNREADABLE_IMAGE = "no_fix:unreadable_image"  # the file is not an image (or cannot be opened)
+CORRUPT_IMAGE = "no_fix:corrupt_image"  # an image whose decoder reports damaged data: never localized
 
 
 @dataclass(frozen=True)
@@ -92,3 +94,10 @@ class LocalizationResult:
     @property
     def reason(self) -> str | None:
         return None if self.is_fix else self.status.split(":", 1)[-1]
+
+
+def unreadable_result(name: str, exc: ImageReadError, time_s: float = 0.0) -> LocalizationResult:
+    """The no_fix of a photo that could not be decoded: ``corrupt_image`` when the decoder reported damaged data
+    (:class:`CorruptImageError`), else ``unreadable_image``; the error's text is the message."""
+    status = CORRUPT_IMAGE if isinstance(exc, CorruptImageError) else UNREADABLE_IMAGE
+    return LocalizationResult(name, status, message=str(exc), time_s=time_s)
