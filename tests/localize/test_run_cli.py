@@ -129,6 +129,26 @@ def test_bad_arguments(sift_map: Path, flight, tmp_path: Path):
     assert res.exit_code == 2  # usage error (missing --map/--out)
 
 
+def test_corrupt_photo_gets_its_row_and_one_warning(sift_map: Path, flight, tmp_path: Path):
+    folder, _, _ = flight
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    data = (folder / "p1.jpg").read_bytes()
+    (photos / "p1.jpg").write_bytes(data)
+    scan = data.index(b"\xff\xda")
+    (photos / "p9.jpg").write_bytes(data[: scan + 3000] + data[scan + 3300 :])  # JPEG data cut, metadata intact
+    out = tmp_path / "r.csv"
+    args = ["run", "--map", str(sift_map), "--photos", str(photos), "--out", str(out), "--extractor", "sift"]
+    res = runner.invoke(app, [*args, "--no-progress"])
+    assert res.exit_code == 0, res.output  # a bad photo is a row, not a failed run
+    by = {r["filename"]: r for r in _rows(out)}
+    assert by["p1.jpg"]["status"] == "fix"
+    assert by["p9.jpg"]["status"] == "no_fix:corrupt_image" and by["p9.jpg"]["latitude"] == ""
+    warned = [ln for ln in res.output.splitlines() if "p9.jpg" in ln]
+    assert len(warned) == 1 and warned[0].startswith("warning: corrupt image") and "libjpeg" in warned[0], warned
+    assert "Traceback" not in res.output and "no fix: corrupt_image 1" in res.output
+
+
 def test_truth_in_the_original_photo_metadata_layout(tmp_path: Path):
     p = tmp_path / "photo_metadata.csv"
     p.write_text(
