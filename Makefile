@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test lint bench docs clean
+.PHONY: install demo test lint bench sitl docs clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -36,6 +36,12 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
+
+# ArduPilot SITL flies the demo world on wildnav's fixes alone (bench/bench_sitl.py; makes demo/ when absent).
+# The arducopter binary: $(WILDNAV_SITL), else ../shared/tools/ardupilot-sitl/arducopter, else PATH.
+SITL_INSTANCE ?= 0
+sitl: $(STAMP)
+	$(BIN)/python bench/bench_sitl.py --instance $(SITL_INSTANCE) $(if $(WILDNAV_SITL),--sitl $(WILDNAV_SITL),)
 
 # the reference in docs/ as a website in site/ (MkDocs, material theme). Needs only mkdocs, not torch: it is
 # installed into .venv when missing (the same requirements as the `docs` extra in pyproject.toml).

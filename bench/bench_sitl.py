@@ -249,7 +249,8 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     times = LoopTimes(start=time.time())
     summary: dict[str, Any] = {"map": str(map_dir), "raster": str(raster), "altitude_m": args.altitude,
                                "speed_mps": args.speed, "frame_rate_hz": args.rate, "speedup": args.speedup,
-                               "instance": args.instance, "mission_m": round(length), "velocity": args.velocity}
+                               "instance": args.instance, "mission_m": round(length), "velocity": args.velocity,
+                               "mount": args.mount}
     with tempfile.TemporaryDirectory(prefix="wildnav-sitl-") as tmp:
         sitl = Sitl(sitl_bin, home=(wps[0][0], wps[0][1], args.home_alt), workdir=tmp, instance=args.instance,
                     params=params, speedup=args.speedup)  # fmt: skip
@@ -259,6 +260,7 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
             try:
                 cmd = wildnav_command(map_dir, raster, sitl.url(1), fixes_csv, rate_hz=args.rate,
                                       extra=["--mavlink-velocity", args.velocity, "--photometric", args.photometric,
+                                             "--mount", args.mount,
                                              "--extractor", args.extractor])  # fmt: skip
                 wildnav = start_wildnav(cmd, out / "wildnav.log")
                 gcs.alive = lambda: wildnav.poll() is None or _raise(f"wildnav run exited {wildnav.returncode}: "
@@ -337,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speedup", type=float, default=1.0, help="SITL speed-up (1: real time)")
     ap.add_argument("--velocity", default="autopilot", help="how wildnav propagates a fix: autopilot, track, none")
     ap.add_argument("--photometric", default="mild", help="none, mild or strong")
+    ap.add_argument("--mount", default="gimbal", help="the camera: gimbal (nadir) or fixed (tilts with the airframe)")
     ap.add_argument("--home-alt", type=float, default=25.0, help="ground altitude AMSL at home (m)")
     ap.add_argument("--out", help="output folder (default bench/out/sitl/NAME)")
     args = ap.parse_args(argv)

@@ -8,9 +8,13 @@ and its EKF wants a velocity with the position; wildnav fixes at 1-2 Hz. So betw
   (the default) integrates the autopilot's own ground velocity (``GLOBAL_POSITION_INT.vx, vy``, see
   :meth:`wildnav.telemetry.Telemetry.displacement`); ``"track"`` uses the flight track's constant velocity at
   the fix (``speed_mps`` / ``course_deg`` of the result); ``"none"`` holds the position.
-* **velocity fields** (``vn``, ``ve``): the same velocity at the time of sending (flagged ignored with "none").
-* **accuracy**: ``horiz_accuracy = sqrt(sigma_m^2 + (velocity_sigma_mps * age)^2)``, ``age`` being the time since
-  the photo's capture, and ``hdop = horiz_accuracy / HDOP_UERE_M``; ``speed_accuracy = velocity_sigma_mps``.
+* **velocity fields** (``vn``, ``ve``): the flight track's velocity at the fix (flagged ignored until the
+  track has one): a measurement independent of the autopilot. Sending the autopilot's own velocity back was
+  measured in SITL to make the EKF trust its drifting velocity (3.5 m/s off after 30 s), reject the fixes as
+  a glitch and trigger its failsafe (docs/mavlink.md).
+* **accuracy**: ``horiz_accuracy = sqrt(sigma_m^2 + (velocity_sigma_mps * age)^2 + min_accuracy_m^2)``, ``age``
+  being the time since the photo's capture, and ``hdop = horiz_accuracy / HDOP_UERE_M``;
+  ``speed_accuracy = velocity_sigma_mps``.
   So an estimate is never as trusted as the fix it came from, and it gets less trusted the older the fix is.
 * **time**: each message is an estimate for ``lag_s`` before it is sent (ArduPilot takes a MAVLink GPS's
   position as ``GPSn_DELAY_MS`` old, 200 ms by default for a MAVLink GPS, so that is the default ``lag_s``),
@@ -69,6 +73,8 @@ class BridgeConfig:
     velocity: str = "autopilot"
     velocity_sigma_mps: float | None = None  # None: VELOCITY_SIGMA_MPS of the source
     max_coast_s: float = MAX_COAST_S
+    send_velocity: bool = False  # the track's velocity in vn/ve (see module docstring); False: flagged ignored
+    min_accuracy_m: float = 1.0  # added in quadrature: what a fix's sigma leaves out in flight (attitude timing)
     lag_s: float = 0.2  # the autopilot takes each position as this old (ArduPilot: GPSn_DELAY_MS, 0 = 200 ms)
 
     def __post_init__(self) -> None:
@@ -156,11 +162,12 @@ class GpsBridge:
         src = self.config.velocity
         moved: tuple[float, float] | None = (0.0, 0.0)
         vel: tuple[float, float] | None = None
+        if fix.vn is not None and fix.ve is not None and self.config.send_velocity:
+            vel = (fix.vn, fix.ve)
         if src == "autopilot":
             moved = tel.displacement(fix.capture_s, now_s)
-            vel = tel.at("velocity", now_s)
         elif src == "track" and fix.vn is not None and fix.ve is not None:
-            moved, vel = (fix.vn * age, fix.ve * age), (fix.vn, fix.ve)
+            moved = (fix.vn * age, fix.ve * age)
         if moved is None:  # no velocity to propagate with: hold the fix, and say how little it is worth
             moved, sigma_v = (0.0, 0.0), VELOCITY_SIGMA_MPS["none"]
         else:
@@ -172,7 +179,7 @@ class GpsBridge:
         if vel is None:
             flags |= IGNORE_VEL_HORIZ | IGNORE_SPEED_ACCURACY
             vel = (0.0, 0.0)
-        acc = math.hypot(fix.sigma_m, sigma_v * age)
+        acc = math.sqrt(fix.sigma_m**2 + (sigma_v * age) ** 2 + self.config.min_accuracy_m**2)
         alt = tel.at("alt_msl", now_s)
         if alt is None:
             flags |= IGNORE_ALT

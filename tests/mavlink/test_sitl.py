@@ -1,6 +1,7 @@
 """Optional: ArduPilot SITL as the autopilot (skipped unless an ``arducopter`` SITL binary is available).
 
-Set ``WILDNAV_SITL=/path/to/arducopter`` or put ``arducopter`` on PATH. SITL starts with ``GPS1_TYPE = 14``
+Found by :func:`wildnav.sitl.find_sitl`: ``$WILDNAV_SITL``, ``../shared/tools/ardupilot-sitl/arducopter`` beside the
+checkout, or ``arducopter`` on PATH. Instance 2 (ports 5780...), clear of a SITL run at the default instance. SITL starts with ``GPS1_TYPE = 14``
 (its simulated receiver off), so the GPS it reports (GPS_RAW_INT) is the one wildnav feeds over MAVLink.
 """
 
@@ -9,7 +10,6 @@ from __future__ import annotations
 import csv
 import ctypes
 import os
-import shutil
 import signal
 import subprocess
 import time
@@ -18,8 +18,9 @@ import pytest
 from typer.testing import CliRunner
 
 from wildnav.cli import app as wildnav_app
+from wildnav.sitl import find_sitl
 
-SITL = os.environ.get("WILDNAV_SITL") or shutil.which("arducopter")
+SITL = find_sitl()
 pytestmark = pytest.mark.skipif(not SITL, reason="ArduPilot SITL (arducopter) is not installed")
 
 
@@ -34,12 +35,12 @@ def sitl(tmp_path, mav_flight):
     defaults = tmp_path / "wildnav.parm"
     defaults.write_text("GPS1_TYPE 14\nGPS_TYPE 14\nSIM_GPS1_ENABLE 0\nSIM_GPS_DISABLE 1\nSERIAL0_PROTOCOL 2\n")
     home = f"{float(first['latitude']):.7f},{float(first['longitude']):.7f},100,0"
-    proc = subprocess.Popen([SITL, "--model", "+", "--speedup", "1", "--home", home, "-I0", "--defaults",
+    proc = subprocess.Popen([str(SITL), "--model", "+", "--speedup", "1", "--home", home, "-I2", "--defaults",
                              str(defaults)], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             preexec_fn=_die_with_parent)  # fmt: skip
     try:
         time.sleep(3.0)
-        yield "tcp:127.0.0.1:5760"
+        yield "tcp:127.0.0.1:5780"
     finally:
         proc.terminate()
         try:
