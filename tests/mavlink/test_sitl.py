@@ -1,8 +1,8 @@
-"""Optional: ArduPilot SITL as the autopilot (skipped unless an ``arducopter`` SITL binary is available).
-
-Found by :func:`wildnav.sitl.find_sitl`: ``$WILDNAV_SITL``, ``../shared/tools/ardupilot-sitl/arducopter`` beside the
-checkout, or ``arducopter`` on PATH. Instance 2 (ports 5780...), clear of a SITL run at the default instance. SITL starts with ``GPS1_TYPE = 14``
-(its simulated receiver off), so the GPS it reports (GPS_RAW_INT) is the one wildnav feeds over MAVLink.
+"""Optional: ArduPilot SITL as the autopilot (skipped unless an ``arducopter`` SITL binary is available). Found by
+:func:`wildnav.sitl.find_sitl`: ``$WILDNAV_SITL``, ``../shared/tools/ardupilot-sitl/arducopter`` beside the checkout,
+or ``arducopter`` on PATH. Instance 2 (ports 5780...), clear of a SITL run at the default instance. SITL starts with
+``GPS1_TYPE = 14`` (its simulated receiver off), so the GPS it reports (GPS_RAW_INT) is the one wildnav feeds over
+MAVLink.
 """
 
 from __future__ import annotations
