@@ -246,6 +246,9 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     log.info("mission: %d waypoints, %.0f m at %g m/s, %g m above the ground", len(wps), length, args.speed,
              args.altitude)  # fmt: skip
     params = {**GNSS_LOSS_PARAMS, "WPNAV_SPEED": args.speed * 100.0}
+    for kv in args.param:
+        k, _, v = kv.partition("=")
+        params[k] = float(v)
     times = LoopTimes(start=time.time())
     summary: dict[str, Any] = {"map": str(map_dir), "raster": str(raster), "altitude_m": args.altitude,
                                "speed_mps": args.speed, "frame_rate_hz": args.rate, "speedup": args.speedup,
@@ -341,6 +344,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--photometric", default="mild", help="none, mild or strong")
     ap.add_argument("--mount", default="gimbal", help="the camera: gimbal (nadir) or fixed (tilts with the airframe)")
     ap.add_argument("--home-alt", type=float, default=25.0, help="ground altitude AMSL at home (m)")
+    ap.add_argument("--param", action="append", default=[], help="NAME=VALUE: a SITL parameter (repeatable)")
     ap.add_argument("--out", help="output folder (default bench/out/sitl/NAME)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")

@@ -43,11 +43,14 @@ SITL_ENV = "WILDNAV_SITL"
 SHARED_SITL = Path("shared/tools/ardupilot-sitl/arducopter")  # beside the project's checkout
 BASE_PORT = 5760
 # GNSS lost at altitude: SITL's simulated GPS is GPS1; wildnav's GPS_INPUT (gps_id 1) is GPS2; the EKF takes
-# its position and velocity from the GPS that AP_GPS selects (GPS_AUTO_SWITCH 1: the best), its height from
-# the barometer. Then SIM_GPS1_ENABLE 0 switches GPS1 off.
+# its horizontal position from the GPS that AP_GPS selects (GPS_AUTO_SWITCH 1: the best), its height from the
+# barometer, and NO velocity from the GPS (EK3_SRC1_VELXY 0): wildnav measures no velocity, and ArduPilot's MAV
+# driver keeps the last velocity it was given when GPS_INPUT flags it ignored (AP_GPS_MAV.cpp), which EKF3
+# then fuses as a measurement: measured, the EKF fell behind an accelerating vehicle and its failsafe landed
+# it within 5 s of the mission's start (docs/mavlink.md). Then SIM_GPS1_ENABLE 0 switches GPS1 off.
 GNSS_LOSS_PARAMS: dict[str, float] = {
     "GPS1_TYPE": 1, "GPS2_TYPE": 14, "GPS_AUTO_SWITCH": 1, "GPS_PRIMARY": 0,
-    "EK3_SRC1_POSXY": 3, "EK3_SRC1_VELXY": 3, "EK3_SRC1_POSZ": 1, "EK3_SRC1_VELZ": 0, "EK3_SRC1_YAW": 1,
+    "EK3_SRC1_POSXY": 3, "EK3_SRC1_VELXY": 0, "EK3_SRC1_POSZ": 1, "EK3_SRC1_VELZ": 0, "EK3_SRC1_YAW": 1,
     "SERIAL1_PROTOCOL": 2, "SERIAL2_PROTOCOL": 2,
     "WPNAV_SPEED": 800, "WPNAV_SPEED_UP": 500, "WPNAV_SPEED_DN": 300, "WPNAV_ACCEL": 200,
     "RTL_ALT": 12000, "LAND_SPEED_HIGH": 400, "FS_GCS_ENABLE": 0, "FS_THR_ENABLE": 0,
