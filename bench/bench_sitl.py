@@ -18,14 +18,17 @@ Written to ``--out`` (default bench/out/sitl/NAME): ``errors.csv`` (EKF and trut
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import itertools
 import json
 import logging
 import math
+import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from datetime import datetime
 from pathlib import Path
@@ -72,12 +75,14 @@ def ensure_demo() -> None:
                     "--no-plots"], check=True, cwd=ROOT)  # fmt: skip
 
 
-def plan_mission(raster: Path, altitude_m: float, legs: int) -> tuple[list[tuple[float, float]], Any, Any]:
+def plan_mission(raster: Path, altitude_m: float, legs: int,
+                 water: bool = False) -> tuple[list[tuple[float, float]], Any, Any]:  # fmt: skip
     """A lawn-mower of ``legs`` legs along the long side of the flyable rectangle, then a transit back to the
     start: ``(lat, lon)`` waypoints, the local frame and the rectangle."""
     cam = camera_preset(CAMERA, width=1024)
     with GeoSource(raster) as src:
         frame, (x0, y0, x1, y1) = flyable_rect(src, footprint_radius_m(cam, altitude_m, TILT_MARGIN_DEG))
+        water_pt = find_water(src, frame) if water else None
     if x1 <= x0 or y1 <= y0:
         raise SitlError(f"{raster}: too small for a flight at {altitude_m:g} m")
     pts: list[tuple[float, float]] = []
@@ -91,6 +96,8 @@ def plan_mission(raster: Path, altitude_m: float, legs: int) -> tuple[list[tuple
             x = x0 + f * (x1 - x0)
             a, b = ((x, y0), (x, y1)) if i % 2 == 0 else ((x, y1), (x, y0))
         pts += [a, b]
+    if water_pt is not None:  # a detour out over the water (featureless) from the first leg's start, and back
+        pts[1:1] = [water_pt, pts[0]]
     pts.append(pts[0])  # the transit back, across the pattern
     lon, lat = transformer(frame, WGS84).transform([p[0] for p in pts], [p[1] for p in pts])
     return list(zip(lat, lon, strict=True)), frame, (x0, y0, x1, y1)
@@ -211,6 +218,115 @@ def plot_loop(path: Path, raster: Path, gcs: Vehicle, fixes: list[dict[str, floa
     plt.close(fig)
 
 
+class LinkProxy:
+    """A TCP relay between wildnav and SITL's SERIAL1 that can drop everything for a while (a link loss)."""
+
+    def __init__(self, target_port: int) -> None:
+        self.target_port = target_port
+        self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.server.bind(("127.0.0.1", 0))
+        self.server.listen(4)
+        self.port = self.server.getsockname()[1]
+        self.drop_until = 0.0
+        self._stop = False
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while not self._stop:
+            try:
+                client, _ = self.server.accept()
+            except OSError:
+                return
+            try:
+                up = socket.create_connection(("127.0.0.1", self.target_port))
+            except OSError:
+                client.close()
+                continue
+            for a, b in ((client, up), (up, client)):
+                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+
+    def _pipe(self, src: Any, dst: Any) -> None:
+        try:
+            while not self._stop:
+                data = src.recv(65536)
+                if not data:
+                    break
+                if time.time() >= self.drop_until:
+                    dst.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for sock in (src, dst):
+                with contextlib.suppress(OSError):
+                    sock.close()
+
+    def drop(self, seconds: float) -> None:
+        self.drop_until = time.time() + seconds
+
+    def close(self) -> None:
+        self._stop = True
+        self.server.close()
+
+
+FAULTS = ("water", "link", "restart", "wrong")
+FAULT_AT_S = {"link": 45.0, "restart": 95.0, "wrong": 150.0}  # seconds after the mission's start
+
+
+def find_water(src: GeoSource, frame: Any) -> tuple[float, float] | None:
+    """A point (in ``frame``) in the darkest, most uniform ninth of the raster: the demo world's water."""
+    import numpy as np
+
+    left, bottom, right, top = src.bounds
+    step = max((right - left) / 300.0, src.res)
+    xs, ys = np.meshgrid(np.arange(left, right, step), np.arange(top, bottom, -step))
+    img, _, _ = src.read(xs.ravel(), ys.ravel(), step / src.res)
+    gray = img.astype(np.float32).mean(axis=2)
+    h, w = gray.shape
+    best: tuple[float, float, float] | None = None
+    for fy in (0.15, 0.5, 0.85):
+        for fx in (0.15, 0.5, 0.85):
+            y, x = int(fy * h), int(fx * w)
+            win = gray[max(0, y - h // 8): y + h // 8, max(0, x - w // 8): x + w // 8]
+            score = float(win.mean() + 3 * win.std())
+            if best is None or score < best[0]:
+                best = (score, fx, fy)
+    if best is None or best[0] > 110:
+        return None
+    mx, my = left + best[1] * (right - left), top - best[2] * (top - bottom)
+    ex, ey = transformer(src.crs, frame).transform(mx, my)
+    return float(ex), float(ey)
+
+
+def inject_wrong_fix(gcs: Vehicle, offset_m: float) -> None:
+    """One GPS_INPUT for GPS2 (gps_id 1), ``offset_m`` east of the EKF's position, as a confident 3-D fix."""
+    from wildnav.geo import GEOD
+    from wildnav.localize import LocalizationResult
+    from wildnav.mavlink import gps_input_fields
+
+    _, lat, lon, _ = gcs.record.ekf[-1]
+    lon2, lat2, _ = GEOD.fwd(lon, lat, 90.0, offset_m)
+    res = LocalizationResult("wrong", "fix", latitude=lat2, longitude=lon2)
+    res.extra["sigma_m"] = 1.0
+    fields = gps_input_fields(res, time.time(), gps_id=1, alt_msl_m=None)
+    gcs.conn.mav.gps_input_send(**fields)
+
+
+def fault_report(gcs: Vehicle, events: list[dict[str, Any]], fixes: list[dict[str, float]],
+                 times: LoopTimes) -> list[dict[str, Any]]:  # fmt: skip
+    """Per fault: the EKF's worst error in the 30 s after it, and the longest gap between fixes around it."""
+    out = []
+    for e in events:
+        t = e["t"]
+        errs = [v for _, v in ekf_errors(gcs.record, t, t + 30.0)]
+        ts = sorted(f["t"] for f in fixes if t - 10.0 <= f["t"] <= t + 40.0)
+        gap = max((b - a for a, b in itertools.pairwise(ts)), default=math.nan)
+        out.append({"fault": e["fault"], "at_s": round(t - times.start, 1),
+                    "ekf_max_30s_m": round(max(errs), 2) if errs else math.nan,
+                    "longest_fix_gap_s": round(gap, 1)})  # fmt: skip
+    return out
+
+
 def monitor(gcs: Vehicle, times: LoopTimes, every_s: float = 10.0) -> bool:
     """Log the state every ``every_s`` seconds; raise when the vehicle leaves AUTO before the mission's end."""
     now = time.time()
@@ -241,7 +357,10 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     name = args.name or map_dir.name
     out = Path(args.out) if args.out else ROOT / "bench" / "out" / "sitl" / name
     out.mkdir(parents=True, exist_ok=True)
-    wps, _, _ = plan_mission(raster, args.altitude, args.legs)
+    faults = [f for f in args.faults.split(",") if f]
+    if [f for f in faults if f not in FAULTS]:
+        raise SitlError(f"--faults: choose from {', '.join(FAULTS)}, got {args.faults}")
+    wps, _, _ = plan_mission(raster, args.altitude, args.legs, water="water" in faults)
     length = path_length_m(wps)
     log.info("mission: %d waypoints, %.0f m at %g m/s, %g m above the ground", len(wps), length, args.speed,
              args.altitude)  # fmt: skip
@@ -257,19 +376,48 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="wildnav-sitl-") as tmp:
         sitl = Sitl(sitl_bin, home=(wps[0][0], wps[0][1], args.home_alt), workdir=tmp, instance=args.instance,
                     params=params, speedup=args.speedup)  # fmt: skip
-        wildnav = None
-        fixes_csv = Path(tmp) / "fixes.csv"
+        procs: dict[str, Any] = {"wildnav": None, "csvs": []}
+        events: list[dict[str, Any]] = []
         with sitl, Vehicle(sitl.url(0)) as gcs:
-            try:
-                cmd = wildnav_command(map_dir, raster, sitl.url(1), fixes_csv, rate_hz=args.rate,
+            proxy = LinkProxy(sitl.port(1)) if "link" in faults else None
+            url = f"tcp:127.0.0.1:{proxy.port}" if proxy else sitl.url(1)
+
+            def launch() -> None:
+                csv_path = Path(tmp) / f"fixes-{len(procs['csvs'])}.csv"
+                procs["csvs"].append(csv_path)
+                cmd = wildnav_command(map_dir, raster, url, csv_path, rate_hz=args.rate,
                                       extra=["--mavlink-velocity", args.velocity, "--photometric", args.photometric,
-                                             "--mount", args.mount,
-                                             "--extractor", args.extractor])  # fmt: skip
-                wildnav = start_wildnav(cmd, out / "wildnav.log")
-                gcs.alive = lambda: wildnav.poll() is None or _raise(f"wildnav run exited {wildnav.returncode}: "
-                                                                      f"see {out / 'wildnav.log'}")  # fmt: skip
-                gcs.alive = lambda: (monitor(gcs, times) and wildnav.poll() is None) or _raise(
-                    f"wildnav run exited {wildnav.returncode}: see {out / 'wildnav.log'}")  # fmt: skip
+                                             "--mount", args.mount, "--extractor", args.extractor])  # fmt: skip
+                procs["wildnav"] = start_wildnav(cmd, out / "wildnav.log")
+
+            def inject() -> None:
+                """The faults due at this time of the mission (see FAULT_AT_S)."""
+                if times.mission_start is None:
+                    return
+                t = time.time() - times.mission_start
+                done = {e["fault"] for e in events}
+                for fault, at in FAULT_AT_S.items():
+                    if fault in faults and fault not in done and t >= at:
+                        events.append({"fault": fault, "t": time.time()})
+                        log.info("fault: %s (%.0f s into the mission)", fault, t)
+                        if fault == "link" and proxy is not None:
+                            proxy.drop(5.0)
+                        elif fault == "restart":
+                            procs["wildnav"].kill()
+                            procs["wildnav"].wait()
+                            launch()
+                        elif fault == "wrong":
+                            inject_wrong_fix(gcs, 200.0)
+
+            def alive() -> bool:
+                monitor(gcs, times)
+                inject()
+                proc = procs["wildnav"]
+                return proc.poll() is None or _raise(f"wildnav run exited {proc.returncode}: see {out / 'wildnav.log'}")
+
+            try:
+                launch()
+                gcs.alive = alive
                 wait_gps_ready(gcs, timeout_s=120.0)
                 log.info("GPS1 ready, EKF using it (%.0f s)", time.time() - times.start)
                 gcs.set_mode("GUIDED")
@@ -284,8 +432,6 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
                 last = gcs.upload_mission([(lat, lon, args.altitude) for lat, lon in wps])
                 gcs.start_mission()
                 times.mission_start = time.time()
-                gcs.alive = lambda: (monitor(gcs, times) and wildnav.poll() is None) or _raise(
-                    f"wildnav run exited {wildnav.returncode}: see {out / 'wildnav.log'}")  # fmt: skip
                 expected = length / args.speed
                 gcs.wait(lambda: any(seq >= last - 1 for _, seq in gcs.record.reached), expected * 2.5 + 120,
                          "the mission's last waypoint")  # fmt: skip
@@ -297,10 +443,18 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
                 summary["error"] = str(exc) or type(exc).__name__
                 log.error("%s", summary["error"])
             finally:
-                stop_process(wildnav)
-            fixes = fix_errors(read_fixes(fixes_csv), gcs.record.truth)
-            if fixes_csv.is_file():
-                (out / "fixes.csv").write_bytes(fixes_csv.read_bytes())
+                stop_process(procs["wildnav"])
+                if proxy is not None:
+                    proxy.close()
+            rows = [r for c in procs["csvs"] for r in read_fixes(c)]
+            fixes_csv = out / "fixes.csv"
+            if rows:
+                with fixes_csv.open("w", newline="") as fh:
+                    w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n", extrasaction="ignore")
+                    w.writeheader()
+                    w.writerows(rows)
+            fixes = fix_errors(rows, gcs.record.truth)
+            summary["faults"] = fault_report(gcs, events, fixes, times)
             write_errors_csv(out / "errors.csv", gcs, times)
             off, end = times.gnss_off or math.inf, times.mission_end or times.landed or time.time()
             mission = [e for _, e in ekf_errors(gcs.record, off, end)]
@@ -344,6 +498,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--photometric", default="mild", help="none, mild or strong")
     ap.add_argument("--mount", default="gimbal", help="the camera: gimbal (nadir) or fixed (tilts with the airframe)")
     ap.add_argument("--home-alt", type=float, default=25.0, help="ground altitude AMSL at home (m)")
+    ap.add_argument("--faults", default="", help="comma list of " + ", ".join(FAULTS) + " (default: none)")
     ap.add_argument("--param", action="append", default=[], help="NAME=VALUE: a SITL parameter (repeatable)")
     ap.add_argument("--out", help="output folder (default bench/out/sitl/NAME)")
     args = ap.parse_args(argv)

@@ -69,6 +69,8 @@ def test_ekf_follows_truth_on_wildnav_fixes_alone(small_world: Path, small_world
             stop_process(wildnav)
     errors = [e for _, e in ekf_errors(gcs.record, off, end)]
     assert len(errors) >= 20, "too few EKF positions recorded"
-    assert gcs.record.ekf_flags[-1][1] & 0x10, "the EKF lost its absolute position"
+    flags = [f for t, f, _, _ in gcs.record.ekf_flags if off <= t <= end]
+    held = sum(1 for f in flags if f & 0x10) / max(len(flags), 1)
+    assert held >= 0.9, f"the EKF had an absolute horizontal position in only {held:.0%} of its reports"
     assert max(errors) <= 5.0, f"EKF error up to {max(errors):.1f} m on wildnav's fixes"
     assert not [t for _, t in gcs.record.texts if "failsafe" in t.lower()]
