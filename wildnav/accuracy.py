@@ -6,6 +6,9 @@ projected inlier points with respect to the parameters, ``cov(h) = s2 (J^T J)^-1
 propagated through the Jacobian of ``H(p)`` at the point of interest (the nadir pixel) to a 2x2 pixel
 covariance, whose root trace (the DRMS, sqrt(sigma_x^2 + sigma_y^2)) times the map GSD is the fix's
 horizontal 1-sigma. Points are Hartley-normalised first for a well-conditioned ``J^T J``.
+
+:func:`result_sigma_m` adds in quadrature what no fit of one photo sees: the map's own registration
+(``MAP_FLOOR_GSD`` x the map GSD).
 """
 
 from __future__ import annotations
@@ -92,11 +95,21 @@ def fix_sigma_m(
     return inflation * px * gsd_m
 
 
-def result_sigma_m(result: Any, gsd_m: float, **kwargs: Any) -> float | None:
-    """1-sigma metres of a localization result from its inlier pairs (``result.detail``); None without them.
+#: Radial (DRMS) 1-sigma of the map's own registration, in map pixels, added in quadrature to every fix's sigma:
+#: the tiles are resampled from the source (EPSG:3857 -> UTM, bilinear), whose georeferencing is checked to under
+#: 1 px (../shared/data/real/README.md: phase correlation between overlapping tiles); 0.5 px per axis as a
+#: 1-sigma is 0.71 px radial. No photo's inliers can show it (a fix can be no better than the map it is read on).
+MAP_FLOOR_GSD = 0.71
+
+
+def result_sigma_m(result: Any, gsd_m: float, *, map_floor_gsd: float = MAP_FLOOR_GSD, **kwargs: Any) -> float | None:
+    """1-sigma metres (radial: DRMS) of a localization result from its inlier pairs (``result.detail``); None
+    without them.
 
     The photo -> tile homography is refitted by least squares on the inliers (what the robust fit kept), and
-    the point of interest is the nadir's tile pixel mapped back into the photo.
+    the point of interest is the nadir's tile pixel mapped back into the photo. The pose's noise (when the
+    homography pose placed the nadir) and ``map_floor_gsd`` x ``gsd_m`` (the map's registration) add in
+    quadrature.
     """
     import cv2
 
@@ -121,4 +134,6 @@ def result_sigma_m(result: Any, gsd_m: float, **kwargs: Any) -> float | None:
     if sigma is not None and math.isfinite(pose_px) and pose_px > 0:
         # the homography pose placed the nadir: its own noise (half-sampled, wildnav.localize) adds in quadrature
         sigma = math.hypot(sigma, kwargs.get("inflation", 1.0) * pose_px * gsd_m)
+    if sigma is not None:
+        sigma = math.hypot(sigma, map_floor_gsd * gsd_m)
     return sigma

@@ -74,6 +74,13 @@ class PositionConfig:
     pose_min_shift_deg: float = 0.5  # ... and it moves the nadir by more than height x tan(this) (else: recorded)
     pose_min_sigmas: float = 3.0  # ... and by more than this many of its own sigmas (half-sampled inliers)
     pose_bootstrap: int = 8  # half-samples for that sigma (0: no such test)
+    # the half-sampled RMS is scaled by this: 8 half-samples estimate a sigma with 16 degrees of freedom (2-D), and
+    # covering 2 sigma as a known sigma does (98 %) takes x1.14 for that alone (F(2, 16)). Fitted on bench_real's
+    # ontario-rural and changhua-urban views (native, nometa, degraded, and ontario-rural low: 68 fixes) as the
+    # smallest factor (steps of 0.05) whose largest error/sigma there is what 68 draws of a 2-D Gaussian give
+    # (sqrt(ln 68) = 2.05): 1.25 (max 2.55 -> 2.04); checked on colorado-forest and hyderabad-semiarid, the demo
+    # and the cross pair (bench/RESULTS.md "sigma")
+    pose_sigma_factor: float = 1.25
     # photos that record no attitude (PhotoMetadata.attitude_recorded): the tilt is an uncertainty, not zero
     assumed_tilt_deg: float = 5.0  # 1-sigma tilt from nadir of such a camera (docs "wildnav run": why 5)
     pose_max_tilt_unknown_deg: float = 45.0  # pose_max_tilt_deg for them (an oblique photo is not implausible)

@@ -80,8 +80,9 @@ class PositionEstimator:
         That noise is measured by half-sampling ``inliers`` (original photo px, tile px): the homography is
         refitted on ``pose_bootstrap`` random halves, and the RMS distance of their nadirs from the full one is
         the nadir's 1-sigma (a half-sample estimate deviates from the full one by about the full one's own
-        error). The pose is used only when it moves the nadir by more than ``pose_min_sigmas`` x that sigma
-        and by more than height x tan(``pose_min_shift_deg``).
+        error), times ``pose_sigma_factor`` (so few half-samples give a sigma uncertain by ~18 %). The pose is
+        used only when it moves the nadir by more than ``pose_min_sigmas`` x that sigma and by more than
+        height x tan(``pose_min_shift_deg``).
 
         Where the photo records no attitude (``attitude_known`` False), ``fallback`` (the camera assumed
         straight down) has a 1-sigma of height x tan(``assumed_tilt_deg``): the two estimates are fused by
@@ -171,7 +172,7 @@ class PositionEstimator:
             if got is None:
                 return None  # a half of the inliers already gives an implausible pose: not trustworthy
             dev.append(float(np.sum((got[0] - nadir) ** 2)))
-        return math.sqrt(float(np.mean(dev)))
+        return self.config.pose_sigma_factor * math.sqrt(float(np.mean(dev)))
 
     @staticmethod
     def self_calibrated(h_orig_to_tile: np.ndarray, tile: TileRecord, size: tuple[int, int]) -> CameraModel | None:
