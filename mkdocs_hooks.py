@@ -30,14 +30,18 @@ def on_page_markdown(markdown: str, page: Any, config: Any, files: Files) -> str
     """Rewrite links that leave docs/: RESULTS.md to its page, other repository files to ``repo_url``."""
     docs_dir = Path(config["docs_dir"]).resolve()
     page_dir = (docs_dir / page.file.src_uri).parent
+    # the generated results page is written relative to bench/, where RESULTS.md lies
+    source_dir = RESULTS.parent if page.file.src_uri == RESULTS_PAGE else page_dir
     repo_url = str(config.get("repo_url") or "").rstrip("/")
 
     def rewrite(m: re.Match[str]) -> str:
-        target = (page_dir / m.group(1)).resolve()
+        target = (source_dir / m.group(1)).resolve()
         anchor = m.group(2) or ""
         if target == RESULTS:
             return f"]({Path(os.path.relpath(docs_dir / RESULTS_PAGE, page_dir)).as_posix()}{anchor})"
-        if target.is_relative_to(docs_dir) or not target.is_relative_to(ROOT) or not repo_url:
+        if target.is_relative_to(docs_dir):
+            return f"]({Path(os.path.relpath(target, page_dir)).as_posix()}{anchor})"
+        if not target.is_relative_to(ROOT) or not repo_url:
             return m.group(0)
         kind = "tree" if target.is_dir() else "blob"
         return f"]({repo_url}/{kind}/main/{target.relative_to(ROOT).as_posix()}{anchor})"

@@ -76,13 +76,17 @@ def ensure_demo() -> None:
 
 
 def plan_mission(raster: Path, altitude_m: float, legs: int,
-                 water: bool = False) -> tuple[list[tuple[float, float]], Any, Any]:  # fmt: skip
+                 water_m: float = 0.0) -> tuple[list[tuple[float, float]], Any, Any]:  # fmt: skip
     """A lawn-mower of ``legs`` legs along the long side of the flyable rectangle, then a transit back to the
-    start: ``(lat, lon)`` waypoints, the local frame and the rectangle."""
+    start: ``(lat, lon)`` waypoints, the local frame and the rectangle. ``water_m`` > 0: first a detour from the
+    start out over the water, ``water_m`` past the shore, and back."""
     cam = camera_preset(CAMERA, width=1024)
     with GeoSource(raster) as src:
         frame, (x0, y0, x1, y1) = flyable_rect(src, footprint_radius_m(cam, altitude_m, TILT_MARGIN_DEG))
-        water_pt = find_water(src, frame) if water else None
+        start = (x0, y0)
+        water_pt = water_detour(src, frame, start, water_m) if water_m > 0 else None
+        if water_m > 0 and water_pt is None:
+            raise SitlError(f"{raster}: no water found for the water fault")
     if x1 <= x0 or y1 <= y0:
         raise SitlError(f"{raster}: too small for a flight at {altitude_m:g} m")
     pts: list[tuple[float, float]] = []
@@ -270,32 +274,45 @@ class LinkProxy:
 
 
 FAULTS = ("water", "link", "restart", "wrong")
-FAULT_AT_S = {"link": 45.0, "restart": 95.0, "wrong": 150.0}  # seconds after the mission's start
+FAULT_AT_S = {"link": 60.0, "restart": 110.0, "wrong": 160.0}  # seconds after the mission's start
+WATER_S = 20.0  # the water fault: seconds of nadir over water, out and back
 
 
-def find_water(src: GeoSource, frame: Any) -> tuple[float, float] | None:
-    """A point (in ``frame``) in the darkest, most uniform ninth of the raster: the demo world's water."""
+def water_detour(src: GeoSource, frame: Any, start: tuple[float, float], over_m: float) -> tuple[float, float] | None:
+    """Where a detour from ``start`` (in ``frame``) out over the water should turn back so that the nadir is over
+    water for ``over_m`` metres each way: on the line to the darkest, most uniform ninth of the raster (the demo
+    world's water), ``over_m`` past the shore. None when the raster has no such water."""
     import numpy as np
 
     left, bottom, right, top = src.bounds
     step = max((right - left) / 300.0, src.res)
     xs, ys = np.meshgrid(np.arange(left, right, step), np.arange(top, bottom, -step))
-    img, _, _ = src.read(xs.ravel(), ys.ravel(), step / src.res)
+    img, _, tr = src.read(xs.ravel(), ys.ravel(), step / src.res)
     gray = img.astype(np.float32).mean(axis=2)
     h, w = gray.shape
-    best: tuple[float, float, float] | None = None
-    for fy in (0.15, 0.5, 0.85):
-        for fx in (0.15, 0.5, 0.85):
-            y, x = int(fy * h), int(fx * w)
-            win = gray[max(0, y - h // 8): y + h // 8, max(0, x - w // 8): x + w // 8]
-            score = float(win.mean() + 3 * win.std())
-            if best is None or score < best[0]:
-                best = (score, fx, fy)
-    if best is None or best[0] > 110:
+
+    def score(x: float, y: float, half: int) -> float:  # low: dark and uniform
+        col, row = ~tr * (x, y)
+        r, c = int(row), int(col)
+        win = gray[max(0, r - half) : r + half + 1, max(0, c - half) : c + half + 1]
+        return float(win.mean() + 3 * win.std()) if win.size else math.inf
+
+    cells = [(score(*(tr * (fx * w, fy * h)), max(h, w) // 8), fx, fy)
+             for fy in (0.15, 0.5, 0.85) for fx in (0.15, 0.5, 0.85)]  # fmt: skip
+    best = min(cells)
+    if best[0] > 110:
         return None
-    mx, my = left + best[1] * (right - left), top - best[2] * (top - bottom)
-    ex, ey = transformer(src.crs, frame).transform(mx, my)
-    return float(ex), float(ey)
+    cx, cy = tr * (best[1] * w, best[2] * h)
+    sx, sy = transformer(frame, src.crs).transform(*start)
+    dist = math.hypot(cx - sx, cy - sy)
+    half = max(1, round(20.0 / step))  # 40 m windows along the line
+    for d in np.arange(0.0, dist, 2.0):
+        x, y = sx + (cx - sx) * d / dist, sy + (cy - sy) * d / dist
+        if score(x, y, half) < 110:  # the shore
+            d = min(d + over_m, dist)
+            ex, ey = transformer(src.crs, frame).transform(sx + (cx - sx) * d / dist, sy + (cy - sy) * d / dist)
+            return float(ex), float(ey)
+    return None
 
 
 def inject_wrong_fix(gcs: Vehicle, offset_m: float) -> None:
@@ -360,7 +377,9 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     faults = [f for f in args.faults.split(",") if f]
     if [f for f in faults if f not in FAULTS]:
         raise SitlError(f"--faults: choose from {', '.join(FAULTS)}, got {args.faults}")
-    wps, _, _ = plan_mission(raster, args.altitude, args.legs, water="water" in faults)
+    # the water fault: the nadir over water for WATER_S in all (half out, half back)
+    water_m = args.speed * WATER_S / 2 if "water" in faults else 0.0
+    wps, _, _ = plan_mission(raster, args.altitude, args.legs, water_m=water_m)
     length = path_length_m(wps)
     log.info("mission: %d waypoints, %.0f m at %g m/s, %g m above the ground", len(wps), length, args.speed,
              args.altitude)  # fmt: skip

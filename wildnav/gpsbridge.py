@@ -12,10 +12,15 @@ and its EKF wants a velocity with the position; wildnav fixes at 1-2 Hz. So betw
   track has one): a measurement independent of the autopilot. Sending the autopilot's own velocity back was
   measured in SITL to make the EKF trust its drifting velocity (3.5 m/s off after 30 s), reject the fixes as
   a glitch and trigger its failsafe (docs/mavlink.md).
-* **accuracy**: ``horiz_accuracy = sqrt(sigma_m^2 + (velocity_sigma_mps * age)^2 + min_accuracy_m^2)``, ``age``
-  being the time since the photo's capture, and ``hdop = horiz_accuracy / HDOP_UERE_M``;
-  ``speed_accuracy = velocity_sigma_mps``.
-  So an estimate is never as trusted as the fix it came from, and it gets less trusted the older the fix is.
+* **accuracy**: ``horiz_accuracy = sqrt(k^2 (sigma_m^2 + min_accuracy_m^2) + (velocity_sigma_mps * age)^2)``,
+  ``age`` being the time since the photo's capture and ``k`` the count of messages sent from this fix so far
+  (1 for the first), and ``hdop = horiz_accuracy / HDOP_UERE_M``; ``speed_accuracy = velocity_sigma_mps``.
+  Every message from one fix carries that fix's error, but the EKF takes each as a new, independent
+  measurement: ``k`` (``repeat_inflation``) makes the k-th weigh ``1/k^2`` of the first, so all the messages of
+  one fix together weigh at most ``pi^2/6 = 1.64`` fixes, however long it coasts. Without it, 5 Hz of repeats
+  of one 15 m-off fix pulled SITL's EKF onto it as if it were a 15 m / sqrt(n) measurement
+  (bench/RESULTS.md "sitl"). So an estimate is never as trusted as the fix it came from, and it gets less
+  trusted the older the fix is.
 * **time**: each message is an estimate for ``lag_s`` before it is sent (ArduPilot takes a MAVLink GPS's
   position as ``GPSn_DELAY_MS`` old, 200 ms by default for a MAVLink GPS, so that is the default ``lag_s``),
   stamped on the autopilot's clock (:meth:`~wildnav.telemetry.Telemetry.autopilot_time`): a new estimate,
@@ -76,6 +81,7 @@ class BridgeConfig:
     send_velocity: bool = False  # the track's velocity in vn/ve (see module docstring); False: flagged ignored
     min_accuracy_m: float = 1.0  # added in quadrature: what a fix's sigma leaves out in flight (attitude timing)
     lag_s: float = 0.2  # the autopilot takes each position as this old (ArduPilot: GPSn_DELAY_MS, 0 = 200 ms)
+    repeat_inflation: bool = True  # the k-th message from one fix has k x its error (see module docstring)
 
     def __post_init__(self) -> None:
         if self.velocity not in VELOCITY_SOURCES:
@@ -111,6 +117,7 @@ class GpsBridge:
         self.fix: Fix | None = None
         self.sent = 0
         self.sent_no_fix = 0
+        self.repeats = 0  # messages sent from the newest fix
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -141,10 +148,12 @@ class GpsBridge:
             if self.fix is not None and capture_s < self.fix.capture_s:
                 return False  # an older photo finished late: the newer fix stays
             self.fix = fix
+            self.repeats = 0
         return True
 
-    def estimate(self, now_s: float) -> dict[str, Any] | None:
-        """The ``GPS_INPUT`` fields for wall time ``now_s``: the propagated fix, NO_FIX, or None (send nothing)."""
+    def estimate(self, now_s: float, repeat: int = 1) -> dict[str, Any] | None:
+        """The ``GPS_INPUT`` fields for wall time ``now_s``, as the ``repeat``-th message from the newest fix: the
+        propagated fix, NO_FIX, or None (send nothing)."""
         with self._lock:
             fix = self.fix
         tel = self.link.telemetry
@@ -179,7 +188,8 @@ class GpsBridge:
         if vel is None:
             flags |= IGNORE_VEL_HORIZ | IGNORE_SPEED_ACCURACY
             vel = (0.0, 0.0)
-        acc = math.sqrt(fix.sigma_m**2 + (sigma_v * age) ** 2 + self.config.min_accuracy_m**2)
+        k = max(1, repeat) if self.config.repeat_inflation else 1
+        acc = math.sqrt(k**2 * (fix.sigma_m**2 + self.config.min_accuracy_m**2) + (sigma_v * age) ** 2)
         alt = tel.at("alt_msl", now_s)
         if alt is None:
             flags |= IGNORE_ALT
@@ -196,9 +206,14 @@ class GpsBridge:
             next_t += period
             if next_t < time.monotonic():  # fell behind (a stalled machine): no burst to catch up
                 next_t = time.monotonic() + period
-            fields = self.estimate(time.time() - self.config.lag_s)
+            with self._lock:
+                fix, repeat = self.fix, self.repeats + 1
+            fields = self.estimate(time.time() - self.config.lag_s, repeat)
             if fields is None:
                 continue
             self.link.send_gps_input(fields)
+            with self._lock:
+                if fields["fix_type"] != FIX_NONE and self.fix is fix:  # (a newer fix starts again at 1)
+                    self.repeats = repeat
             self.sent += 1
             self.sent_no_fix += fields["fix_type"] == FIX_NONE

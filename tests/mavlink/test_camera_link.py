@@ -20,7 +20,7 @@ def run_camera(map_dir, video, out, url) -> object:
     return CliRunner().invoke(wildnav_app, [
         "run", "--map", str(map_dir), "--extractor", "sift", "--out", str(out), "--camera", str(video),
         "--rate", str(RATE_HZ), "--camera-model", "h20t", "--mavlink", url, "--mavlink-max-age", "0.5",
-        "--no-track",
+        "--no-track", "--mavlink-rate", "0",  # one GPS_INPUT per photo (the 5 Hz bridge: test_gpsbridge.py)
     ])  # fmt: skip
 
 

@@ -66,6 +66,10 @@ def test_bridge_propagates_with_the_autopilot_velocity_and_grows_its_accuracy() 
     assert a["horiz_accuracy"] == pytest.approx(math.hypot(0.5, 1.0), rel=1e-6)  # the sigma and the floor
     assert b["horiz_accuracy"] == pytest.approx(math.sqrt(0.25 + (0.3 * 2) ** 2 + 1.0), rel=1e-6)
     assert b["hdop"] == pytest.approx(b["horiz_accuracy"] / 3.0)
+    # the 4th message from one fix carries its error a 4th time: 4 x (sigma and floor), the age term once
+    c = bridge.estimate(13.0, repeat=4)
+    assert c["horiz_accuracy"] == pytest.approx(math.sqrt(16 * (0.25 + 1.0) + (0.3 * 2) ** 2), rel=1e-6)
+    assert (c["lat"], c["lon"]) == (b["lat"], b["lon"])
     assert b["alt"] == pytest.approx(145.0) and b["ignore_flags"] & IGNORE_VEL_HORIZ
     assert not bridge.update(_fix(), 10.5)  # an older photo finishing late does not replace the newer fix
     assert bridge.estimate(11.0 + 31.0)["fix_type"] == FIX_NONE  # past max_coast_s
@@ -118,3 +122,31 @@ def test_sim_camera_renders_the_true_pose(small_world: Path) -> None:
         sim.stop()
     with pytest.raises(InvalidInputError, match="does not exist"):
         SimCamera("sim:/nonexistent.tif", cam, tel)
+
+
+def test_bridge_thread_weighs_the_repeats_of_one_fix_down_and_starts_again_on_a_new_one() -> None:
+    import itertools
+    import time
+
+    sent: list[dict] = []
+    link = SimpleNamespace(telemetry=Telemetry(), send_gps_input=sent.append)
+    bridge = GpsBridge(link, BridgeConfig(rate_hz=50.0, velocity="none", lag_s=0.0))
+    bridge.update(_fix(sigma=2.0), time.time())
+    bridge.start()
+    try:
+        deadline = time.time() + 5.0
+        while len(sent) < 5 and time.time() < deadline:
+            time.sleep(0.01)
+        first = list(sent[:5])
+        bridge.update(_fix(sigma=2.0), time.time())
+        n = len(sent)
+        while len(sent) < n + 2 and time.time() < deadline:
+            time.sleep(0.01)
+    finally:
+        bridge.close()
+    acc = [f["horiz_accuracy"] for f in first]
+    base = math.hypot(2.0, 1.0)
+    assert acc[0] == pytest.approx(base, rel=0.05)
+    assert acc[4] == pytest.approx(5 * base, rel=0.05)  # the 5th message from the same fix: 5 x its error
+    assert all(b > a for a, b in itertools.pairwise(acc))
+    assert sent[n + 1]["horiz_accuracy"] < 2.5 * base  # a new fix starts again (its 1st or 2nd message)

@@ -21,7 +21,7 @@ def test_check_prints_heartbeat_attitude_and_altitude(tmp_path):
     assert "attitude: roll 1.5 pitch -2.0 yaw 271.0 deg" in out
     assert "above home 95.0 m" in out and "rangefinder 94.2 m" in out and "MSL 180.0 m" in out
     assert beats and beats[0].msg.type == 18  # it announced itself as an onboard controller
-    assert requests == {30, 33, 132, 141}  # SET_MESSAGE_INTERVAL for ATTITUDE, GLOBAL_POSITION_INT, ...
+    assert requests == {2, 30, 33, 132, 141}  # SET_MESSAGE_INTERVAL for SYSTEM_TIME, ATTITUDE, GLOBAL_POSITION_INT, ...
 
 
 def test_check_fails_when_nothing_arrives():

@@ -70,7 +70,10 @@ def test_sitl_heartbeat_and_gps_input_round_trip(sitl, small_world_map, mav_flig
 
     r = LocalizationResult("x", "fix", latitude=float(row["latitude"]), longitude=float(row["longitude"]))
     r.extra["sigma_m"] = 2.0
-    end = time.monotonic() + 10.0
+    conn.wait_heartbeat(timeout=5)
+    # GPS_RAW_INT (24) at 5 Hz: SITL streams nothing on its own on a fresh link
+    conn.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 24, 200_000, 0, 0, 0, 0, 0)
+    end = time.monotonic() + 15.0
     seen = None
     while time.monotonic() < end:
         conn.mav.gps_input_send(**gps_input_fields(r, time.time()))
