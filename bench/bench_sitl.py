@@ -335,12 +335,17 @@ def fault_report(gcs: Vehicle, events: list[dict[str, Any]], fixes: list[dict[st
     out = []
     for e in events:
         t = e["t"]
-        errs = [v for _, v in ekf_errors(gcs.record, t, t + 30.0)]
-        ts = sorted(f["t"] for f in fixes if t - 10.0 <= f["t"] <= t + 40.0)
+        lead = 20.0 if e["fault"] == "water" else 0.0  # the water's turn-back point: the gap began before it
+        errs = [v for _, v in ekf_errors(gcs.record, t - lead, t + 30.0)]
+        ts = sorted(f["t"] for f in fixes if t - lead - 10.0 <= f["t"] <= t + 40.0)
         gap = max((b - a for a, b in itertools.pairwise(ts)), default=math.nan)
+        before = [v for _, v in ekf_errors(gcs.record, t - lead - 10.0, t - lead)]
         out.append({"fault": e["fault"], "at_s": round(t - times.start, 1),
+                    "ekf_before_m": round(max(before), 2) if before else math.nan,
                     "ekf_max_30s_m": round(max(errs), 2) if errs else math.nan,
-                    "longest_fix_gap_s": round(gap, 1)})  # fmt: skip
+                    "ekf_at_30s_m": round(errs[-1], 2) if errs else math.nan,
+                    "longest_fix_gap_s": round(gap, 1),
+                    "fixes_30s_after": sum(1 for f in fixes if t < f["t"] <= t + 30.0)})  # fmt: skip
     return out
 
 
@@ -391,13 +396,15 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     summary: dict[str, Any] = {"map": str(map_dir), "raster": str(raster), "altitude_m": args.altitude,
                                "speed_mps": args.speed, "frame_rate_hz": args.rate, "speedup": args.speedup,
                                "instance": args.instance, "mission_m": round(length), "velocity": args.velocity,
+                               "repeats": args.repeats,
                                "mount": args.mount}
     with tempfile.TemporaryDirectory(prefix="wildnav-sitl-") as tmp:
         sitl = Sitl(sitl_bin, home=(wps[0][0], wps[0][1], args.home_alt), workdir=tmp, instance=args.instance,
                     params=params, speedup=args.speedup)  # fmt: skip
         procs: dict[str, Any] = {"wildnav": None, "csvs": []}
         events: list[dict[str, Any]] = []
-        with sitl, Vehicle(sitl.url(0)) as gcs:
+        # an outside observer on SERIAL2 (tcp 5763+10N), which the loop leaves free: it must see the same errors
+        with sitl, Vehicle(sitl.url(0)) as gcs, Vehicle(sitl.url(2), sysid=254) as observer:
             proxy = LinkProxy(sitl.port(1)) if "link" in faults else None
             url = f"tcp:127.0.0.1:{proxy.port}" if proxy else sitl.url(1)
 
@@ -405,7 +412,8 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
                 csv_path = Path(tmp) / f"fixes-{len(procs['csvs'])}.csv"
                 procs["csvs"].append(csv_path)
                 cmd = wildnav_command(map_dir, raster, url, csv_path, rate_hz=args.rate,
-                                      extra=["--mavlink-velocity", args.velocity, "--photometric", args.photometric,
+                                      extra=["--mavlink-velocity", args.velocity, "--mavlink-repeats", args.repeats,
+                                             "--photometric", args.photometric,
                                              "--mount", args.mount, "--extractor", args.extractor])  # fmt: skip
                 procs["wildnav"] = start_wildnav(cmd, out / "wildnav.log")
 
@@ -415,6 +423,9 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
                     return
                 t = time.time() - times.mission_start
                 done = {e["fault"] for e in events}
+                if "water" in faults and "water" not in done and any(seq == 2 for _, seq in gcs.record.reached):
+                    events.append({"fault": "water", "t": time.time()})  # at the turn-back point over the water
+                    log.info("fault: water (turning back, %.0f s into the mission)", t)
                 for fault, at in FAULT_AT_S.items():
                     if fault in faults and fault not in done and t >= at:
                         events.append({"fault": fault, "t": time.time()})
@@ -483,6 +494,8 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
                 "flown_to_end": times.mission_end is not None and times.landed is not None,
                 "gnss_off_s": round(end - off, 1) if times.gnss_off else 0.0,
                 "ekf_error_gnss_off": {k: round(v, 2) for k, v in stats(mission).items()},
+                "observer_ekf_error_gnss_off": {k: round(v, 2) for k, v in
+                                                stats([e for _, e in ekf_errors(observer.record, off, end)]).items()},
                 "fixes_gnss_off": len(fix_in),
                 "fix_rate_hz": round(len(fix_in) / (end - off), 2) if times.gnss_off and end > off else 0.0,
                 "fix_error": {k: round(v, 2) for k, v in stats([f["error_m"] for f in fix_in]).items()},
@@ -514,6 +527,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=2.0, help="camera frames per second (at most: one at a time)")
     ap.add_argument("--speedup", type=float, default=1.0, help="SITL speed-up (1: real time)")
     ap.add_argument("--velocity", default="autopilot", help="how wildnav propagates a fix: autopilot, track, none")
+    ap.add_argument("--repeats", default="weighted", help="how the bridge weighs one fix's messages: weighted, equal")
     ap.add_argument("--photometric", default="mild", help="none, mild or strong")
     ap.add_argument("--mount", default="gimbal", help="the camera: gimbal (nadir) or fixed (tilts with the airframe)")
     ap.add_argument("--home-alt", type=float, default=25.0, help="ground altitude AMSL at home (m)")
@@ -525,10 +539,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("wildnav.sitl").setLevel(logging.WARNING)
     s = run_loop(args)
     e = s.get("ekf_error_gnss_off", {})
-    print("| map | flown | GNSS off | mission | EKF RMSE | EKF max | fixes | fix RMSE | 2-sigma | failsafes |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    o = s.get("observer_ekf_error_gnss_off", {})
+    print("| map | flown | GNSS off | mission | EKF RMSE | EKF max | SERIAL2 observer RMSE / max | fixes | fix RMSE "
+          "| 2-sigma | failsafes |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     print(f"| {Path(s['map']).name} | {s.get('flown_to_end')} | {s.get('gnss_off_s')} s | {s['mission_m']} m | "
-          f"{e.get('rmse')} m | {e.get('max')} m | {s.get('fixes_gnss_off')} ({s.get('fix_rate_hz')} Hz) | "
+          f"{e.get('rmse')} m | {e.get('max')} m | {o.get('rmse')} / {o.get('max')} m | "
+          f"{s.get('fixes_gnss_off')} ({s.get('fix_rate_hz')} Hz) | "
           f"{s.get('fix_error', {}).get('rmse')} m | {s.get('fix_2sigma_coverage')} | {len(s.get('failsafes', []))} |")
     return 0 if s.get("flown_to_end") else 1
 

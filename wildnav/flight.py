@@ -80,6 +80,17 @@ class MavlinkOptions:
     rate_hz: float | None = None  # GPS_INPUT rate between fixes (wildnav.gpsbridge); 0: one per photo;
     # None: DEFAULT_RATE_HZ for a live source (follow, camera), one per photo for photo files
     velocity: str = "autopilot"  # how the bridge propagates a fix: autopilot, track or none
+    repeats: str = "weighted"  # the bridge's k-th message from one fix has k x its error (equal: 1 x)
+
+
+REPEATS = {"weighted": True, "equal": False}  # --mavlink-repeats: BridgeConfig.repeat_inflation
+
+
+def bridge_config(m: MavlinkOptions, rate_hz: float) -> BridgeConfig:
+    """The GPS bridge's configuration from the link's options (checked)."""
+    if m.repeats not in REPEATS:
+        raise InvalidInputError(f"--mavlink-repeats must be one of {', '.join(REPEATS)}, got {m.repeats!r}")
+    return BridgeConfig(rate_hz=rate_hz, velocity=m.velocity, repeat_inflation=REPEATS[m.repeats])
 
 
 @dataclass(frozen=True)
@@ -173,10 +184,9 @@ class FlightSession:
                 raise InvalidInputError(f"--mavlink-no-fix must be one of {', '.join(NO_FIX_POLICIES)}")
             if o.mavlink.message not in MESSAGES:
                 raise InvalidInputError(f"--mavlink-message must be one of {', '.join(MESSAGES)}")
-            if o.mavlink.rate_hz:
-                BridgeConfig(rate_hz=o.mavlink.rate_hz, velocity=o.mavlink.velocity)  # checks both
-            elif o.mavlink.rate_hz is not None and o.mavlink.rate_hz < 0:
+            if o.mavlink.rate_hz is not None and o.mavlink.rate_hz < 0:
                 raise InvalidInputError(f"--mavlink-rate must be >= 0, got {o.mavlink.rate_hz:g}")
+            bridge_config(o.mavlink, o.mavlink.rate_hz or DEFAULT_RATE_HZ)  # checks the bridge's options
         self.track = o.live if o.track is None else o.track
         self.results: list[LocalizationResult] = []
         self.localizer: Any = None
@@ -284,7 +294,7 @@ class FlightSession:
         m, rate = self.options.mavlink, self._bridge_rate()
         if link is None or m is None or not rate:
             return None
-        self.bridge = GpsBridge(link, BridgeConfig(rate_hz=rate, velocity=m.velocity), no_fix=m.no_fix).start()
+        self.bridge = GpsBridge(link, bridge_config(m, rate), no_fix=m.no_fix).start()
         return self.bridge
 
     def process(self, item: str | Path | Frame) -> LocalizationResult:

@@ -150,3 +150,12 @@ def test_bridge_thread_weighs_the_repeats_of_one_fix_down_and_starts_again_on_a_
     assert acc[4] == pytest.approx(5 * base, rel=0.05)  # the 5th message from the same fix: 5 x its error
     assert all(b > a for a, b in itertools.pairwise(acc))
     assert sent[n + 1]["horiz_accuracy"] < 2.5 * base  # a new fix starts again (its 1st or 2nd message)
+
+
+def test_mavlink_repeats_option_maps_to_the_bridge_and_is_checked() -> None:
+    from wildnav.flight import MavlinkOptions, bridge_config
+
+    assert bridge_config(MavlinkOptions("udpout:127.0.0.1:14550"), 5.0).repeat_inflation
+    assert not bridge_config(MavlinkOptions("udpout:127.0.0.1:14550", repeats="equal"), 5.0).repeat_inflation
+    with pytest.raises(InvalidInputError, match="--mavlink-repeats"):
+        bridge_config(MavlinkOptions("udpout:127.0.0.1:14550", repeats="double"), 5.0)

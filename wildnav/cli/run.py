@@ -81,6 +81,9 @@ def run(
                                               "per photo. Default: 5 with --follow/--camera, else one per photo."),
     mavlink_velocity: str = typer.Option("autopilot", "--mavlink-velocity", help="How a fix is propagated between "
                                          "photos: autopilot (its own ground velocity), track, or none."),
+    mavlink_repeats: str = typer.Option("weighted", "--mavlink-repeats", help="How the bridge weighs the messages "
+                                        "it sends from one fix: weighted (the k-th has k x its error, so the EKF "
+                                        "counts one fix about once) or equal (each as accurate as the fix)."),
     mount: str = typer.Option("fixed", "--mount", help="fixed (camera strapped to the airframe, looking down, top "
                               "edge forward: telemetry attitude tilts it) or gimbal (kept at nadir)."),
     camera: str | None = typer.Option(None, "--camera", help="Localize frames from a live source through OpenCV: "
@@ -100,7 +103,7 @@ def run(
     if mavlink is not None:
         link = MavlinkOptions(mavlink, no_fix=mavlink_no_fix, message=mavlink_message, gps_id=mavlink_gps_id,
                               sysid=mavlink_sysid, compid=mavlink_compid, max_age_s=mavlink_max_age,
-                              rate_hz=mavlink_rate, velocity=mavlink_velocity)  # fmt: skip
+                              rate_hz=mavlink_rate, velocity=mavlink_velocity, repeats=mavlink_repeats)  # fmt: skip
     options = FlightOptions(
         out=out, extractor=extractor, device=device, use_index=use_index, min_confidence=min_confidence,
         top_k=top_k, fmt=fmt, truth=truth, prior=prior, heading_offset=heading_offset, geojson=geojson_path,
