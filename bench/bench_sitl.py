@@ -170,7 +170,7 @@ def write_errors_csv(path: Path, gcs: Vehicle, times: LoopTimes) -> None:
 
 
 def plot_loop(path: Path, raster: Path, gcs: Vehicle, fixes: list[dict[str, float]], times: LoopTimes,
-              title: str) -> None:  # fmt: skip
+              title: str, events: list[dict[str, Any]] = ()) -> None:  # fmt: skip
     import matplotlib
 
     matplotlib.use("Agg")
@@ -202,17 +202,21 @@ def plot_loop(path: Path, raster: Path, gcs: Vehicle, fixes: list[dict[str, floa
         ax.set_ylim(bottom, top)
         ax.set_title(title)
         ax.legend(loc="lower right", fontsize=8)
-        ax.set_xlabel("easting (m)")
+        ax.ticklabel_format(useOffset=False, style="plain")
+        ax.set_xlabel(f"easting (m, {src.crs.to_string()})")
         ax.set_ylabel("northing (m)")
     errs = ekf_errors(r, times.start, math.inf)
     ax2.plot([e[0] - times.start for e in errs], [e[1] for e in errs], color="tab:red", lw=1, label="EKF error")
     if fixes:
         ax2.plot([f["t"] - times.start for f in fixes], [f["error_m"] for f in fixes], ".", ms=3, color="tab:olive",
                  label="fix error")  # fmt: skip
-    for mark, name in ((times.gnss_off, "GNSS off"), (times.mission_end, "mission end")):
+    marks = [(times.gnss_off, "GNSS off", "k"), (times.mission_end, "mission end", "k")]
+    marks += [(e["t"], e["fault"], "tab:blue") for e in events]
+    for mark, name, color in marks:
         if mark:
-            ax2.axvline(mark - times.start, color="k", ls="--", lw=0.8)
-            ax2.text(mark - times.start, ax2.get_ylim()[1] * 0.95, name, fontsize=8)
+            ax2.axvline(mark - times.start, color=color, ls="--", lw=0.8)
+            ax2.text(mark - times.start, 0.97, f" {name}", fontsize=8, color=color, va="top",
+                     transform=ax2.get_xaxis_transform())  # fmt: skip
     ax2.set_xlabel("time (s)")
     ax2.set_ylabel("horizontal error (m)")
     ax2.set_ylim(0, max(8.0, min(30.0, max((e[1] for e in errs), default=8.0) * 1.1)))
@@ -275,7 +279,9 @@ class LinkProxy:
 
 FAULTS = ("water", "link", "restart", "wrong")
 FAULT_AT_S = {"link": 60.0, "restart": 110.0, "wrong": 160.0}  # seconds after the mission's start
-WATER_S = 20.0  # the water fault: seconds of nadir over water, out and back
+# the water fault: seconds of nadir over water, out and back. The camera still sees the shore for part of it:
+# 20 s over water gave an 11 s gap between fixes at 120 m and 8 m/s (bench/RESULTS.md "sitl"); 30 s aims at 20 s
+WATER_S = 30.0
 
 
 def water_detour(src: GeoSource, frame: Any, start: tuple[float, float], over_m: float) -> tuple[float, float] | None:
@@ -403,8 +409,10 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
                     params=params, speedup=args.speedup)  # fmt: skip
         procs: dict[str, Any] = {"wildnav": None, "csvs": []}
         events: list[dict[str, Any]] = []
-        # an outside observer on SERIAL2 (tcp 5763+10N), which the loop leaves free: it must see the same errors
-        with sitl, Vehicle(sitl.url(0)) as gcs, Vehicle(sitl.url(2), sysid=254) as observer:
+        # SERIAL2 (tcp 5763+10N) stays free for an outside observer; --observer takes it to check that one sees
+        # the same errors as the bench's own link
+        with sitl, Vehicle(sitl.url(0)) as gcs, (Vehicle(sitl.url(2), sysid=254) if args.observer
+                                                  else contextlib.nullcontext()) as observer:  # fmt: skip
             proxy = LinkProxy(sitl.port(1)) if "link" in faults else None
             url = f"tcp:127.0.0.1:{proxy.port}" if proxy else sitl.url(1)
 
@@ -495,7 +503,8 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
                 "gnss_off_s": round(end - off, 1) if times.gnss_off else 0.0,
                 "ekf_error_gnss_off": {k: round(v, 2) for k, v in stats(mission).items()},
                 "observer_ekf_error_gnss_off": {k: round(v, 2) for k, v in
-                                                stats([e for _, e in ekf_errors(observer.record, off, end)]).items()},
+                                                stats([e for _, e in ekf_errors(observer.record, off, end)]).items()}
+                                               if observer is not None else {},
                 "fixes_gnss_off": len(fix_in),
                 "fix_rate_hz": round(len(fix_in) / (end - off), 2) if times.gnss_off and end > off else 0.0,
                 "fix_error": {k: round(v, 2) for k, v in stats([f["error_m"] for f in fix_in]).items()},
@@ -506,7 +515,7 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
             })  # fmt: skip
             try:
                 plot_loop(out / "loop.png", raster, gcs, fix_in, times,
-                          f"{name}: {args.altitude:g} m, {args.speed:g} m/s, frames {args.rate:g} Hz")
+                          f"{name}: {args.altitude:g} m, {args.speed:g} m/s, frames {args.rate:g} Hz", events)
             except Exception as exc:  # a plot must not lose the numbers
                 log.warning("plot failed: %s", exc)
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -532,6 +541,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mount", default="gimbal", help="the camera: gimbal (nadir) or fixed (tilts with the airframe)")
     ap.add_argument("--home-alt", type=float, default=25.0, help="ground altitude AMSL at home (m)")
     ap.add_argument("--faults", default="", help="comma list of " + ", ".join(FAULTS) + " (default: none)")
+    ap.add_argument("--observer", action="store_true", help="record SITL's SERIAL2 as an outside observer would "
+                    "(default: SERIAL2 is left free)")
     ap.add_argument("--param", action="append", default=[], help="NAME=VALUE: a SITL parameter (repeatable)")
     ap.add_argument("--out", help="output folder (default bench/out/sitl/NAME)")
     args = ap.parse_args(argv)

@@ -17,10 +17,10 @@ and its EKF wants a velocity with the position; wildnav fixes at 1-2 Hz. So betw
   (1 for the first), and ``hdop = horiz_accuracy / HDOP_UERE_M``; ``speed_accuracy = velocity_sigma_mps``.
   Every message from one fix carries that fix's error, but the EKF takes each as a new, independent
   measurement: ``k`` (``repeat_inflation``) makes the k-th weigh ``1/k^2`` of the first, so all the messages of
-  one fix together weigh at most ``pi^2/6 = 1.64`` fixes, however long it coasts. Without it, 5 Hz of repeats
-  of one 15 m-off fix pulled SITL's EKF onto it as if it were a 15 m / sqrt(n) measurement
-  (bench/RESULTS.md "sitl"). So an estimate is never as trusted as the fix it came from, and it gets less
-  trusted the older the fix is.
+  one fix together weigh at most ``pi^2/6 = 1.64`` fixes, however long it coasts. Without it, n repeats of a
+  fix weigh like one measurement of sigma / sqrt(n) (in SITL: 24 m of drift instead of 14 m over a landing's
+  last 20 s without fixes, bench/RESULTS.md "sitl"). So an estimate is never as trusted as the fix it came
+  from, and it gets less trusted the older the fix is.
 * **time**: each message is an estimate for ``lag_s`` before it is sent (ArduPilot takes a MAVLink GPS's
   position as ``GPSn_DELAY_MS`` old, 200 ms by default for a MAVLink GPS, so that is the default ``lag_s``),
   stamped on the autopilot's clock (:meth:`~wildnav.telemetry.Telemetry.autopilot_time`): a new estimate,
