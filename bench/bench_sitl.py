@@ -43,6 +43,7 @@ from wildnav.geo import WGS84, distance_m, transformer  # noqa: E402
 from wildnav.mapformat import MANIFEST_NAME  # noqa: E402
 from wildnav.simulate import GeoSource, flyable_rect, footprint_radius_m  # noqa: E402
 from wildnav.sitl import (  # noqa: E402
+    FLOW_LANDING_PARAMS,
     GNSS_LOSS_PARAMS,
     LoopTimes,
     Sitl,
@@ -282,6 +283,8 @@ FAULT_AT_S = {"link": 60.0, "restart": 110.0, "wrong": 160.0}  # seconds after t
 # the water fault: seconds of nadir over water, out and back. The camera still sees the shore for part of it:
 # 20 s over water gave an 11 s gap between fixes at 120 m and 8 m/s (bench/RESULTS.md "sitl"); 30 s aims at 20 s
 WATER_S = 30.0
+LANDINGS = ("wildnav", "flow")
+FLOW_BELOW_M = 30.0  # --landing flow: the height at which EKF3 takes its velocity from the optical flow
 
 
 def water_detour(src: GeoSource, frame: Any, start: tuple[float, float], over_m: float) -> tuple[float, float] | None:
@@ -394,7 +397,11 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     length = path_length_m(wps)
     log.info("mission: %d waypoints, %.0f m at %g m/s, %g m above the ground", len(wps), length, args.speed,
              args.altitude)  # fmt: skip
+    if args.landing not in LANDINGS:
+        raise SitlError(f"--landing: choose from {', '.join(LANDINGS)}, got {args.landing}")
     params = {**GNSS_LOSS_PARAMS, "WPNAV_SPEED": args.speed * 100.0}
+    if args.landing == "flow":
+        params.update(FLOW_LANDING_PARAMS)
     for kv in args.param:
         k, _, v = kv.partition("=")
         params[k] = float(v)
@@ -402,7 +409,7 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     summary: dict[str, Any] = {"map": str(map_dir), "raster": str(raster), "altitude_m": args.altitude,
                                "speed_mps": args.speed, "frame_rate_hz": args.rate, "speedup": args.speedup,
                                "instance": args.instance, "mission_m": round(length), "velocity": args.velocity,
-                               "repeats": args.repeats,
+                               "repeats": args.repeats, "landing": args.landing,
                                "mount": args.mount}
     with tempfile.TemporaryDirectory(prefix="wildnav-sitl-") as tmp:
         sitl = Sitl(sitl_bin, home=(wps[0][0], wps[0][1], args.home_alt), workdir=tmp, instance=args.instance,
@@ -447,9 +454,18 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
                         elif fault == "wrong":
                             inject_wrong_fix(gcs, 200.0)
 
+            def handover() -> None:
+                """--landing flow: EKF3 source set 2 (optical-flow velocity) once the landing is below FLOW_BELOW_M."""
+                if args.landing == "flow" and times.mission_end is not None and "flow_on" not in summary \
+                        and gcs.relative_alt < FLOW_BELOW_M:  # fmt: skip
+                    gcs.set_ekf_source_set(2)
+                    summary["flow_on"] = round(time.time() - times.start, 1)
+                    log.info("EKF3 source set 2 (optical flow velocity) at %.0f m", gcs.relative_alt)
+
             def alive() -> bool:
                 monitor(gcs, times)
                 inject()
+                handover()
                 proc = procs["wildnav"]
                 return proc.poll() is None or _raise(f"wildnav run exited {proc.returncode}: see {out / 'wildnav.log'}")
 
@@ -541,6 +557,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mount", default="gimbal", help="the camera: gimbal (nadir) or fixed (tilts with the airframe)")
     ap.add_argument("--home-alt", type=float, default=25.0, help="ground altitude AMSL at home (m)")
     ap.add_argument("--faults", default="", help="comma list of " + ", ".join(FAULTS) + " (default: none)")
+    ap.add_argument("--landing", default="wildnav", help="wildnav (fixes only, to the ground) or flow: below "
+                    f"{FLOW_BELOW_M:g} m EKF3 also takes SITL's optical flow as its velocity (source set 2)")
     ap.add_argument("--observer", action="store_true", help="record SITL's SERIAL2 as an outside observer would "
                     "(default: SERIAL2 is left free)")
     ap.add_argument("--param", action="append", default=[], help="NAME=VALUE: a SITL parameter (repeatable)")

@@ -58,6 +58,15 @@ GNSS_LOSS_PARAMS: dict[str, float] = {
     # ("GPS 2: Bad fix"); the loop checks GPS1's fix and the EKF itself before it arms
     "ARMING_CHECK": 2 + 4 + 16 + 32 + 64 + 128 + 256 + 1024 + 4096 + 8192,
 }  # fmt: skip
+
+#: ``bench_sitl --landing flow``: SITL's optical-flow sensor and rangefinder, and EKF3 source set 2 = position
+#: from the GPS (wildnav), velocity from the optical flow, height from the baro; the bench switches to it on the
+#: way down (:meth:`Vehicle.set_ekf_source_set`), where the photos stop giving fixes.
+FLOW_LANDING_PARAMS: dict[str, float] = {
+    "SIM_FLOW_ENABLE": 1, "FLOW_TYPE": 10, "RNGFND1_TYPE": 100, "RNGFND1_MIN_CM": 10, "RNGFND1_MAX_CM": 5000,
+    "RNGFND1_ORIENT": 25,
+    "EK3_SRC2_POSXY": 3, "EK3_SRC2_VELXY": 5, "EK3_SRC2_POSZ": 1, "EK3_SRC2_VELZ": 0, "EK3_SRC2_YAW": 1,
+}  # fmt: skip
 COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 EKF_POS_HORIZ_ABS = 0x10  # EKF_STATUS_REPORT flag: the EKF has an absolute horizontal position
 
@@ -299,6 +308,11 @@ class Vehicle:
         m = self.mavutil.mavlink
         self.conn.mav.command_long_send(self.conn.target_system, self.conn.target_component,
                                         m.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0)  # fmt: skip
+
+    def set_ekf_source_set(self, source_set: int) -> None:
+        """Switch EKF3 to its source set 1, 2 or 3 (``EK3_SRCn_*``): MAV_CMD_SET_EKF_SOURCE_SET (42007)."""
+        self.conn.mav.command_long_send(self.conn.target_system, self.conn.target_component, 42007, 0,
+                                        float(source_set), 0, 0, 0, 0, 0, 0)  # fmt: skip
 
     def wait(self, cond: Any, timeout_s: float, what: str, *, every: Any = None, every_s: float = 1.0) -> None:
         end = time.monotonic() + timeout_s
