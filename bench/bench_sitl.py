@@ -204,7 +204,8 @@ def plot_loop(path: Path, raster: Path, gcs: Vehicle, fixes: list[dict[str, floa
         ax.set_title(title)
         ax.legend(loc="lower right", fontsize=8)
         ax.ticklabel_format(useOffset=False, style="plain")
-        ax.set_xlabel(f"easting (m, {src.crs.to_string()})")
+        epsg = src.crs.to_epsg()
+        ax.set_xlabel(f"easting (m, {f'EPSG:{epsg}' if epsg else src.crs.name})")
         ax.set_ylabel("northing (m)")
     errs = ekf_errors(r, times.start, math.inf)
     ax2.plot([e[0] - times.start for e in errs], [e[1] for e in errs], color="tab:red", lw=1, label="EKF error")
@@ -296,15 +297,17 @@ def water_detour(src: GeoSource, frame: Any, start: tuple[float, float], over_m:
     left, bottom, right, top = src.bounds
     step = max((right - left) / 300.0, src.res)
     xs, ys = np.meshgrid(np.arange(left, right, step), np.arange(top, bottom, -step))
-    img, _, tr = src.read(xs.ravel(), ys.ravel(), step / src.res)
+    img, valid, tr = src.read(xs.ravel(), ys.ravel(), step / src.res)
     gray = img.astype(np.float32).mean(axis=2)
     h, w = gray.shape
 
-    def score(x: float, y: float, half: int) -> float:  # low: dark and uniform
+    def score(x: float, y: float, half: int) -> float:  # low: dark and uniform; no data is never water
         col, row = ~tr * (x, y)
         r, c = int(row), int(col)
-        win = gray[max(0, r - half) : r + half + 1, max(0, c - half) : c + half + 1]
-        return float(win.mean() + 3 * win.std()) if win.size else math.inf
+        win = (slice(max(0, r - half), r + half + 1), slice(max(0, c - half), c + half + 1))
+        if gray[win].size == 0 or valid[win].mean() < 0.9:
+            return math.inf
+        return float(gray[win].mean() + 3 * gray[win].std())
 
     cells = [(score(*(tr * (fx * w, fy * h)), max(h, w) // 8), fx, fy)
              for fy in (0.15, 0.5, 0.85) for fx in (0.15, 0.5, 0.85)]  # fmt: skip
@@ -344,7 +347,8 @@ def fault_report(gcs: Vehicle, events: list[dict[str, Any]], fixes: list[dict[st
     out = []
     for e in events:
         t = e["t"]
-        lead = 20.0 if e["fault"] == "water" else 0.0  # the water's turn-back point: the gap began before it
+        # the water's turn-back point: the gap began about half the time over water (and the footprint) before it
+        lead = WATER_S / 2 + 5.0 if e["fault"] == "water" else 0.0
         errs = [v for _, v in ekf_errors(gcs.record, t - lead, t + 30.0)]
         ts = sorted(f["t"] for f in fixes if t - lead - 10.0 <= f["t"] <= t + 40.0)
         gap = max((b - a for a, b in itertools.pairwise(ts)), default=math.nan)
@@ -406,7 +410,8 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
         k, _, v = kv.partition("=")
         params[k] = float(v)
     times = LoopTimes(start=time.time())
-    summary: dict[str, Any] = {"map": str(map_dir), "raster": str(raster), "altitude_m": args.altitude,
+    summary: dict[str, Any] = {"start_unix": round(times.start, 3),
+                               "map": str(map_dir), "raster": str(raster), "altitude_m": args.altitude,
                                "speed_mps": args.speed, "frame_rate_hz": args.rate, "speedup": args.speedup,
                                "instance": args.instance, "mission_m": round(length), "velocity": args.velocity,
                                "repeats": args.repeats, "landing": args.landing,

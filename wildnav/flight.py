@@ -80,7 +80,7 @@ class MavlinkOptions:
     rate_hz: float | None = None  # GPS_INPUT rate between fixes (wildnav.gpsbridge); 0: one per photo;
     # None: DEFAULT_RATE_HZ for a live source (follow, camera), one per photo for photo files
     velocity: str = "autopilot"  # how the bridge propagates a fix: autopilot, track or none
-    repeats: str = "weighted"  # the bridge's k-th message from one fix has k x its error (equal: 1 x)
+    repeats: str = "weighted"  # the bridge's k-th message from one fix has sqrt(k) x its error (equal: 1 x)
 
 
 REPEATS = {"weighted": True, "equal": False}  # --mavlink-repeats: BridgeConfig.repeat_inflation

@@ -12,15 +12,16 @@ and its EKF wants a velocity with the position; wildnav fixes at 1-2 Hz. So betw
   track has one): a measurement independent of the autopilot. Sending the autopilot's own velocity back was
   measured in SITL to make the EKF trust its drifting velocity (3.5 m/s off after 30 s), reject the fixes as
   a glitch and trigger its failsafe (docs/mavlink.md).
-* **accuracy**: ``horiz_accuracy = sqrt(k^2 (sigma_m^2 + min_accuracy_m^2) + (velocity_sigma_mps * age)^2)``,
+* **accuracy**: ``horiz_accuracy = sqrt(k (sigma_m^2 + min_accuracy_m^2) + (velocity_sigma_mps * age)^2)``,
   ``age`` being the time since the photo's capture and ``k`` the count of messages sent from this fix so far
   (1 for the first), and ``hdop = horiz_accuracy / HDOP_UERE_M``; ``speed_accuracy = velocity_sigma_mps``.
-  Every message from one fix carries that fix's error, but the EKF takes each as a new, independent
-  measurement: ``k`` (``repeat_inflation``) makes the k-th weigh ``1/k^2`` of the first, so all the messages of
-  one fix together weigh at most ``pi^2/6 = 1.64`` fixes, however long it coasts. Without it, n repeats of a
-  fix weigh like one measurement of sigma / sqrt(n) (in SITL: 24 m of drift instead of 14 m over a landing's
-  last 20 s without fixes, bench/RESULTS.md "sitl"). So an estimate is never as trusted as the fix it came
-  from, and it gets less trusted the older the fix is.
+  Every message from one fix carries that fix's error, but the EKF fuses each as a new measurement. ArduPilot's
+  EKF3 weighs each by a decaying envelope of the reported accuracies (``readGpsData``: the peak, decayed with a
+  5 s time constant, at most 100 m), so with ``m`` messages per fix it settles near ``sqrt(m)`` x the fix's
+  accuracy and the ``m`` messages together weigh one fix. An EKF that takes each accuracy as sent weighs them
+  ``sum(1/k)``: about 1.8 fixes for 3 messages. Without ``k`` (``repeat_inflation`` False), n repeats weigh n
+  fixes (bench/RESULTS.md "sitl" measures both). So an estimate is never as trusted as the fix it came from,
+  and it gets less trusted the older the fix is.
 * **time**: each message is an estimate for ``lag_s`` before it is sent (ArduPilot takes a MAVLink GPS's
   position as ``GPSn_DELAY_MS`` old, 200 ms by default for a MAVLink GPS, so that is the default ``lag_s``),
   stamped on the autopilot's clock (:meth:`~wildnav.telemetry.Telemetry.autopilot_time`): a new estimate,
@@ -81,7 +82,7 @@ class BridgeConfig:
     send_velocity: bool = False  # the track's velocity in vn/ve (see module docstring); False: flagged ignored
     min_accuracy_m: float = 1.0  # added in quadrature: what a fix's sigma leaves out in flight (attitude timing)
     lag_s: float = 0.2  # the autopilot takes each position as this old (ArduPilot: GPSn_DELAY_MS, 0 = 200 ms)
-    repeat_inflation: bool = True  # the k-th message from one fix has k x its error (see module docstring)
+    repeat_inflation: bool = True  # the k-th message from one fix has sqrt(k) x its error (module docstring)
 
     def __post_init__(self) -> None:
         if self.velocity not in VELOCITY_SOURCES:
@@ -156,6 +157,9 @@ class GpsBridge:
         propagated fix, NO_FIX, or None (send nothing)."""
         with self._lock:
             fix = self.fix
+        return self._estimate(fix, now_s, repeat)
+
+    def _estimate(self, fix: Fix | None, now_s: float, repeat: int) -> dict[str, Any] | None:
         tel = self.link.telemetry
         week, ms = gps_week_ms(tel.autopilot_time(now_s))
         base = {"time_usec": max(0, round(tel.autopilot_time(now_s) * 1e6)), "time_week_ms": ms, "time_week": week}
@@ -189,7 +193,7 @@ class GpsBridge:
             flags |= IGNORE_VEL_HORIZ | IGNORE_SPEED_ACCURACY
             vel = (0.0, 0.0)
         k = max(1, repeat) if self.config.repeat_inflation else 1
-        acc = math.sqrt(k**2 * (fix.sigma_m**2 + self.config.min_accuracy_m**2) + (sigma_v * age) ** 2)
+        acc = math.sqrt(k * (fix.sigma_m**2 + self.config.min_accuracy_m**2) + (sigma_v * age) ** 2)
         alt = tel.at("alt_msl", now_s)
         if alt is None:
             flags |= IGNORE_ALT
@@ -208,7 +212,7 @@ class GpsBridge:
                 next_t = time.monotonic() + period
             with self._lock:
                 fix, repeat = self.fix, self.repeats + 1
-            fields = self.estimate(time.time() - self.config.lag_s, repeat)
+            fields = self._estimate(fix, time.time() - self.config.lag_s, repeat)
             if fields is None:
                 continue
             self.link.send_gps_input(fields)

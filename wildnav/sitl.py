@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from wildnav.errors import WildnavError
+from wildnav.geo import distance_m
 from wildnav.mavlink import import_mavutil
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,7 @@ FLOW_LANDING_PARAMS: dict[str, float] = {
     "SIM_FLOW_ENABLE": 1, "FLOW_TYPE": 10, "RNGFND1_TYPE": 100, "RNGFND1_MIN_CM": 10, "RNGFND1_MAX_CM": 5000,
     "RNGFND1_ORIENT": 25,
     "EK3_SRC2_POSXY": 3, "EK3_SRC2_VELXY": 5, "EK3_SRC2_POSZ": 1, "EK3_SRC2_VELZ": 0, "EK3_SRC2_YAW": 1,
+    "EK3_SRC_OPTIONS": 0,  # the flow only in set 2 (bit 0, "fuse all velocities", would fuse it from set 1 too)
 }  # fmt: skip
 COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 EKF_POS_HORIZ_ABS = 0x10  # EKF_STATUS_REPORT flag: the EKF has an absolute horizontal position
@@ -425,8 +427,6 @@ def interpolate(track: Sequence[tuple[float, float, float]], t: float) -> tuple[
 
 def ekf_errors(record: Record, t0: float, t1: float) -> list[tuple[float, float]]:
     """``(t, metres)`` of the EKF's horizontal position against SITL's truth, for EKF samples in ``[t0, t1]``."""
-    from wildnav.geo import distance_m
-
     out = []
     for t, lat, lon, _ in record.ekf:
         if t0 <= t <= t1 and lat != 0.0:

@@ -66,9 +66,9 @@ def test_bridge_propagates_with_the_autopilot_velocity_and_grows_its_accuracy() 
     assert a["horiz_accuracy"] == pytest.approx(math.hypot(0.5, 1.0), rel=1e-6)  # the sigma and the floor
     assert b["horiz_accuracy"] == pytest.approx(math.sqrt(0.25 + (0.3 * 2) ** 2 + 1.0), rel=1e-6)
     assert b["hdop"] == pytest.approx(b["horiz_accuracy"] / 3.0)
-    # the 4th message from one fix carries its error a 4th time: 4 x (sigma and floor), the age term once
+    # the 4th message from one fix: sqrt(4) x (sigma and floor), the age term once
     c = bridge.estimate(13.0, repeat=4)
-    assert c["horiz_accuracy"] == pytest.approx(math.sqrt(16 * (0.25 + 1.0) + (0.3 * 2) ** 2), rel=1e-6)
+    assert c["horiz_accuracy"] == pytest.approx(math.sqrt(4 * (0.25 + 1.0) + (0.3 * 2) ** 2), rel=1e-6)
     assert (c["lat"], c["lon"]) == (b["lat"], b["lon"])
     assert b["alt"] == pytest.approx(145.0) and b["ignore_flags"] & IGNORE_VEL_HORIZ
     assert not bridge.update(_fix(), 10.5)  # an older photo finishing late does not replace the newer fix
@@ -130,7 +130,7 @@ def test_bridge_thread_weighs_the_repeats_of_one_fix_down_and_starts_again_on_a_
 
     sent: list[dict] = []
     link = SimpleNamespace(telemetry=Telemetry(), send_gps_input=sent.append)
-    bridge = GpsBridge(link, BridgeConfig(rate_hz=50.0, velocity="none", lag_s=0.0))
+    bridge = GpsBridge(link, BridgeConfig(rate_hz=50.0, velocity="none", velocity_sigma_mps=0.0, lag_s=0.0))
     bridge.update(_fix(sigma=2.0), time.time())
     bridge.start()
     try:
@@ -146,10 +146,10 @@ def test_bridge_thread_weighs_the_repeats_of_one_fix_down_and_starts_again_on_a_
         bridge.close()
     acc = [f["horiz_accuracy"] for f in first]
     base = math.hypot(2.0, 1.0)
-    assert acc[0] == pytest.approx(base, rel=0.05)
-    assert acc[4] == pytest.approx(5 * base, rel=0.05)  # the 5th message from the same fix: 5 x its error
+    assert acc[0] == pytest.approx(base, rel=1e-6)
+    assert acc[4] == pytest.approx(math.sqrt(5) * base, rel=1e-6)  # the 5th message from one fix: sqrt(5) x
     assert all(b > a for a, b in itertools.pairwise(acc))
-    assert sent[n + 1]["horiz_accuracy"] < 2.5 * base  # a new fix starts again (its 1st or 2nd message)
+    assert sent[n + 1]["horiz_accuracy"] <= math.sqrt(2) * base + 1e-9  # a new fix starts again (1st or 2nd)
 
 
 def test_mavlink_repeats_option_maps_to_the_bridge_and_is_checked() -> None:

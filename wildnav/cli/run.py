@@ -82,7 +82,7 @@ def run(
     mavlink_velocity: str = typer.Option("autopilot", "--mavlink-velocity", help="How a fix is propagated between "
                                          "photos: autopilot (its own ground velocity), track, or none."),
     mavlink_repeats: str = typer.Option("weighted", "--mavlink-repeats", help="How the bridge weighs the messages "
-                                        "it sends from one fix: weighted (the k-th has k x its error, so the EKF "
+                                        "it sends from one fix: weighted (the k-th has sqrt(k) x its error, so the EKF "
                                         "counts one fix about once) or equal (each as accurate as the fix)."),
     mount: str = typer.Option("fixed", "--mount", help="fixed (camera strapped to the airframe, looking down, top "
                               "edge forward: telemetry attitude tilts it) or gimbal (kept at nadir)."),
