@@ -10,9 +10,14 @@ stays free for an outside observer. Take-off on SITL's simulated GPS (GPS1) to t
 fixes on GPS2 for a while, then GPS1 off (``SIM_GPS1_ENABLE`` 0) and an AUTO mission (a lawn-mower over the
 map and a transit back) flown and landed on wildnav alone.
 
-Written to ``--out`` (default bench/out/sitl/NAME): ``errors.csv`` (EKF and truth over time), ``fixes.csv``
-(wildnav's results), ``loop.png`` (truth, EKF and fixes over the map), ``summary.json``; with ``--record``, the
-"sitl" section of bench/RESULTS.md. Exit 0 only when the mission was flown to the end and the vehicle landed.
+``--faults water,link,restart,wrong`` adds a detour over water, a 5 s link drop, a restart of wildnav and one
+wrong fix 200 m off; ``--landing flow`` gives EKF3 SITL's optical-flow velocity for the last 30 m of the landing;
+``--observer`` records SERIAL2 as an outside observer would.
+
+Written to ``--out`` (default bench/out/sitl/NAME): ``errors.csv`` (truth, EKF, its error, EKF_STATUS_REPORT
+flags and test ratios, GPS1/GPS2 fix types over time), ``fixes.csv`` (wildnav's results), ``loop.png`` (truth,
+EKF and fixes over the map; the errors over time), ``summary.json`` (the numbers of bench/RESULTS.md "sitl", the
+faults, the status texts). Exit 0 only when the mission was flown to the end and the vehicle landed.
 """
 
 from __future__ import annotations
@@ -154,20 +159,38 @@ def failsafes(gcs: Vehicle, times: LoopTimes) -> list[str]:
     return bad
 
 
+def _latest(samples: list[tuple[Any, ...]], t: float, start: int) -> tuple[tuple[Any, ...] | None, int]:
+    """The last of time-ordered ``samples`` at or before ``t``, searching from index ``start``; and its index."""
+    i = start
+    while i + 1 < len(samples) and samples[i + 1][0] <= t:
+        i += 1
+    return (samples[i] if samples and samples[i][0] <= t else None), i
+
+
 def write_errors_csv(path: Path, gcs: Vehicle, times: LoopTimes) -> None:
+    """One row per EKF position: the truth, the error, and the newest EKF_STATUS_REPORT (flags, the position and
+    velocity test ratios) and GPS1/GPS2 fix types at that time."""
     r = gcs.record
     with path.open("w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(["t_s", "phase", "truth_latitude", "truth_longitude", "ekf_latitude", "ekf_longitude",
-                    "relative_alt_m", "error_m"])  # fmt: skip
+                    "relative_alt_m", "error_m", "ekf_flags", "pos_horiz_variance", "velocity_variance",
+                    "gps1_fix", "gps2_fix"])  # fmt: skip
+        fi = g1 = g2 = 0
         for t, lat, lon, alt in r.ekf:
             tr = interpolate(r.truth, t)
             if tr is None or lat == 0.0:
                 continue
             phase = ("gnss_on" if times.gnss_off is None or t < times.gnss_off else
                      "mission" if times.mission_end is None or t <= times.mission_end else "landing")  # fmt: skip
+            flags, fi = _latest(r.ekf_flags, t, fi)
+            gps1, g1 = _latest(r.gps1, t, g1)
+            gps2, g2 = _latest(r.gps2, t, g2)
             w.writerow([f"{t - times.start:.2f}", phase, f"{tr[0]:.8f}", f"{tr[1]:.8f}", f"{lat:.8f}", f"{lon:.8f}",
-                        f"{alt:.1f}", f"{distance_m(lon, lat, tr[1], tr[0]):.3f}"])  # fmt: skip
+                        f"{alt:.1f}", f"{distance_m(lon, lat, tr[1], tr[0]):.3f}",
+                        f"0x{flags[1]:x}" if flags else "", f"{flags[2]:.3f}" if flags else "",
+                        f"{flags[3]:.3f}" if flags else "", gps1[1] if gps1 else "",
+                        gps2[1] if gps2 else ""])  # fmt: skip
 
 
 def plot_loop(path: Path, raster: Path, gcs: Vehicle, fixes: list[dict[str, float]], times: LoopTimes,
