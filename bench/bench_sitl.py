@@ -44,6 +44,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from wildnav.camera import camera_preset  # noqa: E402
+from wildnav.flight import REPEATS  # noqa: E402
 from wildnav.geo import WGS84, distance_m, transformer  # noqa: E402
 from wildnav.mapformat import MANIFEST_NAME  # noqa: E402
 from wildnav.simulate import GeoSource, flyable_rect, footprint_radius_m  # noqa: E402
@@ -424,8 +425,6 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     length = path_length_m(wps)
     log.info("mission: %d waypoints, %.0f m at %g m/s, %g m above the ground", len(wps), length, args.speed,
              args.altitude)  # fmt: skip
-    if args.landing not in LANDINGS:
-        raise SitlError(f"--landing: choose from {', '.join(LANDINGS)}, got {args.landing}")
     params = {**GNSS_LOSS_PARAMS, "WPNAV_SPEED": args.speed * 100.0}
     if args.landing == "flow":
         params.update(FLOW_LANDING_PARAMS)
@@ -580,13 +579,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=2.0, help="camera frames per second (at most: one at a time)")
     ap.add_argument("--speedup", type=float, default=1.0, help="SITL speed-up (1: real time)")
     ap.add_argument("--velocity", default="autopilot", help="how wildnav propagates a fix: autopilot, track, none")
-    ap.add_argument("--repeats", default="weighted", help="how the bridge weighs one fix's messages: weighted, equal")
+    ap.add_argument("--repeats", default="weighted", choices=REPEATS, help="how the bridge weighs one fix's messages")
     ap.add_argument("--photometric", default="mild", help="none, mild or strong")
     ap.add_argument("--mount", default="gimbal", help="the camera: gimbal (nadir) or fixed (tilts with the airframe)")
     ap.add_argument("--home-alt", type=float, default=25.0, help="ground altitude AMSL at home (m)")
     ap.add_argument("--faults", default="", help="comma list of " + ", ".join(FAULTS) + " (default: none)")
-    ap.add_argument("--landing", default="wildnav", help="wildnav (fixes only, to the ground) or flow: below "
-                    f"{FLOW_BELOW_M:g} m EKF3 also takes SITL's optical flow as its velocity (source set 2)")
+    ap.add_argument("--landing", default="wildnav", choices=LANDINGS, help="wildnav (fixes only, to the ground) or "
+                    f"flow: below {FLOW_BELOW_M:g} m EKF3 takes SITL's optical flow as its velocity (EKF source set 2)")
     ap.add_argument("--observer", action="store_true", help="record SITL's SERIAL2 as an outside observer would "
                     "(default: SERIAL2 is left free)")
     ap.add_argument("--param", action="append", default=[], help="NAME=VALUE: a SITL parameter (repeatable)")

@@ -312,8 +312,9 @@ class Vehicle:
                                         m.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0)  # fmt: skip
 
     def set_ekf_source_set(self, source_set: int) -> None:
-        """Switch EKF3 to its source set 1, 2 or 3 (``EK3_SRCn_*``): MAV_CMD_SET_EKF_SOURCE_SET (42007)."""
-        self.conn.mav.command_long_send(self.conn.target_system, self.conn.target_component, 42007, 0,
+        """Switch EKF3 to its source set 1, 2 or 3 (``EK3_SRCn_*``): MAV_CMD_SET_EKF_SOURCE_SET."""
+        self.conn.mav.command_long_send(self.conn.target_system, self.conn.target_component,
+                                        self.mavutil.mavlink.MAV_CMD_SET_EKF_SOURCE_SET, 0,
                                         float(source_set), 0, 0, 0, 0, 0, 0)  # fmt: skip
 
     def wait(self, cond: Any, timeout_s: float, what: str, *, every: Any = None, every_s: float = 1.0) -> None:
