@@ -11,7 +11,10 @@ fixes on GPS2 for a while, then GPS1 off (``SIM_GPS1_ENABLE`` 0) and an AUTO mis
 map and a transit back) flown and landed on wildnav alone.
 
 ``--faults water,link,restart,wrong`` adds a detour over water, a 5 s link drop, a restart of wildnav and one
-wrong fix 200 m off; ``--landing flow`` gives EKF3 SITL's optical-flow velocity for the last 30 m of the landing;
+wrong fix 200 m off. For the last 30 m of the landing, where the photos stop giving fixes, EKF3 takes its velocity
+from wildnav's visual odometry (``VISION_SPEED_ESTIMATE``, source set 2; ``--landing vo``, the default);
+``--landing wildnav`` keeps the fixes alone to the ground, ``--landing flow`` SITL's own optical-flow sensor;
+``--cruise-velocity vo`` gives EKF3 the odometry's velocity in the whole flight;
 ``--observer`` records SERIAL2 as an outside observer would.
 
 Written to ``--out`` (default bench/out/sitl/NAME): ``errors.csv`` (truth, EKF, its error, EKF_STATUS_REPORT
@@ -51,6 +54,7 @@ from wildnav.simulate import GeoSource, flyable_rect, footprint_radius_m  # noqa
 from wildnav.sitl import (  # noqa: E402
     FLOW_LANDING_PARAMS,
     GNSS_LOSS_PARAMS,
+    VO_LANDING_PARAMS,
     LoopTimes,
     Sitl,
     SitlError,
@@ -142,6 +146,48 @@ def fix_errors(fixes: list[dict[str, str]], truth: list[tuple[float, float, floa
     return out
 
 
+def vo_errors(rows: list[dict[str, str]], truth: list[tuple[float, float, float]]) -> list[dict[str, float]]:
+    """Each visual-odometry velocity against the truth's (SIMSTATE positions differenced over the same span)."""
+    out = []
+    for r in rows:
+        t, dt = float(r["t_unix"]), max(float(r["dt_s"]), 0.1)
+        a, b = interpolate(truth, t - dt / 2), interpolate(truth, t + dt / 2)
+        if a is None or b is None:
+            continue
+        d = distance_m(a[1], a[0], b[1], b[0])
+        az = math.atan2(math.radians(b[1] - a[1]) * math.cos(math.radians(a[0])), math.radians(b[0] - a[0]))
+        tn, te = d / dt * math.cos(az), d / dt * math.sin(az)
+        vn, ve, sigma = float(r["vn_mps"]), float(r["ve_mps"]), float(r["sigma_mps"])
+        out.append({"t": t, "vn": vn, "ve": ve, "true_vn": round(tn, 3), "true_ve": round(te, 3),
+                    "error_mps": round(math.hypot(vn - tn, ve - te), 3), "sigma_mps": sigma,
+                    "height_m": float(r["height_m"]), "tracks": int(r["tracks"])})  # fmt: skip
+    return out
+
+
+def vo_report(vo: list[dict[str, float]], times: LoopTimes) -> dict[str, Any]:
+    """The visual odometry's error, over the whole flight and below FLOW_BELOW_M in the landing."""
+    def part(rows: list[dict[str, float]]) -> dict[str, float]:
+        errs = [r["error_mps"] for r in rows]
+        cover = [r for r in rows if r["error_mps"] <= 2 * math.sqrt(2) * r["sigma_mps"]]  # 2 sigma per axis
+        return {**{k: round(v, 3) for k, v in stats(errs).items()},
+                "median": round(sorted(errs)[len(errs) // 2], 3) if errs else math.nan,
+                "within_2sigma": round(len(cover) / len(rows), 3) if rows else math.nan}  # fmt: skip
+
+    low = [r for r in vo if times.mission_end and r["t"] > times.mission_end and r["height_m"] < FLOW_BELOW_M]
+    return {"all": part(vo), "landing_below_flow_m": part(low)}
+
+
+def landing_report(gcs: Vehicle, times: LoopTimes) -> dict[str, float]:
+    """The EKF's error in the landing: the worst from the last waypoint to the disarm, and at touchdown (the
+    last sample before the disarm)."""
+    if times.mission_end is None or times.landed is None:
+        return {}
+    errs = ekf_errors(gcs.record, times.mission_end, times.landed)
+    if not errs:
+        return {}
+    return {"max_m": round(max(e for _, e in errs), 2), "touchdown_m": round(errs[-1][1], 2)}
+
+
 def stats(values: list[float]) -> dict[str, float]:
     if not values:
         return {"n": 0, "rmse": math.nan, "mean": math.nan, "max": math.nan}
@@ -150,9 +196,11 @@ def stats(values: list[float]) -> dict[str, float]:
 
 
 def failsafes(gcs: Vehicle, times: LoopTimes) -> list[str]:
-    """Status texts that say failsafe or EKF trouble, and a LAND/RTL the mission did not ask for."""
+    """Status texts that say failsafe or EKF trouble up to the disarm, and a LAND/RTL the mission did not ask
+    for (``summary["after_disarm"]`` has the texts that came later)."""
     bad = [f"{t - times.start:.0f} s: {text}" for t, text in gcs.record.texts
-           if any(w in text.lower() for w in ("failsafe", "ekf variance", "glitch", "lane switch"))]
+           if any(w in text.lower() for w in ("failsafe", "ekf variance", "glitch", "lane switch"))
+           and (times.landed is None or t <= times.landed)]
     end = times.mission_end or math.inf
     for t, mode in gcs.record.modes:
         if mode in (6, 9) and times.mission_start and times.mission_start < t < end:
@@ -308,7 +356,7 @@ FAULT_AT_S = {"link": 60.0, "restart": 110.0, "wrong": 160.0}  # seconds after t
 # the water fault: seconds of nadir over water, out and back. The camera still sees the shore for part of it:
 # 20 s over water gave an 11 s gap between fixes at 120 m and 8 m/s (bench/RESULTS.md "sitl"); 30 s aims at 20 s
 WATER_S = 30.0
-LANDINGS = ("wildnav", "flow")
+LANDINGS = ("wildnav", "flow", "vo")
 FLOW_BELOW_M = 30.0  # --landing flow: the height at which EKF3 takes its velocity from the optical flow
 
 
@@ -428,6 +476,10 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     params = {**GNSS_LOSS_PARAMS, "WPNAV_SPEED": args.speed * 100.0}
     if args.landing == "flow":
         params.update(FLOW_LANDING_PARAMS)
+    elif args.landing == "vo" or args.cruise_velocity == "vo":
+        params.update(VO_LANDING_PARAMS)
+    if args.cruise_velocity == "vo":  # EKF3 source set 1 (the whole flight): velocity from wildnav's odometry too
+        params["EK3_SRC1_VELXY"] = 6
     for kv in args.param:
         k, _, v = kv.partition("=")
         params[k] = float(v)
@@ -437,11 +489,12 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
                                "speed_mps": args.speed, "frame_rate_hz": args.rate, "speedup": args.speedup,
                                "instance": args.instance, "mission_m": round(length), "velocity": args.velocity,
                                "repeats": args.repeats, "landing": args.landing,
+                               "cruise_velocity": args.cruise_velocity, "vo_rate_hz": args.vo_rate,
                                "mount": args.mount}
     with tempfile.TemporaryDirectory(prefix="wildnav-sitl-") as tmp:
         sitl = Sitl(sitl_bin, home=(wps[0][0], wps[0][1], args.home_alt), workdir=tmp, instance=args.instance,
                     params=params, speedup=args.speedup)  # fmt: skip
-        procs: dict[str, Any] = {"wildnav": None, "csvs": []}
+        procs: dict[str, Any] = {"wildnav": None, "csvs": [], "vo_csvs": []}
         events: list[dict[str, Any]] = []
         # SERIAL2 (tcp 5763+10N) stays free for an outside observer; --observer takes it to check that one sees
         # the same errors as the bench's own link
@@ -453,8 +506,11 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
             def launch() -> None:
                 csv_path = Path(tmp) / f"fixes-{len(procs['csvs'])}.csv"
                 procs["csvs"].append(csv_path)
+                vo_csv = Path(tmp) / f"vo-{len(procs['csvs'])}.csv"
+                procs["vo_csvs"].append(vo_csv)
                 cmd = wildnav_command(map_dir, raster, url, csv_path, rate_hz=args.rate,
                                       extra=["--mavlink-velocity", args.velocity, "--mavlink-repeats", args.repeats,
+                                             "--vo-rate", f"{args.vo_rate:g}", "--vo-csv", str(vo_csv),
                                              "--photometric", args.photometric,
                                              "--mount", args.mount, "--extractor", args.extractor])  # fmt: skip
                 procs["wildnav"] = start_wildnav(cmd, out / "wildnav.log")
@@ -482,12 +538,13 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
                             inject_wrong_fix(gcs, 200.0)
 
             def handover() -> None:
-                """--landing flow: EKF3 source set 2 (optical-flow velocity) once the landing is below FLOW_BELOW_M."""
-                if args.landing == "flow" and times.mission_end is not None and "flow_on" not in summary \
+                """--landing flow / vo: EKF3 source set 2 (optical-flow / visual-odometry velocity) once the landing
+                is below FLOW_BELOW_M."""
+                if args.landing in ("flow", "vo") and times.mission_end is not None and "flow_on" not in summary \
                         and gcs.relative_alt < FLOW_BELOW_M:  # fmt: skip
                     gcs.set_ekf_source_set(2)
                     summary["flow_on"] = round(time.time() - times.start, 1)
-                    log.info("EKF3 source set 2 (optical flow velocity) at %.0f m", gcs.relative_alt)
+                    log.info("EKF3 source set 2 (%s velocity) at %.0f m", args.landing, gcs.relative_alt)
 
             def alive() -> bool:
                 monitor(gcs, times)
@@ -535,6 +592,12 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
                     w.writeheader()
                     w.writerows(rows)
             fixes = fix_errors(rows, gcs.record.truth)
+            vo = vo_errors([r for c in procs["vo_csvs"] for r in read_fixes(c)], gcs.record.truth)
+            if vo:
+                with (out / "vo.csv").open("w", newline="") as fh:
+                    w = csv.DictWriter(fh, fieldnames=list(vo[0]), lineterminator="\n")
+                    w.writeheader()
+                    w.writerows(vo)
             summary["faults"] = fault_report(gcs, events, fixes, times)
             write_errors_csv(out / "errors.csv", gcs, times)
             off, end = times.gnss_off or math.inf, times.mission_end or times.landed or time.time()
@@ -552,7 +615,11 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
                 "fix_rate_hz": round(len(fix_in) / (end - off), 2) if times.gnss_off and end > off else 0.0,
                 "fix_error": {k: round(v, 2) for k, v in stats([f["error_m"] for f in fix_in]).items()},
                 "fix_2sigma_coverage": round(len(covered) / len(fix_in), 3) if fix_in else math.nan,
+                "vo": vo_report(vo, times),
+                "landing_ekf_error": landing_report(gcs, times),
                 "failsafes": failsafes(gcs, times),
+                "after_disarm": [f"{t - times.start:.0f} s: {x}" for t, x in gcs.record.texts
+                                 if times.landed is not None and t > times.landed],
                 "texts": [f"{t - times.start:.0f} s: {x}" for t, x in gcs.record.texts][-60:],
                 "timeline_s": {k: round(v - times.start, 1) for k, v in vars(times).items() if v and k != "start"},
             })  # fmt: skip
@@ -584,8 +651,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mount", default="gimbal", help="the camera: gimbal (nadir) or fixed (tilts with the airframe)")
     ap.add_argument("--home-alt", type=float, default=25.0, help="ground altitude AMSL at home (m)")
     ap.add_argument("--faults", default="", help="comma list of " + ", ".join(FAULTS) + " (default: none)")
-    ap.add_argument("--landing", default="wildnav", choices=LANDINGS, help="wildnav (fixes only, to the ground) or "
-                    f"flow: below {FLOW_BELOW_M:g} m EKF3 takes SITL's optical flow as its velocity (EKF source set 2)")
+    ap.add_argument("--landing", default="vo", choices=LANDINGS, help="wildnav (fixes only, to the ground), "
+                    f"vo: below {FLOW_BELOW_M:g} m EKF3 takes wildnav's visual odometry as its velocity (EKF source "
+                    "set 2), or flow: SITL's own optical-flow sensor instead")
+    ap.add_argument("--vo-rate", type=float, default=5.0, help="wildnav's visual odometry rate (Hz; 0: off)")
+    ap.add_argument("--cruise-velocity", default="none", choices=("none", "vo"), help="EKF3's velocity source in "
+                    "flight (source set 1): none (IMU and positions) or vo (wildnav's visual odometry)")
     ap.add_argument("--observer", action="store_true", help="record SITL's SERIAL2 as an outside observer would "
                     "(default: SERIAL2 is left free)")
     ap.add_argument("--param", action="append", default=[], help="NAME=VALUE: a SITL parameter (repeatable)")

@@ -33,6 +33,8 @@ from wildnav.live import LiveSession
 from wildnav.localize import LocalizationResult, Prior, build_localizer, localize_file
 from wildnav.localize.result import CORRUPT_IMAGE, UNREADABLE_IMAGE
 from wildnav.mavlink import MESSAGES, NO_FIX_POLICIES, MavlinkLink, parse_url
+from wildnav.odometry import DEFAULT_RATE_HZ as VO_RATE_HZ
+from wildnav.odometry import OdometryConfig, VisualOdometry
 from wildnav.photos import find_photos, order_by_capture_time
 from wildnav.plots import make_plots
 from wildnav.prior import map_centre
@@ -119,6 +121,9 @@ class FlightOptions:
     camera_model: str | None = None  # preset or JSON file: camera of frames and of photos without one
     mount: str = "fixed"  # fixed or gimbal
     mavlink: MavlinkOptions | None = None
+    vo_rate: float | None = None  # visual odometry (VISION_SPEED_ESTIMATE) per second; 0: off; None: on at
+    # wildnav.odometry.DEFAULT_RATE_HZ with --camera and --mavlink (GPS_INPUT) and a camera model
+    vo_csv: str | Path | None = None  # every odometry velocity also written here
 
     @property
     def live(self) -> bool:
@@ -160,6 +165,8 @@ class FlightSession:
             raise InvalidInputError(f"--mount must be one of {', '.join(MOUNTS)}, got {o.mount!r}")
         if not o.rate > 0:
             raise InvalidInputError(f"--rate must be positive, got {o.rate}")
+        if o.vo_rate:
+            OdometryConfig(rate_hz=o.vo_rate)  # checks the rate
         prior = o.prior
         self.prior: Prior | None = Prior.parse(prior) if isinstance(prior, str) and prior else prior or None
         self.truth: dict[str, Truth] = read_truth(o.truth) if o.truth else {}
@@ -194,6 +201,7 @@ class FlightSession:
         self.live_session: LiveSession | None = None
         self.grabber: FrameGrabber | SimCamera | None = None
         self.bridge: GpsBridge | None = None
+        self.odometry: VisualOdometry | None = None
         self._stream: Iterable[Path | Frame] = []
         self._bar: ProgressBar | None = None
         self._done_paths: list[Path] = []
@@ -257,6 +265,7 @@ class FlightSession:
                 self.grabber = None
                 self._close()
                 raise
+            self._start_odometry(self.grabber)
             self._stream = frames_at_rate(self.grabber, o.rate, idle_timeout_s=o.follow_timeout)
         elif o.follow is not None:
             self._stream = follow_folder(o.follow, idle_timeout_s=o.follow_timeout)
@@ -296,6 +305,28 @@ class FlightSession:
             return None
         self.bridge = GpsBridge(link, bridge_config(m, rate), no_fix=m.no_fix).start()
         return self.bridge
+
+    def _odometry_rate(self) -> float:
+        o = self.options
+        if o.vo_rate is not None:
+            return o.vo_rate
+        m = o.mavlink
+        return VO_RATE_HZ if o.camera is not None and m is not None and m.message == "gps_input" else 0.0
+
+    def _start_odometry(self, grabber: FrameGrabber | SimCamera) -> None:
+        rate, session, spec = self._odometry_rate(), self.live_session, self.camera_spec
+        if not rate or session is None or session.link is None:
+            return
+        if spec is None:
+            self._echo("warning: no visual odometry: it needs the camera's model (--camera-model)", True)
+            return
+        link = session.link
+        self.odometry = VisualOdometry(
+            grabber, lambda size: camera_from_spec(spec, size), link.telemetry,
+            lambda v: link.send_vision_speed(v.t, v.vn, v.ve, v.vd, v.sigma_mps),
+            config=OdometryConfig(rate_hz=rate), mount=self.options.mount, csv_path=self.options.vo_csv,
+        ).start()  # fmt: skip
+        self._echo(f"visual odometry: VISION_SPEED_ESTIMATE at up to {rate:g} Hz", True)
 
     def process(self, item: str | Path | Frame) -> LocalizationResult:
         """Localize one photo file or frame: track it, send it, score it, rewrite the CSV; returns its result."""
@@ -386,6 +417,8 @@ class FlightSession:
         self._state = "closed"
         if self._bar is not None:
             self._bar.close()
+        if self.odometry is not None:
+            self.odometry.close()
         if self.grabber is not None:
             self.grabber.stop()
         if self.live_session is not None:
@@ -406,6 +439,9 @@ class FlightSession:
         if self.bridge is not None:
             echo(f"gps bridge: {self.bridge.sent} GPS_INPUT at {self.bridge.config.rate_hz:g} Hz "
                  f"({self.bridge.sent_no_fix} of them NO_FIX)", True)  # fmt: skip
+        if self.odometry is not None:
+            echo(f"visual odometry: {self.odometry.estimates} velocities sent, {self.odometry.failed} frame pairs "
+                 "without one", True)  # fmt: skip
         if self.grabber is not None:
             echo(f"camera: {self.grabber.frames_read} frames read, {self.grabber.frames_taken} localized", True)
         if self._missing_truth:

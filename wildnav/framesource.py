@@ -155,6 +155,21 @@ class FrameGrabber:
                 self._finished = True
                 self._cond.notify_all()
 
+    def odometry_frame(self, width: int) -> tuple[float, np.ndarray] | None:
+        """The newest frame's arrival time and grey pixels resized to ``width`` (for :mod:`wildnav.odometry`;
+        the frame stays there for :meth:`newest`)."""
+        import cv2
+
+        with self._cond:
+            frame = self._latest
+        if frame is None:
+            return None
+        h, w = frame.image.shape[:2]
+        gray = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
+        if w != width:
+            gray = cv2.resize(gray, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
+        return frame.arrival_s, gray
+
     def newest(self, after: int, timeout_s: float) -> Frame | None:
         """The newest frame with an index above ``after``, waiting up to ``timeout_s``; None if none came."""
         deadline = time.monotonic() + timeout_s

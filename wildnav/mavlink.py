@@ -292,6 +292,15 @@ class MavlinkLink:
         """Send ready-made ``GPS_INPUT`` fields now (:mod:`wildnav.gpsbridge` between fixes)."""
         self._send("gps_input", {**fields, "gps_id": self.gps_id})
 
+    def send_vision_speed(self, t_unix_s: float, vn: float, ve: float, vd: float, sigma_mps: float) -> None:
+        """Send ``VISION_SPEED_ESTIMATE`` now: a velocity (m/s, north-east-down) measured at wall time ``t_unix_s``
+        (:mod:`wildnav.odometry`), with ``sigma_mps`` on the diagonal of its covariance."""
+        var = float(sigma_mps) ** 2
+        self._send("vision_speed_estimate", {
+            "usec": max(0, round(t_unix_s * 1e6)), "x": float(vn), "y": float(ve), "z": float(vd),
+            "covariance": [var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, var], "reset_counter": 0,
+        })  # fmt: skip
+
     def _enqueue(self, kind: str, fields: dict[str, Any]) -> None:
         while True:
             try:

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from wildnav.camera import FULL_FRAME_DIAGONAL_MM, CameraModel
@@ -87,6 +88,7 @@ class SimCamera:
         self.frames_taken = 0
         self.render_s = 0.0
         self._geo: GeoSource | None = None
+        self._geo_odometry: GeoSource | None = None  # its own datasets: rasterio's are not shared across threads
         self._pose: TruePose | None = None
         self._used: float | None = None  # the time of the pose of the last frame
         self._cond = threading.Condition()
@@ -101,9 +103,10 @@ class SimCamera:
         with self._cond:
             self._stopped = True
             self._cond.notify_all()
-        if self._geo is not None:
-            self._geo.close()
-            self._geo = None
+        for geo in (self._geo, self._geo_odometry):
+            if geo is not None:
+                geo.close()
+        self._geo = self._geo_odometry = None
 
     def __enter__(self) -> SimCamera:
         return self.start()
@@ -144,10 +147,30 @@ class SimCamera:
         mono = time.monotonic() - (time.time() - pose.t)
         return Frame(self.frames_taken, image, pose.t, mono)
 
+    def odometry_frame(self, width: int) -> tuple[float, np.ndarray] | None:
+        """The newest true pose's frame, grey, ``width`` px wide, for :mod:`wildnav.odometry` (the pose is not
+        marked as photographed; no photometric change: two frames a fraction of a second apart look alike)."""
+        with self._cond:
+            pose = self._pose
+        if pose is None or pose.lat == 0.0:
+            return None
+        if self._geo_odometry is None:
+            if self._stopped:
+                return None
+            self._geo_odometry = GeoSource(self.raster)
+        camera = self.camera.scaled(width / self.camera.width)
+        image = self.render(pose, camera=camera, photometric="none", geo=self._geo_odometry)
+        if image is None:
+            return None
+        return pose.t, cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
     # -- rendering ----------------------------------------------------------------------------------------------
-    def render(self, pose: TruePose) -> np.ndarray | None:
-        """The photo at ``pose`` (None while the height is unknown or the camera sees above the horizon)."""
-        if self._geo is None:
+    def render(self, pose: TruePose, *, camera: CameraModel | None = None,
+               photometric: str | None = None, geo: GeoSource | None = None) -> np.ndarray | None:  # fmt: skip
+        """The photo at ``pose`` (None while the height is unknown or the camera sees above the horizon);
+        ``camera``, ``photometric`` and ``geo`` (the imagery) default to the camera's own."""
+        geo = geo or self._geo
+        if geo is None:
             raise RuntimeError("SimCamera.start() was not called")
         h = self.telemetry.at("relative_alt", pose.t)
         if h is None or h[0] < 2.0:
@@ -158,13 +181,14 @@ class SimCamera:
             view = ViewPose(pose.lon, pose.lat, h[0], pose.yaw_deg, -90.0, 0.0)
         t0 = time.perf_counter()
         try:
-            rendered = render_view(self._geo, self.camera, view)
+            rendered = render_view(geo, camera or self.camera, view)
         except InvalidInputError as exc:
             log.debug("sim camera: %s", exc)
             return None
         image = rendered.image
-        if self.photometric != "none":
+        level = self.photometric if photometric is None else photometric
+        if level != "none":
             rng = np.random.default_rng([self.seed, self.frames_taken, 11])
-            image = apply_photometric(image, draw_params(self.photometric, rng), rendered.valid)
+            image = apply_photometric(image, draw_params(level, rng), rendered.valid)
         self.render_s += time.perf_counter() - t0
         return image

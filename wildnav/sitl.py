@@ -69,6 +69,16 @@ FLOW_LANDING_PARAMS: dict[str, float] = {
     "EK3_SRC2_POSXY": 3, "EK3_SRC2_VELXY": 5, "EK3_SRC2_POSZ": 1, "EK3_SRC2_VELZ": 0, "EK3_SRC2_YAW": 1,
     "EK3_SRC_OPTIONS": 0,  # the flow only in set 2 (bit 0, "fuse all velocities", would fuse it from set 1 too)
 }  # fmt: skip
+#: ``bench_sitl --landing vo``: wildnav's own visual odometry (``VISION_SPEED_ESTIMATE``, wildnav.odometry) as
+#: EKF3's velocity in source set 2 (ExternalNav), position still from the GPS (wildnav's fixes, while they come),
+#: height from the baro. ``VISO_VEL_M_NSE`` is the velocity noise EKF3 gives every message (ArduPilot reads no
+#: covariance from it); ``VISO_DELAY_MS``: how much older than its arrival a velocity is (half a frame interval at
+#: 5 Hz plus the rendering and tracking).
+VO_LANDING_PARAMS: dict[str, float] = {
+    "VISO_TYPE": 1, "VISO_VEL_M_NSE": 0.2, "VISO_DELAY_MS": 120,
+    "EK3_SRC2_POSXY": 3, "EK3_SRC2_VELXY": 6, "EK3_SRC2_POSZ": 1, "EK3_SRC2_VELZ": 0, "EK3_SRC2_YAW": 1,
+    "EK3_SRC_OPTIONS": 0,
+}  # fmt: skip
 COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 EKF_POS_HORIZ_ABS = 0x10  # EKF_STATUS_REPORT flag: the EKF has an absolute horizontal position
 
@@ -356,10 +366,14 @@ class LoopTimes:
 
 def wildnav_command(map_dir: str | Path, raster: str | Path, url: str, out_csv: str | Path, *,
                     rate_hz: float = 1.0, extra: Sequence[str] = ()) -> list[str]:  # fmt: skip
-    """``wildnav run`` as the loop starts it: frames rendered at SITL's pose, fixes out as GPS2 (gps_id 1)."""
+    """``wildnav run`` as the loop starts it: frames rendered at SITL's pose, fixes out as GPS2 (gps_id 1). Ctrl-C
+    (SIGINT, :func:`stop_process`) is restored in it: a bench started in the background (``&``, ``nohup``) has
+    SIGINT ignored, and its children would inherit that."""
     import sys
 
-    return [sys.executable, "-c", "from wildnav.cli import main; main()", "run", "--map", str(map_dir),
+    code = ("import signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from wildnav.cli import main; main()")
+    return [sys.executable, "-c", code, "run", "--map", str(map_dir),
             "--camera", f"sim:{raster}", "--rate", f"{rate_hz:g}", "--mavlink", url, "--mavlink-gps-id", "1",
             "--out", str(out_csv), "--no-progress", *extra]  # fmt: skip
 

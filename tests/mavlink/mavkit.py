@@ -99,7 +99,8 @@ class AutopilotPeer:
                 msg = conn.recv_match(blocking=False)
                 if msg is None:
                     break
-                if msg.get_type() in ("GPS_INPUT", "GLOBAL_POSITION_SENSOR", "HEARTBEAT", "COMMAND_LONG"):
+                if msg.get_type() in ("GPS_INPUT", "GLOBAL_POSITION_SENSOR", "HEARTBEAT", "COMMAND_LONG",
+                                      "VISION_SPEED_ESTIMATE"):
                     with self._lock:
                         self.received.append(Received(time.time(), msg))
             now = time.monotonic()

@@ -94,6 +94,11 @@ def run(
     camera_model: str | None = typer.Option(None, "--camera-model", help="Camera of --camera frames (and of photos "
                                             "without one): a preset (h20t, mavic3, ...) or a JSON file with "
                                             "focal_length_mm and sensor_width_mm."),
+    vo_rate: float | None = typer.Option(None, "--vo-rate", min=0.0, help="With --camera and --mavlink: visual "
+                                         "odometry (frame-to-frame ground velocity) sent as VISION_SPEED_ESTIMATE "
+                                         "this many times a second; 0: off. Default 5 (ArduPilot: VISO_TYPE 1, "
+                                         "EK3_SRCn_VELXY 6; docs/mavlink.md)."),
+    vo_csv: Path | None = typer.Option(None, "--vo-csv", help="Also write every visual-odometry velocity here."),
 ) -> None:
     """Localize drone photos against a map's cached features; write one CSV row per photo and a summary."""
     bad = [a for a in ctx.args if a.startswith("-")]
@@ -109,6 +114,7 @@ def run(
         top_k=top_k, fmt=fmt, truth=truth, prior=prior, heading_offset=heading_offset, geojson=geojson_path,
         plots=plots, track=track, max_speed=max_speed, follow=follow, camera=camera, rate=rate,
         follow_timeout=follow_timeout, camera_model=camera_model, mount=mount, mavlink=link, photometric=photometric,
+        vo_rate=vo_rate, vo_csv=vo_csv,
     )  # fmt: skip
     flight = FlightSession(map_dir, options, [*photos, *(Path(a) for a in ctx.args)], echo=_echo,
                            progress=_progress_bar if progress else None)  # fmt: skip
