@@ -28,7 +28,7 @@ if str(ROOT) not in sys.path:
 
 from wildnav.camera import camera_preset  # noqa: E402
 from wildnav.geo import GEOD, WGS84, transformer  # noqa: E402
-from wildnav.odometry import OdometryFrame, camera_pose, ground_velocity  # noqa: E402
+from wildnav.odometry import OdometryConfig, OdometryFrame, camera_pose, ground_velocity  # noqa: E402
 from wildnav.simulate import GeoSource, ViewPose, render_view  # noqa: E402
 
 HEIGHTS = (2.0, 3.0, 5.0, 10.0, 20.0, 40.0, 80.0, 120.0)
@@ -42,7 +42,8 @@ def centre(src: GeoSource) -> tuple[float, float]:
     return float(lon), float(lat)
 
 
-def run(raster: Path, heights: tuple[float, ...], pairs: int, seed: int) -> list[dict[str, float]]:
+def run(raster: Path, heights: tuple[float, ...], pairs: int, seed: int,
+        config: OdometryConfig | None = None) -> list[dict[str, float]]:
     cam = camera_preset("h20t", 320)
     rng = np.random.default_rng(seed)
     rows = []
@@ -63,7 +64,7 @@ def run(raster: Path, heights: tuple[float, ...], pairs: int, seed: int) -> list
                     view = render_view(src, cam, ViewPose(lo, la, h, p.heading_deg, p.pitch_deg, p.roll_deg))
                     frames.append(OdometryFrame(t, cv2.cvtColor(view.image, cv2.COLOR_RGB2GRAY), cam, p))
                 t0 = time.perf_counter()
-                vel = ground_velocity(*frames)
+                vel = ground_velocity(*frames, config)
                 times.append(time.perf_counter() - t0)
                 if vel is None:
                     continue
@@ -86,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--raster", action="append", help="a GeoTIFF (repeatable; default: the demo's and the real areas)")
     ap.add_argument("--pairs", type=int, default=20, help="frame pairs per raster and height")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--min-contrast", type=float, default=OdometryConfig.min_contrast,
+                    help="OdometryConfig.min_contrast (grey levels; 0: every corner)")
     args = ap.parse_args(argv)
     rasters = [Path(r) for r in args.raster] if args.raster else [
         p for p in [ROOT / "demo" / "world.tif", *sorted(REAL.glob("*.tif"))] if p.is_file()]  # fmt: skip
@@ -95,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| raster | height | velocities | median error | max error | within 2 sigma | wrong (> 1 m/s) | ms/pair |")
     print("|---|---|---|---|---|---|---|---|")
     for raster in rasters:
-        for r in run(raster, HEIGHTS, args.pairs, args.seed):
+        for r in run(raster, HEIGHTS, args.pairs, args.seed, OdometryConfig(min_contrast=args.min_contrast)):
             print(f"| {r['raster']} | {r['height_m']:g} m | {r['velocities']}/{r['pairs']} | "
                   f"{r['median_mps']:.3f} m/s | {r['max_mps']:.3f} m/s | {100 * r['within_2sigma']:.0f} % | "
                   f"{r['wrong']} | {r['ms']:.1f} |", flush=True)  # fmt: skip

@@ -49,7 +49,8 @@ class OdometryConfig:
     max_corners: int = 300
     min_tracks: int = 25  # fewer good tracks: no estimate
     max_fb_px: float = 0.7  # forward-backward tracking error a track may have
-    min_contrast: float = 4.0  # grey levels: a corner's 21 px window must have this standard deviation
+    min_contrast: float = 2.0  # grey levels: a corner's 21 px window must have this standard deviation (the
+    # demo lake's noise is 1-1.5: bench/RESULTS.md "sitl", bench_odometry.py; 2 keeps every real-area velocity)
     attitude_sigma_deg: float = 0.1  # error of the attitude difference between two frames (timing, sampling)
     height_sigma: float = 0.03  # relative error of the height above the ground
     max_sigma_mps: float = 2.0  # a worse estimate is not sent
