@@ -10,6 +10,7 @@ from wildnav.cli.app import app
 from wildnav.clikit import cli_errors
 from wildnav.errors import InvalidInputError
 from wildnav.simulate import TRUTH_NAME, simulate_flight
+from wildnav.world.state import WorldState
 
 
 @app.command()
@@ -30,15 +31,32 @@ def simulate(
     photometric: str = typer.Option("mild", "--photometric", help="Appearance change: none, mild or strong."),
     gps: bool = typer.Option(False, "--gps/--no-gps", help="Write the true position as EXIF GPS and XMP."),
     seed: int = typer.Option(0, "--seed", help="Random seed (same seed -> same bytes)."),
+    season: str | None = typer.Option(None, "--season", help="summer, autumn, winter or spring: a procedural world "
+                                      "(wildnav demo's world.tif) is rendered in that season (snow, leaf-off trees, "
+                                      "ripe or ploughed fields); other rasters get a colour shift only."),
+    sun_elevation: float | None = typer.Option(None, "--sun-elevation", help="Sun elevation (deg, 5-90): shadow "
+                                               "length of trees and buildings (procedural world; default 45)."),
+    sun_azimuth: float | None = typer.Option(None, "--sun-azimuth", help="Sun azimuth (deg clockwise from north): "
+                                             "shadows fall opposite (procedural world; default 323, north-west)."),
+    change: float = typer.Option(0.0, "--change", help="Share of the area changed (0-0.5): felled stands, new "
+                                 "buildings, a re-routed track (procedural world); truth.csv says how much of "
+                                 "each photo changed."),
 ) -> None:
     """Simulate a drone flight: pinhole photos over flat ground with DJI metadata and the true poses."""
 
     if (raster is None) == (map_dir is None):
         raise InvalidInputError("give exactly one of --raster SOURCE.tif or --map maps/NAME")
+    state = None
+    if season is not None or sun_elevation is not None or sun_azimuth is not None or change:
+        d = WorldState()
+        state = WorldState(season=season or d.season,
+                           sun_elevation_deg=d.sun_elevation_deg if sun_elevation is None else sun_elevation,
+                           sun_azimuth_deg=d.sun_azimuth_deg if sun_azimuth is None else sun_azimuth % 360.0,
+                           change=change)  # fmt: skip
     photos = simulate_flight(
         raster or map_dir, out, path=path, count=count, altitude_m=altitude, camera=camera, width=width or None,
         heading_noise_deg=heading_noise, heading_bias_deg=heading_bias, tilt_noise_deg=tilt_noise,
-        photometric=photometric, seed=seed, gps=gps, record_tilt=record_tilt, progress=True,
+        photometric=photometric, seed=seed, gps=gps, record_tilt=record_tilt, progress=True, state=state,
     )
     gsd = photos[0].gsd_m if photos else float("nan")
     typer.echo(f"wrote {len(photos)} photos ({gsd:.3f} m/px at nadir) and {out / TRUTH_NAME}")

@@ -19,9 +19,11 @@ from wildnav.camera import CameraModel, camera_preset
 from wildnav.errors import InvalidInputError
 from wildnav.exif_writer import DroneTags, write_drone_jpeg
 from wildnav.photometric import LEVELS, apply_photometric, draw_params
+from wildnav.simulate.change import changed_share, check_state_for, is_procedural, season_shift, world_in_state
 from wildnav.simulate.paths import Waypoint, plan_path
-from wildnav.simulate.render import ViewPose, render_view
+from wildnav.simulate.render import ViewPose, photo_pixels_to_map, render_view
 from wildnav.simulate.source import GeoSource
+from wildnav.world.state import WorldState
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +34,7 @@ TRUTH_COLUMNS = (
     "recorded_heading_deg", "recorded_pitch_deg", "recorded_roll_deg", "center_latitude", "center_longitude",
     "gsd_m", "valid_fraction", "photometric", "jpeg_quality",
 )
+STATE_COLUMNS = ("season", "sun_elevation_deg", "sun_azimuth_deg", "change", "changed_share")
 # camera preset -> (EXIF make, EXIF model, physical focal length in mm)
 CAMERA_IDENTITY: dict[str, tuple[str, str, float]] = {
     "h20t": ("DJI", "ZH20T", 4.5),
@@ -99,13 +102,17 @@ def simulate_flight(
     ground_elevation_m: float = 25.0,
     progress: bool = False,
     waypoints: Sequence[Waypoint] | None = None,
+    state: WorldState | None = None,
 ) -> list[SimulatedPhoto]:
     """Simulate a flight over a raster or map folder; write ``DJI_0001.JPG``... and ``truth.csv`` in ``out_dir``.
 
     The true heading follows the path; the recorded heading (XMP ``GimbalYawDegree``) adds a constant
     ``heading_bias_deg`` and Gaussian noise of ``heading_noise_deg``. The true gimbal pitch/roll deviate
     from nadir by Gaussian ``tilt_noise_deg``; the XMP records the commanded ``-90.00`` / ``+0.00`` unless
-    ``record_tilt``. ``gps`` adds the true position to EXIF GPS and the XMP.
+    ``record_tilt``. ``gps`` adds the true position to EXIF GPS and the XMP. ``state`` photographs another
+    season, sun or changed ground (:mod:`wildnav.simulate.change`; a procedural world is rendered in that state,
+    any other raster gets the season's colour shift only); ``truth.csv`` then also has the columns
+    :data:`STATE_COLUMNS`.
     """
     if photometric not in LEVELS:
         raise InvalidInputError(f"--photometric must be one of {', '.join(LEVELS)}, got {photometric!r}")
@@ -119,9 +126,16 @@ def simulate_flight(
     make, model, focal_mm = CAMERA_IDENTITY[camera]
     focal_35 = round(cam.fx / math.hypot(cam.width, cam.height) * math.hypot(36.0, 24.0))
     out = Path(out_dir)
+    source_path, shift = Path(raster_or_map), None
+    if state is not None and not state.is_default:
+        check_state_for(source_path, state)
+        if source_path.is_file() and is_procedural(source_path):
+            source_path = world_in_state(source_path, state, progress=progress)
+        else:
+            shift = state.season
     out.mkdir(parents=True, exist_ok=True)
     photos: list[SimulatedPhoto] = []
-    with GeoSource(raster_or_map) as source:
+    with GeoSource(source_path) as source:
         wps = list(waypoints) if waypoints is not None else plan_path(
             source, path, count, cam, altitude_m, tilt_noise_deg, seed)
         it: Any = enumerate(wps)
@@ -137,7 +151,8 @@ def simulate_flight(
             view = ViewPose(wp.lon, wp.lat, alt, wp.heading_deg, pitch, roll)
             rendered = render_view(source, cam, view)
             params = draw_params(photometric, rng)
-            image = apply_photometric(rendered.image, params, rendered.valid)
+            image = rendered.image if shift is None else season_shift(rendered.image, shift, rendered.valid)
+            image = apply_photometric(image, params, rendered.valid)
             rec_heading = wp.heading_deg + heading_bias_deg + float(rng.normal(0, heading_noise_deg))
             rec_pitch, rec_roll = (round(pitch, 1), round(roll, 1)) if record_tilt else (-90.0, 0.0)
             tags = DroneTags(
@@ -158,19 +173,32 @@ def simulate_flight(
                 center_latitude=rendered.center_lonlat[1], center_longitude=rendered.center_lonlat[0],
                 gsd_m=rendered.gsd_m, valid_fraction=float(rendered.valid.mean()), photometric=photometric,
                 jpeg_quality=params.jpeg_quality,
+                extra=_state_row(state, source_path, cam, view, source) if state is not None else {},
             ))
     write_truth(out / TRUTH_NAME, photos)
     log.info("simulated %d photos in %s", len(photos), out)
     return photos
 
 
+def _state_row(state: WorldState, world: Path, cam: CameraModel, view: ViewPose, source: GeoSource) -> dict[str, Any]:
+    """The truth's state columns of one photo: the state, and the share of its footprint on changed ground."""
+    gu, gv = np.meshgrid(np.linspace(0, cam.width, 9), np.linspace(0, cam.height, 9))
+    xy = photo_pixels_to_map(cam, view, source.crs, gu.ravel(), gv.ravel())
+    share = changed_share(world, (np.asarray(xy[0]), np.asarray(xy[1]))) if world.is_file() else 0.0
+    return {"season": state.season, "sun_elevation_deg": f"{state.sun_elevation_deg:g}",
+            "sun_azimuth_deg": f"{state.sun_azimuth_deg:.2f}", "change": f"{state.change:g}",
+            "changed_share": f"{share:.3f}"}  # fmt: skip
+
+
 def write_truth(path: str | Path, photos: Sequence[SimulatedPhoto]) -> Path:
-    """``truth.csv``: one row per photo, columns :data:`TRUTH_COLUMNS`."""
+    """``truth.csv``: one row per photo, columns :data:`TRUTH_COLUMNS` (then :data:`STATE_COLUMNS` for a flight in
+    another state)."""
+    extra = [k for k in STATE_COLUMNS if photos and k in photos[0].extra]
     with atomic_open(path, "w", newline="", encoding="utf-8") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(TRUTH_COLUMNS), lineterminator="\n")
+        w = csv.DictWriter(fh, fieldnames=[*TRUTH_COLUMNS, *extra], lineterminator="\n")
         w.writeheader()
         for p in photos:
-            w.writerow(p.truth_row())
+            w.writerow({**p.truth_row(), **{k: p.extra[k] for k in extra}})
     return Path(path)
 
 

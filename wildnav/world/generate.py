@@ -35,7 +35,6 @@ from wildnav.world.layout import (
     LABEL_CLEARING,
     LABEL_FOREST,
     MARGIN,
-    SUN,
     _fbm,
     _hash,
     _Layout,
@@ -44,6 +43,7 @@ from wildnav.world.layout import (
     _water_signed,
     _white,
 )
+from wildnav.world.state import LABEL_FELLED, Changes, WorldState, apply_changes
 
 log = logging.getLogger(__name__)
 
@@ -72,8 +72,17 @@ def _poly_px(poly: np.ndarray, x0: int, y0: int) -> np.ndarray:
     return np.round((poly - [x0, y0]) * 16).astype(np.int32)
 
 
-def _render_block(L: _Layout, x0: int, y0: int, w: int, h: int) -> np.ndarray:
-    """RGB uint8 pixels of the global window ``[x0, x0+w) x [y0, y0+h)``."""
+SNOW = np.array([232, 236, 242], np.float32)
+# deciduous crowns by season (summer: the layout's own colours); autumn draws one of three per tree
+AUTUMN_CROWNS = np.array([[196, 132, 40], [210, 176, 60], [168, 72, 40]], np.float32)
+
+
+def _render_block(L: _Layout, x0: int, y0: int, w: int, h: int, state: WorldState | None = None) -> np.ndarray:
+    """RGB uint8 pixels of the global window ``[x0, x0+w) x [y0, y0+h)`` in ``state`` (default: summer)."""
+    st = state or WorldState()
+    season = st.season
+    sun = st.sun_vector()
+    shadow_k = st.shadow_scale()
     m = 1.0 / L.gsd_m
     s = L.seed
     # Work on an enlarged window so every blur and crown is seamless at block edges.
@@ -89,7 +98,19 @@ def _render_block(L: _Layout, x0: int, y0: int, w: int, h: int) -> np.ndarray:
     base = np.array([70, 84, 48], np.float32)
     tint = np.array([34, 26, 10], np.float32)
     g = (0.75 + 0.5 * n_mid + 0.15 * (fine - 0.5))[..., None]
+    if season == "autumn":
+        base = np.array([84, 76, 42], np.float32)
+    elif season == "spring":
+        base = np.array([86, 80, 50], np.float32)
     img[:] = (base + tint * (n_low[..., None] - 0.5) * 2) * g
+    if (L.coarse_label == LABEL_FELLED).any():  # felled stands: stumps and brown slash
+        felled = _coarse_upsample((L.coarse_label == LABEL_FELLED).astype(np.float32), X0, Y0, W, H)[..., None]
+        slash_n = _value_noise(X0, Y0, W, H, 0.8 * m, s + 41)[..., None]
+        slash = np.array([112, 92, 64], np.float32) * (0.7 + 0.6 * slash_n)
+        img = img * (1 - felled) + slash * felled
+    if season == "winter":  # snow on the open ground (and under the trees)
+        snow = SNOW * (0.94 + 0.06 * n_mid[..., None] + 0.04 * (fine[..., None] - 0.5))
+        img = img * 0.1 + snow * 0.9
 
     # Fields with furrows and tramlines.
     def outside(poly: np.ndarray, pad: float = 0.0) -> bool:
@@ -110,8 +131,16 @@ def _render_block(L: _Layout, x0: int, y0: int, w: int, h: int) -> np.ndarray:
         across = -gx[:, sl[1]] * si + gy[sl[0], :] * c
         stripes = (0.5 + 0.5 * np.sin(2 * np.pi * across / f.period_px + 3 * n_mid[sl]))[..., None]
         tram = (np.abs(((across / (18 * m)) % 1.0) - 0.5) < 0.35 / 18).astype(np.float32)[..., None]
-        col = np.array(f.color, np.float32) * (1 - 0.24 * stripes)
-        col = col * 0.35 + np.array(f.stripe_color, np.float32) * 0.65 * (1 - 0.25 * stripes)
+        color, stripe = np.array(f.color, np.float32), np.array(f.stripe_color, np.float32)
+        depth = 0.24
+        if season == "autumn":  # ripe or harvested: gold and stubble
+            color, stripe = np.array([196, 168, 96], np.float32), np.array([176, 146, 84], np.float32)
+        elif season == "spring":  # ploughed: dark furrows
+            color, stripe, depth = np.array([96, 74, 52], np.float32), np.array([74, 56, 40], np.float32), 0.45
+        elif season == "winter":  # under snow, the furrows just show
+            color, stripe, depth = SNOW, SNOW * 0.96, 0.06
+        col = color * (1 - depth * stripes)
+        col = col * 0.35 + stripe * 0.65 * (1 - 0.25 * stripes)
         col *= 0.85 + 0.3 * n_low[sl][..., None] + 0.12 * (fine[sl][..., None] - 0.5) - 0.25 * tram
         a = cv2.GaussianBlur(mask[sl].astype(np.float32), (3, 3), 0)[..., None]
         img[sl] = img[sl] * (1 - a) + col * a
@@ -128,6 +157,8 @@ def _render_block(L: _Layout, x0: int, y0: int, w: int, h: int) -> np.ndarray:
         depth = np.clip(sd / (25 * m), 0, 1)[..., None]
         water_col = (np.array([58, 72, 70], np.float32) * (1 - depth) + np.array([26, 38, 46], np.float32) * depth)
         water_col = water_col * (0.97 + 0.06 * n_low[..., None])
+        if season == "winter":  # ice with a little snow on it
+            water_col = np.array([178, 186, 194], np.float32) * (0.96 + 0.08 * n_low[..., None])
         img = img * (1 - wet) + water_col * wet
         if np.abs(sd).min() < 5 * m:  # rocks along the shore
             rock_n = _value_noise(X0, Y0, W, H, 1.5 * m, s + 13)
@@ -140,8 +171,9 @@ def _render_block(L: _Layout, x0: int, y0: int, w: int, h: int) -> np.ndarray:
             continue
         pts = _poly_px(r, X0, Y0)
         for width_px, col, k in (
-            (L.road_width_px + 3 * m, np.array([104, 120, 62], np.float32), 0.6),
-            (L.road_width_px, np.array([168, 158, 136], np.float32), 1.0),
+            (L.road_width_px + 3 * m, np.array([104, 120, 62], np.float32) if season != "winter" else SNOW, 0.6),
+            (L.road_width_px, np.array([168, 158, 136], np.float32) if season != "winter"
+             else np.array([214, 214, 216], np.float32), 1.0),
         ):
             mask = np.zeros((H, W), np.uint8)
             cv2.polylines(mask, [pts], False, 1, thickness=max(1, round(width_px)), lineType=cv2.LINE_AA, shift=4)
@@ -180,27 +212,36 @@ def _render_block(L: _Layout, x0: int, y0: int, w: int, h: int) -> np.ndarray:
     keep = ((lab == LABEL_FOREST) & (r2 < dens)) | ((lab == LABEL_CLEARING) & (r2 < 0.12))
     sdt = _water_signed(L.shore_angle, L.shore_offset, tx, ty, _coarse_lookup(L.coarse_wobble, tx, ty))
     keep &= sdt < -4 * m
-    shadow_vec = -SUN / np.hypot(*SUN)
+    shadow_vec = -sun / np.hypot(*sun)
     x, y, a_, b_ = tx[keep] - X0, ty[keep] - Y0, r3[keep], r4[keep]
     conifer = b_ < 0.62
     rad = np.where(conifer, (0.9 + 1.3 * a_) * m, (1.4 + 1.6 * a_) * m)
-    base_c = np.where(conifer[:, None], np.array([34, 58, 34]) * (0.8 + 0.4 * a_)[:, None],
-                      np.array([84, 112, 52]) * (0.8 + 0.35 * b_)[:, None])
+    leaf = np.array([84, 112, 52]) * (0.8 + 0.35 * b_)[:, None]
+    if season == "autumn":
+        leaf = AUTUMN_CROWNS[np.minimum((a_ * 3).astype(int), 2)] * (0.85 + 0.3 * b_)[:, None]
+    elif season == "winter":  # leaf-off: a thin grey-brown tangle of branches
+        leaf = np.array([112, 102, 92]) * (0.85 + 0.3 * b_)[:, None]
+    elif season == "spring":  # fresh light green, not yet full
+        leaf = np.array([124, 162, 82]) * (0.85 + 0.3 * b_)[:, None]
+    base_c = np.where(conifer[:, None], np.array([34, 58, 34]) * (0.8 + 0.4 * a_)[:, None], leaf)
+    # leaf-off deciduous crowns in winter let the snow through
+    alphas = np.where(conifer, 1.0, 0.4 if season == "winter" else 1.0).tolist()
     shadow_ang = math.degrees(math.atan2(shadow_vec[1], shadow_vec[0]))
-    sh_c = np.round(np.column_stack([x + shadow_vec[0] * rad * 1.6, y + shadow_vec[1] * rad * 1.6]) * 16).astype(int)
-    sh_ax = np.round(np.column_stack([rad * 1.25, rad]) * 16).astype(int)
+    reach = rad * 1.6 * shadow_k  # a tree's height is 1.6 crown radii: its shadow's reach
+    sh_c = np.round(np.column_stack([x + shadow_vec[0] * reach, y + shadow_vec[1] * reach]) * 16).astype(int)
+    sh_ax = np.round(np.column_stack([rad * (0.25 + shadow_k), rad]) * 16).astype(int)
     for k in range(len(x)):
         cv2.ellipse(shadow, tuple(sh_c[k].tolist()), tuple(sh_ax[k].tolist()), shadow_ang, 0, 360, 1.0, -1,
                     cv2.LINE_AA, 4)
     for level, (fr, br) in enumerate(((1.0, 0.62), (0.72, 0.9), (0.42, 1.2))):
         off = (1 - fr) * rad * 0.7
-        centres = np.round(np.column_stack([x + SUN[0] * off, y + SUN[1] * off]) * 16).astype(int).tolist()
+        centres = np.round(np.column_stack([x + sun[0] * off, y + sun[1] * off]) * 16).astype(int).tolist()
         radii = np.maximum(1, np.round(rad * fr * 16)).astype(int).tolist()
         cols = np.clip(base_c * br, 0, 255).tolist()
-        for c_, r_, col in zip(centres, radii, cols, strict=True):
+        for c_, r_, col, alpha in zip(centres, radii, cols, alphas, strict=True):
             cv2.circle(crowns, tuple(c_), r_, col, -1, cv2.LINE_AA, 4)
             if level == 0:
-                cv2.circle(crown_a, tuple(c_), r_, 1.0, -1, cv2.LINE_AA, 4)
+                cv2.circle(crown_a, tuple(c_), r_, alpha, -1, cv2.LINE_AA, 4)
     shadow = cv2.GaussianBlur(shadow, (0, 0), 0.25 * m)
     img *= (1 - 0.55 * np.clip(shadow, 0, 1))[..., None]
     crown_tex = (0.78 + 0.44 * _value_noise(X0, Y0, W, H, 0.35 * m, s + 30) + 0.12 * (fine - 0.5))[..., None]
@@ -209,7 +250,7 @@ def _render_block(L: _Layout, x0: int, y0: int, w: int, h: int) -> np.ndarray:
 
     # Buildings: shadow, then a gabled roof (two halves lit differently) with a ridge line.
     for b in L.buildings:
-        sh = b.polygon + shadow_vec * b.height_px
+        sh = b.polygon + shadow_vec * b.height_px * shadow_k
         hull = cv2.convexHull(np.vstack([b.polygon, sh]).astype(np.float32))[:, 0, :]
         if outside(hull, 4):
             continue
@@ -227,7 +268,8 @@ def _render_block(L: _Layout, x0: int, y0: int, w: int, h: int) -> np.ndarray:
             mask = np.zeros((shh, sw), np.uint8)
             cv2.fillPoly(mask, [_poly_px(np.array(half), ox, oy)], 1, lineType=cv2.LINE_AA, shift=4)
             a = mask.astype(np.float32)[..., None]
-            col = np.array(b.roof, np.float32) * shade * (0.95 + 0.1 * fine[sl][..., None])
+            roof = np.array(b.roof, np.float32) if season != "winter" else SNOW * 0.98
+            col = roof * shade * (0.95 + 0.1 * fine[sl][..., None])
             sub = sub * (1 - a) + col * a
         ridge = np.zeros((shh, sw), np.uint8)
         cv2.line(ridge, tuple(_poly_px(mid_a[None], ox, oy)[0]), tuple(_poly_px(mid_b[None], ox, oy)[0]), 1,
@@ -256,12 +298,15 @@ def generate_world(
     seed: int = 0,
     overviews: bool = True,
     progress: bool = False,
+    state: WorldState | None = None,
 ) -> Path:
     """Write a synthetic wild-area RGB GeoTIFF of ``size_px`` = (width, height) pixels and return its path.
 
     ``origin_lonlat`` is the (lon, lat) of the world's centre; ``crs`` a projected CRS in metres (default
     ETRS-TM35FIN, EPSG:3067). The raster is generated block by block (512 px, deflate, tiled) with average
-    overviews, written atomically. Same arguments -> same pixels.
+    overviews, written atomically. Same arguments -> same pixels. ``state`` renders the same area in another
+    season, sun or with changed ground (:mod:`wildnav.world.state`); a changed world also gets
+    ``NAME.changes.tif`` beside it: the changed cells (1) at the layout's resolution (8 world pixels).
     """
     width, height = (size_px, size_px) if isinstance(size_px, int) else (int(size_px[0]), int(size_px[1]))
     if width < 64 or height < 64:
@@ -276,7 +321,8 @@ def generate_world(
         raise InvalidInputError(f"world CRS must be projected (metres), got {crs_obj.name}")
     cx, cy = from_lonlat(crs_obj, origin_lonlat[0], origin_lonlat[1])
     transform = Affine(gsd_m, 0, float(cx) - width * gsd_m / 2, 0, -gsd_m, float(cy) + height * gsd_m / 2)
-    layout = _plan_layout(width, height, gsd_m, seed)
+    state = state or WorldState()
+    layout, changes = apply_changes(_plan_layout(width, height, gsd_m, seed), state)
     path = Path(path)
     profile = {
         "driver": "GTiff", "width": width, "height": height, "count": 3, "dtype": "uint8", "crs": crs_obj,
@@ -293,16 +339,39 @@ def generate_world(
     with atomic_path(path) as tmp:
         with rasterio.open(tmp, "w", **profile) as dst:
             dst.update_tags(SOFTWARE="wildnav.world", SEED=str(seed), ORIGIN_LONLAT=f"{origin_lonlat}")
+            if not state.is_default:
+                dst.update_tags(**state.tags(), CHANGED_SHARE=f"{changes.share:.4f}")
             for x, y in it:
                 w, h = min(step, width - x), min(step, height - y)
-                block = _render_block(layout, x, y, w, h)
+                block = _render_block(layout, x, y, w, h, state)
                 dst.write(np.moveaxis(block, -1, 0), window=Window(x, y, w, h))
         if overviews:
             factors = [f for f in (2, 4, 8, 16, 32) if min(width, height) // f >= 64]
             if factors:
                 with rasterio.open(tmp, "r+") as dst:
                     dst.build_overviews(factors, Resampling.average)
+    if state.change > 0:
+        write_change_mask(changes_path(path), changes, transform, crs_obj)
     log.info("wrote synthetic world %s (%dx%d px, %.2f m/px, %s)", path, width, height, gsd_m, crs_obj.to_string())
+    return path
+
+
+def changes_path(world: str | Path) -> Path:
+    """Where a changed world's change mask is written: ``NAME.changes.tif`` beside ``NAME.tif``."""
+    world = Path(world)
+    return world.with_name(world.stem + ".changes.tif")
+
+
+def write_change_mask(path: Path, changes: Changes, world_transform: Affine, crs: CRS) -> Path:
+    """The changed cells (uint8 1, else 0) as a GeoTIFF at the layout's resolution (COARSE world pixels)."""
+    t = world_transform @ Affine.scale(COARSE)
+    mask = changes.mask.astype(np.uint8)
+    profile = {"driver": "GTiff", "width": mask.shape[1], "height": mask.shape[0], "count": 1, "dtype": "uint8",
+               "crs": crs, "transform": t, "compress": "deflate"}  # fmt: skip
+    with atomic_path(path) as tmp, rasterio.open(tmp, "w", **profile) as dst:
+        dst.write(mask[None])
+        dst.update_tags(FELLED_CELLS=str(changes.felled_cells), NEW_BUILDINGS=str(changes.new_buildings),
+                        REROUTED_ROADS=str(changes.rerouted_roads), CHANGED_SHARE=f"{changes.share:.4f}")
     return path
 
 
