@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from bench.common import load_note, record  # noqa: E402
 from wildnav.camera import camera_preset  # noqa: E402
 from wildnav.geo import GEOD, WGS84, transformer  # noqa: E402
 from wildnav.odometry import OdometryConfig, OdometryFrame, camera_pose, ground_velocity  # noqa: E402
@@ -89,19 +90,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--min-contrast", type=float, default=OdometryConfig.min_contrast,
                     help="OdometryConfig.min_contrast (grey levels; 0: every corner)")
+    ap.add_argument("--no-record", action="store_true", help="print the table only")
     args = ap.parse_args(argv)
     rasters = [Path(r) for r in args.raster] if args.raster else [
         p for p in [ROOT / "demo" / "world.tif", *sorted(REAL.glob("*.tif"))] if p.is_file()]  # fmt: skip
     if not rasters:
         print("no rasters: make demo first, or give --raster", file=sys.stderr)
         return 1
-    print("| raster | height | velocities | median error | max error | within 2 sigma | wrong (> 1 m/s) | ms/pair |")
-    print("|---|---|---|---|---|---|---|---|")
+    note, t0 = load_note(), time.time()
+    lines = ["| raster | height | velocities | median error | max error | within 2 sigma | wrong (> 1 m/s) | ms/pair |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    print("\n".join(lines))
     for raster in rasters:
         for r in run(raster, HEIGHTS, args.pairs, args.seed, OdometryConfig(min_contrast=args.min_contrast)):
-            print(f"| {r['raster']} | {r['height_m']:g} m | {r['velocities']}/{r['pairs']} | "
-                  f"{r['median_mps']:.3f} m/s | {r['max_mps']:.3f} m/s | {100 * r['within_2sigma']:.0f} % | "
-                  f"{r['wrong']} | {r['ms']:.1f} |", flush=True)  # fmt: skip
+            lines.append(f"| {r['raster']} | {r['height_m']:g} m | {r['velocities']}/{r['pairs']} | "
+                         f"{r['median_mps']:.3f} m/s | {r['max_mps']:.3f} m/s | {100 * r['within_2sigma']:.0f} % | "
+                         f"{r['wrong']} | {r['ms']:.1f} |")  # fmt: skip
+            print(lines[-1], flush=True)
+    if not args.no_record:
+        when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(t0))
+        record("odometry", f"`.venv/bin/python bench/bench_odometry.py {' '.join(argv or sys.argv[1:])}` ({when}, "
+                           f"{note}; min_contrast {args.min_contrast:g}; see the module docstring for the views):"
+                           "\n\n" + "\n".join(lines) + "\n")
     return 0
 
 
