@@ -473,6 +473,10 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     length = path_length_m(wps)
     log.info("mission: %d waypoints, %.0f m at %g m/s, %g m above the ground", len(wps), length, args.speed,
              args.altitude)  # fmt: skip
+    if (args.landing == "vo" or args.cruise_velocity == "vo") and not args.vo_rate:
+        raise SitlError("--landing vo and --cruise-velocity vo need wildnav's visual odometry (--vo-rate > 0)")
+    if args.landing == "flow" and args.cruise_velocity == "vo":
+        raise SitlError("--cruise-velocity vo needs --landing vo (--landing flow sets up no visual odometry)")
     params = {**GNSS_LOSS_PARAMS, "WPNAV_SPEED": args.speed * 100.0}
     if args.landing == "flow":
         params.update(FLOW_LANDING_PARAMS)

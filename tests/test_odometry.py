@@ -100,6 +100,7 @@ def test_far_below_and_above_the_imagery_resolution_it_is_right_or_silent(world,
     """At 4-8 m the frame's pixels (2-4 cm) are 12-25x finer than the 0.5 m imagery (a smooth, blurred view); at
     200 m a frame pixel covers 2 imagery pixels. Either a velocity within its sigma, or none: never a wrong one."""
     rng = np.random.default_rng(int(height))
+    got = 0
     for _ in range(4):
         speed, course = rng.uniform(0.0, 2.0 if height < 20 else 10.0), rng.uniform(0, 360)
         a, b = pair(world, height, speed, course, (rng.normal(0, 2), rng.normal(0, 2), 0.0),
@@ -108,8 +109,11 @@ def test_far_below_and_above_the_imagery_resolution_it_is_right_or_silent(world,
         vel = ground_velocity(a, b)
         if vel is None:
             continue
+        got += 1
         vn, ve = truth(speed, course)
         assert math.hypot(vel.vn - vn, vel.ve - ve) < 3.0 * math.sqrt(2) * vel.sigma_mps + 0.05
+    if height >= 8.0:
+        assert got >= 1  # the test checks something: at 8 m and 200 m some pairs do give a velocity
 
 
 def test_featureless_ground_gives_no_velocity():
@@ -151,7 +155,9 @@ def test_the_thread_sends_the_velocity_and_writes_its_csv(world, tmp_path):
     vo = VisualOdometry(MovingCamera(world, t0), lambda size: CAMERA.scaled(size[0] / CAMERA.width), tel,
                         sent.append, config=OdometryConfig(rate_hz=5.0), mount="gimbal",
                         csv_path=tmp_path / "vo.csv").start()  # fmt: skip
-    time.sleep(2.0)
+    deadline = time.monotonic() + 30.0  # a loaded machine may be slow: wait for the count, not a fixed time
+    while len(sent) < 4 and time.monotonic() < deadline:
+        time.sleep(0.1)
     vo.close()
     assert len(sent) >= 4 and vo.estimates == len(sent)
     vn = np.median([v.vn for v in sent])

@@ -316,6 +316,8 @@ class FlightSession:
     def _start_odometry(self, grabber: FrameGrabber | SimCamera) -> None:
         rate, session, spec = self._odometry_rate(), self.live_session, self.camera_spec
         if not rate or session is None or session.link is None:
+            if (self.options.vo_rate or self.options.vo_csv) and self.options.mavlink is None:
+                self._echo("warning: --vo-rate / --vo-csv need --mavlink: no visual odometry", True)
             return
         if spec is None:
             self._echo("warning: no visual odometry: it needs the camera's model (--camera-model)", True)

@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -37,6 +37,8 @@ from wildnav.telemetry import MOUNTS, Telemetry
 log = logging.getLogger(__name__)
 
 DEFAULT_RATE_HZ = 5.0
+ATTITUDE_MAX_AGE_S = 0.15  # the ATTITUDE sample must be this close to a frame (the autopilot streams 20 Hz)
+MAX_PAIR_PERIODS = 3.0  # two frames further apart than this many periods are not paired
 CSV_COLUMNS = ("t_unix", "vn_mps", "ve_mps", "vd_mps", "sigma_mps", "tracks", "height_m", "dt_s")
 
 
@@ -174,11 +176,19 @@ class VisualOdometry:
         self.csv_path = Path(csv_path) if csv_path is not None else None
         self.estimates = 0
         self.failed = 0
+        self._out: Any = None
+        self._warned = False
         self.latest: GroundVelocity | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def start(self) -> VisualOdometry:
+        """Open the CSV (a bad path is one clear error here, not a dead thread) and start the thread."""
+        if self.csv_path is not None:
+            try:
+                self._out = self.csv_path.open("w", newline="")
+            except OSError as exc:
+                raise InvalidInputError(f"--vo-csv {self.csv_path}: cannot write it: {exc}") from exc
         self._thread = threading.Thread(target=self._run, name="visual-odometry", daemon=True)
         self._thread.start()
         return self
@@ -196,7 +206,7 @@ class VisualOdometry:
             return None
         t, gray = got
         camera = self.camera_at((gray.shape[1], gray.shape[0]))
-        att = self.telemetry.at("attitude", t)
+        att = self.telemetry.at("attitude", t, max_age_s=ATTITUDE_MAX_AGE_S)  # a stale attitude reads a turn as motion
         h = self.telemetry.height_at(t)
         if att is None or h is None or h[0] < 1.0:
             return None
@@ -205,6 +215,8 @@ class VisualOdometry:
     def step(self, previous: OdometryFrame | None) -> tuple[OdometryFrame | None, GroundVelocity | None]:
         """Take a frame and, with ``previous``, estimate the velocity: ``(frame, velocity or None)``."""
         cur = self.frame()
+        if previous is not None and cur is not None and cur.t - previous.t > MAX_PAIR_PERIODS / self.config.rate_hz:
+            previous = None  # frames were skipped: a velocity over the gap would be old news
         if cur is None or previous is None or cur.t <= previous.t:
             return cur if cur is not None else previous, None
         vel = ground_velocity(previous, cur, self.config)
@@ -215,10 +227,9 @@ class VisualOdometry:
 
     def _run(self) -> None:
         period = 1.0 / self.config.rate_hz
-        writer = out = None
-        if self.csv_path is not None:
-            out = self.csv_path.open("w", newline="")
-            writer = csv.writer(out)
+        out = self._out
+        writer = csv.writer(out) if out is not None else None
+        if writer is not None:
             writer.writerow(CSV_COLUMNS)
         prev: OdometryFrame | None = None
         next_t = time.monotonic()
@@ -228,7 +239,8 @@ class VisualOdometry:
                 try:
                     prev, vel = self.step(prev)
                 except Exception as exc:  # a bad frame must not end the odometry
-                    log.warning("visual odometry: %s", exc)
+                    (log.debug if self._warned else log.warning)("visual odometry: %s", exc)
+                    self._warned = True
                     prev, vel = None, None
                 if vel is None:
                     continue

@@ -154,10 +154,11 @@ class SimCamera:
             pose = self._pose
         if pose is None or pose.lat == 0.0:
             return None
-        if self._geo_odometry is None:
+        with self._cond:
             if self._stopped:
                 return None
-            self._geo_odometry = GeoSource(self.raster)
+            if self._geo_odometry is None:
+                self._geo_odometry = GeoSource(self.raster)
         camera = self.camera.scaled(width / self.camera.width)
         image = self.render(pose, camera=camera, photometric="none", geo=self._geo_odometry)
         if image is None:
@@ -169,6 +170,7 @@ class SimCamera:
                photometric: str | None = None, geo: GeoSource | None = None) -> np.ndarray | None:  # fmt: skip
         """The photo at ``pose`` (None while the height is unknown or the camera sees above the horizon);
         ``camera``, ``photometric`` and ``geo`` (the imagery) default to the camera's own."""
+        odometry = geo is not None  # its frames' time is not the localizer's (render_s)
         geo = geo or self._geo
         if geo is None:
             raise RuntimeError("SimCamera.start() was not called")
@@ -190,5 +192,6 @@ class SimCamera:
         if level != "none":
             rng = np.random.default_rng([self.seed, self.frames_taken, 11])
             image = apply_photometric(image, draw_params(level, rng), rendered.valid)
-        self.render_s += time.perf_counter() - t0
+        if not odometry:
+            self.render_s += time.perf_counter() - t0
         return image

@@ -12,6 +12,7 @@ from wildnav.cli import forecast as _forecast  # noqa: F401  isort: skip
 from wildnav.cli import run as _run  # noqa: F401  isort: skip
 from wildnav.cli import models as _models  # noqa: F401  isort: skip
 from wildnav.cli import mavlink_check as _mavlink_check  # noqa: F401  isort: skip
+from wildnav.cli import plan as _plan  # noqa: F401  isort: skip
 
 
 def main() -> None:

@@ -57,10 +57,14 @@ def world_in_state(raster: str | Path, state: WorldState, *, progress: bool = Fa
     except (KeyError, ValueError) as exc:
         raise InvalidInputError(f"{raster}: its SEED / ORIGIN_LONLAT tags are missing or unreadable") from exc
     out = raster.with_name(f"{raster.stem}.{state.slug()}.tif")
-    if out.is_file():
+    if out.is_file():  # reused only when it is this world in exactly this state (and, changed, has its mask)
         with rasterio.open(out) as ds:
-            if ds.tags().get("SEASON") == state.season and ds.width == width and ds.height == height:
-                return out
+            have = ds.tags()
+            same = (ds.width, ds.height, ds.transform) == (width, height, t) and all(
+                have.get(k) == v for k, v in {**state.tags(), "SEED": tags["SEED"],
+                                              "ORIGIN_LONLAT": tags["ORIGIN_LONLAT"]}.items())  # fmt: skip
+        if same and (state.change <= 0 or changes_path(out).is_file()):
+            return out
     log.info("rendering %s in %s", raster.name, state.slug())
     generate_world(out, size_px=(width, height), gsd_m=float(t.a), crs=crs, origin_lonlat=(origin[0], origin[1]),
                    seed=seed, overviews=overviews, progress=progress, state=state)  # fmt: skip

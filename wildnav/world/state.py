@@ -70,12 +70,12 @@ class WorldState:
 
     def slug(self) -> str:
         """A file-name part naming the state (``winter-e20-a135-c0.10``)."""
-        return (f"{self.season}-e{self.sun_elevation_deg:g}-a{self.sun_azimuth_deg:.0f}-c{self.change:.2f}"
+        return (f"{self.season}-e{self.sun_elevation_deg:.4f}-a{self.sun_azimuth_deg:.4f}-c{self.change:.4f}"
                 f"-s{self.change_seed}")  # fmt: skip
 
     def tags(self) -> dict[str, str]:
-        return {"SEASON": self.season, "SUN_ELEVATION_DEG": f"{self.sun_elevation_deg:g}",
-                "SUN_AZIMUTH_DEG": f"{self.sun_azimuth_deg:.4f}", "CHANGE": f"{self.change:g}",
+        return {"SEASON": self.season, "SUN_ELEVATION_DEG": f"{self.sun_elevation_deg:.4f}",
+                "SUN_AZIMUTH_DEG": f"{self.sun_azimuth_deg:.4f}", "CHANGE": f"{self.change:.4f}",
                 "CHANGE_SEED": str(self.change_seed)}  # fmt: skip
 
 

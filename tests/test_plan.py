@@ -1,0 +1,151 @@
+"""wildnav plan (wildnav.plan): routes through localizable ground, the gap probability, the mission files."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rasterio
+from affine import Affine
+
+from wildnav.errors import InvalidInputError
+from wildnav.geo import WGS84, transformer
+from wildnav.plan import Forecast, gap_exceedance, plan_transit, write_qgc_plan, write_waypoints
+
+CRS = "EPSG:3067"
+X0, Y0, SPACING = 240000.0, 6700000.0, 50.0  # top-left corner of the forecast grid, m
+ROWS, COLS = 24, 32  # 1.2 x 1.6 km
+WILDNAV = [sys.executable, "-c", "from wildnav.cli import main; main()"]
+
+
+def write_forecast(path: Path, lake_gap: bool = True) -> Path:
+    """Good ground (p 0.9) with a lake (p 0) across the middle columns; a dry corridor along the top rows unless
+    ``lake_gap`` is False (then the lake spans every row)."""
+    p = np.full((ROWS, COLS), 0.9, np.float32)
+    p[:, 12:20] = 0.0
+    if lake_gap:
+        p[:3, 12:20] = 0.85
+    p[0, 0] = np.nan  # a grid point without a view
+    profile = {"driver": "GTiff", "width": COLS, "height": ROWS, "count": 1, "dtype": "float32", "crs": CRS,
+               "transform": Affine(SPACING, 0, X0, 0, -SPACING, Y0), "nodata": float("nan")}  # fmt: skip
+    with rasterio.open(path, "w", **profile) as ds:
+        ds.write(p[None])
+        ds.set_band_description(1, "fix_rate")
+    return path
+
+
+def latlon(col: float, row: float) -> tuple[float, float]:
+    lon, lat = transformer(CRS, WGS84).transform(X0 + (col + 0.5) * SPACING, Y0 - (row + 0.5) * SPACING)
+    return float(lat), float(lon)
+
+
+A, B = latlon(4, 8), latlon(27, 8)  # west and east of the lake, 1.15 km apart
+
+
+def test_gap_exceedance_is_exact_for_independent_photos():
+    rng = np.random.default_rng(0)
+    for n, k in ((6, 2), (7, 3), (5, 1), (4, 5)):
+        p = rng.uniform(0, 1, n)
+        brute = 0.0
+        for outcome in itertools.product((0, 1), repeat=n):  # 1 = fixed
+            prob = np.prod([pi if o else 1 - pi for pi, o in zip(p, outcome, strict=True)])
+            run = best = 0
+            for o in outcome:
+                run = 0 if o else run + 1
+                best = max(best, run)
+            brute += prob * (best >= k)
+        assert gap_exceedance(p, k) == pytest.approx(brute, abs=1e-12)
+    assert gap_exceedance(np.ones(10), 3) == 0.0 and gap_exceedance(np.zeros(10), 3) == 1.0
+
+
+def test_the_planned_route_goes_round_the_lake_and_meets_the_gap(tmp_path):
+    fc = Forecast.read(write_forecast(tmp_path / "f.tif"))
+    route, straight = plan_transit(fc, A, B, speed_mps=10.0, interval_s=2.0, max_gap_s=20.0)
+    assert straight.report.worst_gap_s > 35 and not straight.report.meets_gap  # 400 m of water at 10 m/s
+    assert route.report.meets_gap and route.report.worst_gap_s <= 20.0
+    assert route.report.length_m <= 1.3 * straight.report.length_m
+    assert route.report.expected_fixes > straight.report.expected_fixes
+    assert route.report.p_gap_exceeds < straight.report.p_gap_exceeds
+    to_map = transformer(WGS84, CRS)
+    xs, ys = to_map.transform([lo for _, lo, _ in route.photo_points], [la for la, _, _ in route.photo_points])
+    crossing = [y for x, y in zip(xs, ys, strict=True) if X0 + 12 * SPACING <= x <= X0 + 20 * SPACING]
+    assert crossing and all(y >= Y0 - 3 * SPACING for y in crossing)  # its photos crossed by the dry corridor
+    assert route.waypoints[0] == pytest.approx(A) and route.waypoints[-1] == pytest.approx(B)
+
+
+def test_where_no_route_meets_the_gap_the_best_is_kept_and_named(tmp_path):
+    fc = Forecast.read(write_forecast(tmp_path / "f.tif", lake_gap=False))
+    route, straight = plan_transit(fc, A, B, max_gap_s=20.0)
+    assert not route.report.meets_gap and route.report.worst_gap_s <= straight.report.worst_gap_s
+    assert route.report.worst_gap_at is not None
+    with pytest.raises(InvalidInputError, match="off the forecast"):
+        plan_transit(fc, A, (A[0] + 1.0, A[1]))
+
+
+def test_keep_out_areas_are_avoided(tmp_path):
+    fc = Forecast.read(write_forecast(tmp_path / "f.tif"))
+    box = np.array([[X0 + 10 * SPACING, Y0], [X0 + 22 * SPACING, Y0], [X0 + 22 * SPACING, Y0 - 5 * SPACING],
+                    [X0 + 10 * SPACING, Y0 - 5 * SPACING]])  # fmt: skip  (the dry corridor)
+    route, _ = plan_transit(fc, A, B, max_gap_s=20.0, keep_out=[box])
+    assert not route.report.meets_gap  # the corridor is closed: only the water is left
+    from matplotlib.path import Path as MplPath
+
+    xs, ys = transformer(WGS84, CRS).transform([lo for _, lo in route.waypoints], [la for la, _ in route.waypoints])
+    assert not MplPath(box).contains_points(np.column_stack([xs, ys])).any()
+
+
+def test_the_mission_files_load_as_qgc_and_mavwp_read_them(tmp_path):
+    fc = Forecast.read(write_forecast(tmp_path / "f.tif"))
+    route, _ = plan_transit(fc, A, B)
+    plan = json.loads(write_qgc_plan(tmp_path / "r.plan", route, altitude_m=120.0, speed_mps=10.0,
+                                     keep_out=[[A, B, (A[0] + 0.001, A[1])]]).read_text())  # fmt: skip
+    assert plan["fileType"] == "Plan" and plan["version"] == 1 and plan["groundStation"] == "QGroundControl"
+    mission = plan["mission"]
+    assert mission["version"] == 2 and mission["firmwareType"] in (3, 12) and mission["vehicleType"] == 2
+    assert len(mission["plannedHomePosition"]) == 3
+    items = mission["items"]
+    assert len(items) == len(route.waypoints)
+    for i, (item, (lat, lon)) in enumerate(zip(items, route.waypoints, strict=True)):
+        assert set(item) >= {"type", "command", "frame", "params", "autoContinue", "doJumpId"}
+        assert item["type"] == "SimpleItem" and item["doJumpId"] == i + 1 and item["autoContinue"] is True
+        assert item["command"] == (22 if i == 0 else 16) and item["frame"] == 3
+        assert len(item["params"]) == 7 and item["params"][4:] == [lat, lon, 120.0]
+    fence = plan["geoFence"]["polygons"]
+    assert fence[0]["inclusion"] is False and len(fence[0]["polygon"]) == 3
+    assert plan["rallyPoints"]["points"] == []
+
+    from pymavlink import mavwp
+
+    loader = mavwp.MAVWPLoader()
+    n = loader.load(str(write_waypoints(tmp_path / "r.waypoints", route, altitude_m=120.0)))
+    assert n == len(route.waypoints) + 1  # the home row first
+    for i, (lat, lon) in enumerate(route.waypoints, start=1):
+        wp = loader.wp(i)
+        assert (wp.x, wp.y, wp.z) == pytest.approx((lat, lon, 120.0), abs=1e-7)
+        assert wp.command == (22 if i == 1 else 16) and wp.frame == 3
+
+
+def test_the_cli_writes_everything_and_exits_1_without_a_route(tmp_path):
+    f_ok, f_bad = write_forecast(tmp_path / "ok.tif"), write_forecast(tmp_path / "bad.tif", lake_gap=False)
+    args = ["plan", "--map", str(tmp_path), "--from", f"{A[0]},{A[1]}", "--to", f"{B[0]},{B[1]}"]
+    res = subprocess.run([*WILDNAV, *args, "--forecast", str(f_ok), "--out", str(tmp_path / "o1")],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert "| planned |" in res.stdout and "| straight |" in res.stdout
+    for name in ("route.plan", "route.waypoints", "route.geojson", "route.png"):
+        assert (tmp_path / "o1" / name).stat().st_size > 100
+    gj = json.loads((tmp_path / "o1" / "route.geojson").read_text())
+    assert {f["properties"]["route"] for f in gj["features"]} == {"planned", "straight"}
+    assert all(0 <= f["properties"]["fix_probability"] <= 1 for f in gj["features"] if "photo" in f["properties"])
+    res = subprocess.run([*WILDNAV, *args, "--forecast", str(f_bad), "--out", str(tmp_path / "o2")],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert res.returncode == 1 and "no route keeps the gaps under 20 s" in res.stderr
+    assert (tmp_path / "o2" / "route.plan").is_file()  # the best route is still written
+    res = subprocess.run([*WILDNAV, *args[:3], "--from", "91,0", "--to", f"{B[0]},{B[1]}", "--forecast", str(f_ok),
+                          "--out", str(tmp_path / "o3")], capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert res.returncode != 0 and "out of range" in res.stderr and "Traceback" not in res.stderr

@@ -1,0 +1,361 @@
+"""GNSS-free route planning: a transit from A to B through ground the drone can localize on.
+
+The forecast (:mod:`wildnav.forecast`: ``fix_rate`` per grid point, NaN where no view was possible) is the
+probability ``p`` that a photo taken there fixes. A route is scored by its photos, one every ``speed *
+interval`` metres: the expected fixes ``sum(p)``, the worst gap (the longest stretch between photos with ``p >=
+0.5``, in seconds and metres), and the probability that some run of misses outlasts ``max_gap_s`` when each
+photo fixes independently with its ``p`` (:func:`gap_exceedance`; neighbouring photos share their ground, so
+this is optimistic where the ground is uniformly poor, which the deterministic worst gap covers).
+
+The search (:func:`plan_transit`) is scikit-image's minimum-cost path (``MCP_Geometric``) on the forecast grid,
+upsampled to ``resolution_m``, with a cost per metre of ``1 + weight * (1 - p)`` (cells outside the forecast
+and inside keep-out polygons are impassable). ``weight`` grows through :data:`WEIGHTS` until the route's worst
+gap meets ``max_gap_s``; the straight line when it meets the gap (nothing is shorter), else the first route that
+meets it wins; when none does, the route with the smallest worst gap is returned with ``meets_gap`` False and its
+worst stretch named.
+
+Writers: QGroundControl ``.plan`` (:func:`write_qgc_plan`), QGC WPL 110 ``.waypoints``
+(:func:`write_waypoints`, read by Mission Planner, MAVProxy and pymavlink's ``mavwp``), GeoJSON
+(:func:`write_route_geojson`) and a PNG over the heat map (:func:`plot_route`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rasterio
+from affine import Affine
+from pyproj import CRS
+
+from wildnav.atomic import atomic_open, atomic_path
+from wildnav.errors import InvalidInputError
+from wildnav.geo import WGS84, transformer
+
+log = logging.getLogger(__name__)
+WEIGHTS = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0)  # cost per metre of 1 - p, tried in turn
+LOCALIZABLE_P = 0.5  # a photo with at least this forecast fix rate counts as an expected fix for the worst gap
+MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_TAKEOFF = 16, 22
+MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
+
+
+@dataclass(frozen=True)
+class Forecast:
+    """A forecast GeoTIFF's fix rate (NaN: no view there) on its grid."""
+
+    fix_rate: np.ndarray  # (rows, cols) float32
+    transform: Affine
+    crs: CRS
+
+    @classmethod
+    def read(cls, path: str | Path) -> Forecast:
+        try:
+            with rasterio.open(path) as ds:
+                names = list(ds.descriptions or ())
+                band = names.index("fix_rate") + 1 if "fix_rate" in names else 1
+                return cls(ds.read(band).astype(np.float32), ds.transform, CRS.from_user_input(ds.crs))
+        except rasterio.errors.RasterioIOError as exc:
+            raise InvalidInputError(f"--forecast {path}: cannot read it as a GeoTIFF: {exc}") from exc
+
+    @property
+    def spacing_m(self) -> float:
+        return float(abs(self.transform.a))
+
+    def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear fix rate at map coordinates (NaN outside or next to NaN)."""
+        col, row = ~self.transform @ (np.asarray(x, float), np.asarray(y, float))
+        c, r = np.asarray(col) - 0.5, np.asarray(row) - 0.5
+        c0, r0 = np.floor(c).astype(int), np.floor(r).astype(int)
+        fc, fr = c - c0, r - r0
+        h, w = self.fix_rate.shape
+        out = np.full(np.shape(c), np.nan, np.float64)
+        ok = (c0 >= -1) & (r0 >= -1) & (c0 < w) & (r0 < h)
+        vals = np.zeros(np.shape(c))
+        for dr, dc, wt in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc), (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
+            rr, cc = np.clip(r0 + dr, 0, h - 1), np.clip(c0 + dc, 0, w - 1)
+            vals = vals + wt * self.fix_rate[rr, cc]
+        out[ok] = vals[ok]
+        return out
+
+
+@dataclass
+class RouteReport:
+    """A route's expected fixes and gaps (see module docstring)."""
+
+    length_m: float
+    photos: int
+    expected_fixes: float
+    worst_gap_s: float
+    worst_gap_m: float
+    worst_gap_at: tuple[tuple[float, float], tuple[float, float]] | None  # (lat, lon) where the worst gap starts, ends
+    localizable_share: float  # of the route's photos, those with p >= LOCALIZABLE_P
+    p_gap_exceeds: float  # probability that a run of misses outlasts max_gap_s (independent photos)
+    meets_gap: bool = True
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
+
+
+@dataclass
+class Route:
+    """A planned route: waypoints (lat, lon) and its report; ``photo_points`` (lat, lon, p) along it."""
+
+    waypoints: list[tuple[float, float]]
+    report: RouteReport
+    weight: float
+    photo_points: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+def gap_exceedance(p: np.ndarray, k: int) -> float:
+    """The probability that ``k`` or more consecutive photos all miss, each fixing independently with ``p[i]``."""
+    p = np.nan_to_num(np.asarray(p, float), nan=0.0)
+    if k <= 0:
+        return 1.0
+    if len(p) < k:
+        return 0.0
+    state = np.zeros(k)  # state[j]: P(no run of k yet, and the current run of misses is j)
+    state[0] = 1.0
+    exceeded = 0.0
+    for pi in p:
+        new = np.zeros(k)
+        new[0] = state.sum() * pi
+        new[1:] = state[:-1] * (1 - pi)
+        exceeded += state[-1] * (1 - pi)
+        state = new
+    return float(min(max(exceeded, 0.0), 1.0))
+
+
+def evaluate(forecast: Forecast, xy: np.ndarray, *, speed_mps: float, interval_s: float, max_gap_s: float,
+             to_wgs84: Any) -> tuple[RouteReport, list[tuple[float, float, float]]]:  # fmt: skip
+    """Photos every ``speed * interval`` m along the polyline ``xy`` (map CRS): expected fixes and gaps."""
+    seg = np.hypot(*np.diff(xy, axis=0).T) if len(xy) > 1 else np.zeros(0)
+    length = float(seg.sum())
+    step = speed_mps * interval_s
+    n = max(int(length // step) + 1, 1)
+    s = np.linspace(0.0, length, n) if n > 1 else np.zeros(1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    px = np.interp(s, cum, xy[:, 0]) if len(xy) > 1 else xy[:1, 0]
+    py = np.interp(s, cum, xy[:, 1]) if len(xy) > 1 else xy[:1, 1]
+    p = np.nan_to_num(forecast.sample(px, py), nan=0.0)
+    good = np.flatnonzero(p >= LOCALIZABLE_P)
+    marks = np.concatenate([[-1], good, [n]])  # the ends count as gaps' edges (no fix before the first photo)
+    gaps = np.diff(marks) - 1  # photos without an expected fix between two with one
+    worst = int(np.argmax(gaps)) if len(gaps) else 0
+    worst_photos = int(gaps[worst]) if len(gaps) else 0
+    worst_s = (worst_photos + 1) * interval_s if worst_photos else 0.0
+    lon, lat = to_wgs84.transform(px, py)
+    at = None
+    if worst_photos:
+        a, b = max(marks[worst], 0), min(marks[worst + 1], n - 1)
+        at = ((float(lat[a]), float(lon[a])), (float(lat[b]), float(lon[b])))
+    k = max(math.floor(max_gap_s / interval_s), 1)
+    rep = RouteReport(length, n, float(p.sum()), worst_s, worst_s * speed_mps, at, float(len(good) / n),
+                      gap_exceedance(p, k), worst_s <= max_gap_s)  # fmt: skip
+    return rep, [(float(a), float(o), float(v)) for a, o, v in zip(lat, lon, p, strict=True)]
+
+
+def _simplify(xy: np.ndarray, tolerance_m: float) -> np.ndarray:
+    """Fewer waypoints: Douglas-Peucker (OpenCV's approxPolyDP) within ``tolerance_m``."""
+    import cv2
+
+    if len(xy) <= 2:
+        return xy
+    origin = xy[0].copy()  # float32 for OpenCV: relative coordinates keep the centimetres
+    out = cv2.approxPolyDP((xy - origin).astype(np.float32).reshape(-1, 1, 2), tolerance_m, False)
+    return out.reshape(-1, 2).astype(np.float64) + origin
+
+
+def _clear(xy: np.ndarray, gx: np.ndarray, gy: np.ndarray, res: float, passable: np.ndarray) -> bool:
+    """Whether the polyline ``xy`` stays on passable cells (sampled every half cell)."""
+    for (x0, y0), (x1, y1) in itertools.pairwise(xy):
+        n = max(int(math.hypot(x1 - x0, y1 - y0) / (res / 2)), 1) + 1
+        xs, ys = np.linspace(x0, x1, n), np.linspace(y0, y1, n)
+        c = np.clip(np.round((xs - gx[0]) / res).astype(int), 0, len(gx) - 1)
+        r = np.clip(np.round((gy[0] - ys) / res).astype(int), 0, len(gy) - 1)
+        if not passable[r, c].all():
+            return False
+    return True
+
+
+def plan_transit(forecast: Forecast, start: tuple[float, float], goal: tuple[float, float], *, speed_mps: float = 10.0,
+                 interval_s: float = 2.0, max_gap_s: float = 20.0, keep_out: list[np.ndarray] | None = None,
+                 resolution_m: float | None = None) -> tuple[Route, Route]:  # fmt: skip
+    """The planned route from ``start`` to ``goal`` (lat, lon) and the straight line, both evaluated."""
+    from skimage.graph import MCP_Geometric
+
+    if speed_mps <= 0 or interval_s <= 0 or max_gap_s <= 0:
+        raise InvalidInputError("--speed, --interval and --max-gap-s must be positive")
+    to_map, to_wgs = transformer(WGS84, forecast.crs), transformer(forecast.crs, WGS84)
+    res = resolution_m or min(forecast.spacing_m / 2.0, 25.0)
+    h, w = forecast.fix_rate.shape
+    x0, y0 = forecast.transform @ (0, 0)
+    x1, y1 = forecast.transform @ (w, h)
+    gx = np.arange(min(x0, x1) + res / 2, max(x0, x1), res)
+    gy = np.arange(max(y0, y1) - res / 2, min(y0, y1), -res)
+    mx, my = np.meshgrid(gx, gy)
+    p = forecast.sample(mx, my)
+    passable = np.isfinite(p)
+    if keep_out:
+        from matplotlib.path import Path as MplPath
+
+        pts = np.column_stack([mx.ravel(), my.ravel()])
+        for poly in keep_out:
+            passable &= ~MplPath(poly).contains_points(pts).reshape(mx.shape)
+
+    def cell(latlon: tuple[float, float], what: str) -> tuple[int, int]:
+        x, y = to_map.transform(latlon[1], latlon[0])
+        c, r = round((x - gx[0]) / res), round((gy[0] - y) / res)
+        if not (0 <= r < len(gy) and 0 <= c < len(gx)) or not passable[r, c]:
+            raise InvalidInputError(f"--{what} {latlon[0]:.6f},{latlon[1]:.6f} is off the forecast's map "
+                                    "(or in a keep-out area)")  # fmt: skip
+        return r, c
+
+    a, b = cell(start, "from"), cell(goal, "to")
+    sx, sy = to_map.transform(start[1], start[0])
+    ex, ey = to_map.transform(goal[1], goal[0])
+    straight_xy = np.array([[sx, sy], [ex, ey]], float)
+    sr, spts = evaluate(forecast, straight_xy, speed_mps=speed_mps, interval_s=interval_s, max_gap_s=max_gap_s,
+                        to_wgs84=to_wgs)  # fmt: skip
+    straight = Route([start, goal], sr, 0.0, spts)
+    if sr.meets_gap and _clear(straight_xy, gx, gy, res, passable):  # nothing is shorter
+        return Route([start, goal], sr, 0.0, spts), straight
+    best: Route | None = None
+    pz = np.nan_to_num(p, nan=0.0)
+    for weight in WEIGHTS:
+        costs = np.where(passable, 1.0 + weight * (1.0 - pz), np.inf)
+        mcp = MCP_Geometric(costs, fully_connected=True)
+        cum, _ = mcp.find_costs([a], [b])
+        if not np.isfinite(cum[b]):
+            raise InvalidInputError("no route joins --from and --to through the map outside the keep-out areas")
+        path = np.array(mcp.traceback(b), float)
+        xy = np.column_stack([gx[path[:, 1].astype(int)], gy[path[:, 0].astype(int)]])
+        xy[0], xy[-1] = (sx, sy), (ex, ey)
+        xy = _simplify(xy, res / 2)
+        rep, pts = evaluate(forecast, xy, speed_mps=speed_mps, interval_s=interval_s, max_gap_s=max_gap_s,
+                            to_wgs84=to_wgs)  # fmt: skip
+        lon, lat = to_wgs.transform(xy[:, 0], xy[:, 1])
+        route = Route([(float(la), float(lo)) for la, lo in zip(lat, lon, strict=True)], rep, weight, pts)
+        if rep.meets_gap:
+            return route, straight
+        if best is None or rep.worst_gap_s < best.report.worst_gap_s:
+            best = route
+    assert best is not None
+    best.report.meets_gap = False
+    return best, straight
+
+
+# -- writers ---------------------------------------------------------------------------------------------------
+
+
+def write_qgc_plan(path: str | Path, route: Route, *, altitude_m: float, speed_mps: float,
+                   keep_out: list[list[tuple[float, float]]] | None = None) -> Path:  # fmt: skip
+    """A QGroundControl ``.plan``: take-off at the first waypoint, then MAV_CMD_NAV_WAYPOINT at each (relative
+    altitude); keep-out areas as exclusion geofence polygons."""
+    items: list[dict[str, Any]] = []
+    for i, (lat, lon) in enumerate(route.waypoints):
+        cmd = MAV_CMD_NAV_TAKEOFF if i == 0 else MAV_CMD_NAV_WAYPOINT
+        items.append({
+            "type": "SimpleItem", "autoContinue": True, "command": cmd, "doJumpId": i + 1,
+            "frame": MAV_FRAME_GLOBAL_RELATIVE_ALT, "params": [0, 0, 0, None, lat, lon, altitude_m],
+            "Altitude": altitude_m, "AltitudeMode": 1, "AMSLAltAboveTerrain": None,
+        })  # fmt: skip
+    home = route.waypoints[0]
+    plan = {
+        "fileType": "Plan", "version": 1, "groundStation": "QGroundControl",
+        "mission": {"version": 2, "firmwareType": 3, "vehicleType": 2, "cruiseSpeed": speed_mps,
+                    "hoverSpeed": speed_mps, "plannedHomePosition": [home[0], home[1], 0], "items": items},
+        "geoFence": {"version": 2, "circles": [], "polygons": [
+            {"inclusion": False, "polygon": [[la, lo] for la, lo in poly], "version": 1} for poly in keep_out or []]},
+        "rallyPoints": {"version": 2, "points": []},
+    }  # fmt: skip
+    with atomic_open(path, "w", encoding="utf-8") as fh:
+        json.dump(plan, fh, indent=2)
+    return Path(path)
+
+
+def write_waypoints(path: str | Path, route: Route, *, altitude_m: float) -> Path:
+    """QGC WPL 110 text: row 0 the home (frame 0, absolute), then take-off and the waypoints (relative alt)."""
+    lines = ["QGC WPL 110"]
+    home = route.waypoints[0]
+    lines.append(f"0\t1\t0\t{MAV_CMD_NAV_WAYPOINT}\t0\t0\t0\t0\t{home[0]:.8f}\t{home[1]:.8f}\t0.000000\t1")
+    for i, (lat, lon) in enumerate(route.waypoints, start=1):
+        cmd = MAV_CMD_NAV_TAKEOFF if i == 1 else MAV_CMD_NAV_WAYPOINT
+        lines.append(f"{i}\t0\t{MAV_FRAME_GLOBAL_RELATIVE_ALT}\t{cmd}\t0\t0\t0\t0\t{lat:.8f}\t{lon:.8f}\t"
+                     f"{altitude_m:.6f}\t1")  # fmt: skip
+    with atomic_open(path, "w", encoding="utf-8") as fh:
+        fh.write("\n".join(lines) + "\n")
+    return Path(path)
+
+
+def write_route_geojson(path: str | Path, route: Route, straight: Route) -> Path:
+    """GeoJSON: the planned route and the straight line (with their reports) and the planned route's expected
+    photo points with their forecast fix probability."""
+    feats: list[dict[str, Any]] = []
+    for name, r in (("planned", route), ("straight", straight)):
+        feats.append({"type": "Feature", "properties": {"route": name, **r.report.as_dict()},
+                      "geometry": {"type": "LineString", "coordinates": [[lo, la] for la, lo in r.waypoints]}})
+    for i, (la, lo, pr) in enumerate(route.photo_points):
+        props = {"route": "planned", "photo": i, "fix_probability": round(pr, 3)}
+        feats.append({"type": "Feature", "properties": props, "geometry": {"type": "Point", "coordinates": [lo, la]}})
+    with atomic_open(path, "w", encoding="utf-8") as fh:
+        json.dump({"type": "FeatureCollection", "features": feats}, fh)
+    return Path(path)
+
+
+def plot_route(path: str | Path, forecast: Forecast, route: Route, straight: Route, max_gap_s: float) -> Path:
+    """The heat map of the forecast's fix rate with the planned route and the straight line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h, w = forecast.fix_rate.shape
+    x0, y0 = forecast.transform @ (0, 0)
+    x1, y1 = forecast.transform @ (w, h)
+    to_map = transformer(WGS84, forecast.crs)
+    fig, ax = plt.subplots(figsize=(8, 6))
+    im = ax.imshow(np.ma.masked_invalid(forecast.fix_rate), extent=(x0, x1, y1, y0), cmap="RdYlGn", vmin=0, vmax=1)
+    fig.colorbar(im, ax=ax, label="forecast fix rate")
+    for r, style, name in ((straight, "k--", "straight"), (route, "b-", "planned")):
+        xs, ys = to_map.transform([lo for _, lo in r.waypoints], [la for la, _ in r.waypoints])
+        rep = r.report
+        ax.plot(xs, ys, style, lw=2, label=f"{name}: {rep.length_m:.0f} m, worst gap {rep.worst_gap_s:.0f} s, "
+                                           f"{rep.expected_fixes:.0f} fixes expected")  # fmt: skip
+    ax.set_title(f"wildnav plan (max gap {max_gap_s:g} s)")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="lower left", fontsize=8)
+    ax.set_aspect("equal")
+    with atomic_path(Path(path)) as tmp:
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return Path(path)
+
+
+def read_keep_out(path: str | Path, crs: CRS) -> tuple[list[np.ndarray], list[list[tuple[float, float]]]]:
+    """Keep-out polygons of a GeoJSON file: in the map's CRS (for the search) and as (lat, lon) rings."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise InvalidInputError(f"--keep-out {path}: not a readable GeoJSON file: {exc}") from exc
+    geoms = [f.get("geometry", {}) for f in data.get("features", [])] if data.get("type") == "FeatureCollection" \
+        else [data.get("geometry", data)]  # fmt: skip
+    to_map = transformer(WGS84, crs)
+    rings_xy, rings_ll = [], []
+    for g in geoms:
+        polys = [g["coordinates"]] if g.get("type") == "Polygon" else g.get("coordinates", []) \
+            if g.get("type") == "MultiPolygon" else []  # fmt: skip
+        for poly in polys:
+            ring = poly[0]
+            xs, ys = to_map.transform([c[0] for c in ring], [c[1] for c in ring])
+            rings_xy.append(np.column_stack([xs, ys]))
+            rings_ll.append([(float(c[1]), float(c[0])) for c in ring])
+    if not rings_xy:
+        raise InvalidInputError(f"--keep-out {path}: no Polygon or MultiPolygon in it")
+    return rings_xy, rings_ll
