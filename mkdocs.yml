@@ -47,6 +47,7 @@ nav:
       - Speed at scale and tracking: scale.md
       - MAVLink bridge: mavlink.md
   - Simulation, demo and forecast: simulate.md
+  - "Route planning: wildnav plan": plan.md
   - Real imagery: real-imagery.md
   - Benchmarks:
       - Benchmarks: benchmarks.md
