@@ -149,3 +149,48 @@ def test_the_cli_writes_everything_and_exits_1_without_a_route(tmp_path):
     res = subprocess.run([*WILDNAV, *args[:3], "--from", "91,0", "--to", f"{B[0]},{B[1]}", "--forecast", str(f_ok),
                           "--out", str(tmp_path / "o3")], capture_output=True, text=True, timeout=120)  # fmt: skip
     assert res.returncode != 0 and "out of range" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_simulate_flies_a_planned_route_at_its_speed_and_interval(small_world, tmp_path):
+    from wildnav.geo import GEOD
+    from wildnav.metadata import read_photo_metadata
+    from wildnav.simulate import GeoSource
+
+    with GeoSource(small_world) as src:
+        lon0, lat0 = src.center_lonlat
+    a = GEOD.fwd(lon0, lat0, 270.0, 60.0)[:2]
+    b = GEOD.fwd(lon0, lat0, 90.0, 60.0)[:2]  # planned: 120 m west -> east
+    c = GEOD.fwd(lon0, lat0, 0.0, 40.0)[:2]  # straight: 40 m south -> north
+    route = {"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"route": "planned"},
+         "geometry": {"type": "LineString", "coordinates": [list(a), list(b)]}},
+        {"type": "Feature", "properties": {"route": "straight"},
+         "geometry": {"type": "LineString", "coordinates": [[lon0, lat0], list(c)]}},
+        {"type": "Feature", "properties": {"route": "planned", "photo": 0},
+         "geometry": {"type": "Point", "coordinates": list(a)}},
+    ]}  # fmt: skip
+    path = tmp_path / "route.geojson"
+    path.write_text(json.dumps(route))
+    base = [*WILDNAV, "simulate", "--raster", str(small_world), "--route", str(path), "--width", "256",
+            "--altitude", "60", "--speed", "10", "--interval", "2"]  # fmt: skip
+    res = subprocess.run([*base, "--out", str(tmp_path / "p")], capture_output=True, text=True, timeout=180)
+    assert res.returncode == 0, res.stderr
+    photos = sorted((tmp_path / "p").glob("DJI_*.JPG"))
+    assert len(photos) == 7  # 120 m every 20 m
+    truth = list(csv_rows(tmp_path / "p" / "truth.csv"))
+    assert all(abs((float(r["heading_deg"]) - 90.0 + 180) % 360 - 180) < 1.0 for r in truth)
+    times = [read_photo_metadata(p).datetime_original for p in photos]
+    assert all((t1 - t0).total_seconds() == 2.0 for t0, t1 in itertools.pairwise(times))
+    res = subprocess.run([*base, "--route-name", "straight", "--out", str(tmp_path / "s")], capture_output=True,
+                         text=True, timeout=180)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert len(list((tmp_path / "s").glob("DJI_*.JPG"))) == 3  # 40 m every 20 m
+    truth = list(csv_rows(tmp_path / "s" / "truth.csv"))
+    assert all(abs((float(r["heading_deg"]) + 180) % 360 - 180) < 1.0 for r in truth)
+
+
+def csv_rows(path: Path):
+    import csv
+
+    with path.open(newline="") as fh:
+        yield from csv.DictReader(fh)

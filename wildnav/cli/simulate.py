@@ -38,6 +38,11 @@ def simulate(
                                                "length of trees and buildings (procedural world; default 45)."),
     sun_azimuth: float | None = typer.Option(None, "--sun-azimuth", help="Sun azimuth (deg clockwise from north): "
                                              "shadows fall opposite (procedural world; default 323, north-west)."),
+    route: Path | None = typer.Option(None, "--route", help="Fly a `wildnav plan` route.geojson: photos every "
+                                      "--speed x --interval metres along it (instead of --path and --count)."),
+    route_name: str = typer.Option("planned", "--route-name", help="With --route: planned or straight."),
+    speed: float = typer.Option(10.0, "--speed", help="With --route: ground speed (m/s)."),
+    interval: float = typer.Option(2.0, "--interval", help="With --route: seconds between photos."),
     change: float = typer.Option(0.0, "--change", help="Share of the area changed (0-0.5): felled stands, new "
                                  "buildings, a re-routed track (procedural world); truth.csv says how much of "
                                  "each photo changed."),
@@ -53,10 +58,18 @@ def simulate(
                            sun_elevation_deg=d.sun_elevation_deg if sun_elevation is None else sun_elevation,
                            sun_azimuth_deg=d.sun_azimuth_deg if sun_azimuth is None else sun_azimuth % 360.0,
                            change=change)  # fmt: skip
+    waypoints = None
+    if route is not None:
+        from wildnav.simulate import GeoSource
+        from wildnav.simulate.paths import route_waypoints
+
+        with GeoSource(raster or map_dir) as src:
+            waypoints = route_waypoints(src, route, route_name, speed * interval)
     photos = simulate_flight(
         raster or map_dir, out, path=path, count=count, altitude_m=altitude, camera=camera, width=width or None,
         heading_noise_deg=heading_noise, heading_bias_deg=heading_bias, tilt_noise_deg=tilt_noise,
         photometric=photometric, seed=seed, gps=gps, record_tilt=record_tilt, progress=True, state=state,
+        waypoints=waypoints, **({"interval_s": interval} if route is not None else {}),
     )
     gsd = photos[0].gsd_m if photos else float("nan")
     typer.echo(f"wrote {len(photos)} photos ({gsd:.3f} m/px at nadir) and {out / TRUTH_NAME}")

@@ -103,6 +103,7 @@ def simulate_flight(
     progress: bool = False,
     waypoints: Sequence[Waypoint] | None = None,
     state: WorldState | None = None,
+    interval_s: float = 3.0,
 ) -> list[SimulatedPhoto]:
     """Simulate a flight over a raster or map folder; write ``DJI_0001.JPG``... and ``truth.csv`` in ``out_dir``.
 
@@ -112,7 +113,7 @@ def simulate_flight(
     ``record_tilt``. ``gps`` adds the true position to EXIF GPS and the XMP. ``state`` photographs another
     season, sun or changed ground (:mod:`wildnav.simulate.change`; a procedural world is rendered in that state,
     any other raster gets the season's colour shift only); ``truth.csv`` then also has the columns
-    :data:`STATE_COLUMNS`.
+    :data:`STATE_COLUMNS`. ``interval_s``: seconds between the photos' capture times.
     """
     if photometric not in LEVELS:
         raise InvalidInputError(f"--photometric must be one of {', '.join(LEVELS)}, got {photometric!r}")
@@ -157,7 +158,7 @@ def simulate_flight(
             rec_pitch, rec_roll = (round(pitch, 1), round(roll, 1)) if record_tilt else (-90.0, 0.0)
             tags = DroneTags(
                 make=make, model=model, focal_length_mm=focal_mm, focal_35mm=focal_35,
-                taken=FLIGHT_START + timedelta(seconds=3 * i + seed % 1000),
+                taken=FLIGHT_START + timedelta(seconds=interval_s * i + seed % 1000),
                 gimbal_yaw_deg=rec_heading, gimbal_pitch_deg=rec_pitch, gimbal_roll_deg=rec_roll,
                 flight_yaw_deg=rec_heading, flight_pitch_deg=float(rng.normal(0, 2.0)),
                 flight_roll_deg=float(rng.normal(0, 2.0)), relative_altitude_m=alt,

@@ -8,6 +8,7 @@ import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from pyproj import CRS
@@ -98,13 +99,42 @@ def plan_path(source: GeoSource, kind: str, count: int, camera: CameraModel, alt
     return [Waypoint(float(a), float(b), float(h) % 360) for a, b, h in zip(lon, lat, arr[:, 2], strict=True)]
 
 
-def _geojson_path(source: GeoSource, path: Path, count: int) -> list[Waypoint]:
+def route_waypoints(source: GeoSource, path: str | Path, name: str, step_m: float) -> list[Waypoint]:
+    """Photos every ``step_m`` metres along the LineString named ``name`` in a ``wildnav plan`` GeoJSON (its
+    ``route`` property: ``planned`` or ``straight``; a file with one LineString: that one)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InvalidInputError(f"--route {path}: not a readable GeoJSON file: {exc}") from exc
+    feats = data.get("features", [data]) if data.get("type") == "FeatureCollection" else [data]
+    lines = [f for f in feats if isinstance(f, dict) and (f.get("geometry") or {}).get("type") == "LineString"]
+    named = [f for f in lines if (f.get("properties") or {}).get("route") == name]
+    if named:
+        lines = named[:1]
+    if len(lines) != 1:
+        raise InvalidInputError(f"--route {path}: no LineString with route={name!r} (and not exactly one LineString)")
+    coords = lines[0]["geometry"]["coordinates"]
+    length = sum(GEOD.inv(a[0], a[1], b[0], b[1])[2] for a, b in itertools.pairwise(coords))
+    if not step_m > 0:
+        raise InvalidInputError("--speed and --interval must be positive")
+    count = max(math.floor(length / step_m + 1e-3) + 1, 2)  # a photo at each end and every step_m between
+    return _geojson_path(source, path, count, data={"type": "FeatureCollection", "features": lines})
+
+
+def _geojson_path(source: GeoSource, path: Path, count: int, data: dict[str, Any] | None = None) -> list[Waypoint]:
+    if data is not None:
+        return _geojson_waypoints(source, path, count, data)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
         raise InvalidInputError(
             f"--path must be lawnmower, random or a GeoJSON file; cannot read {path}: {exc}"
         ) from exc
+    return _geojson_waypoints(source, path, count, data)
+
+
+def _geojson_waypoints(source: GeoSource, path: Path, count: int, data: dict[str, Any]) -> list[Waypoint]:
     feats = data.get("features", [data]) if data.get("type") == "FeatureCollection" else [data]
     lines: list[list[tuple[float, float]]] = []
     points: list[tuple[float, float, float | None]] = []
