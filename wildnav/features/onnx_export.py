@@ -1,0 +1,288 @@
+"""Export the learned models of the default flight (ALIKED and its LightGlue) to ONNX, for the ONNX Runtime path
+(:mod:`wildnav.features.onnx_models`).
+
+What is exported, per weight file (``wildnav models export``):
+
+- ``aliked-n16.onnx``: the ALIKED network from the uint8 ``H x W x 3`` image to the dense feature map and the
+  score map (dynamic ``H``, ``W``; the deformable convolutions become gathers);
+  ``aliked-n16-sddh.onnx``: its descriptor head, from the feature map and ``N`` keypoints to ``N`` descriptors.
+  Keypoint detection (NMS, threshold, soft-argmax) runs in numpy between the two.
+- ``aliked_lightglue/``: LightGlue cut at its layers so that the adaptive depth (early stopping) and width (point
+  pruning) run in numpy between them, as kornia decides them: ``encode.onnx`` (descriptor projection and positional
+  encoding of one image), ``layer<i>.onnx`` (transformer layer ``i``, its token confidences and matchability) and
+  ``assign<i>.onnx`` (the log assignment after layer ``i``, without the dustbins).
+
+Beside each ``X.onnx`` is ``X.json``: the opset, the inputs and outputs with their dynamic axes, and the sha256 of
+the source weight file, which the runtime checks against the map's caches. Files are written atomically; an export
+whose recorded source sha256 differs from the weights found now is redone.
+
+This module imports torch and kornia (inside the functions): it builds models, the flight never imports it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from wildnav import __version__
+from wildnav.atomic import atomic_path, write_json_atomic
+from wildnav.errors import WeightsError
+from wildnav.features.onnx_models import (
+    ALIKED_VARIANTS,
+    EXPORT_FORMAT,
+    LIGHTGLUE_WEIGHTS,
+    OPSET,
+    exported_files,
+    read_meta,
+)
+from wildnav.features.weights import require_weights, weights_sha256
+from wildnav.mapformat import sha256_file
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ExportReport:
+    """What :func:`export_models` did for one weight file."""
+
+    key: str  # the weight key (aliked-n16, aliked_lightglue)
+    source_sha256: str
+    files: list[Path]
+    exported: bool  # False: up to date, kept
+    seconds: float
+
+
+def _torch_modules() -> tuple[Any, Any]:
+    import torch
+    from torch import nn
+
+    return torch, nn
+
+
+def _export(module: Any, args: tuple[Any, ...], path: Path, input_names: list[str], output_names: list[str],
+            dynamic: dict[str, dict[int, str]], source: Path, sha: str, key: str) -> Path:
+    """``torch.onnx.export`` ``module`` at :data:`OPSET` to ``path`` (atomically) with its ``.json`` beside it."""
+    import torch
+
+    # the dynamo exporter (torch.export): sizes stay symbolic. The TorchScript tracer would freeze the sizes the
+    # model reads as Python numbers (ALIKED's padding, its offset bound, the descriptor head's pixel scale).
+    shapes = {name: dict.fromkeys(dynamic.get(name, {}), torch.export.Dim.DYNAMIC) for name in input_names}
+    with atomic_path(path) as tmp:
+        torch.onnx.export(module, args, str(tmp), opset_version=OPSET, input_names=input_names,
+                          output_names=output_names, dynamic_shapes=shapes, dynamo=True, optimize=True,
+                          external_data=False, verbose=False)  # fmt: skip
+    meta = {
+        "format": EXPORT_FORMAT, "model": key, "file": path.name, "opset": OPSET,
+        "inputs": input_names, "outputs": output_names,
+        "dynamic_axes": {name: {str(k): v for k, v in axes.items()} for name, axes in dynamic.items()},
+        "source_weights": source.name, "source_sha256": sha, "onnx_sha256": sha256_file(path),
+        "torch": torch.__version__, "kornia": _kornia_version(), "wildnav": __version__,
+        "exported_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }  # fmt: skip
+    write_json_atomic(path.with_suffix(".json"), meta)
+    return path
+
+
+def _kornia_version() -> str:
+    import kornia
+
+    return str(kornia.__version__)
+
+
+def _aliked_torch(variant: str, path: Path) -> Any:
+    from kornia.feature import ALIKED
+
+    from wildnav.features.matchers import load_checkpoint, load_into
+
+    model = ALIKED(variant)
+    load_into(model, load_checkpoint(path), path, allowed_missing=("dkd.hw_grid",))
+    return model.eval()
+
+
+def export_aliked(variant: str, out: Path, source: Path, sha: str) -> list[Path]:
+    """Export ALIKED ``variant``'s dense network and descriptor head into ``out``."""
+    torch, nn = _torch_modules()
+    model = _aliked_torch(variant, source)
+
+    class Dense(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.model = model
+
+        def forward(self, image: Any) -> tuple[Any, Any]:
+            x = image.permute(2, 0, 1)[None].float() / 255.0
+            return self.model.extract_dense_map(x)
+
+    class Head(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.head = model.desc_head
+
+        def forward(self, feature_map: Any, keypoints: Any) -> Any:
+            return self.head(feature_map, [keypoints])[0][0]
+
+    dense_path = out / f"{variant}.onnx"
+    head_path = out / f"{variant}-sddh.onnx"
+    with torch.inference_mode(False), torch.no_grad():
+        image = torch.randint(0, 256, (96, 128, 3), dtype=torch.uint8)
+        _export(Dense(), (image,), dense_path, ["image"], ["feature_map", "score_map"],
+                {"image": {0: "height", 1: "width"}, "feature_map": {2: "height", 3: "width"},
+                 "score_map": {2: "height", 3: "width"}}, source, sha, variant)  # fmt: skip
+        fmap, _ = model.extract_dense_map(image.permute(2, 0, 1)[None].float() / 255.0)
+        kpts = torch.rand(40, 2) * 1.6 - 0.8
+        _export(Head(), (fmap, kpts), head_path, ["feature_map", "keypoints"], ["descriptors"],
+                {"feature_map": {2: "height", 3: "width"}, "keypoints": {0: "n"}, "descriptors": {0: "n"}},
+                source, sha, variant)  # fmt: skip
+    return [dense_path, head_path]
+
+
+def _lightglue_torch(features: str, source: Path) -> Any:
+    from kornia.feature import LightGlue
+
+    from wildnav.features.matchers import load_checkpoint, load_into
+
+    conf = {k: v for k, v in LightGlue.features[features].items() if k != "weights"}
+    model = LightGlue(features=None, **conf)
+    state = {k.removeprefix("matcher."): v for k, v in load_checkpoint(source).items()}
+    for i in range(model.conf.n_layers):
+        state = {k.replace(f"self_attn.{i}", f"transformers.{i}.self_attn"): v for k, v in state.items()}
+        state = {k.replace(f"cross_attn.{i}", f"transformers.{i}.cross_attn"): v for k, v in state.items()}
+    params = {n for n, _ in model.named_parameters()}
+    load_into(model, state, source, allowed_missing=tuple(n for n, _ in model.named_buffers() if n not in params))
+    return model.eval()
+
+
+def export_lightglue(features: str, out: Path, source: Path, sha: str, key: str) -> list[Path]:
+    """Export LightGlue for ``features`` cut at its layers (module docstring) into ``out/<key>/``."""
+    torch, nn = _torch_modules()
+    model = _lightglue_torch(features, source)
+    n_layers = model.conf.n_layers
+
+    class Encode(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.proj, self.posenc = model.input_proj, model.posenc
+
+        def forward(self, keypoints: Any, descriptors: Any) -> tuple[Any, Any]:
+            return self.proj(descriptors), self.posenc(keypoints)
+
+    class Layer(nn.Module):
+        def __init__(self, i: int) -> None:
+            super().__init__()
+            self.layer, self.assign = model.transformers[i], model.log_assignment[i]
+            self.token = model.token_confidence[i] if i < n_layers - 1 else None
+
+        def forward(self, desc0: Any, desc1: Any, enc0: Any, enc1: Any) -> tuple[Any, ...]:
+            desc0, desc1 = self.layer(desc0, desc1, enc0, enc1)
+            if self.token is None:
+                return desc0, desc1
+            token0, token1 = self.token(desc0, desc1)
+            return desc0, desc1, token0, token1, self.assign.get_matchability(desc0), \
+                self.assign.get_matchability(desc1)
+
+    class Assign(nn.Module):
+        def __init__(self, i: int) -> None:
+            super().__init__()
+            self.assign = model.log_assignment[i]
+
+        def forward(self, desc0: Any, desc1: Any) -> Any:
+            a = self.assign
+            mdesc0, mdesc1 = a.final_proj(desc0), a.final_proj(desc1)
+            d = mdesc0.shape[-1]
+            mdesc0, mdesc1 = mdesc0 / d**0.25, mdesc1 / d**0.25
+            sim = torch.einsum("bmd,bnd->bmn", mdesc0, mdesc1)
+            z0, z1 = a.matchability(desc0), a.matchability(desc1)
+            certainties = torch.nn.functional.logsigmoid(z0) + torch.nn.functional.logsigmoid(z1).transpose(1, 2)
+            scores0 = torch.nn.functional.log_softmax(sim, 2)
+            scores1 = torch.nn.functional.log_softmax(sim.transpose(-1, -2).contiguous(), 2).transpose(-1, -2)
+            return scores0 + scores1 + certainties
+
+    folder = out / key
+    folder.mkdir(parents=True, exist_ok=True)
+    dim, heads = model.conf.descriptor_dim, model.conf.num_heads
+    m, n = 30, 40
+    k0, k1 = torch.rand(1, m, 2) * 2 - 1, torch.rand(1, n, 2) * 2 - 1
+    d0 = torch.nn.functional.normalize(torch.randn(1, m, model.conf.input_dim), dim=-1)
+    files = []
+    with torch.inference_mode(False), torch.no_grad():
+        files.append(_export(Encode(), (k0, d0), folder / "encode.onnx", ["keypoints", "descriptors"],
+                             ["desc", "encoding"],
+                             {"keypoints": {1: "n"}, "descriptors": {1: "n"}, "desc": {1: "n"}, "encoding": {3: "n"}},
+                             source, sha, key))  # fmt: skip
+        x0, e0 = model.input_proj(d0), model.posenc(k0)
+        x1, e1 = torch.randn(1, n, dim), model.posenc(k1)
+        assert x0.shape[-1] == dim and e0.shape[3] == m and heads > 0
+        for i in range(n_layers):
+            last = i == n_layers - 1
+            outs = ["out0", "out1"] + ([] if last else ["token0", "token1", "matchability0", "matchability1"])
+            dyn = {"desc0": {1: "m"}, "desc1": {1: "n"}, "enc0": {3: "m"}, "enc1": {3: "n"}, "out0": {1: "m"},
+                   "out1": {1: "n"}}
+            if not last:
+                dyn.update(token0={1: "m"}, token1={1: "n"}, matchability0={1: "m"}, matchability1={1: "n"})
+            files.append(_export(Layer(i), (x0, x1, e0, e1), folder / f"layer{i}.onnx",
+                                 ["desc0", "desc1", "enc0", "enc1"], outs, dyn, source, sha, key))  # fmt: skip
+            files.append(_export(Assign(i), (x0, x1), folder / f"assign{i}.onnx", ["desc0", "desc1"], ["scores"],
+                                 {"desc0": {1: "m"}, "desc1": {1: "n"}, "scores": {1: "m", 2: "n"}},
+                                 source, sha, key))  # fmt: skip
+    return files
+
+
+def export_models(out: str | Path, *, variants: tuple[str, ...] = ("aliked-n16",), force: bool = False,
+                  ) -> list[ExportReport]:
+    """Export ALIKED ``variants`` and ALIKED's LightGlue into ``out`` (made if missing).
+
+    An export already there whose recorded source sha256 equals that of the weights found now (and whose files are
+    all present) is kept unless ``force``; one with another sha256 is redone.
+    """
+    out = Path(out).expanduser()
+    out.mkdir(parents=True, exist_ok=True)
+    reports = []
+    for key in (*variants, LIGHTGLUE_WEIGHTS):
+        if key not in ALIKED_VARIANTS and key != LIGHTGLUE_WEIGHTS:
+            raise WeightsError(f"cannot export {key!r}: exportable models are {', '.join(ALIKED_VARIANTS)}")
+        source = require_weights(key)
+        sha = weights_sha256(source)
+        paths = exported_files(out, key)
+        t0 = time.perf_counter()
+        if not force and _up_to_date(paths, sha):
+            reports.append(ExportReport(key, sha, paths, False, 0.0))
+            continue
+        for p in paths:  # a stale export must not be half-read while it is redone
+            p.with_suffix(".json").unlink(missing_ok=True)
+        if key == LIGHTGLUE_WEIGHTS:
+            files = export_lightglue("aliked", out, source, sha, key)
+        else:
+            files = export_aliked(key, out, source, sha)
+        log.info("exported %s (%s) to %s in %.1f s", key, source.name, out, time.perf_counter() - t0)
+        reports.append(ExportReport(key, sha, files, True, time.perf_counter() - t0))
+    return reports
+
+
+def _up_to_date(paths: list[Path], sha: str) -> bool:
+    for p in paths:
+        if not p.is_file():
+            return False
+        try:
+            meta = read_meta(p)
+        except WeightsError:
+            return False
+        if meta.get("source_sha256") != sha:
+            log.info("%s was exported from weights with sha256 %s, not %s: exporting again", p,
+                     str(meta.get("source_sha256"))[:12], sha[:12])  # fmt: skip
+            return False
+    return True
+
+
+def describe(reports: list[ExportReport]) -> str:
+    """One line per exported model."""
+    lines = []
+    for r in reports:
+        what = f"exported in {r.seconds:.1f} s" if r.exported else "up to date (same source sha256), kept"
+        lines.append(f"{r.key}: {len(r.files)} file(s) in {r.files[0].parent}, source sha256 {r.source_sha256[:12]}: "
+                     f"{what}")
+    return "\n".join(lines)
+
+
