@@ -26,6 +26,7 @@ from typing import Any, Protocol
 
 import wildnav.accuracy  # noqa: F401  (imported now, not inside the first fix's latency)
 from wildnav.errors import InvalidInputError
+from wildnav.features.runtime import DEFAULT_RUNTIME, RUNTIMES
 from wildnav.follow import follow_folder, photo_line
 from wildnav.framesource import Frame, FrameGrabber, frame_metadata, frames_at_rate, load_camera_spec, parse_source
 from wildnav.gpsbridge import DEFAULT_RATE_HZ, BridgeConfig, GpsBridge
@@ -124,6 +125,8 @@ class FlightOptions:
     vo_rate: float | None = None  # visual odometry (VISION_SPEED_ESTIMATE) per second; 0: off; None: on at
     # wildnav.odometry.DEFAULT_RATE_HZ with --camera and --mavlink (GPS_INPUT) and a camera model
     vo_csv: str | Path | None = None  # every odometry velocity also written here
+    runtime: str = DEFAULT_RUNTIME  # the learned models on torch, onnx (ONNX Runtime) or auto (docs/runtime.md)
+    onnx_dir: str | Path | None = None  # the exported models (default: wildnav.features.onnx_models.default_onnx_dir)
 
     @property
     def live(self) -> bool:
@@ -167,6 +170,8 @@ class FlightSession:
             raise InvalidInputError(f"--rate must be positive, got {o.rate}")
         if o.vo_rate:
             OdometryConfig(rate_hz=o.vo_rate)  # checks the rate
+        if o.runtime not in RUNTIMES:
+            raise InvalidInputError(f"--runtime must be one of {', '.join(RUNTIMES)}, got {o.runtime!r}")
         prior = o.prior
         self.prior: Prior | None = Prior.parse(prior) if isinstance(prior, str) and prior else prior or None
         self.truth: dict[str, Truth] = read_truth(o.truth) if o.truth else {}
@@ -228,8 +233,9 @@ class FlightSession:
             return self
         o = self.options
         localizer, ranking_note = build_localizer(
-            self.map_dir, o.extractor, o.device, o.use_index, min_confidence=o.min_confidence, top_k=o.top_k
-        )
+            self.map_dir, o.extractor, o.device, o.use_index, min_confidence=o.min_confidence, top_k=o.top_k,
+            runtime=o.runtime, onnx_dir=o.onnx_dir,
+        )  # fmt: skip
         self.localizer = localizer
         source_note = (f", following {o.follow}" if o.follow else
                        f", frames from {o.camera} at {o.rate:g} Hz" if o.camera else "")  # fmt: skip

@@ -1,15 +1,19 @@
-"""``wildnav models list|path|fetch``: where the feature models' weight files are, and fetching them."""
+"""``wildnav models list|path|fetch|export``: where the feature models' weight files are, fetching them, and their
+ONNX export."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
 from wildnav.cli.app import app
 from wildnav.clikit import cli_errors
 from wildnav.errors import InvalidInputError
+from wildnav.features.onnx_models import default_onnx_dir
 from wildnav.features.weights import WEIGHTS, fetch_weights, find_weights, require_weights, user_model_dir
 
-models_app = typer.Typer(help="Feature-model weight files: list, locate, fetch.", no_args_is_help=True)
+models_app = typer.Typer(help="Feature-model weight files: list, locate, fetch, export to ONNX.", no_args_is_help=True)
 app.add_typer(models_app, name="models")
 
 ALIASES = {"aliked": "aliked-n16", "disk": "disk-depth"}
@@ -58,3 +62,21 @@ def fetch(
     if "non-commercial" in WEIGHTS[key].licence:
         typer.echo(f"note: {WEIGHTS[key].filename} is licensed {WEIGHTS[key].licence}", err=True)
     typer.echo(str(fetch_weights(key)))
+
+
+@models_app.command("export")
+@cli_errors
+def export(
+    out: Path | None = typer.Option(None, "--out", help="Folder for the .onnx files and their .json (default: "
+                                    "$WILDNAV_ONNX_DIR or the user model cache's onnx/; `wildnav run --runtime onnx` "
+                                    "reads it)."),
+    variant: list[str] = typer.Option(["aliked-n16"], "--variant", help="ALIKED variant(s) to export."),
+    force: bool = typer.Option(False, "--force", help="Export again even when the files are up to date."),
+) -> None:
+    """Export ALIKED and its LightGlue to ONNX (opset 19) for the ONNX Runtime path (needs torch, kornia, onnx,
+    onnxscript). Each .onnx gets a .json with its opset, dynamic axes and the source weights' sha256; an export whose
+    recorded sha256 differs from the weights found now is redone, one that matches is kept."""
+    from wildnav.features.onnx_export import describe, export_models  # lazy: imports torch and kornia
+
+    reports = export_models(out if out is not None else default_onnx_dir(), variants=tuple(variant), force=force)
+    typer.echo(describe(reports))

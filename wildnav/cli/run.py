@@ -11,6 +11,7 @@ from wildnav.cli.app import app
 from wildnav.clikit import cli_errors
 from wildnav.errors import InvalidInputError
 from wildnav.features import configure_threads
+from wildnav.features.runtime import DEFAULT_RUNTIME
 from wildnav.flight import FlightOptions, FlightSession, MavlinkOptions, ProgressBar
 
 
@@ -44,10 +45,15 @@ def run(
     geojson_path: Path | None = typer.Option(None, "--geojson", help="Write fixes, best guesses and truth as GeoJSON."),
     plots: Path | None = typer.Option(None, "--plots", help="Folder for the track/error figures and match pictures."),
     fmt: str = typer.Option("csv", "--format", help="csv (wildnav run columns) or wildnav (original layout)."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda (ONNX Runtime: its CUDA provider)."),
+    runtime: str = typer.Option(DEFAULT_RUNTIME, "--runtime", help="What runs the learned models: torch, onnx (ONNX "
+                                "Runtime on the models `wildnav models export` wrote; no torch imported) or auto "
+                                "(onnx where onnxruntime and the exported models are present). docs/runtime.md."),
+    onnx_dir: Path | None = typer.Option(None, "--onnx-dir", help="Folder of the exported ONNX models (default: "
+                                         "$WILDNAV_ONNX_DIR or the user model cache's onnx/)."),
     min_confidence: float = typer.Option(0.5, "--min-confidence", help="Fixes below this become low_confidence."),
     top_k: int = typer.Option(3, "--top-k", help="Tiles passed to the full matcher per photo."),
-    threads: int | None = typer.Option(None, "--threads", help="CPU threads for torch/OpenCV."),
+    threads: int | None = typer.Option(None, "--threads", help="CPU threads for torch/ONNX Runtime/OpenCV."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
     follow: Path | None = typer.Option(None, "--follow", help="Localize photos as a camera writes them into this "
                                        "folder (taken once complete), printing one line per photo."),
@@ -114,10 +120,10 @@ def run(
         top_k=top_k, fmt=fmt, truth=truth, prior=prior, heading_offset=heading_offset, geojson=geojson_path,
         plots=plots, track=track, max_speed=max_speed, follow=follow, camera=camera, rate=rate,
         follow_timeout=follow_timeout, camera_model=camera_model, mount=mount, mavlink=link, photometric=photometric,
-        vo_rate=vo_rate, vo_csv=vo_csv,
+        vo_rate=vo_rate, vo_csv=vo_csv, runtime=runtime, onnx_dir=onnx_dir,
     )  # fmt: skip
     flight = FlightSession(map_dir, options, [*photos, *(Path(a) for a in ctx.args)], echo=_echo,
                            progress=_progress_bar if progress else None)  # fmt: skip
-    if threads is not None:
-        configure_threads(threads)
+    if threads is not None:  # torch's count too when a torch model is loaded (get_extractor applies it then)
+        configure_threads(threads, torch_threads=False)
     flight.run()

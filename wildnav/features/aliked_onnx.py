@@ -91,6 +91,7 @@ class OnnxAlikedExtractor(Extractor):
     """ALIKED keypoints and 128-D descriptors from the exported ``.onnx`` files in ``folder``."""
 
     descriptor_dim = 128
+    runtime = "onnx"
 
     def __init__(self, name: str, conf: dict[str, Any], device: str, folder: str | Path,
                  threads: int | None = None, expected_sha256: str | None = None) -> None:
@@ -113,7 +114,8 @@ class OnnxAlikedExtractor(Extractor):
         self.n_limit = int(conf["max_keypoints"]) if int(conf["max_keypoints"]) > 0 else 20000
 
     def dense_map(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The network on an ``H x W x 3`` uint8 image: feature map ``(1, 128, H, W)`` and score map ``(H, W)``."""
+        """The network on an ``H x W x 3`` uint8 image: feature map ``(H, W, 128)`` (not normalised:
+        the head normalises what it reads) and score map ``(H, W)``."""
         fmap, smap = self.dense.run(None, {"image": np.ascontiguousarray(image, np.uint8)})
         return fmap, smap[0, 0]
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import threading
 from abc import ABC, abstractmethod
 from pathlib import Path
@@ -38,21 +39,30 @@ def resolve_device(device: str = "cpu") -> str:
     return device
 
 
-def configure_threads(threads: int | None = None) -> int | None:
-    """Set torch's and OpenCV's CPU thread counts from ``threads`` or ``$WILDNAV_NUM_THREADS``; return it."""
+_REQUESTED_THREADS: list[int | None] = [None]  # the last count configure_threads set (ONNX Runtime sessions read it)
+
+
+def configure_threads(threads: int | None = None, *, torch_threads: bool = True) -> int | None:
+    """Set torch's and OpenCV's CPU thread counts from ``threads``, ``$WILDNAV_NUM_THREADS`` or the count an earlier
+    call set; return it. ``torch_threads=False`` leaves torch alone unless it is already imported (the ONNX runtime
+    keeps torch out of the process; its sessions take the returned count)."""
     if threads is None and (env := os.environ.get(THREADS_ENV)):
         try:
             threads = int(env)
         except ValueError:
             raise InvalidInputError(f"{THREADS_ENV} must be an integer, got {env!r}") from None
     if threads is None:
+        threads = _REQUESTED_THREADS[0]
+    if threads is None:
         return None
     if threads < 1:
         raise InvalidInputError(f"thread count must be >= 1, got {threads}")
-    import torch
+    _REQUESTED_THREADS[0] = threads
+    if torch_threads or "torch" in sys.modules:
+        import torch
 
-    if torch.get_num_threads() != threads:
-        torch.set_num_threads(threads)
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
     cv2.setNumThreads(threads)
     return threads
 
@@ -102,6 +112,7 @@ class Extractor(ABC):
     """
 
     descriptor_dim: int = 128
+    runtime: str = "torch"  # what runs its models: torch, or onnx (wildnav.features.aliked_onnx)
 
     def __init__(self, name: str, conf: dict[str, Any], device: str, weights_path: Path | None, weights_sha: str):
         self.name = name

@@ -8,10 +8,14 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from wildnav.errors import InvalidInputError
 from wildnav.features.aliked import AlikedExtractor
+from wildnav.features.aliked_onnx import OnnxAlikedExtractor
 from wildnav.features.disk import DiskExtractor
 from wildnav.features.extractor import MODEL_LOCK, Extractor, configure_threads, resolve_device
+from wildnav.features.onnx_models import default_onnx_dir, providers_for
 from wildnav.features.registry import resolve_conf
+from wildnav.features.runtime import resolve_runtime
 from wildnav.features.sift import SiftExtractor
 from wildnav.features.weights import find_weights, weights_key_for
 
@@ -47,15 +51,25 @@ def get_extractor(
     *,
     overrides: dict[str, Any] | None = None,
     threads: int | None = None,
+    runtime: str = "torch",
+    onnx_dir: str | Path | None = None,
 ) -> Extractor:
     """The extractor of configuration ``name`` on ``device``, loaded once per process.
 
     ``weights`` replaces the default weight file; ``overrides`` changes configuration keys (unknown keys are
     an error; the cache folder stays ``name`` but the configuration hash changes); ``threads`` (or
-    ``$WILDNAV_NUM_THREADS``) sets the CPU thread count.
+    ``$WILDNAV_NUM_THREADS``) sets the CPU thread count. ``runtime``: ``torch``, ``onnx`` (the models exported by
+    ``wildnav models export`` into ``onnx_dir``, default :func:`~wildnav.features.onnx_models.default_onnx_dir`,
+    run by ONNX Runtime: neither torch nor kornia is imported) or ``auto``
+    (:func:`~wildnav.features.runtime.resolve_runtime`).
     """
-    configure_threads(threads)
     conf = resolve_conf(name, overrides)
+    rt = resolve_runtime(runtime, name, conf, onnx_dir)
+    if rt == "onnx":
+        if weights is not None:
+            raise InvalidInputError("--weights replaces a torch weight file; the ONNX runtime reads exported models")
+        return _onnx_extractor(name, conf, device, configure_threads(threads, torch_threads=False), onnx_dir)
+    configure_threads(threads)
     dev = resolve_device(device)
     key = (name, dev, _weights_key(conf, weights), json.dumps(conf, sort_keys=True))
     with MODEL_LOCK:
@@ -64,6 +78,20 @@ def get_extractor(
             ext = _build(name, conf, dev, weights)
             _EXTRACTORS[key] = ext
             log.info("loaded %r", ext)
+        return ext
+
+
+def _onnx_extractor(name: str, conf: dict[str, Any], device: str, threads: int | None,
+                    onnx_dir: str | Path | None) -> Extractor:
+    folder = Path(onnx_dir).expanduser() if onnx_dir else default_onnx_dir()
+    _, dev = providers_for(device)
+    key = (name, f"onnx:{dev}", f"{folder.resolve()}:{threads}", json.dumps(conf, sort_keys=True))
+    with MODEL_LOCK:
+        ext = _EXTRACTORS.get(key)
+        if ext is None:
+            ext = OnnxAlikedExtractor(name, conf, dev, folder, threads)
+            _EXTRACTORS[key] = ext
+            log.info("loaded %r (ONNX Runtime, %s)", ext, folder)
         return ext
 
 

@@ -21,8 +21,12 @@ This module imports torch and kornia (inside the functions): it builds models, t
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import time
+import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -70,10 +74,11 @@ def _export(module: Any, args: tuple[Any, ...], path: Path, input_names: list[st
     # the dynamo exporter (torch.export): sizes stay symbolic. The TorchScript tracer would freeze the sizes the
     # model reads as Python numbers (ALIKED's padding, its offset bound, the descriptor head's pixel scale).
     shapes = {name: dict.fromkeys(dynamic.get(name, {}), torch.export.Dim.DYNAMIC) for name in input_names}
-    with atomic_path(path) as tmp:
+    with atomic_path(path) as tmp, _quiet():
         torch.onnx.export(module, args, str(tmp), opset_version=OPSET, input_names=input_names,
                           output_names=output_names, dynamic_shapes=shapes, dynamo=True, optimize=True,
                           external_data=False, verbose=False)  # fmt: skip
+        tmp.chmod(0o644)
     meta = {
         "format": EXPORT_FORMAT, "model": key, "file": path.name, "opset": OPSET,
         "inputs": input_names, "outputs": output_names,
@@ -84,6 +89,22 @@ def _export(module: Any, args: tuple[Any, ...], path: Path, input_names: list[st
     }  # fmt: skip
     write_json_atomic(path.with_suffix(".json"), meta)
     return path
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """The exporter's progress lines (stdout), its warnings and its optimiser's INFO logs, silenced."""
+    loggers = [logging.getLogger(name) for name in ("onnx_ir", "onnxscript", "torch.onnx")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.WARNING)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
 
 
 def _kornia_version() -> str:
@@ -102,10 +123,44 @@ def _aliked_torch(variant: str, path: Path) -> Any:
     return model.eval()
 
 
+def _unit_rows(rows: Any) -> Any:
+    """``F.normalize(rows, p=2, dim=1)``: the feature map is normalised where the head reads it, not everywhere."""
+    return rows / rows.norm(p=2, dim=1, keepdim=True).clamp_min(1e-12)
+
+
+def _bilinear_rows(flat: Any, h: Any, w: Any, ix: Any, iy: Any) -> Any:
+    """``grid_sample(bilinear, align_corners=True, zeros)`` of an ``(H*W, C)`` map at pixel positions ``ix, iy``
+    ``(M,)``: four row gathers, where the ``(C, H, W)`` grid sample reads each channel of a point from another cache
+    line."""
+    import torch
+
+    x0, y0 = torch.floor(ix), torch.floor(iy)
+    x1, y1 = x0 + 1, y0 + 1
+    out = None
+    for xx, yy, weight in ((x0, y0, (x1 - ix) * (y1 - iy)), (x1, y0, (ix - x0) * (y1 - iy)),
+                           (x0, y1, (x1 - ix) * (iy - y0)), (x1, y1, (ix - x0) * (iy - y0))):  # fmt: skip
+        valid = (xx >= 0) & (xx <= w - 1) & (yy >= 0) & (yy <= h - 1)
+        idx = (yy.clamp(0, h - 1) * w + xx.clamp(0, w - 1)).long()
+        v = _unit_rows(flat.index_select(0, idx)) * (weight * valid.to(weight.dtype))[:, None]
+        out = v if out is None else out + v
+    return out
+
+
 def export_aliked(variant: str, out: Path, source: Path, sha: str) -> list[Path]:
-    """Export ALIKED ``variant``'s dense network and descriptor head into ``out``."""
+    """Export ALIKED ``variant``'s dense network and descriptor head into ``out``.
+
+    The feature map leaves the network as ``(H, W, C)``, not yet normalised, and the head is kornia's ``SDDH``
+    written with row gathers on it, normalising the rows it reads (the same values; checked here against kornia).
+    """
     torch, nn = _torch_modules()
+    from kornia.core.ops import _copied_literal
+    from kornia.feature.aliked.aliked import InputPadder
+
+    fn = torch.nn.functional
     model = _aliked_torch(variant, source)
+    sddh = model.desc_head
+    if sddh.mask or sddh.conv2d or sddh.kernel_size != 3:
+        raise WeightsError(f"cannot export {variant}: its descriptor head is not the 3x3, unmasked SDDH")
 
     class Dense(nn.Module):
         def __init__(self) -> None:
@@ -113,28 +168,68 @@ def export_aliked(variant: str, out: Path, source: Path, sha: str) -> list[Path]
             self.model = model
 
         def forward(self, image: Any) -> tuple[Any, Any]:
+            """kornia ``ALIKED.extract_dense_map`` without the feature map's normalisation (the head normalises the
+            rows it reads: the same values, without a pass over the whole ``H x W x 128`` map)."""
+            m = self.model
             x = image.permute(2, 0, 1)[None].float() / 255.0
-            return self.model.extract_dense_map(x)
+            padder = InputPadder(x.shape[-2], x.shape[-1], 2**5)
+            x = padder.pad(x)
+            x1 = m.block1(x)
+            x2 = m.block2(m.pool2(x1))
+            x3 = m.block3(m.pool4(x2))
+            x4 = m.block4(m.pool4(x3))
+            x1, x2, x3, x4 = (m.gate(conv(t)) for conv, t in ((m.conv1, x1), (m.conv2, x2), (m.conv3, x3),
+                                                               (m.conv4, x4)))  # fmt: skip
+            x1234 = torch.cat([x1, m.upsample2(x2), m.upsample8(x3), m.upsample32(x4)], dim=1)
+            score_map = torch.sigmoid(m.score_head(x1234))
+            return padder.unpad(x1234)[0].permute(1, 2, 0), padder.unpad(score_map)
 
     class Head(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.head = model.desc_head
+            self.sd = sddh
 
         def forward(self, feature_map: Any, keypoints: Any) -> Any:
-            return self.head(feature_map, [keypoints])[0][0]
+            sd = self.sd
+            h, w, c = feature_map.shape
+            flat = feature_map.reshape(h * w, c)
+            wh = _copied_literal([[w - 1, h - 1]], device=flat.device, dtype=torch.float32)
+            max_offset = max(h, w) / 4.0
+            conv_offset, gate, conv_1x1 = sd.offset_conv
+            kw = (keypoints / 2 + 0.5) * wh
+            corner = (kw.long() - 1).clamp(min=0)  # kornia get_patches: the 3x3 window at the keypoint's pixel
+            cx, cy = corner[:, 0].clamp(max=w - 4), corner[:, 1].clamp(max=h - 4)
+            r = torch.arange(3, device=flat.device)
+            idx = (cy[:, None, None] + r[None, :, None]) * w + (cx[:, None, None] + r[None, None, :])
+            n = keypoints.shape[0]
+            patch = _unit_rows(flat.index_select(0, idx.reshape(-1))).reshape(n, 9, c).permute(0, 2, 1)
+            patch = patch.reshape(n, c * 9)
+            offset = gate(fn.linear(patch, conv_offset.weight.flatten(1), conv_offset.bias))
+            offset = fn.linear(offset, conv_1x1.weight.flatten(1), conv_1x1.bias).clamp(-max_offset, max_offset)
+            pos = kw.unsqueeze(1) + offset.view(n, 2, sd.n_pos).permute(0, 2, 1)
+            pos = (2.0 * pos / wh[None] - 1).reshape(n * sd.n_pos, 2)
+            ix, iy = ((pos[:, 0] + 1) / 2) * (w - 1), ((pos[:, 1] + 1) / 2) * (h - 1)
+            feats = _bilinear_rows(flat, h, w, ix, iy).reshape(n, sd.n_pos, c)
+            feats = torch.selu(fn.linear(feats, sd.sf_conv.weight.flatten(1)))
+            return fn.normalize(feats.flatten(1) @ sd.agg_weights.flatten(0, 1), p=2.0, dim=1)
 
     dense_path = out / f"{variant}.onnx"
     head_path = out / f"{variant}-sddh.onnx"
     with torch.inference_mode(False), torch.no_grad():
-        image = torch.randint(0, 256, (96, 128, 3), dtype=torch.uint8)
+        image = torch.randint(0, 256, (90, 125, 3), dtype=torch.uint8)
+        fmap, smap = model.extract_dense_map(image.permute(2, 0, 1)[None].float() / 255.0)
+        kpts = torch.rand(60, 2) * 2 - 1
+        kpts[0], kpts[1] = -1.0, 1.0  # the corners: the clamps of the window
+        ref = sddh(fmap, [kpts])[0][0]
+        fmap_hwc, smap2 = Dense()(image)
+        fmap_hwc = fmap_hwc.contiguous()
+        if (Head()(fmap_hwc, kpts) - ref).abs().max() > 1e-5 or (smap2 - smap).abs().max() > 1e-5:
+            raise WeightsError(f"{variant}: the export's form of the network or head differs from kornia's")
         _export(Dense(), (image,), dense_path, ["image"], ["feature_map", "score_map"],
-                {"image": {0: "height", 1: "width"}, "feature_map": {2: "height", 3: "width"},
+                {"image": {0: "height", 1: "width"}, "feature_map": {0: "height", 1: "width"},
                  "score_map": {2: "height", 3: "width"}}, source, sha, variant)  # fmt: skip
-        fmap, _ = model.extract_dense_map(image.permute(2, 0, 1)[None].float() / 255.0)
-        kpts = torch.rand(40, 2) * 1.6 - 0.8
-        _export(Head(), (fmap, kpts), head_path, ["feature_map", "keypoints"], ["descriptors"],
-                {"feature_map": {2: "height", 3: "width"}, "keypoints": {0: "n"}, "descriptors": {0: "n"}},
+        _export(Head(), (fmap_hwc, kpts), head_path, ["feature_map", "keypoints"], ["descriptors"],
+                {"feature_map": {0: "height", 1: "width"}, "keypoints": {0: "n"}, "descriptors": {0: "n"}},
                 source, sha, variant)  # fmt: skip
     return [dense_path, head_path]
 

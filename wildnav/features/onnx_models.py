@@ -15,7 +15,7 @@ from wildnav.features.weights import user_model_dir
 log = logging.getLogger(__name__)
 
 OPSET = 19
-EXPORT_FORMAT = 1
+EXPORT_FORMAT = 2  # 2: the feature map leaves the network as (H, W, C), normalised by the head
 ALIKED_VARIANTS = ("aliked-n16", "aliked-n16rot", "aliked-n32", "aliked-t16")
 LIGHTGLUE_WEIGHTS = "aliked_lightglue"
 LIGHTGLUE_LAYERS = 9
@@ -101,6 +101,9 @@ def session(path: str | Path, device: str = "cpu", threads: int | None = None) -
         so.intra_op_num_threads = n
         so.inter_op_num_threads = 1
         so.log_severity_level = 3
+        # no spin-waiting between runs: numpy (keypoint detection, LightGlue's decisions) and the other stages
+        # share these cores with the pool's threads (bench/RESULTS.md "runtime")
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         options: list[dict[str, Any]] | None = None
         if used.startswith("cuda"):
             options = [{"device_id": int(used.partition(":")[2] or 0)}, {}]

@@ -36,9 +36,10 @@ AUTO_INDEX_MIN_TILES = 64  # with --index left to auto, smaller maps without an 
 COARSE_UNKNOWN_SCALE_FRACTIONS = (1.0, 1.5)
 
 
-def load_extractor(name: str, device: str = "cpu") -> Any:
-    """The shared extractor from :mod:`wildnav.features` (loaded once per process)."""
-    return get_extractor(name, device=device)
+def load_extractor(name: str, device: str = "cpu", runtime: str = "torch", onnx_dir: str | Path | None = None) -> Any:
+    """The shared extractor from :mod:`wildnav.features` (loaded once per process) on ``runtime`` (torch, onnx or
+    auto: :func:`wildnav.features.runtime.resolve_runtime`)."""
+    return get_extractor(name, device=device, runtime=runtime, onnx_dir=onnx_dir)
 
 
 def build_localizer(
@@ -48,6 +49,8 @@ def build_localizer(
     use_index: bool | None = None,
     *,
     levels: bool | Sequence[str] = True,
+    runtime: str = "torch",
+    onnx_dir: str | Path | None = None,
     **conf: Any,
 ) -> tuple[PhotoLocalizer, str]:
     """The localizer ``wildnav run`` uses on ``map_dir`` (a map folder or a ``.wnav`` bundle), and a one-line note
@@ -58,21 +61,24 @@ def build_localizer(
     tile caches are read lazily (bounded memory). Where the map holds other pyramid levels of the extractor (and
     ``levels``: True, or a list naming some of them), the result is a :class:`LevelledLocalizer` over them.
     ``extractor`` ``"aliked+disk"`` names a combination (:class:`FallbackLocalizer`: a photo the first cannot fix
-    goes to the next). ``conf``: flat options of :class:`LocalizerConfig`.
+    goes to the next). ``runtime`` / ``onnx_dir``: where the learned models run (:func:`load_extractor`); the
+    note names the runtime each extractor got. ``conf``: flat options of :class:`LocalizerConfig`.
     """
     if isinstance(extractor, str) and SEPARATOR in extractor:
         names = [n.strip() for n in extractor.split(SEPARATOR) if n.strip()]
         if len(names) < 2:
             raise InvalidInputError(f"--extractor {extractor!r}: name two extractors or more, e.g. aliked+disk")
-        built = [build_localizer(map_dir, n, device, use_index, levels=levels, **conf) for n in names]
+        built = [build_localizer(map_dir, n, device, use_index, levels=levels, runtime=runtime, onnx_dir=onnx_dir,
+                                 **conf) for n in names]  # fmt: skip
         notes = "; ".join(f"{n}: {note}" for n, (_, note) in zip(names, built, strict=True))
         return (FallbackLocalizer([loc for loc, _ in built], names),
                 f"extractors {', then '.join(names)} (the next one on a no_fix); {notes}")
 
     folder = open_map(map_dir)
     manifest = folder.load()
-    ext = load_extractor(extractor, device) if isinstance(extractor, str) else extractor
+    ext = load_extractor(extractor, device, runtime, onnx_dir) if isinstance(extractor, str) else extractor
     loc, note = level_localizer(folder, manifest, ext, use_index, conf)
+    note = f"{note}; runtime {runtime_of(ext)}"
     names = level_names(manifest, ext.name) if levels and isinstance(extractor, str) else [ext.name]
     absent = [n for n in names[1:] if not folder.is_dir(folder.features_dir(n))]
     if absent:  # a bundle packed for a mission's altitudes (tilegen pack --altitude) holds only the levels it needs
@@ -87,9 +93,14 @@ def build_localizer(
     for name in names[1:]:
         coarser = not name.endswith("-native")  # the native level keeps the base's fractions, at its finer scale
         level_conf = {"unknown_scale_fractions": COARSE_UNKNOWN_SCALE_FRACTIONS, **conf} if coarser else dict(conf)
-        out.append(level_localizer(folder, manifest, load_extractor(name, device), use_index, level_conf,
-                                   photo_extractor=ext)[0])  # fmt: skip
+        level_ext = load_extractor(name, device, runtime, onnx_dir)
+        out.append(level_localizer(folder, manifest, level_ext, use_index, level_conf, photo_extractor=ext)[0])
     return LevelledLocalizer(out), f"{note}; pyramid levels {', '.join(names)}"
+
+
+def runtime_of(ext: Any) -> str:
+    """The runtime of an extractor's models: ``onnx`` (ONNX Runtime) or ``torch``."""
+    return str(getattr(ext, "runtime", "torch"))
 
 
 def level_localizer(

@@ -11,6 +11,7 @@ index (:class:`wildnav.index.TileIndex`) as a shortlist in front of them on larg
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -102,8 +103,12 @@ def mutual_nn_counts_at(
     One matrix product per chunk of tiles (torch: multi-threaded GEMM and reductions along contiguous axes;
     the numpy version of the same reductions took ~0.7 CPU s for 40 tiles x 1024 descriptors). Chunks of
     ~4M similarities (16 MB) keep the reduction over photo keypoints in cache: 0.09 s instead of 0.18 s for
-    700 photo x 40 tiles x 512 descriptors in one 57 MB block (bench/RESULTS.md "localize").
+    700 photo x 40 tiles x 512 descriptors in one 57 MB block (bench/RESULTS.md "localize"). In a process without
+    torch (the ONNX runtime: :mod:`wildnav.features.runtime`) the same counts come from numpy
+    (:func:`mutual_nn_counts_numpy`).
     """
+    if "torch" not in sys.modules:
+        return mutual_nn_counts_numpy(photo_descriptors, stack, thresholds, chunk_elements, ratio=ratio)
     import torch
 
     n_tiles, k, dim = stack.shape
@@ -134,6 +139,45 @@ def mutual_nn_counts_at(
                 mutual &= d1 < (ratio * ratio) * d2
             for j, th in enumerate(thresholds):
                 out[j, start : start + c] = (mutual & (best > th)).sum(dim=0).numpy()
+    return out
+
+
+def mutual_nn_counts_numpy(
+    photo_descriptors: np.ndarray,
+    stack: np.ndarray,
+    thresholds: Sequence[float],
+    chunk_elements: int = 4_000_000,
+    *,
+    ratio: float | None = None,
+) -> np.ndarray:
+    """:func:`mutual_nn_counts_at` in numpy (no torch): the same counts. Both directions' nearest neighbours come from
+    products laid out so that each reduction runs along contiguous memory."""
+    n_tiles, k, dim = stack.shape
+    out = np.zeros((len(thresholds), n_tiles), np.int64)
+    if photo_descriptors.shape[0] == 0 or n_tiles == 0:
+        return out
+    p = np.ascontiguousarray(photo_descriptors, np.float32)
+    s = np.ascontiguousarray(stack, np.float32)
+    n = p.shape[0]
+    step = max(1, chunk_elements // max(1, n * k))
+    rows = np.arange(n)[:, None]
+    for start in range(0, n_tiles, step):
+        block = s[start : start + step]
+        c = block.shape[0]
+        flat = block.reshape(c * k, dim)
+        sim = (p @ flat.T).reshape(n, c, k)
+        nn_photo = sim.argmax(axis=2)  # (N, c): best tile keypoint for each photo keypoint
+        best = np.take_along_axis(sim, nn_photo[..., None], axis=2)[..., 0]
+        nn_tile = (flat @ p.T).argmax(axis=1).reshape(c, k)  # (c, K): best photo keypoint for each tile keypoint
+        back = np.take_along_axis(nn_tile.T, nn_photo, axis=0)  # (N, c): nn_tile[t, nn_photo[i, t]]
+        mutual = back == rows
+        if ratio is not None and k >= 2:  # unit descriptors: distance^2 = 2 - 2 similarity
+            second = np.partition(sim, k - 2, axis=2)[..., k - 2]
+            d1 = np.maximum(np.float32(2) - np.float32(2) * best, np.float32(0))
+            d2 = np.maximum(np.float32(2) - np.float32(2) * second, np.float32(0))
+            mutual &= d1 < np.float32(ratio * ratio) * d2
+        for j, th in enumerate(thresholds):
+            out[j, start : start + c] = (mutual & (best > th)).sum(axis=0)
     return out
 
 

@@ -1,0 +1,57 @@
+"""Which runtime runs the learned models of a flight: torch (kornia) or ONNX Runtime (the exported models,
+:mod:`wildnav.features.onnx_models`), by name or ``auto``."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from typing import Any
+
+from wildnav.errors import InvalidInputError
+from wildnav.features.onnx_models import (
+    ALIKED_VARIANTS,
+    LIGHTGLUE_WEIGHTS,
+    default_onnx_dir,
+    exported_files,
+)
+
+RUNTIMES = ("auto", "torch", "onnx")
+#: ``wildnav run``'s default (bench/RESULTS.md "runtime": ONNX Runtime is the faster on 2 CPU cores, same fixes)
+DEFAULT_RUNTIME = "auto"
+
+
+def onnxruntime_installed() -> bool:
+    """Whether ``import onnxruntime`` would work (checked without importing it)."""
+    return importlib.util.find_spec("onnxruntime") is not None
+
+
+def onnx_supported(conf: dict[str, Any]) -> bool:
+    """Whether a configuration has an ONNX path: ALIKED with its LightGlue, colour input."""
+    return (conf.get("model") == "aliked" and conf.get("variant") in ALIKED_VARIANTS and not conf.get("grayscale")
+            and conf.get("matcher", {}).get("weights") == LIGHTGLUE_WEIGHTS)  # fmt: skip
+
+
+def onnx_exported(conf: dict[str, Any], onnx_dir: str | Path | None = None) -> bool:
+    """Whether every ``.onnx`` file (and its ``.json``) the configuration needs is in ``onnx_dir``."""
+    folder = Path(onnx_dir).expanduser() if onnx_dir else default_onnx_dir()
+    files = [*exported_files(folder, conf["variant"]), *exported_files(folder, LIGHTGLUE_WEIGHTS)]
+    return all(p.is_file() and p.with_suffix(".json").is_file() for p in files)
+
+
+def resolve_runtime(runtime: str, name: str, conf: dict[str, Any], onnx_dir: str | Path | None = None) -> str:
+    """``torch`` or ``onnx`` for configuration ``name``: ``auto`` is onnx when onnxruntime is installed and the
+    configuration's models are exported, else torch; ``onnx`` for a configuration without ONNX models is an error."""
+    if runtime not in RUNTIMES:
+        raise InvalidInputError(f"--runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
+    if runtime == "torch":
+        return "torch"
+    if not onnx_supported(conf):
+        if runtime == "onnx":
+            raise InvalidInputError(f"--runtime onnx: configuration {name} has no ONNX models (ALIKED with "
+                                    "LightGlue only); use --runtime torch or auto")
+        return "torch"
+    if runtime == "onnx":
+        if not onnxruntime_installed():
+            raise InvalidInputError("--runtime onnx needs onnxruntime: pip install 'wildnav[onnx]'")
+        return "onnx"
+    return "onnx" if onnxruntime_installed() and onnx_exported(conf, onnx_dir) else "torch"
