@@ -150,8 +150,10 @@ def mutual_nn_counts_numpy(
     *,
     ratio: float | None = None,
 ) -> np.ndarray:
-    """:func:`mutual_nn_counts_at` in numpy (no torch): the same counts. Both directions' nearest neighbours come from
-    products laid out so that each reduction runs along contiguous memory."""
+    """:func:`mutual_nn_counts_at` in numpy (no torch): the same counts, from one matrix product per chunk. A photo
+    keypoint's best tile keypoint is mutual where the photo keypoint is that tile keypoint's best too, i.e. where its
+    similarity equals the tile keypoint's column maximum (a reduction across rows, which numpy vectorises, where an
+    argmax down the columns would copy the block); an exact tie of two photo keypoints counts both."""
     n_tiles, k, dim = stack.shape
     out = np.zeros((len(thresholds), n_tiles), np.int64)
     if photo_descriptors.shape[0] == 0 or n_tiles == 0:
@@ -160,17 +162,15 @@ def mutual_nn_counts_numpy(
     s = np.ascontiguousarray(stack, np.float32)
     n = p.shape[0]
     step = max(1, chunk_elements // max(1, n * k))
-    rows = np.arange(n)[:, None]
     for start in range(0, n_tiles, step):
         block = s[start : start + step]
         c = block.shape[0]
-        flat = block.reshape(c * k, dim)
-        sim = (p @ flat.T).reshape(n, c, k)
+        cols = np.arange(c)[None, :]
+        sim = (p @ block.reshape(c * k, dim).T).reshape(n, c, k)
         nn_photo = sim.argmax(axis=2)  # (N, c): best tile keypoint for each photo keypoint
         best = np.take_along_axis(sim, nn_photo[..., None], axis=2)[..., 0]
-        nn_tile = (flat @ p.T).argmax(axis=1).reshape(c, k)  # (c, K): best photo keypoint for each tile keypoint
-        back = np.take_along_axis(nn_tile.T, nn_photo, axis=0)  # (N, c): nn_tile[t, nn_photo[i, t]]
-        mutual = back == rows
+        col_max = sim.max(axis=0)  # (c, K): each tile keypoint's best similarity to the photo
+        mutual = best >= col_max[cols, nn_photo]  # (N, c)
         if ratio is not None and k >= 2:  # unit descriptors: distance^2 = 2 - 2 similarity
             second = np.partition(sim, k - 2, axis=2)[..., k - 2]
             d1 = np.maximum(np.float32(2) - np.float32(2) * best, np.float32(0))

@@ -1,0 +1,56 @@
+"""Session fixtures for the ONNX runtime tests: the exported models (kept in pytest's cache folder between runs,
+exported again only when the source weights change), a small ALIKED map of the shared small world built by
+``tilegen build --features aliked``, and a short simulated flight over it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tests.worldkit import MAP_TILE_SIZE
+
+pytest.importorskip("onnxruntime")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _two_threads():
+    from wildnav.features import configure_threads
+
+    configure_threads(2)
+
+
+@pytest.fixture(scope="session")
+def onnx_dir(request: pytest.FixtureRequest) -> Path:
+    """ALIKED-n16 and its LightGlue exported by ``wildnav models export`` (about a minute on 2 cores the first
+    time; later sessions find them up to date)."""
+    pytest.importorskip("onnxscript")
+    from wildnav.features.onnx_export import export_models
+
+    out = Path(request.config.cache.mkdir("wildnav-onnx-models"))
+    export_models(out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def aliked_world_map(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``tilegen build --features aliked`` of the shared small world (320x240 tiles, one worker)."""
+    from typer.testing import CliRunner
+
+    from tilegen.cli import app as tilegen_app
+
+    out = tmp_path_factory.mktemp("aliked_world_map") / "map"
+    res = CliRunner().invoke(tilegen_app, ["-q", "build", "--source", str(small_world), "--out", str(out),
+                                           "--tile-size", MAP_TILE_SIZE, "--features", "aliked", "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.fixture(scope="session")
+def aliked_flight(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Four simulated photos (JPEG with DJI XMP and capture times) over the small world."""
+    from wildnav.simulate import simulate_flight
+
+    shots = simulate_flight(small_world, tmp_path_factory.mktemp("runtime_shots"), count=4, altitude_m=80.0,
+                            width=480, seed=2)
+    return [Path(s.path) for s in shots]

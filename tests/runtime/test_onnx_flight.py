@@ -1,0 +1,89 @@
+"""A flight on the ONNX runtime: the same fixes as on torch, and neither torch nor kornia imported."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import ROOT
+from wildnav.accuracy import result_sigma_m
+from wildnav.geo import distance_m
+from wildnav.localize import build_localizer, localize_file
+
+
+def _fixes(map_dir: Path, photos: list[Path], runtime: str, onnx_dir: Path,
+           ) -> dict[str, tuple[str, float, float, float]]:
+    loc, note = build_localizer(map_dir, "aliked", runtime=runtime, onnx_dir=onnx_dir)
+    assert f"runtime {runtime}" in note
+    out = {}
+    for p in photos:
+        r = localize_file(loc, p)
+        sigma = r.extra.get("sigma_m") or (result_sigma_m(r, loc.manifest.gsd_m) if r.is_fix else None)
+        out[p.name] = (r.status, r.latitude or math.nan, r.longitude or math.nan, float(sigma or math.nan))
+    return out
+
+
+def test_onnx_runtime_gives_the_torch_fixes(aliked_world_map: Path, aliked_flight: list[Path], onnx_dir: Path):
+    torch_fixes = _fixes(aliked_world_map, aliked_flight, "torch", onnx_dir)
+    onnx_fixes = _fixes(aliked_world_map, aliked_flight, "onnx", onnx_dir)
+    assert sum(s == "fix" for s, *_ in torch_fixes.values()) >= 3
+    assert {n: v[0] for n, v in onnx_fixes.items()} == {n: v[0] for n, v in torch_fixes.items()}
+    for name, (status, lat, lon, sigma) in torch_fixes.items():
+        if status != "fix":
+            continue
+        _, lat2, lon2, sigma2 = onnx_fixes[name]
+        assert distance_m(lon, lat, lon2, lat2) < 0.1, name
+        assert abs(sigma2 - sigma) <= 0.05 * sigma, name
+
+
+def test_onnx_flight_imports_neither_torch_nor_kornia(aliked_world_map: Path, aliked_flight: list[Path],
+                                                      onnx_dir: Path, tmp_path: Path):
+    """``wildnav run --runtime onnx`` in a fresh process: fixes written, torch and kornia never imported."""
+    out = tmp_path / "fixes.csv"
+    args = ["run", "--map", str(aliked_world_map), "--photos", *map(str, aliked_flight[:2]), "--out", str(out),
+            "--runtime", "onnx", "--onnx-dir", str(onnx_dir), "--threads", "2", "--no-progress"]
+    code = (
+        "import sys, json\n"
+        "from wildnav.cli import app\n"
+        "try:\n"
+        f"    app({json.dumps(args)})\n"
+        "except SystemExit as e:\n"
+        "    assert not e.code, e.code\n"
+        "print(json.dumps({m: m in sys.modules for m in ('torch', 'kornia', 'onnxruntime')}))\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    loaded = json.loads(res.stdout.strip().splitlines()[-1])
+    assert loaded == {"torch": False, "kornia": False, "onnxruntime": True}, res.stdout
+    assert "runtime onnx" in res.stderr
+    with out.open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["status"] for r in rows].count("fix") >= 1
+
+
+def test_run_with_runtime_onnx_and_no_models_is_one_error_line(aliked_world_map: Path, aliked_flight: list[Path],
+                                                               tmp_path: Path):
+    from typer.testing import CliRunner
+
+    from wildnav.cli import app
+
+    res = CliRunner().invoke(app, ["run", "--map", str(aliked_world_map), "--photos", str(aliked_flight[0]),
+                                   "--out", str(tmp_path / "x.csv"), "--runtime", "onnx", "--onnx-dir",
+                                   str(tmp_path / "none"), "--no-progress"])  # fmt: skip
+    assert res.exit_code != 0
+    assert "not found: export it with `wildnav models export" in res.output
+    res = CliRunner().invoke(app, ["run", "--map", str(aliked_world_map), "--photos", str(aliked_flight[0]),
+                                   "--out", str(tmp_path / "x.csv"), "--runtime", "tflite", "--no-progress"])
+    assert res.exit_code != 0 and "--runtime must be one of auto, torch, onnx" in res.output
+
+
+@pytest.mark.parametrize("runtime", ["auto"])
+def test_auto_runtime_picks_onnx_where_exported(aliked_world_map: Path, onnx_dir: Path, runtime: str):
+    _, note = build_localizer(aliked_world_map, "aliked", runtime=runtime, onnx_dir=onnx_dir)
+    assert "runtime onnx" in note
