@@ -436,7 +436,8 @@ def localize_photo(loc: Any, path: Path, truth: Any, *, no_heading: bool = False
     score(res, truth)
     sigma = _sigma(res, loc) if res.is_fix else None
     log.info("%s: %s err %s sigma %s %.2f s", path.name, res.status, metres(res.error_m), metres(sigma), elapsed)
-    return {"name": path.name, "status": res.status, "error_m": res.error_m, "guess_error_m": res.guess_error_m,
+    return {"name": path.name, "status": res.status, "latitude": res.latitude, "longitude": res.longitude,
+            "error_m": res.error_m, "guess_error_m": res.guess_error_m,
             "sigma_m": sigma, "time_s": elapsed, "cpu_s": cpu, "no_heading": no_heading, "inliers": res.inliers,
             "tile": res.tile, "message": res.message, "level": res.extra.get("level"),
             "stage_s": res.extra.get("stage_s"), "verified_tiles": res.extra.get("verified_tiles")}

@@ -153,3 +153,28 @@ def test_numpy_ranking_counts_equal_torch():
         expected = mutual_nn_counts_at(photo, stack, (0.0, 0.5, 0.9), chunk_elements=100_000, ratio=ratio)
         got = mutual_nn_counts_numpy(photo, stack, (0.0, 0.5, 0.9), chunk_elements=100_000, ratio=ratio)
         assert np.array_equal(expected, got) and expected[1].min() >= 50
+
+
+@pytest.mark.parametrize(("threshold", "top_k"), [(0.2, -1), (0.0, 300), (0.99, -1)])
+def test_numpy_keypoint_detection_equals_kornia_dkd(threshold: float, top_k: int):
+    """NMS, threshold (with kornia's above-the-mean fallback), top-k and soft-argmax, on a smooth random score
+    map: the same keypoints and scores as kornia's DKD."""
+    import cv2
+    import torch
+    from kornia.feature.aliked.aliked import DKD
+
+    from wildnav.features.aliked_onnx import detect
+
+    rng = np.random.default_rng(1)
+    score = cv2.GaussianBlur(rng.random((90, 130)).astype(np.float32), (0, 0), 1.5)
+    score = (score - score.min()) / (score.max() - score.min()) * 0.6
+    n_limit = 200
+    dkd = DKD(radius=2, top_k=top_k, scores_th=threshold, n_limit=n_limit)
+    with torch.no_grad():
+        kt, st, _ = dkd(torch.from_numpy(score)[None, None])
+    kn, sn = detect(score, 2, top_k, threshold, n_limit)
+    kt, st = kt[0].numpy(), st[0].numpy()
+    assert len(kn) == len(kt) > 10
+    order_t, order_n = np.lexsort(kt.T), np.lexsort(kn.T)
+    assert np.abs(kt[order_t] - kn[order_n]).max() < 1e-5
+    assert np.abs(st[order_t] - sn[order_n]).max() < 1e-5

@@ -1,0 +1,216 @@
+"""Torch against ONNX Runtime (issue 21): the same photos of the real-imagery benchmark localized by each runtime,
+each in its own process; fix sets, position and sigma differences, time per photo, and the time to the first fix.
+
+    .venv/bin/python bench/bench_runtime.py                                     # ontario-rural native + fine
+    .venv/bin/python bench/bench_runtime.py --areas ontario-rural,changhua-urban --conditions native,fine --views 10
+    .venv/bin/python bench/bench_runtime.py --ttff 5 --ttff-only
+
+The maps and views are those of ``bench/bench_real.py`` (built on first use, cached under ``bench/out/real/``); the
+ONNX models are exported into ``--onnx-dir`` when missing (``wildnav models export``). Per runtime, one worker
+process (``--worker``) builds the localizer as ``wildnav run`` does (``build_localizer``: tile index, pyramid
+levels) and localizes every view; the parent compares. The time to the first fix is a one-photo ``wildnav run``
+measured from the process start to the results CSV holding its row (polled every 5 ms), alternating the runtimes.
+Prints the tables; records nothing (bench/RESULTS.md "runtime" quotes a run). Without the real data it says so
+and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script
+    sys.path.insert(0, str(ROOT))
+
+RUNTIMES = ("torch", "onnx")
+
+
+def _worker(args: argparse.Namespace) -> int:
+    """Localize every view of the plan on ``args.worker``'s runtime; write the outcomes as JSON to ``args.json``."""
+    from bench import bench_real as br
+    from wildnav.features import configure_threads
+    from wildnav.results import truth_for
+
+    configure_threads(args.threads, torch_threads=args.worker == "torch")
+    found = br.areas_available()
+    out: dict[str, Any] = {"runtime": args.worker, "rows": {}, "load_start": os.getloadavg()[0]}
+    for area in args.areas.split(","):
+        for cond in args.conditions.split(","):
+            spec = br._map_for(area, cond, found[area])
+            # built by the parent (ensure_map would load the torch extractor to check the caches)
+            info = json.loads((spec.folder / "bench_build.json").read_text())
+            kind = {"low": "low", "repro": "repro"}.get(cond, "main")
+            vs = br.ensure_views(area, found[area], kind, args.views)
+            t0 = time.perf_counter()
+            loc = br.make_localizer(spec.folder, "aliked", {"runtime": args.worker, "onnx_dir": args.onnx_dir},
+                                    info["levels"]["aliked"])  # fmt: skip
+            load_s = time.perf_counter() - t0
+            photos = [br.localize_photo(loc, p, truth_for(p.name, vs.truth), no_heading=vs.no_heading[p.name],
+                                        no_meta=cond.endswith("nometa")) for p in vs.photos]  # fmt: skip
+            out["rows"][f"{area}/{cond}"] = {"photos": photos, "load_s": load_s, "load": os.getloadavg()[0]}
+    out["modules"] = {m: m in sys.modules for m in ("torch", "kornia", "onnxruntime")}
+    Path(args.json).write_text(json.dumps(out, default=str))
+    return 0
+
+
+def _run_worker(runtime: str, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+    dest = tmp / f"{runtime}.json"
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", runtime, "--json", str(dest), "--areas",
+           args.areas, "--conditions", args.conditions, "--views", str(args.views), "--threads", str(args.threads),
+           "--onnx-dir", str(args.onnx_dir)]  # fmt: skip
+    subprocess.run(cmd, check=True, cwd=ROOT)
+    return json.loads(dest.read_text())
+
+
+def time_to_first_fix(map_dir: Path, photo: Path, runtime: str, onnx_dir: Path, threads: int) -> tuple[float, str]:
+    """Seconds from starting ``wildnav run`` on one photo to its row in the results CSV, and the row's status."""
+    wildnav = Path(sys.executable).parent / "wildnav"
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "fixes.csv"
+        cmd = [str(wildnav), "run", "--map", str(map_dir), "--photos", str(photo), "--out", str(out), "--runtime",
+               runtime, "--onnx-dir", str(onnx_dir), "--threads", str(threads), "--no-progress"]  # fmt: skip
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        elapsed, status = float("nan"), "no row"
+        while True:
+            if out.is_file():
+                lines = out.read_text().splitlines()
+                if len(lines) >= 2:
+                    elapsed, status = time.perf_counter() - t0, lines[1].split(",")[1]
+                    break
+            if proc.poll() is not None and not out.is_file():
+                break
+            time.sleep(0.005)
+        proc.wait(timeout=120)
+    return elapsed, status
+
+
+def _median(xs: list[float]) -> float | None:
+    return statistics.median(xs) if xs else None
+
+
+def _fmt(v: float | None, digits: int = 2) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def compare(results: dict[str, dict[str, Any]]) -> tuple[str, dict[str, Any]]:
+    """The comparison table (markdown) and the totals."""
+    from wildnav.geo import distance_m
+
+    lines = ["| area / condition | views | fixes torch | fixes onnx | same fix set | max position diff m | "
+             "max sigma diff | median s/photo with heading: torch, onnx | without heading: torch, onnx | "
+             "cpu s/photo with heading: torch, onnx | localizer built s: torch, onnx |", "|---" * 10 + "|"]
+    tot = {"views": 0, "same_set": 0, "rows": 0, "max_pos": 0.0, "max_sigma_rel": 0.0, "fixes": {}, "wrong_new": 0}
+    times: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
+    for key in results["torch"]["rows"]:
+        rows = {rt: results[rt]["rows"][key] for rt in RUNTIMES}
+        ph = {rt: {p["name"]: p for p in rows[rt]["photos"]} for rt in RUNTIMES}
+        names = list(ph["torch"])
+        fixes = {rt: {n for n in names if ph[rt][n]["status"] == "fix"} for rt in RUNTIMES}
+        same = fixes["torch"] == fixes["onnx"]
+        pos, sig = [], []
+        for n in fixes["torch"] & fixes["onnx"]:
+            a, b = ph["torch"][n], ph["onnx"][n]
+            pos.append(distance_m(a["longitude"], a["latitude"], b["longitude"], b["latitude"]))
+            if a["sigma_m"] and b["sigma_m"]:
+                sig.append(abs(b["sigma_m"] - a["sigma_m"]) / a["sigma_m"])
+        tot["wrong_new"] += sum(1 for n in fixes["onnx"] - fixes["torch"] if (ph["onnx"][n]["error_m"] or 0) > 50)
+        med = {rt: _median([ph[rt][n]["time_s"] for n in names if not ph[rt][n]["no_heading"]]) for rt in RUNTIMES}
+        med_nh = {rt: _median([ph[rt][n]["time_s"] for n in names if ph[rt][n]["no_heading"]]) for rt in RUNTIMES}
+        cpu = {rt: _median([ph[rt][n]["cpu_s"] for n in names if not ph[rt][n]["no_heading"]]) for rt in RUNTIMES}
+        for rt in RUNTIMES:
+            times[rt] += [ph[rt][n]["time_s"] for n in names if not ph[rt][n]["no_heading"]]
+            tot["fixes"][rt] = tot["fixes"].get(rt, 0) + len(fixes[rt])
+        tot["views"] += len(names)
+        tot["rows"] += 1
+        tot["same_set"] += int(same)
+        tot["max_pos"] = max(tot["max_pos"], max(pos, default=0.0))
+        tot["max_sigma_rel"] = max(tot["max_sigma_rel"], max(sig, default=0.0))
+        lines.append(f"| {key} | {len(names)} | {len(fixes['torch'])} | {len(fixes['onnx'])} | "
+                     f"{'yes' if same else '**no**'} | {_fmt(max(pos, default=None), 3)} | "
+                     f"{_fmt(100 * max(sig) if sig else None, 1)} % | {_fmt(med['torch'])}, {_fmt(med['onnx'])} | "
+                     f"{_fmt(med_nh['torch'])}, {_fmt(med_nh['onnx'])} | {_fmt(cpu['torch'])}, {_fmt(cpu['onnx'])} | "
+                     f"{_fmt(rows['torch']['load_s'])}, {_fmt(rows['onnx']['load_s'])} |")  # fmt: skip
+    tot["median_with_heading"] = {rt: _median(times[rt]) for rt in RUNTIMES}
+    return "\n".join(lines), tot
+
+
+def main(argv: list[str] | None = None) -> int:
+    from wildnav.features.onnx_models import default_onnx_dir
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--areas", default="ontario-rural", help="comma list of areas of ../shared/data/real/areas")
+    ap.add_argument("--conditions", default="native,fine", help="comma list of bench_real conditions")
+    ap.add_argument("--views", type=int, default=10, help="views per area and condition")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--onnx-dir", type=Path, default=default_onnx_dir(), help="the exported models (exported "
+                    "there when missing)")
+    ap.add_argument("--ttff", type=int, default=3, help="one-photo `wildnav run`s per runtime for the time to the "
+                    "first fix (0: none)")
+    ap.add_argument("--ttff-only", action="store_true", help="only the time to the first fix")
+    ap.add_argument("--worker", choices=RUNTIMES, help=argparse.SUPPRESS)
+    ap.add_argument("--json", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        return _worker(args)
+    from bench import bench_real as br
+
+    if not br.areas_available():
+        print(f"no real data at {br.REAL}: nothing to measure")
+        return 0
+    from wildnav.features.onnx_export import describe, export_models
+
+    print(describe(export_models(args.onnx_dir)), flush=True)
+    found = br.areas_available()
+    for area in args.areas.split(","):  # maps and views built here once, with torch, before the timed workers
+        for cond in args.conditions.split(","):
+            br.ensure_map(br._map_for(area, cond, found[area]), ["aliked"])
+            br.ensure_views(area, found[area], {"low": "low", "repro": "repro"}.get(cond, "main"), args.views)
+    print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load average {os.getloadavg()[0]:.2f} on "
+          f"{os.cpu_count()} cores, {args.threads} threads", flush=True)
+    if not args.ttff_only:
+        with tempfile.TemporaryDirectory() as tmp:
+            results = {rt: _run_worker(rt, args, Path(tmp)) for rt in RUNTIMES}
+        table, tot = compare(results)
+        print(table)
+        med = tot["median_with_heading"]
+        print(f"\n{tot['views']} views: fixes torch {tot['fixes']['torch']}, onnx {tot['fixes']['onnx']}; same fix set "
+              f"in {tot['same_set']} of {tot['rows']} rows; new wrong fixes (> 50 m) {tot['wrong_new']}; max position "
+              f"diff {tot['max_pos']:.3f} m; max sigma diff {100 * tot['max_sigma_rel']:.1f} %; median s/photo with "
+              f"heading torch {_fmt(med['torch'])}, onnx {_fmt(med['onnx'])}")  # fmt: skip
+        for rt in RUNTIMES:
+            r = results[rt]
+            print(f"{rt} worker: load {r['load_start']:.2f} at its start; modules loaded {r['modules']}")
+    if args.ttff:
+        area, cond = args.areas.split(",")[0], args.conditions.split(",")[0]
+        spec = br._map_for(area, cond, found[area])
+        vs = br.ensure_views(area, found[area], {"low": "low", "repro": "repro"}.get(cond, "main"), args.views)
+        photo = next(p for p in vs.photos if not vs.no_heading[p.name])
+        got: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
+        statuses = set()
+        for i in range(args.ttff):
+            for rt in (RUNTIMES if i % 2 == 0 else RUNTIMES[::-1]):
+                s, status = time_to_first_fix(spec.folder, photo, rt, args.onnx_dir, args.threads)
+                got[rt].append(s)
+                statuses.add((rt, status))
+        print(f"\ntime to the first fix (one-photo `wildnav run`, {area} {cond} map, {photo.name}; process start to "
+              f"its CSV row; load average {os.getloadavg()[0]:.2f} at the end):")
+        print("| runtime | runs | median s | min s | max s | row status |\n|---|---|---|---|---|---|")
+        for rt in RUNTIMES:
+            st = ", ".join(sorted(s for r, s in statuses if r == rt))
+            print(f"| {rt} | {len(got[rt])} | {statistics.median(got[rt]):.2f} | {min(got[rt]):.2f} | "
+                  f"{max(got[rt]):.2f} | {st} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
