@@ -6,13 +6,12 @@ each in its own process; fix sets, position and sigma differences, time per phot
     .venv/bin/python bench/bench_runtime.py --ttff 5 --ttff-only
 
 The maps and views are those of ``bench/bench_real.py`` (built on first use, cached under ``bench/out/real/``); the
-ONNX models are exported into ``--onnx-dir`` when missing (``wildnav models export``). Per runtime, one worker
-process (``--worker``) builds the localizer as ``wildnav run`` does (``build_localizer``: tile index, pyramid
-levels) and localizes every view; the parent compares. The time to the first fix is a one-photo ``wildnav run``
-measured from the process start to the results CSV holding its row (polled every 5 ms), alternating the runtimes.
-Prints the tables; records nothing (bench/RESULTS.md "runtime" quotes a run). Without the real data it says so
-and exits 0.
-"""
+ONNX models are exported into ``--onnx-dir`` when missing (``wildnav models export``). Per row and runtime, one
+worker process (``--worker``; the runtimes' order alternates from row to row) builds the localizer as ``wildnav
+run`` does (``build_localizer``: tile index, pyramid levels) and localizes every view; the parent compares. The time
+to the first fix is a one-photo ``wildnav run`` measured from the process start to the results CSV holding its row
+(polled every 5 ms), alternating the runtimes. Prints the tables; records nothing (bench/RESULTS.md "runtime" quotes
+a run). Without the real data it says so and exits 0."""
 
 from __future__ import annotations
 
@@ -62,13 +61,28 @@ def _worker(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_worker(runtime: str, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
-    dest = tmp / f"{runtime}.json"
+def _run_worker(runtime: str, area: str, cond: str, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+    dest = tmp / f"{runtime}-{area}-{cond}.json"
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", runtime, "--json", str(dest), "--areas",
-           args.areas, "--conditions", args.conditions, "--views", str(args.views), "--threads", str(args.threads),
+           area, "--conditions", cond, "--views", str(args.views), "--threads", str(args.threads),
            "--onnx-dir", str(args.onnx_dir)]  # fmt: skip
     subprocess.run(cmd, check=True, cwd=ROOT)
     return json.loads(dest.read_text())
+
+
+def run_workers(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    """One worker process per row and runtime, the runtimes' order alternating from row to row (the cores are
+    shared: a load change then falls on both alike)."""
+    results: dict[str, dict[str, Any]] = {rt: {"rows": {}, "loads": [], "modules": {}} for rt in RUNTIMES}
+    plan = [(a, c) for a in args.areas.split(",") for c in args.conditions.split(",")]
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (area, cond) in enumerate(plan):
+            for rt in RUNTIMES if i % 2 == 0 else RUNTIMES[::-1]:
+                r = _run_worker(rt, area, cond, args, Path(tmp))
+                results[rt]["rows"].update(r["rows"])
+                results[rt]["loads"].append(r["load_start"])
+                results[rt]["modules"] = r["modules"]
+    return results
 
 
 def time_to_first_fix(map_dir: Path, photo: Path, runtime: str, onnx_dir: Path, threads: int) -> tuple[float, str]:
@@ -108,9 +122,11 @@ def compare(results: dict[str, dict[str, Any]]) -> tuple[str, dict[str, Any]]:
 
     lines = ["| area / condition | views | fixes torch | fixes onnx | same fix set | max position diff m | "
              "max sigma diff | median s/photo with heading: torch, onnx | without heading: torch, onnx | "
-             "cpu s/photo with heading: torch, onnx | localizer built s: torch, onnx |", "|---" * 10 + "|"]
+             "cpu s/photo with heading: torch, onnx | cpu without heading: torch, onnx | localizer built s: torch, "
+             "onnx |", "|---" * 11 + "|"]
     tot = {"views": 0, "same_set": 0, "rows": 0, "max_pos": 0.0, "max_sigma_rel": 0.0, "fixes": {}, "wrong_new": 0}
     times: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
+    cpu_all: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
     for key in results["torch"]["rows"]:
         rows = {rt: results[rt]["rows"][key] for rt in RUNTIMES}
         ph = {rt: {p["name"]: p for p in rows[rt]["photos"]} for rt in RUNTIMES}
@@ -127,8 +143,10 @@ def compare(results: dict[str, dict[str, Any]]) -> tuple[str, dict[str, Any]]:
         med = {rt: _median([ph[rt][n]["time_s"] for n in names if not ph[rt][n]["no_heading"]]) for rt in RUNTIMES}
         med_nh = {rt: _median([ph[rt][n]["time_s"] for n in names if ph[rt][n]["no_heading"]]) for rt in RUNTIMES}
         cpu = {rt: _median([ph[rt][n]["cpu_s"] for n in names if not ph[rt][n]["no_heading"]]) for rt in RUNTIMES}
+        cpu_nh = {rt: _median([ph[rt][n]["cpu_s"] for n in names if ph[rt][n]["no_heading"]]) for rt in RUNTIMES}
         for rt in RUNTIMES:
             times[rt] += [ph[rt][n]["time_s"] for n in names if not ph[rt][n]["no_heading"]]
+            cpu_all[rt] += [ph[rt][n]["cpu_s"] for n in names if not ph[rt][n]["no_heading"]]
             tot["fixes"][rt] = tot["fixes"].get(rt, 0) + len(fixes[rt])
         tot["views"] += len(names)
         tot["rows"] += 1
@@ -139,8 +157,10 @@ def compare(results: dict[str, dict[str, Any]]) -> tuple[str, dict[str, Any]]:
                      f"{'yes' if same else '**no**'} | {_fmt(max(pos, default=None), 3)} | "
                      f"{_fmt(100 * max(sig) if sig else None, 1)} % | {_fmt(med['torch'])}, {_fmt(med['onnx'])} | "
                      f"{_fmt(med_nh['torch'])}, {_fmt(med_nh['onnx'])} | {_fmt(cpu['torch'])}, {_fmt(cpu['onnx'])} | "
+                     f"{_fmt(cpu_nh['torch'])}, {_fmt(cpu_nh['onnx'])} | "
                      f"{_fmt(rows['torch']['load_s'])}, {_fmt(rows['onnx']['load_s'])} |")  # fmt: skip
     tot["median_with_heading"] = {rt: _median(times[rt]) for rt in RUNTIMES}
+    tot["cpu_with_heading"] = {rt: _median(cpu_all[rt]) for rt in RUNTIMES}
     return "\n".join(lines), tot
 
 
@@ -157,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ttff", type=int, default=3, help="one-photo `wildnav run`s per runtime for the time to the "
                     "first fix (0: none)")
     ap.add_argument("--ttff-only", action="store_true", help="only the time to the first fix")
+    ap.add_argument("--save", type=Path, help="also write each runtime's per-photo outcomes here (torch.json, "
+                    "onnx.json)")
     ap.add_argument("--worker", choices=RUNTIMES, help=argparse.SUPPRESS)
     ap.add_argument("--json", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -178,18 +200,23 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} cores, {args.threads} threads", flush=True)
     if not args.ttff_only:
-        with tempfile.TemporaryDirectory() as tmp:
-            results = {rt: _run_worker(rt, args, Path(tmp)) for rt in RUNTIMES}
+        results = run_workers(args)
+        if args.save:
+            args.save.mkdir(parents=True, exist_ok=True)
+            for rt, r in results.items():
+                (args.save / f"{rt}.json").write_text(json.dumps(r, indent=1, default=str))
         table, tot = compare(results)
         print(table)
         med = tot["median_with_heading"]
         print(f"\n{tot['views']} views: fixes torch {tot['fixes']['torch']}, onnx {tot['fixes']['onnx']}; same fix set "
               f"in {tot['same_set']} of {tot['rows']} rows; new wrong fixes (> 50 m) {tot['wrong_new']}; max position "
               f"diff {tot['max_pos']:.3f} m; max sigma diff {100 * tot['max_sigma_rel']:.1f} %; median s/photo with "
-              f"heading torch {_fmt(med['torch'])}, onnx {_fmt(med['onnx'])}")  # fmt: skip
+              f"heading torch {_fmt(med['torch'])}, onnx {_fmt(med['onnx'])} (cpu "
+              f"{_fmt(tot['cpu_with_heading']['torch'])}, {_fmt(tot['cpu_with_heading']['onnx'])})")  # fmt: skip
         for rt in RUNTIMES:
             r = results[rt]
-            print(f"{rt} worker: load {r['load_start']:.2f} at its start; modules loaded {r['modules']}")
+            print(f"{rt} workers: load {min(r['loads']):.2f}-{max(r['loads']):.2f} at their starts; modules loaded "
+                  f"{r['modules']}")
     if args.ttff:
         area, cond = args.areas.split(",")[0], args.conditions.split(",")[0]
         spec = br._map_for(area, cond, found[area])

@@ -297,7 +297,7 @@ def export_lightglue(features: str, out: Path, source: Path, sha: str, key: str)
 
     folder = out / key
     folder.mkdir(parents=True, exist_ok=True)
-    dim, heads = model.conf.descriptor_dim, model.conf.num_heads
+    dim = model.conf.descriptor_dim
     m, n = 30, 40
     k0, k1 = torch.rand(1, m, 2) * 2 - 1, torch.rand(1, n, 2) * 2 - 1
     d0 = torch.nn.functional.normalize(torch.randn(1, m, model.conf.input_dim), dim=-1)
@@ -307,9 +307,8 @@ def export_lightglue(features: str, out: Path, source: Path, sha: str, key: str)
                              ["desc", "encoding"],
                              {"keypoints": {1: "n"}, "descriptors": {1: "n"}, "desc": {1: "n"}, "encoding": {3: "n"}},
                              source, sha, key))  # fmt: skip
-        x0, e0 = model.input_proj(d0), model.posenc(k0)
+        x0, e0 = model.input_proj(d0), model.posenc(k0)  # the layers' example inputs
         x1, e1 = torch.randn(1, n, dim), model.posenc(k1)
-        assert x0.shape[-1] == dim and e0.shape[3] == m and heads > 0
         for i in range(n_layers):
             last = i == n_layers - 1
             outs = ["out0", "out1"] + ([] if last else ["token0", "token1", "matchability0", "matchability1"])
