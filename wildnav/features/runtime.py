@@ -7,12 +7,13 @@ import importlib.util
 from pathlib import Path
 from typing import Any
 
-from wildnav.errors import InvalidInputError
+from wildnav.errors import InvalidInputError, WeightsError
 from wildnav.features.onnx_models import (
     ALIKED_VARIANTS,
     LIGHTGLUE_WEIGHTS,
     default_onnx_dir,
     exported_files,
+    read_meta,
 )
 
 RUNTIMES = ("auto", "torch", "onnx")
@@ -32,10 +33,14 @@ def onnx_supported(conf: dict[str, Any]) -> bool:
 
 
 def onnx_exported(conf: dict[str, Any], onnx_dir: str | Path | None = None) -> bool:
-    """Whether every ``.onnx`` file (and its ``.json``) the configuration needs is in ``onnx_dir``."""
+    """Whether every ``.onnx`` file the configuration needs is in ``onnx_dir`` with a readable ``.json`` of this
+    export format (an export of an older format is not used by ``auto``)."""
     folder = Path(onnx_dir).expanduser() if onnx_dir else default_onnx_dir()
     files = [*exported_files(folder, conf["variant"]), *exported_files(folder, LIGHTGLUE_WEIGHTS)]
-    return all(p.is_file() and p.with_suffix(".json").is_file() for p in files)
+    try:
+        return all(p.is_file() and read_meta(p) for p in files)
+    except WeightsError:
+        return False
 
 
 def resolve_runtime(runtime: str, name: str, conf: dict[str, Any], onnx_dir: str | Path | None = None) -> str:
