@@ -15,7 +15,8 @@ from wildnav.features.weights import user_model_dir
 log = logging.getLogger(__name__)
 
 OPSET = 19
-EXPORT_FORMAT = 2  # 2: the feature map leaves the network as (H, W, C), normalised by the head
+EXPORT_FORMAT = 2  # bump when the exported graphs change (an export of another format is redone); 2: the
+# feature map leaves the network as (H, W, C), normalised by the head
 ALIKED_VARIANTS = ("aliked-n16", "aliked-n16rot", "aliked-n32", "aliked-t16")
 LIGHTGLUE_WEIGHTS = "aliked_lightglue"
 LIGHTGLUE_LAYERS = 9
