@@ -178,3 +178,19 @@ def test_numpy_keypoint_detection_equals_kornia_dkd(threshold: float, top_k: int
     order_t, order_n = np.lexsort(kt.T), np.lexsort(kn.T)
     assert np.abs(kt[order_t] - kn[order_n]).max() < 1e-5
     assert np.abs(st[order_t] - sn[order_n]).max() < 1e-5
+
+
+def test_cuda_without_its_provider_falls_back_to_the_cpu(caplog: pytest.LogCaptureFixture, monkeypatch):
+    import onnxruntime as ort
+
+    from wildnav.features.onnx_models import providers_for
+
+    assert providers_for("cpu") == (["CPUExecutionProvider"], "cpu")
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CPUExecutionProvider"])
+    with caplog.at_level("WARNING"):
+        assert providers_for("cuda") == (["CPUExecutionProvider"], "cpu")
+    assert "no CUDAExecutionProvider" in caplog.text
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    assert providers_for("cuda:1") == (["CUDAExecutionProvider", "CPUExecutionProvider"], "cuda:1")
+    with pytest.raises(WeightsError, match="device must be cpu or cuda"):
+        providers_for("tpu")
