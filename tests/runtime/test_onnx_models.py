@@ -192,5 +192,5 @@ def test_cuda_without_its_provider_falls_back_to_the_cpu(caplog: pytest.LogCaptu
     assert "no CUDAExecutionProvider" in caplog.text
     monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
     assert providers_for("cuda:1") == (["CUDAExecutionProvider", "CPUExecutionProvider"], "cuda:1")
-    with pytest.raises(WeightsError, match="device must be cpu or cuda"):
+    with pytest.raises(InvalidInputError, match="device must be cpu or cuda"):
         providers_for("tpu")

@@ -9,7 +9,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from wildnav.errors import WeightsError
+from wildnav.errors import InvalidInputError, WeightsError
 from wildnav.features.weights import user_model_dir
 
 log = logging.getLogger(__name__)
@@ -72,7 +72,7 @@ def providers_for(device: str) -> tuple[list[str], str]:
     if device == "cpu":
         return ["CPUExecutionProvider"], "cpu"
     if not device.startswith("cuda"):
-        raise WeightsError(f"device must be cpu or cuda, got {device!r}")
+        raise InvalidInputError(f"device must be cpu or cuda, got {device!r}")
     if "CUDAExecutionProvider" not in ort.get_available_providers():
         log.warning("CUDA was requested but this onnxruntime build has no CUDAExecutionProvider; using the CPU")
         return ["CPUExecutionProvider"], "cpu"
