@@ -194,3 +194,40 @@ def csv_rows(path: Path):
 
     with path.open(newline="") as fh:
         yield from csv.DictReader(fh)
+
+
+def test_a_survey_crosses_the_lake_the_short_way(tmp_path):
+    from wildnav.plan import plan_survey, plan_survey_direction
+
+    fc = Forecast.read(write_forecast(tmp_path / "f.tif", lake_gap=False))  # the lake: columns 12-20, every row
+    area = [latlon(2, 6), latlon(29, 6), latlon(29, 20), latlon(2, 20), latlon(2, 6)]  # (lat, lon) ring
+    route, table = plan_survey(fc, area, spacing_m=100.0, speed_mps=10.0, interval_s=2.0, max_gap_s=20.0)
+    assert len(table) == 12
+    # lines across the lake (east-west) miss for its 400 m (40 s); lines along it (north-south) for a whole line
+    assert abs((route.weight % 180) - 90) <= 15
+    ns = plan_survey_direction(fc, area, 0.0, 100.0, 10.0, 2.0, 20.0)
+    assert 30 <= route.report.worst_gap_s <= 50 < ns.report.worst_gap_s
+    assert not route.report.meets_gap
+    lats = [la for la, _ in route.waypoints]
+    assert max(lats) - min(lats) > 0.005  # it covers the area's 700 m north-south
+    with pytest.raises(InvalidInputError, match="--spacing"):
+        plan_survey(fc, area, spacing_m=0.0)
+
+
+def test_the_cli_plans_a_survey_from_a_geojson_polygon(tmp_path):
+    f_ok = write_forecast(tmp_path / "ok.tif")
+    ring = [[lo, la] for la, lo in (latlon(2, 6), latlon(10, 6), latlon(10, 20), latlon(2, 20), latlon(2, 6))]
+    area = tmp_path / "area.geojson"
+    area.write_text(json.dumps({"type": "Feature", "properties": {},
+                                "geometry": {"type": "Polygon", "coordinates": [ring]}}))  # fmt: skip
+    res = subprocess.run([*WILDNAV, "plan", "--map", str(tmp_path), "--area", str(area), "--spacing", "80",
+                          "--forecast", str(f_ok), "--out", str(tmp_path / "o")],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert res.returncode == 0, res.stderr  # west of the lake: every line is on good ground
+    assert "survey: lines at" in res.stdout and "north-south lines" in res.stdout
+    plan = json.loads((tmp_path / "o" / "route.plan").read_text())
+    assert len(plan["mission"]["items"]) >= 6
+    res = subprocess.run([*WILDNAV, "plan", "--map", str(tmp_path), "--area", str(area), "--from", "60,22",
+                          "--forecast", str(f_ok), "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert res.returncode != 0 and "either --from and --to" in res.stderr

@@ -293,11 +293,11 @@ def write_waypoints(path: str | Path, route: Route, *, altitude_m: float) -> Pat
     return Path(path)
 
 
-def write_route_geojson(path: str | Path, route: Route, straight: Route) -> Path:
-    """GeoJSON: the planned route and the straight line (with their reports) and the planned route's expected
-    photo points with their forecast fix probability."""
+def write_route_geojson(path: str | Path, route: Route, straight: Route, straight_name: str = "straight") -> Path:
+    """GeoJSON: the planned route and the straight line (or another route to compare with, ``straight_name``), with
+    their reports, and the planned route's expected photo points with their forecast fix probability."""
     feats: list[dict[str, Any]] = []
-    for name, r in (("planned", route), ("straight", straight)):
+    for name, r in (("planned", route), (straight_name, straight)):
         feats.append({"type": "Feature", "properties": {"route": name, **r.report.as_dict()},
                       "geometry": {"type": "LineString", "coordinates": [[lo, la] for la, lo in r.waypoints]}})
     for i, (la, lo, pr) in enumerate(route.photo_points):
@@ -308,7 +308,8 @@ def write_route_geojson(path: str | Path, route: Route, straight: Route) -> Path
     return Path(path)
 
 
-def plot_route(path: str | Path, forecast: Forecast, route: Route, straight: Route, max_gap_s: float) -> Path:
+def plot_route(path: str | Path, forecast: Forecast, route: Route, straight: Route, max_gap_s: float,
+               straight_name: str = "straight") -> Path:  # fmt: skip
     """The heat map of the forecast's fix rate with the planned route and the straight line."""
     import matplotlib
 
@@ -322,7 +323,7 @@ def plot_route(path: str | Path, forecast: Forecast, route: Route, straight: Rou
     fig, ax = plt.subplots(figsize=(8, 6))
     im = ax.imshow(np.ma.masked_invalid(forecast.fix_rate), extent=(x0, x1, y1, y0), cmap="RdYlGn", vmin=0, vmax=1)
     fig.colorbar(im, ax=ax, label="forecast fix rate")
-    for r, style, name in ((straight, "k--", "straight"), (route, "b-", "planned")):
+    for r, style, name in ((straight, "k--", straight_name), (route, "b-", "planned")):
         xs, ys = to_map.transform([lo for _, lo in r.waypoints], [la for la, _ in r.waypoints])
         rep = r.report
         ax.plot(xs, ys, style, lw=2, label=f"{name}: {rep.length_m:.0f} m, worst gap {rep.worst_gap_s:.0f} s, "
@@ -359,3 +360,91 @@ def read_keep_out(path: str | Path, crs: CRS) -> tuple[list[np.ndarray], list[li
     if not rings_xy:
         raise InvalidInputError(f"--keep-out {path}: no Polygon or MultiPolygon in it")
     return rings_xy, rings_ll
+
+
+# -- surveys ---------------------------------------------------------------------------------------------------
+
+SURVEY_ANGLES_DEG = tuple(range(0, 180, 15))  # line directions tried (clockwise from north)
+
+
+def _sweep_lines(ring: np.ndarray, spacing_m: float, angle_deg: float) -> list[np.ndarray]:
+    """Lawn-mower lines across the polygon ``ring`` (map CRS), ``spacing_m`` apart, along ``angle_deg`` (from
+    north, clockwise), joined end to end (boustrophedon); each line is its inside stretches, in order."""
+    a = math.radians(angle_deg)
+    along = np.array([math.sin(a), math.cos(a)])  # unit vector of the lines (east, north)
+    across = np.array([along[1], -along[0]])
+    u, v = ring @ along, ring @ across
+    lines: list[np.ndarray] = []
+    for k, c in enumerate(np.arange(v.min() + spacing_m / 2, v.max(), spacing_m)):
+        xs = []  # where the line v = c crosses the ring's edges (in u)
+        for i in range(len(ring) - 1):
+            v0, v1 = v[i], v[i + 1]
+            if (v0 <= c < v1) or (v1 <= c < v0):
+                xs.append(u[i] + (c - v0) / (v1 - v0) * (u[i + 1] - u[i]))
+        xs.sort()
+        if len(xs) < 2:
+            continue
+        pts = [along * x + across * c for x in xs[: len(xs) // 2 * 2]]  # in, out, in, out ...
+        seg = np.array(pts if k % 2 == 0 else pts[::-1])
+        lines.append(seg)
+    return lines
+
+
+def plan_survey(forecast: Forecast, area_ll: list[tuple[float, float]], *, spacing_m: float, speed_mps: float = 10.0,
+                interval_s: float = 2.0, max_gap_s: float = 20.0) -> tuple[Route, list[dict[str, Any]]]:  # fmt: skip
+    """A lawn-mower survey of the polygon ``area_ll`` ((lat, lon) ring): the line direction of
+    :data:`SURVEY_ANGLES_DEG` whose route has the smallest worst gap (then the most expected fixes, then the
+    shortest); returns it and every direction's report."""
+    if spacing_m <= 0:
+        raise InvalidInputError(f"--spacing must be positive, got {spacing_m:g}")
+    if len(area_ll) < 3:
+        raise InvalidInputError("--area needs a polygon of at least 3 corners")
+    to_map = transformer(WGS84, forecast.crs)
+    xs, ys = to_map.transform([p[1] for p in area_ll], [p[0] for p in area_ll])
+    if not np.isfinite(forecast.sample(np.asarray(xs), np.asarray(ys))).any():
+        raise InvalidInputError("--area lies off the forecast's map")
+    best: tuple[tuple[float, float, float], Route] | None = None
+    table = []
+    for angle in SURVEY_ANGLES_DEG:
+        route = plan_survey_direction(forecast, area_ll, float(angle), spacing_m, speed_mps, interval_s, max_gap_s)
+        rep = route.report
+        table.append({"angle_deg": angle, **rep.as_dict()})
+        key = (rep.worst_gap_s, -rep.expected_fixes, rep.length_m)
+        if best is None or key < best[0]:
+            best = (key, route)
+    assert best is not None
+    return best[1], table
+
+
+def read_area(path: str | Path) -> list[tuple[float, float]]:
+    """The first Polygon of a GeoJSON file as a (lat, lon) ring."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise InvalidInputError(f"--area {path}: not a readable GeoJSON file: {exc}") from exc
+    geoms = [f.get("geometry", {}) for f in data.get("features", [])] if data.get("type") == "FeatureCollection" \
+        else [data.get("geometry", data)]  # fmt: skip
+    for g in geoms:
+        if g.get("type") == "Polygon":
+            return [(float(c[1]), float(c[0])) for c in g["coordinates"][0]]
+        if g.get("type") == "MultiPolygon":
+            return [(float(c[1]), float(c[0])) for c in g["coordinates"][0][0]]
+    raise InvalidInputError(f"--area {path}: no Polygon in it")
+
+
+def plan_survey_direction(forecast: Forecast, area_ll: list[tuple[float, float]], angle_deg: float, spacing_m: float,
+                          speed_mps: float, interval_s: float, max_gap_s: float) -> Route:  # fmt: skip
+    """The survey with its lines along ``angle_deg`` (to compare the chosen direction with)."""
+    to_map, to_wgs = transformer(WGS84, forecast.crs), transformer(forecast.crs, WGS84)
+    xs, ys = to_map.transform([p[1] for p in area_ll], [p[0] for p in area_ll])
+    ring = np.column_stack([xs, ys])
+    if not np.allclose(ring[0], ring[-1]):
+        ring = np.vstack([ring, ring[:1]])
+    lines = _sweep_lines(ring, spacing_m, angle_deg)
+    if not lines:
+        raise InvalidInputError(f"--area is narrower than one --spacing ({spacing_m:g} m)")
+    xy = np.vstack(lines)
+    rep, pts = evaluate(forecast, xy, speed_mps=speed_mps, interval_s=interval_s, max_gap_s=max_gap_s,
+                        to_wgs84=to_wgs)  # fmt: skip
+    lon, lat = to_wgs.transform(xy[:, 0], xy[:, 1])
+    return Route([(float(la), float(lo)) for la, lo in zip(lat, lon, strict=True)], rep, angle_deg, pts)
