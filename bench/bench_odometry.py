@@ -28,19 +28,12 @@ if str(ROOT) not in sys.path:
 
 from bench.common import load_note, record  # noqa: E402
 from wildnav.camera import camera_preset  # noqa: E402
-from wildnav.geo import GEOD, WGS84, transformer  # noqa: E402
+from wildnav.geo import GEOD  # noqa: E402
 from wildnav.odometry import OdometryConfig, OdometryFrame, camera_pose, ground_velocity  # noqa: E402
 from wildnav.simulate import GeoSource, ViewPose, render_view  # noqa: E402
 
 HEIGHTS = (2.0, 3.0, 5.0, 10.0, 20.0, 40.0, 80.0, 120.0)
 REAL = ROOT.parent / "shared" / "data" / "real" / "areas"
-
-
-def centre(src: GeoSource) -> tuple[float, float]:
-    ds = src._datasets[0]
-    x, y = (ds.bounds.left + ds.bounds.right) / 2, (ds.bounds.bottom + ds.bounds.top) / 2
-    lon, lat = transformer(src.crs, WGS84).transform(x, y)
-    return float(lon), float(lat)
 
 
 def run(raster: Path, heights: tuple[float, ...], pairs: int, seed: int,
@@ -49,7 +42,7 @@ def run(raster: Path, heights: tuple[float, ...], pairs: int, seed: int,
     rng = np.random.default_rng(seed)
     rows = []
     with GeoSource(raster) as src:
-        lon0, lat0 = centre(src)
+        lon0, lat0 = src.center_lonlat
         for h in heights:
             errs, sig, times = [], [], []
             for _ in range(pairs):

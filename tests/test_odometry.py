@@ -34,14 +34,6 @@ def world(small_world: Path):
         yield src
 
 
-def centre(src: GeoSource) -> tuple[float, float]:
-    ds = src._datasets[0]
-    from pyproj import Transformer
-
-    tr = Transformer.from_crs(ds.crs, "EPSG:4326", always_xy=True)
-    return tr.transform((ds.bounds.left + ds.bounds.right) / 2, (ds.bounds.bottom + ds.bounds.top) / 2)
-
-
 def frame(src: GeoSource, lon: float, lat: float, height: float, att: tuple[float, float, float],
           t: float) -> OdometryFrame:  # fmt: skip
     pose = camera_pose(height, att)
@@ -51,7 +43,7 @@ def frame(src: GeoSource, lon: float, lat: float, height: float, att: tuple[floa
 
 
 def pair(src, height, speed, course, att0, att1, dt=0.2, offset=(0.0, 0.0)):
-    lon0, lat0 = centre(src)
+    lon0, lat0 = src.center_lonlat
     lon, lat = GEOD.fwd(lon0, lat0, offset[0], offset[1])[:2]
     lon1, lat1 = GEOD.fwd(lon, lat, course, speed * dt)[:2]
     return frame(src, lon, lat, height, att0, 0.0), frame(src, lon1, lat1, height, att1, dt)
@@ -135,7 +127,7 @@ class MovingCamera:
 
     def __init__(self, src: GeoSource, t0: float) -> None:
         self.src, self.t0 = src, t0
-        self.lon0, self.lat0 = centre(src)
+        self.lon0, self.lat0 = src.center_lonlat
 
     def odometry_frame(self, width: int) -> tuple[float, np.ndarray] | None:
         t = time.time()

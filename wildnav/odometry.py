@@ -178,7 +178,6 @@ class VisualOdometry:
         self.failed = 0
         self._out: Any = None
         self._warned = False
-        self.latest: GroundVelocity | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -244,7 +243,6 @@ class VisualOdometry:
                     prev, vel = None, None
                 if vel is None:
                     continue
-                self.latest = vel
                 self.estimates += 1
                 self.send(vel)
                 if writer is not None and out is not None:
