@@ -160,6 +160,15 @@ def evaluate(forecast: Forecast, xy: np.ndarray, *, speed_mps: float, interval_s
     return rep, [(float(a), float(o), float(v)) for a, o, v in zip(lat, lon, p, strict=True)]
 
 
+def _route(forecast: Forecast, xy: np.ndarray, weight: float, *, speed_mps: float, interval_s: float, max_gap_s: float,
+           to_wgs84: Any) -> Route:  # fmt: skip
+    """The polyline ``xy`` (map CRS) as a :class:`Route`, evaluated (:func:`evaluate`)."""
+    rep, pts = evaluate(forecast, xy, speed_mps=speed_mps, interval_s=interval_s, max_gap_s=max_gap_s,
+                        to_wgs84=to_wgs84)  # fmt: skip
+    lon, lat = to_wgs84.transform(xy[:, 0], xy[:, 1])
+    return Route([(float(la), float(lo)) for la, lo in zip(lat, lon, strict=True)], rep, weight, pts)
+
+
 def _simplify(xy: np.ndarray, tolerance_m: float) -> np.ndarray:
     """Fewer waypoints: Douglas-Peucker (OpenCV's approxPolyDP) within ``tolerance_m``."""
     import cv2
@@ -222,9 +231,9 @@ def plan_transit(forecast: Forecast, start: tuple[float, float], goal: tuple[flo
     straight_xy = np.array([[sx, sy], [ex, ey]], float)
     sr, spts = evaluate(forecast, straight_xy, speed_mps=speed_mps, interval_s=interval_s, max_gap_s=max_gap_s,
                         to_wgs84=to_wgs)  # fmt: skip
-    straight = Route([start, goal], sr, 0.0, spts)
+    straight = Route([start, goal], sr, 0.0, spts)  # the given points exactly, not their round trip through the CRS
     if sr.meets_gap and _clear(straight_xy, gx, gy, res, passable):  # nothing is shorter
-        return Route([start, goal], sr, 0.0, spts), straight
+        return straight, straight
     best: Route | None = None
     pz = np.nan_to_num(p, nan=0.0)
     for weight in WEIGHTS:
@@ -236,14 +245,11 @@ def plan_transit(forecast: Forecast, start: tuple[float, float], goal: tuple[flo
         path = np.array(mcp.traceback(b), float)
         xy = np.column_stack([gx[path[:, 1].astype(int)], gy[path[:, 0].astype(int)]])
         xy[0], xy[-1] = (sx, sy), (ex, ey)
-        xy = _simplify(xy, res / 2)
-        rep, pts = evaluate(forecast, xy, speed_mps=speed_mps, interval_s=interval_s, max_gap_s=max_gap_s,
-                            to_wgs84=to_wgs)  # fmt: skip
-        lon, lat = to_wgs.transform(xy[:, 0], xy[:, 1])
-        route = Route([(float(la), float(lo)) for la, lo in zip(lat, lon, strict=True)], rep, weight, pts)
-        if rep.meets_gap:
+        route = _route(forecast, _simplify(xy, res / 2), weight, speed_mps=speed_mps, interval_s=interval_s,
+                       max_gap_s=max_gap_s, to_wgs84=to_wgs)  # fmt: skip
+        if route.report.meets_gap:
             return route, straight
-        if best is None or rep.worst_gap_s < best.report.worst_gap_s:
+        if best is None or route.report.worst_gap_s < best.report.worst_gap_s:
             best = route
     assert best is not None
     best.report.meets_gap = False
@@ -339,26 +345,30 @@ def plot_route(path: str | Path, forecast: Forecast, route: Route, straight: Rou
     return Path(path)
 
 
-def read_keep_out(path: str | Path, crs: CRS) -> tuple[list[np.ndarray], list[list[tuple[float, float]]]]:
-    """Keep-out polygons of a GeoJSON file: in the map's CRS (for the search) and as (lat, lon) rings."""
+def _polygon_rings(path: str | Path, option: str) -> list[list[tuple[float, float]]]:
+    """The outer rings, as (lat, lon), of every Polygon and MultiPolygon in a GeoJSON file (a geometry, a Feature or
+    a FeatureCollection)."""
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, ValueError) as exc:
-        raise InvalidInputError(f"--keep-out {path}: not a readable GeoJSON file: {exc}") from exc
+        raise InvalidInputError(f"{option} {path}: not a readable GeoJSON file: {exc}") from exc
     geoms = [f.get("geometry", {}) for f in data.get("features", [])] if data.get("type") == "FeatureCollection" \
         else [data.get("geometry", data)]  # fmt: skip
-    to_map = transformer(WGS84, crs)
-    rings_xy, rings_ll = [], []
+    rings = []
     for g in geoms:
         polys = [g["coordinates"]] if g.get("type") == "Polygon" else g.get("coordinates", []) \
             if g.get("type") == "MultiPolygon" else []  # fmt: skip
-        for poly in polys:
-            ring = poly[0]
-            xs, ys = to_map.transform([c[0] for c in ring], [c[1] for c in ring])
-            rings_xy.append(np.column_stack([xs, ys]))
-            rings_ll.append([(float(c[1]), float(c[0])) for c in ring])
-    if not rings_xy:
-        raise InvalidInputError(f"--keep-out {path}: no Polygon or MultiPolygon in it")
+        rings.extend([(float(c[1]), float(c[0])) for c in poly[0]] for poly in polys)
+    if not rings:
+        raise InvalidInputError(f"{option} {path}: no Polygon or MultiPolygon in it")
+    return rings
+
+
+def read_keep_out(path: str | Path, crs: CRS) -> tuple[list[np.ndarray], list[list[tuple[float, float]]]]:
+    """Keep-out polygons of a GeoJSON file: in the map's CRS (for the search) and as (lat, lon) rings."""
+    rings_ll = _polygon_rings(path, "--keep-out")
+    to_map = transformer(WGS84, crs)
+    rings_xy = [np.column_stack(to_map.transform([lo for _, lo in r], [la for la, _ in r])) for r in rings_ll]
     return rings_xy, rings_ll
 
 
@@ -399,14 +409,13 @@ def plan_survey(forecast: Forecast, area_ll: list[tuple[float, float]], *, spaci
         raise InvalidInputError(f"--spacing must be positive, got {spacing_m:g}")
     if len(area_ll) < 3:
         raise InvalidInputError("--area needs a polygon of at least 3 corners")
-    to_map = transformer(WGS84, forecast.crs)
-    xs, ys = to_map.transform([p[1] for p in area_ll], [p[0] for p in area_ll])
-    if not np.isfinite(forecast.sample(np.asarray(xs), np.asarray(ys))).any():
+    ring = _area_ring(forecast, area_ll)
+    if not np.isfinite(forecast.sample(ring[:, 0], ring[:, 1])).any():
         raise InvalidInputError("--area lies off the forecast's map")
     best: tuple[tuple[float, float, float], Route] | None = None
     table = []
     for angle in SURVEY_ANGLES_DEG:
-        route = plan_survey_direction(forecast, area_ll, float(angle), spacing_m, speed_mps, interval_s, max_gap_s)
+        route = _survey_route(forecast, ring, float(angle), spacing_m, speed_mps, interval_s, max_gap_s)
         rep = route.report
         table.append({"angle_deg": angle, **rep.as_dict()})
         key = (rep.worst_gap_s, -rep.expected_fixes, rep.length_m)
@@ -417,34 +426,28 @@ def plan_survey(forecast: Forecast, area_ll: list[tuple[float, float]], *, spaci
 
 
 def read_area(path: str | Path) -> list[tuple[float, float]]:
-    """The first Polygon of a GeoJSON file as a (lat, lon) ring."""
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as exc:
-        raise InvalidInputError(f"--area {path}: not a readable GeoJSON file: {exc}") from exc
-    geoms = [f.get("geometry", {}) for f in data.get("features", [])] if data.get("type") == "FeatureCollection" \
-        else [data.get("geometry", data)]  # fmt: skip
-    for g in geoms:
-        if g.get("type") == "Polygon":
-            return [(float(c[1]), float(c[0])) for c in g["coordinates"][0]]
-        if g.get("type") == "MultiPolygon":
-            return [(float(c[1]), float(c[0])) for c in g["coordinates"][0][0]]
-    raise InvalidInputError(f"--area {path}: no Polygon in it")
+    """The first polygon of a GeoJSON file as a (lat, lon) ring."""
+    return _polygon_rings(path, "--area")[0]
 
 
 def plan_survey_direction(forecast: Forecast, area_ll: list[tuple[float, float]], angle_deg: float, spacing_m: float,
                           speed_mps: float, interval_s: float, max_gap_s: float) -> Route:  # fmt: skip
     """The survey with its lines along ``angle_deg`` (to compare the chosen direction with)."""
-    to_map, to_wgs = transformer(WGS84, forecast.crs), transformer(forecast.crs, WGS84)
-    xs, ys = to_map.transform([p[1] for p in area_ll], [p[0] for p in area_ll])
+    ring = _area_ring(forecast, area_ll)
+    return _survey_route(forecast, ring, angle_deg, spacing_m, speed_mps, interval_s, max_gap_s)
+
+
+def _area_ring(forecast: Forecast, area_ll: list[tuple[float, float]]) -> np.ndarray:
+    """A (lat, lon) polygon in the forecast's CRS, closed."""
+    xs, ys = transformer(WGS84, forecast.crs).transform([p[1] for p in area_ll], [p[0] for p in area_ll])
     ring = np.column_stack([xs, ys])
-    if not np.allclose(ring[0], ring[-1]):
-        ring = np.vstack([ring, ring[:1]])
+    return ring if np.allclose(ring[0], ring[-1]) else np.vstack([ring, ring[:1]])
+
+
+def _survey_route(forecast: Forecast, ring: np.ndarray, angle_deg: float, spacing_m: float, speed_mps: float,
+                  interval_s: float, max_gap_s: float) -> Route:  # fmt: skip
     lines = _sweep_lines(ring, spacing_m, angle_deg)
     if not lines:
         raise InvalidInputError(f"--area is narrower than one --spacing ({spacing_m:g} m)")
-    xy = np.vstack(lines)
-    rep, pts = evaluate(forecast, xy, speed_mps=speed_mps, interval_s=interval_s, max_gap_s=max_gap_s,
-                        to_wgs84=to_wgs)  # fmt: skip
-    lon, lat = to_wgs.transform(xy[:, 0], xy[:, 1])
-    return Route([(float(la), float(lo)) for la, lo in zip(lat, lon, strict=True)], rep, angle_deg, pts)
+    return _route(forecast, np.vstack(lines), angle_deg, speed_mps=speed_mps, interval_s=interval_s,
+                  max_gap_s=max_gap_s, to_wgs84=transformer(forecast.crs, WGS84))  # fmt: skip
