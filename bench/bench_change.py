@@ -47,12 +47,12 @@ from bench.bench_real import (  # noqa: E402
     localize_photo,
     make_localizer,
 )
+from bench.bench_sitl import DEMO_MAP, DEMO_WORLD, ensure_demo  # noqa: E402
 from bench.common import WRONG_M, load_note, record  # noqa: E402
 from wildnav.world.state import WorldState  # noqa: E402
 
 log = logging.getLogger("bench.change")
 OUT = ROOT / "bench" / "out" / "change"
-DEMO_WORLD, DEMO_MAP = ROOT / "demo" / "world.tif", ROOT / "demo" / "maps" / "synthetic-finland"
 W9 = {"size_px": (4200, 3000), "gsd_m": 0.15, "seed": 9}
 STATES: dict[str, WorldState] = {
     "summer": WorldState(), "winter": WorldState(season="winter"), "autumn": WorldState(season="autumn"),
@@ -65,17 +65,13 @@ ALTITUDES = (80.0, 150.0)
 
 def ensure_worlds(extractors: list[str]) -> dict[str, tuple[Path, Path]]:
     """``{name: (world raster, its summer map)}`` for the procedural worlds (made when absent)."""
-    import subprocess
-
     from tilegen.build import build_map
     from wildnav.features import get_extractor
     from wildnav.features.mapjob import compute_map_features
     from wildnav.mapformat import MapFolder
     from wildnav.world import generate_world
 
-    if not (DEMO_MAP / "map.json").is_file() or not DEMO_WORLD.is_file():
-        subprocess.run([sys.executable, "-c", "from wildnav.cli import main; main()", "demo", "--out",
-                        str(ROOT / "demo"), "--no-plots"], check=True, cwd=ROOT)  # fmt: skip
+    ensure_demo()
     w9 = OUT / "w9" / "world.tif"
     m9 = OUT / "w9" / "map"
     if not w9.is_file():

@@ -117,14 +117,15 @@ def season_shift(image: np.ndarray, season: str, valid: np.ndarray | None = None
     return out
 
 
-def check_state_for(raster: str | Path, state: WorldState) -> None:
-    """Refuse sun and change for a raster that is not a procedural world (one clear error)."""
+def check_state_for(raster: str | Path, state: WorldState) -> bool:
+    """Whether ``raster`` is a procedural world; refuse sun and change for one that is not (one clear error)."""
     if not Path(raster).exists():
         raise InvalidInputError(f"{raster} does not exist")
     if is_procedural(raster):
-        return
+        return True
     default = WorldState()
     if state.sun_elevation_deg != default.sun_elevation_deg or not math.isclose(
             state.sun_azimuth_deg, default.sun_azimuth_deg) or state.change > 0:  # fmt: skip
         raise InvalidInputError(f"--sun-elevation, --sun-azimuth and --change need a procedural world (heights and "
                                 f"land cover); {raster} is not one: only --season (a colour shift) applies to it")
+    return False

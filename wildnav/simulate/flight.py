@@ -19,7 +19,7 @@ from wildnav.camera import CameraModel, camera_preset
 from wildnav.errors import InvalidInputError
 from wildnav.exif_writer import DroneTags, write_drone_jpeg
 from wildnav.photometric import LEVELS, apply_photometric, draw_params
-from wildnav.simulate.change import changed_share, check_state_for, is_procedural, season_shift, world_in_state
+from wildnav.simulate.change import changed_share, check_state_for, season_shift, world_in_state
 from wildnav.simulate.paths import Waypoint, plan_path
 from wildnav.simulate.render import ViewPose, photo_pixels_to_map, render_view
 from wildnav.simulate.source import GeoSource
@@ -129,8 +129,7 @@ def simulate_flight(
     out = Path(out_dir)
     source_path, shift = Path(raster_or_map), None
     if state is not None and not state.is_default:
-        check_state_for(source_path, state)
-        if source_path.is_file() and is_procedural(source_path):
+        if check_state_for(source_path, state):
             source_path = world_in_state(source_path, state, progress=progress)
         else:
             shift = state.season
