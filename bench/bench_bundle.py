@@ -7,7 +7,8 @@ Maps are the scale benchmark's (bench/bench_scale.py, cached in bench/out/scale/
 ``map40`` (54 real 1400x1200 tiles, 0.15 m/px, ALIKED caches) and ``map1000`` (1,000 distinct tiles: map40 in the
 middle of a grid of the tiles and caches of the four real areas and of other generator worlds, each hard-linked
 once from its own map). Both get their tile index (``tilegen index``), then ``tilegen pack --tiles none`` (and
-``--tiles preview`` for map40). The map folder's size counts every file at its own size, i.e. what a real map of
+``--tiles preview`` for map40), without the 54 MB of ONNX models that ``tilegen pack`` adds by default
+(``--models none``), so the sizes are those of the map's own part. The map folder's size counts every file at its own size, i.e. what a real map of
 that many tiles occupies.
 
 `wildnav run` runs in a fresh process per measurement (``--photos`` simulated H20T photos at 1024x768 over the
@@ -160,7 +161,7 @@ def measure_map(label: str, map_dir: Path, photos: Path, *, previews: bool, comp
     row["flight_bytes"] = _flight_bytes(map_dir)
     bundle = OUT / f"{label}.wnav"
     t0 = time.perf_counter()
-    rep = pack(map_dir, bundle, extractors=[CONF], tiles="none", measure=False)
+    rep = pack(map_dir, bundle, extractors=[CONF], tiles="none", measure=False, models="none")
     row["pack_s"] = time.perf_counter() - t0
     row["bundle_bytes"] = rep.size_bytes
     row["per_km2"], row["per_tile"], row["area_km2"] = rep.per_km2, rep.per_tile, rep.info.area_km2
@@ -168,7 +169,8 @@ def measure_map(label: str, map_dir: Path, photos: Path, *, previews: bool, comp
     print(f"[{label}] bundle {rep.size_bytes / 1e6:.1f} MB of {row['map_bytes'] / 1e6:.1f} MB, "
           f"load {row['load_s']:.2f} s", flush=True)
     if previews:
-        pv = pack(map_dir, OUT / f"{label}-preview.wnav", extractors=[CONF], tiles="preview", measure=False)
+        pv = pack(map_dir, OUT / f"{label}-preview.wnav", extractors=[CONF], tiles="preview", measure=False,
+                  models="none")
         row["preview_bundle_bytes"] = pv.size_bytes
     for threads in (1, 2):
         r = measure_run(bundle, photos, threads, _tag(label))
@@ -203,7 +205,7 @@ def measure_real(name: str) -> dict[str, Any] | None:
     man = json.loads((map_dir / "map.json").read_text())
     bundle = OUT / f"real-{name}.wnav"
     t0 = time.perf_counter()
-    rep = pack(map_dir, bundle, extractors=[CONF], tiles="none", measure=False)
+    rep = pack(map_dir, bundle, extractors=[CONF], tiles="none", measure=False, models="none")
     row = {"map": f"real: {name}", "tiles": len(man["tiles"]), "map_bytes": _folder_bytes(map_dir),
            "flight_bytes": _flight_bytes(map_dir), "pack_s": time.perf_counter() - t0,
            "bundle_bytes": rep.size_bytes, "per_km2": rep.per_km2, "per_tile": rep.per_tile,

@@ -25,11 +25,21 @@ from typing import Any
 
 from tilegen import __version__
 from wildnav.atomic import atomic_path
-from wildnav.errors import BundleError, InvalidInputError, WildnavError
+from wildnav.errors import BundleError, InvalidInputError, WeightsError, WildnavError
 from wildnav.features import get_extractor
-from wildnav.features.cache import verify_caches
+from wildnav.features.cache import read_cache_arrays, verify_caches
+from wildnav.features.onnx_models import (
+    EXPORT_FORMAT,
+    LIGHTGLUE_WEIGHTS,
+    MAP_MODELS_DIR,
+    OPSET,
+    default_onnx_dir,
+    export_members,
+    read_meta,
+)
 from wildnav.features.pyramid import DEFAULT_CAMERA, level_names, levels_for_flights
-from wildnav.features.registry import feature_levels, level_base
+from wildnav.features.registry import feature_levels, level_base, resolve_conf
+from wildnav.features.runtime import onnx_supported
 from wildnav.features.tilestore import load_tile_features
 from wildnav.index import (
     INDEX_LISTS,
@@ -70,6 +80,7 @@ log = logging.getLogger(__name__)
 FIXED_DATE_TIME = (2000, 1, 1, 0, 0, 0)  # = FIXED_MTIME as a ZIP date (UTC)
 PREVIEW_MAX_SIDE = 350  # px, long side of a tile preview (1400x1200 tiles: 350x300, about 25 KB)
 PREVIEW_QUALITY = 80
+MODEL_MODES = ("auto", "onnx", "none")
 _COMPRESSED_SUFFIXES = (".json", ".csv", ".txt", "SHA256SUMS")
 _UNITS = {"": 1, "B": 1, "K": 10**3, "KB": 10**3, "M": 10**6, "MB": 10**6, "G": 10**9, "GB": 10**9,
           "T": 10**12, "TB": 10**12, "KIB": 2**10, "MIB": 2**20, "GIB": 2**30, "TIB": 2**40}
@@ -225,12 +236,21 @@ def plan_bundle(
     check_caches: bool = True,
     flights: tuple[tuple[float, float], str | None] | None = None,
     progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
+    models: str = "auto",
+    onnx_dir: str | Path | None = None,
 ) -> BundlePlan:
     """Everything a bundle of ``map_dir`` would hold; raise before anything is written when the map cannot be
-    packed (incomplete map, missing or bad caches, a stale index, a tile file that differs from ``map.json``)."""
+    packed (incomplete map, missing or bad caches, a stale index, a tile file that differs from ``map.json``).
+
+    ``models``: ``onnx`` packs the ONNX models of the packed configurations (``models/onnx/``, from ``onnx_dir``,
+    default :func:`~wildnav.features.onnx_models.default_onnx_dir`, exported there first when missing or made
+    from other weights than the caches); ``auto`` does so when they can be had (else warns and packs none);
+    ``none`` packs none (the drone then needs torch, or models of its own)."""
 
     if tiles not in TILE_MODES:
         raise InvalidInputError(f"--tiles must be one of {', '.join(TILE_MODES)}, got {tiles!r}")
+    if models not in MODEL_MODES:
+        raise InvalidInputError(f"--models must be one of {', '.join(MODEL_MODES)}, got {models!r}")
     root = Path(map_dir)
     if root.is_file():
         raise InvalidInputError(f"{root} is a file: pack takes a map folder (maps/NAME)")
@@ -286,17 +306,78 @@ def plan_bundle(
             if m.sha256 != t.sha256:
                 raise BundleError(f"map {root}: {t.file} does not match its sha256 in map.json (run tilegen verify)")
             members.append(m)
+    model_entry: dict[str, Any] = {}
+    if models != "none":
+        model_list, model_entry = onnx_model_members(folder, manifest, confs, onnx_dir, required=models == "onnx")
+        members += model_list
     members.sort(key=lambda m: m.name)
     info = BundleInfo(name=manifest.name, map_settings_hash=manifest.settings_hash, extractors=entries, tiles=tiles,
                       tile_count=len(manifest.tiles), area_km2=round(tiles_area_km2(manifest), 6),
                       members=len(members) + 1, member_bytes=sum(m.size for m in members),
                       tool_version=f"tilegen {__version__}",
-                      preview_max_side=preview_max_side if tiles == "preview" else None)
+                      preview_max_side=preview_max_side if tiles == "preview" else None, models=model_entry)
     head = _data_member(BUNDLE_MANIFEST, (json.dumps(info.to_json(), indent=2) + "\n").encode())
     members.insert(0, head)
     sums = _data_member(SUMS_NAME, sums_text({m.name: m.sha256 for m in members}).encode())
     members.insert(1, sums)
     return BundlePlan(root, manifest, info, members)
+
+
+def onnx_model_members(folder: MapFolder, manifest: MapManifest, confs: list[str], onnx_dir: str | Path | None,
+                       required: bool) -> tuple[list[Member], dict[str, Any]]:
+    """The ONNX models flight needs for ``confs`` as bundle members under ``models/onnx/``, and their
+    ``bundle.json`` entry. Models missing from ``onnx_dir``, of another export format, or exported from other
+    weights than the caches were made with are exported first (torch, kornia and the ``onnx`` extra). When they
+    cannot be had: an error if ``required``, else a warning and no members."""
+    variants: dict[str, str] = {}  # ALIKED variant -> the weights sha256 its caches were made with
+    for conf in confs:
+        c = resolve_conf(conf)
+        if onnx_supported(c) and manifest.tiles:
+            _, meta = read_cache_arrays(folder.cache_path(conf, manifest.tiles[0].id), folder)
+            variants.setdefault(c["variant"], str(meta.get("weights_sha256", "")))
+    if not variants:
+        if required:
+            raise InvalidInputError(f"--models onnx: none of {', '.join(confs)} has ONNX models (ALIKED only)")
+        return [], {}
+    src = Path(onnx_dir).expanduser() if onnx_dir else default_onnx_dir()
+    keys = [*sorted(variants), LIGHTGLUE_WEIGHTS]
+    stale = [k for k in keys if not _exported_from(src, k, variants.get(k))]
+    if stale:
+        try:
+            from wildnav.features.onnx_export import export_models  # torch, kornia, onnxscript: build side only
+
+            log.info("exporting the ONNX models %s into %s (about a minute)", ", ".join(stale), src)
+            export_models(src, variants=tuple(sorted(variants)))
+        except (ImportError, WildnavError) as exc:
+            msg = (f"cannot export the ONNX models for the bundle ({exc}); pip install 'wildnav[onnx]', or pack "
+                   "with --models none")
+            if required:
+                raise BundleError(msg) from None
+            log.warning("%s: the bundle carries no ONNX models, so the drone needs torch", msg)
+            return [], {}
+        bad = [k for k in keys if not _exported_from(src, k, variants.get(k))]
+        if bad:
+            raise BundleError(f"the ONNX export of {bad[0]} in {src} was made from other weights than the map's "
+                              "caches; rebuild the caches or export from their weights")
+    members, sources = [], {}
+    for key in keys:
+        for rel in export_members(key):
+            members.append(_file_member(f"{MAP_MODELS_DIR}/{rel}", src / rel))
+        sources[key] = str(read_meta(src / export_members(key)[0]).get("source_sha256", ""))
+    entry = {"onnx": {"dir": MAP_MODELS_DIR, "format": EXPORT_FORMAT, "opset": OPSET, "source_sha256": sources,
+                      "files": len(members), "bytes": sum(m.size for m in members)}}
+    return members, entry
+
+
+def _exported_from(folder: Path, key: str, weights_sha256: str | None) -> bool:
+    """Whether ``folder`` holds a complete export of ``key`` of today's format (from ``weights_sha256``, if
+    given)."""
+    try:
+        metas = [read_meta(folder / rel) for rel in export_members(key) if rel.endswith(".onnx")]
+    except WeightsError:
+        return False
+    files = all((folder / rel).is_file() for rel in export_members(key))
+    return files and all(not weights_sha256 or m.get("source_sha256") == weights_sha256 for m in metas)
 
 
 def _index_members(folder: MapFolder, conf: str, meta: Any, faiss_path: Path) -> tuple[list[Member], str]:
@@ -369,6 +450,12 @@ class PackReport:
                f", tiles: {i.tiles}",
                f"size       {human(self.per_km2)} per km² ({i.area_km2:.3f} km²), {human(self.per_tile)} per tile; "
                f"{self.size_bytes / max(self.map_bytes, 1):.1%} of the map folder ({human(self.map_bytes)})"]
+        onnx = i.models.get("onnx")
+        if onnx:
+            out.append(f"models     {onnx['files'] // 2} ONNX models ({human(onnx['bytes'])}): the drone runs them "
+                       "on ONNX Runtime, without torch")
+        elif any(resolve_conf(level_base(c))["model"] != "sift" for c in i.extractors):
+            out.append("models     none: the drone needs torch and kornia (or ONNX models of its own)")
         if self.load_time_s is not None:
             out.append(f"load       `wildnav run --map {self.path.name}` loads it in {self.load_time_s:.2f} s "
                        f"(model loading not included; {self.load_note})")
@@ -418,13 +505,16 @@ def pack(
     measure: bool = True,
     flights: tuple[tuple[float, float], str | None] | None = None,
     progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
+    models: str = "auto",
+    onnx_dir: str | Path | None = None,
 ) -> PackReport:
     """Pack ``map_dir`` into the bundle file ``out``; a bundle over ``max_size`` bytes is refused before writing.
     ``flights`` (altitude range, camera preset): pack only the pyramid levels those flights need."""
     out = Path(out)
     if out.suffix != ".wnav":
         log.warning("%s: flight bundles are named *.wnav (wildnav run recognises them by content anyway)", out)
-    plan = plan_bundle(map_dir, extractors, tiles, flights=flights, progress=progress)
+    plan = plan_bundle(map_dir, extractors, tiles, flights=flights, progress=progress, models=models,
+                       onnx_dir=onnx_dir)
     est = plan.estimated_size()
     if max_size is not None and est > max_size:
         raise BundleError(f"the bundle of {plan.map_dir} would be {human(est)} ({est} bytes), over --max-size "

@@ -78,7 +78,8 @@ def parse_dest(dest: str) -> tuple[str | None, str]:
 
 def source_members(source: str | Path, extractors: Iterable[str] | None, tiles: str,
                    progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
-                   flights: tuple[tuple[float, float], str | None] | None = None) -> list[Member]:
+                   flights: tuple[tuple[float, float], str | None] | None = None, models: str = "auto",
+                   onnx_dir: str | Path | None = None) -> list[Member]:
     """The members to push: planned from a map folder, or read from a bundle file (checked as they are read)."""
     src = Path(source)
     if src.is_file():
@@ -86,7 +87,8 @@ def source_members(source: str | Path, extractors: Iterable[str] | None, tiles: 
             raise InvalidInputError(f"{src} is neither a map folder nor a flight bundle")
         b = BundleFolder(src)
         return [_BundleMember(b, n) for n in sorted(b.names()) if n in b.sums or n == SUMS_NAME]
-    return plan_bundle(src, extractors, tiles, flights=flights, progress=progress).members
+    return plan_bundle(src, extractors, tiles, flights=flights, progress=progress, models=models,
+                       onnx_dir=onnx_dir).members
 
 
 class _BundleMember(Member):
@@ -316,10 +318,11 @@ def push_ssh(members: list[Member], host: str, path: str, *, ssh: str = "ssh",
 def push(source: str | Path, dest: str, *, extractors: Iterable[str] | None = None, tiles: str = "none",
          ssh: str = "ssh", progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
          on_member: Callable[[Member], None] | None = None,
-         flights: tuple[tuple[float, float], str | None] | None = None) -> PushReport:
-    """Push the flight bundle of ``source`` (a map folder or a ``.wnav`` file) to ``dest`` (``flights``: as for
-    :func:`tilegen.bundle.pack`, from a map folder)."""
-    members = source_members(source, extractors, tiles, flights=flights)
+         flights: tuple[tuple[float, float], str | None] | None = None, models: str = "auto",
+         onnx_dir: str | Path | None = None) -> PushReport:
+    """Push the flight bundle of ``source`` (a map folder or a ``.wnav`` file) to ``dest`` (``flights``,
+    ``models``, ``onnx_dir``: as for :func:`tilegen.bundle.pack`, from a map folder)."""
+    members = source_members(source, extractors, tiles, flights=flights, models=models, onnx_dir=onnx_dir)
     host, path = parse_dest(dest)
     if host is None:
         return push_local(members, Path(path), progress=progress, on_member=on_member)

@@ -36,8 +36,24 @@ def setup_logging(verbose: int = 0, quiet: int = 0) -> None:
                         force=True)
 
 
+#: optional packages (pyproject.toml's extras) -> the extra that installs them
+OPTIONAL_PACKAGES = {"torch": "full", "kornia": "full", "matplotlib": "full", "skimage": "full", "onnx": "onnx",
+                     "onnxscript": "onnx", "onnxruntime": "flight", "pymavlink": "mavlink", "serial": "mavlink",
+                     "dask": "cluster", "distributed": "cluster", "mkdocs": "docs"}
+
+
+def missing_package_message(exc: ModuleNotFoundError) -> str | None:
+    """The one-line error for an optional package that is not installed (None for any other missing module)."""
+    top = (exc.name or "").split(".")[0]
+    extra = OPTIONAL_PACKAGES.get(top)
+    if extra is None:
+        return None
+    return f"this needs the Python package {top}, which is not installed: pip install 'wildnav[{extra}]'"
+
+
 def cli_errors(func: F) -> F:
-    """Decorate a command: a WildnavError becomes ``error: <message>`` on stderr and exit code 1."""
+    """Decorate a command: a WildnavError becomes ``error: <message>`` on stderr and exit code 1; so does a missing
+    optional package (naming the extra that installs it)."""
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -45,6 +61,12 @@ def cli_errors(func: F) -> F:
             return func(*args, **kwargs)
         except WildnavError as exc:
             typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(EXIT_FAILURE) from None
+        except ModuleNotFoundError as exc:
+            msg = missing_package_message(exc)
+            if msg is None:
+                raise
+            typer.echo(f"error: {msg}", err=True)
             raise typer.Exit(EXIT_FAILURE) from None
         except KeyboardInterrupt:
             typer.echo("interrupted", err=True)

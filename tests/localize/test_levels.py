@@ -114,8 +114,8 @@ def test_a_bundle_packed_for_a_missions_heights_holds_only_its_levels(levelled_m
     from tilegen.bundle import pack
 
     _, raster = fine_world
-    every = pack(levelled_map, tmp_path / "every.wnav", measure=False)
-    mission = pack(levelled_map, tmp_path / "low.wnav", measure=False, flights=((50.0, 60.0), None))
+    every = pack(levelled_map, tmp_path / "every.wnav", measure=False, models="none")
+    mission = pack(levelled_map, tmp_path / "low.wnav", measure=False, flights=((50.0, 60.0), None), models="none")
     assert set(every.info.extractors) == {"aliked", "aliked-400"} and set(mission.info.extractors) == {"aliked"}
     with zipfile.ZipFile(mission.path) as zf:
         assert not [n for n in zf.namelist() if n.startswith("features/aliked-400/")]

@@ -54,3 +54,18 @@ def aliked_flight(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -
     shots = simulate_flight(small_world, tmp_path_factory.mktemp("runtime_shots"), count=4, altitude_m=80.0,
                             width=480, seed=2)
     return [Path(s.path) for s in shots]
+
+
+@pytest.fixture(scope="session")
+def flight_bundle(aliked_world_map: Path, onnx_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``tilegen pack`` of the small ALIKED map, with its ONNX models (the default ``--models auto``)."""
+    from typer.testing import CliRunner
+
+    from tilegen.cli import app as tilegen_app
+
+    out = tmp_path_factory.mktemp("flight_bundle") / "field.wnav"
+    res = CliRunner().invoke(tilegen_app, ["pack", str(aliked_world_map), "--out", str(out), "--onnx-dir",
+                                           str(onnx_dir), "--no-load-check"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "ONNX models" in res.output and "without torch" in res.output
+    return out

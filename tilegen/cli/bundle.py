@@ -27,6 +27,11 @@ def _bar(desc: str, unit: str):  # type: ignore[no-untyped-def]
 ALTITUDE_HELP = ("Heights above ground (m) of the mission, LOW-HIGH or one value: pack only the feature pyramid "
                  "levels its photos are matched on (default: every level of the map).")
 CAMERA_HELP = "Camera preset of the mission, with --altitude (default mavic3; h20t, phantom4, ...)."
+MODELS_HELP = ("ONNX models for the drone's ONNX Runtime (no torch there): auto packs them when they can be had "
+               "(exported first when missing: needs the onnx extra; else a warning), onnx requires them, none packs "
+               "none.")
+ONNX_DIR_HELP = ("Folder of the exported ONNX models to pack (default: $WILDNAV_ONNX_DIR, else onnx/ in the user "
+                 "model cache); models missing there are exported into it.")
 
 
 def _flights(altitude: str | None, camera: str | None) -> tuple[tuple[float, float], str | None] | None:
@@ -53,12 +58,16 @@ def pack(
                                     "to load the bundle (loads the extractor once)."),
     altitude: str | None = typer.Option(None, "--altitude", help=ALTITUDE_HELP),
     camera: str | None = typer.Option(None, "--camera", help=CAMERA_HELP),
+    models: str = typer.Option("auto", "--models", help=MODELS_HELP),
+    onnx_dir: Path | None = typer.Option(None, "--onnx-dir", help=ONNX_DIR_HELP),
 ) -> None:
-    """Pack what flight needs (manifest, caches, index; imagery as asked) into one checksummed, deterministic file."""
+    """Pack what flight needs (manifest, caches, index, ONNX models; imagery as asked) into one checksummed,
+    deterministic file."""
 
     limit = parse_size(max_size) if max_size else None
     report = do_pack(map_dir, out, extractors=extractor, tiles=tiles, max_size=limit, measure=load_check,
-                     flights=_flights(altitude, camera), progress=_bar("pack", "member"))
+                     flights=_flights(altitude, camera), progress=_bar("pack", "member"), models=models,
+                     onnx_dir=onnx_dir)
     for line in report.lines():
         typer.echo(line)
 
@@ -86,6 +95,8 @@ def push(
     ssh: str = typer.Option("ssh", "--ssh", help="ssh command for rsync over ssh, e.g. 'ssh -p 2222 -i key'."),
     altitude: str | None = typer.Option(None, "--altitude", help="As for pack (from a map folder): " + ALTITUDE_HELP),
     camera: str | None = typer.Option(None, "--camera", help=CAMERA_HELP),
+    models: str = typer.Option("auto", "--models", help="As for pack (from a map folder): " + MODELS_HELP),
+    onnx_dir: Path | None = typer.Option(None, "--onnx-dir", help=ONNX_DIR_HELP),
 ) -> None:
     """Send a map's flight bundle to the drone: resumable, only changed members travel, verified before the swap.
 
@@ -93,6 +104,6 @@ def push(
     """
 
     r = do_push(source, dest, extractors=extractor, tiles=tiles, ssh=ssh, progress=_bar("push", "member"),
-                flights=_flights(altitude, camera))
+                flights=_flights(altitude, camera), models=models, onnx_dir=onnx_dir)
     typer.echo(f"{r.dest}: {r.members} members verified; sent {r.sent} ({r.sent_bytes / 1e6:.1f} MB), "
                f"{r.reused} unchanged, {r.resumed} resumed")

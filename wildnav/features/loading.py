@@ -15,7 +15,7 @@ from wildnav.features.disk import DiskExtractor
 from wildnav.features.extractor import MODEL_LOCK, Extractor, configure_threads, resolve_device
 from wildnav.features.onnx_models import default_onnx_dir, providers_for
 from wildnav.features.registry import resolve_conf
-from wildnav.features.runtime import resolve_runtime
+from wildnav.features.runtime import require_torch, resolve_runtime, torch_installed
 from wildnav.features.sift import SiftExtractor
 from wildnav.features.weights import find_weights, weights_key_for
 
@@ -69,7 +69,8 @@ def get_extractor(
         if weights is not None:
             raise InvalidInputError("--weights replaces a torch weight file; the ONNX runtime reads exported models")
         return _onnx_extractor(name, conf, device, configure_threads(threads, torch_threads=False), onnx_dir)
-    configure_threads(threads)
+    require_torch(name, conf, runtime, onnx_dir)
+    configure_threads(threads, torch_threads=torch_installed())
     dev = resolve_device(device)
     key = (name, dev, _weights_key(conf, weights), json.dumps(conf, sort_keys=True))
     with MODEL_LOCK:

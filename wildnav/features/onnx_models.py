@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
+import shutil
+import tempfile
 import threading
 from pathlib import Path
 from typing import Any
 
 from wildnav.errors import InvalidInputError, WeightsError
 from wildnav.features.weights import user_model_dir
+from wildnav.mapformat import BundleFolder, MapFolder
 
 log = logging.getLogger(__name__)
 
@@ -23,6 +27,8 @@ LIGHTGLUE_LAYERS = 9
 LIGHTGLUE_FILES = ("encode", *(f"layer{i}" for i in range(LIGHTGLUE_LAYERS)),
                    *(f"assign{i}" for i in range(LIGHTGLUE_LAYERS)))
 ONNX_DIR_ENV = "WILDNAV_ONNX_DIR"
+#: where a flight bundle (``tilegen pack``), an unpacked bundle or a map folder holds its exported models
+MAP_MODELS_DIR = "models/onnx"
 
 
 def default_onnx_dir() -> Path:
@@ -35,10 +41,68 @@ def default_onnx_dir() -> Path:
 
 def exported_files(folder: str | Path, key: str) -> list[Path]:
     """The ``.onnx`` files an export of weight ``key`` consists of."""
-    folder = Path(folder)
+    return [Path(folder) / f"{stem}.onnx" for stem in _stems(key)]
+
+
+def export_members(key: str) -> list[str]:
+    """The files of weight ``key``'s export, relative to its ONNX folder: each ``.onnx`` and its ``.json``."""
+    return [f"{stem}{ext}" for stem in _stems(key) for ext in (".onnx", ".json")]
+
+
+def _stems(key: str) -> list[str]:
     if key == LIGHTGLUE_WEIGHTS:
-        return [folder / key / f"{name}.onnx" for name in LIGHTGLUE_FILES]
-    return [folder / f"{key}.onnx", folder / f"{key}-sddh.onnx"]
+        return [f"{key}/{name}" for name in LIGHTGLUE_FILES]
+    return [key, f"{key}-sddh"]
+
+
+def map_onnx_dir(folder: MapFolder) -> Path | None:
+    """The exported models a map carries in ``models/onnx/`` (``tilegen pack`` puts them into bundles), as a folder
+    of files, or None.
+
+    A map or unpacked bundle folder gives its own ``models/onnx``. A ``.wnav`` file read in place gives a copy of
+    its models, extracted once (every member checked against the bundle's ``SHA256SUMS`` as it is read) into
+    ``<user model cache>/onnx-bundles/<digest of their sha256s>``; later flights with the same models reuse it.
+    """
+    root = folder.root / MAP_MODELS_DIR
+    if not folder.is_dir(root):
+        return None
+    if not isinstance(folder, BundleFolder):
+        return root
+    prefix = MAP_MODELS_DIR + "/"
+    names = sorted(n for n in folder.names() if n.startswith(prefix) and not n.endswith("/"))
+    digest = hashlib.sha256("".join(f"{folder.sums.get(n)}  {n}\n" for n in names).encode()).hexdigest()[:16]
+    for base in (user_model_dir() / "onnx-bundles", Path(tempfile.gettempdir()) / f"wildnav-onnx-{os.getuid()}"):
+        dest = base / digest
+        if dest.is_dir() and all((dest / n[len(prefix):]).is_file() and (dest / n[len(prefix):]).stat().st_size
+                                 == folder.file_stat(folder.root / n)[0] for n in names):  # fmt: skip
+            return dest
+        try:
+            base.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=f".{digest}.", suffix=".part", dir=base))
+        except OSError:
+            continue  # a read-only cache: the temporary folder next
+        try:
+            for n in names:
+                target = tmp / n[len(prefix):]
+                target.parent.mkdir(parents=True, exist_ok=True)
+                with folder.open_file(folder.root / n) as src, open(target, "wb") as dst:
+                    while block := src.read(1 << 20):
+                        dst.write(block)
+            if dest.exists():  # a half-made copy from a crash, or another process won the race
+                shutil.rmtree(dest, ignore_errors=True)
+            tmp.rename(dest)
+        except OSError:
+            shutil.rmtree(tmp, ignore_errors=True)
+            if dest.is_dir():
+                return dest
+            continue
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        log.info("extracted the ONNX models of %s into %s", folder.root, dest)
+        return dest
+    raise WeightsError(f"cannot extract the ONNX models of bundle {folder.root}: no writable model cache "
+                       f"(set $WILDNAV_MODEL_DIR, or unpack the bundle with tilegen unpack)")
 
 
 def read_meta(path: str | Path) -> dict[str, Any]:

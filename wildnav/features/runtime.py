@@ -26,6 +26,32 @@ def onnxruntime_installed() -> bool:
     return importlib.util.find_spec("onnxruntime") is not None
 
 
+def torch_installed() -> bool:
+    """Whether torch and kornia are installed (checked without importing them): ``pip install wildnav[flight]``
+    has neither."""
+    return all(importlib.util.find_spec(m) is not None for m in ("torch", "kornia"))
+
+
+def require_torch(name: str, conf: dict[str, Any], runtime: str, onnx_dir: str | Path | None = None) -> None:
+    """A one-line :class:`InvalidInputError` when configuration ``name`` would run on torch and torch is not
+    installed, saying why ONNX Runtime was not used and what to do. SIFT needs no torch."""
+    if conf.get("model") == "sift" or torch_installed():
+        return
+    if runtime == "torch":  # map building, or --runtime torch
+        raise InvalidInputError(f"configuration {name} needs torch and kornia, which are not installed: pip install "
+                                "'wildnav[full]' (building maps needs them; a drone flies a bundle packed with its "
+                                "ONNX models instead: tilegen pack)")
+    if not onnx_supported(conf):
+        why = f"configuration {name} has no ONNX models"
+    elif not onnxruntime_installed():
+        why = "onnxruntime is not installed either"
+    else:
+        folder = Path(onnx_dir).expanduser() if onnx_dir else default_onnx_dir()
+        why = f"no exported ONNX models were found (the map carries none, and {folder} has none)"
+    raise InvalidInputError(f"configuration {name} needs torch and kornia, which are not installed ({why}): fly a "
+                            "bundle packed with its ONNX models (tilegen pack), or pip install 'wildnav[full]'")
+
+
 def onnx_supported(conf: dict[str, Any]) -> bool:
     """Whether a configuration has an ONNX path: ALIKED with its LightGlue, colour input."""
     return (conf.get("model") == "aliked" and conf.get("variant") in ALIKED_VARIANTS and not conf.get("grayscale")

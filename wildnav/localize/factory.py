@@ -17,6 +17,7 @@ from typing import Any
 from wildnav.errors import InvalidInputError, MapFormatError
 from wildnav.features.base import Features
 from wildnav.features.loading import get_extractor
+from wildnav.features.onnx_models import map_onnx_dir
 from wildnav.features.pyramid import level_names
 from wildnav.features.tilestore import LazyTileFeatures, load_tile_features
 from wildnav.index import StaleIndexError, TileIndex, rebuild_index
@@ -61,8 +62,9 @@ def build_localizer(
     tile caches are read lazily (bounded memory). Where the map holds other pyramid levels of the extractor (and
     ``levels``: True, or a list naming some of them), the result is a :class:`LevelledLocalizer` over them.
     ``extractor`` ``"aliked+disk"`` names a combination (:class:`FallbackLocalizer`: a photo the first cannot fix
-    goes to the next). ``runtime`` / ``onnx_dir``: where the learned models run (:func:`load_extractor`); the
-    note names the runtime each extractor got. ``conf``: flat options of :class:`LocalizerConfig`.
+    goes to the next). ``runtime`` / ``onnx_dir``: where the learned models run (:func:`load_extractor`); without
+    ``onnx_dir``, the ONNX models the map carries (:func:`~wildnav.features.onnx_models.map_onnx_dir`), else the
+    user's; the note names the runtime each extractor got. ``conf``: flat options of :class:`LocalizerConfig`.
     """
     if isinstance(extractor, str) and SEPARATOR in extractor:
         names = [n.strip() for n in extractor.split(SEPARATOR) if n.strip()]
@@ -76,6 +78,8 @@ def build_localizer(
 
     folder = open_map(map_dir)
     manifest = folder.load()
+    if onnx_dir is None and runtime != "torch":  # the models a bundle carries (tilegen pack) before the user cache
+        onnx_dir = map_onnx_dir(folder)
     ext = load_extractor(extractor, device, runtime, onnx_dir) if isinstance(extractor, str) else extractor
     loc, note = level_localizer(folder, manifest, ext, use_index, conf)
     note = f"{note}; runtime {runtime_of(ext)}"

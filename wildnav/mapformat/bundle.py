@@ -9,6 +9,8 @@ A bundle is a ZIP archive (any ``unzip`` lists and extracts it). Members, in thi
     features/<conf>/index.json        their tile index, when the map has one: its metadata, and the index
     features/<conf>/index.trained.faiss, index.lists.npy   without its codes, which are re-encoded from the
                                       caches at load (wildnav.index.split_index); or index.faiss, whole
+    models/onnx/...                   the ONNX Runtime models of the packed configurations (wildnav models export
+                                      layout: <key>.onnx + <key>.json), so the drone needs no torch
     previews/<tile-id>.jpg            with --tiles preview: a small JPEG of each tile
     tiles/<tile-id>.tif               with --tiles full
 
@@ -71,6 +73,7 @@ class BundleInfo:
     member_bytes: int
     tool_version: str
     preview_max_side: int | None = None
+    models: dict[str, Any] = field(default_factory=dict)  # runtime -> {dir, format, opset, source_sha256, files, bytes}
     format: str = BUNDLE_FORMAT
     format_version: int = BUNDLE_VERSION
     extra: dict[str, Any] = field(default_factory=dict)
@@ -79,6 +82,8 @@ class BundleInfo:
         d = {k: getattr(self, k) for k in ("format", "format_version", "name", "map_settings_hash", "tool_version",
                                            "tiles", "preview_max_side", "tile_count", "area_km2", "extractors",
                                            "members", "member_bytes")}
+        if self.models:  # absent from bundles without models: their bytes are as before
+            d["models"] = self.models
         d.update(self.extra)
         return d
 
@@ -94,7 +99,8 @@ class BundleInfo:
                        extractors={str(k): dict(v) for k, v in d["extractors"].items()}, tiles=str(d["tiles"]),
                        tile_count=int(d["tile_count"]), area_km2=float(d["area_km2"]), members=int(d["members"]),
                        member_bytes=int(d["member_bytes"]), tool_version=str(d.get("tool_version", "")),
-                       preview_max_side=d.get("preview_max_side"))
+                       preview_max_side=d.get("preview_max_side"),
+                       models={str(k): dict(v) for k, v in (d.get("models") or {}).items()})
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise BundleError(f"malformed {BUNDLE_MANIFEST}: {exc!r}", BUNDLE_MANIFEST) from exc
 
