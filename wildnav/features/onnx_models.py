@@ -169,6 +169,12 @@ def session(path: str | Path, device: str = "cpu", threads: int | None = None) -
         # no spin-waiting between runs: numpy (keypoint detection, LightGlue's decisions) and the other stages
         # share these cores with the pool's threads (bench/RESULTS.md "runtime")
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        # one CPU arena for every session of the process, not one each: the sessions run one after the other, and
+        # nine LightGlue layers each holding their own peak cost hundreds of MB; no memory pattern (a planned block
+        # per session and input shape). bench/RESULTS.md "runtime": RSS of the demo flight 1204 -> 651 MB
+        _register_shared_arena(ort)
+        so.add_session_config_entry("session.use_env_allocators", "1")
+        so.enable_mem_pattern = False
         options: list[dict[str, Any]] | None = None
         if used.startswith("cuda"):
             options = [{"device_id": int(used.partition(":")[2] or 0)}, {}]
@@ -180,6 +186,20 @@ def session(path: str | Path, device: str = "cpu", threads: int | None = None) -
                                "`wildnav models export`") from None
         _SESSIONS[key] = sess
         return sess
+
+
+_SHARED_ARENA: list[bool] = []
+
+
+def _register_shared_arena(ort: Any) -> None:
+    """Register the process's shared CPU arena with ONNX Runtime's environment, once (under the session lock)."""
+    if _SHARED_ARENA:
+        return
+    # max memory 0 (no cap), extend strategy 0 (next power of two), initial chunk and dead bytes per chunk: defaults
+    cfg = ort.OrtArenaCfg(0, 0, -1, -1)
+    info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
+    ort.create_and_register_allocator(info, cfg)
+    _SHARED_ARENA.append(True)
 
 
 def _export_root(path: Path) -> Path:
