@@ -8,8 +8,8 @@ Maps are the scale benchmark's (bench/bench_scale.py, cached in bench/out/scale/
 middle of a grid of the tiles and caches of the four real areas and of other generator worlds, each hard-linked
 once from its own map). Both get their tile index (``tilegen index``), then ``tilegen pack --tiles none`` (and
 ``--tiles preview`` for map40), without the 54 MB of ONNX models that ``tilegen pack`` adds by default
-(``--models none``), so the sizes are those of the map's own part. The map folder's size counts every file at its own size, i.e. what a real map of
-that many tiles occupies.
+(``--models none``), so the sizes are those of the map's own part. The map folder's size counts every file at its
+own size, i.e. what a real map of that many tiles occupies.
 
 `wildnav run` runs in a fresh process per measurement (``--photos`` simulated H20T photos at 1024x768 over the
 map40 area, which map1000 holds at the same place): its peak RSS (VmHWM) and the median ``time_s`` per photo,

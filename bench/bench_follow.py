@@ -103,8 +103,8 @@ def run(minutes: float, rate: float, window_min: float, width: int) -> str:
     load_start = load_note()
     cmd = [str(BIN / "wildnav"), "run", "--map", str(bundle), "--follow", str(into), "--out", str(out_csv),
            "--follow-timeout", "20", "--no-progress"]
-    flight = subprocess.Popen(cmd, cwd=work, stdout=subprocess.DEVNULL, stderr=open(work / "stderr.txt", "w"),
-                              start_new_session=True)  # fmt: skip
+    with (work / "stderr.txt").open("w") as err:
+        flight = subprocess.Popen(cmd, cwd=work, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
     proc = psutil.Process(flight.pid)
     stop, sent = threading.Event(), []
     t_start = time.monotonic()

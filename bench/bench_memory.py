@@ -1,0 +1,112 @@
+"""Flight memory on a 1,000-tile map (issue 21 item 6): the peak RSS of ``wildnav run`` with each runtime.
+
+    .venv/bin/python bench/bench_memory.py                # 40 x 25 grid around the demo map, the demo flight
+
+The map: the demo map's tiles (``wildnav demo``; made when ``demo/`` is absent) in the middle of a 40 x 25 grid at
+their true positions, the other cells holding hard links of the same tiles and base ALIKED caches under new ids
+and footprints (``bench.bench_scale.assemble_big_map``; the index and the lazily read caches are as large as for
+1,000 distinct tiles, which the scale benchmark measures for recall: bench/RESULTS.md "scale"). ``tilegen index``,
+then ``tilegen pack`` with its ONNX models. Each run is a fresh process, as the README runs it: ``wildnav run --map
+map1000.wnav`` (default options: the runtime is ``auto``, the bundle's ONNX models) and ``wildnav run --map map1000
+--runtime torch`` (the map folder), alternating, ``--repeats`` times each. Peak RSS is the child's ``ru_maxrss``
+(``os.wait4``). Prints the table and records it in bench/RESULTS.md, section "memory".
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script
+    sys.path.insert(0, str(ROOT))
+
+from bench.bench_sitl import DEMO, DEMO_MAP, ensure_demo  # noqa: E402
+from bench.common import load_note, record  # noqa: E402
+
+OUT = ROOT / "bench" / "out" / "memory"
+BIN = Path(sys.executable).parent
+
+
+def ensure_map(grid: tuple[int, int]) -> tuple[Path, Path]:
+    """The assembled map folder (with its tile index) and its bundle (with the ONNX models)."""
+    import bench.bench_scale as bs
+    from wildnav.mapformat import MapFolder
+
+    name = f"map{grid[0] * grid[1]}"
+    folder = OUT / name
+    bundle = OUT / f"{name}.wnav"
+    if not bundle.is_file():
+        bs.OUT = OUT
+        demo = MapFolder(DEMO_MAP)
+        copies = -(-grid[0] * grid[1] // len(demo.load().tiles))
+        bs.assemble_big_map(demo, [demo] * copies, name=name, grid=grid)
+        subprocess.run([str(BIN / "tilegen"), "index", "--map", str(folder), "--extractor", "aliked"], check=True)
+        subprocess.run([str(BIN / "tilegen"), "pack", str(folder), "--out", str(bundle), "--models", "onnx",
+                        "--no-load-check"], check=True)  # fmt: skip
+    return folder, bundle
+
+
+def run_once(args: list[str], out_csv: Path) -> tuple[float, float, float, int]:
+    """(peak RSS MB, wall s, median time_s, fixes) of one ``wildnav run`` process."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([str(BIN / "wildnav"), "run", *args, "--out", str(out_csv), "--no-progress"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=OUT)  # fmt: skip
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"wildnav run {' '.join(args)} exited {proc.returncode}")
+    with out_csv.open() as fh:
+        rows = list(csv.DictReader(fh))
+    return (usage.ru_maxrss / 1e3, wall, statistics.median(float(r["time_s"]) for r in rows),
+            sum(r["status"] == "fix" for r in rows))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--grid", default="40x25", help="COLSxROWS of the assembled map")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--no-record", action="store_true")
+    a = ap.parse_args()
+    grid = tuple(int(v) for v in a.grid.lower().split("x"))
+    ensure_demo()
+    folder, bundle = ensure_map((grid[0], grid[1]))
+    photos = str(DEMO / "flight")
+    load_start = load_note()
+    runs: dict[str, list[tuple[float, float, float, int]]] = {"onnx": [], "torch": []}
+    for i in range(a.repeats):
+        for rt in (("onnx", "torch") if i % 2 == 0 else ("torch", "onnx")):
+            args = ["--map", str(bundle), "--photos", photos] if rt == "onnx" else \
+                ["--map", str(folder), "--photos", photos, "--runtime", "torch"]
+            runs[rt].append(run_once(args, OUT / f"{rt}.csv"))
+            print(rt, runs[rt][-1], flush=True)
+    n_tiles = grid[0] * grid[1]
+    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    lines = [f"`.venv/bin/python bench/bench_memory.py --grid {a.grid}` ({when}; "
+             f"{load_start} at the start, {load_note()} at the end; {n_tiles}-tile map with its tile index, the demo "
+             f"flight's 15 photos, each run a fresh process)", "",
+             "| runtime | command | peak RSS (median of runs) | wall s | median s/photo | fixes | goal |",
+             "|---|---|---|---|---|---|---|"]
+    for rt, cmd in (("onnx", f"`wildnav run --map {bundle.name}` (default: auto -> the bundle's ONNX models)"),
+                    ("torch", f"`wildnav run --map {folder.name} --runtime torch`")):
+        rs = runs[rt]
+        lines.append(f"| {rt} | {cmd} | {statistics.median(r[0] for r in rs):.0f} MB "
+                     f"({', '.join(f'{r[0]:.0f}' for r in rs)}) | {statistics.median(r[1] for r in rs):.1f} | "
+                     f"{statistics.median(r[2] for r in rs):.3f} | {rs[0][3]}/15 | "
+                     f"{'<= 400 MB' if rt == 'onnx' else ''} |")
+    body = "\n".join(lines)
+    print(body)
+    if not a.no_record:
+        record("memory", body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
