@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script
     sys.path.insert(0, str(ROOT))
 
-RUNTIMES = ("torch", "onnx")
+RUNTIMES = ("torch", "onnx")  # the default --runtimes (torch first: the reference)
 
 
 def _worker(args: argparse.Namespace) -> int:
@@ -73,11 +73,12 @@ def _run_worker(runtime: str, area: str, cond: str, args: argparse.Namespace, tm
 def run_workers(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     """One worker process per row and runtime, the runtimes' order alternating from row to row (the cores are
     shared: a load change then falls on both alike)."""
-    results: dict[str, dict[str, Any]] = {rt: {"rows": {}, "loads": [], "modules": {}} for rt in RUNTIMES}
+    rts = args.runtimes
+    results: dict[str, dict[str, Any]] = {rt: {"rows": {}, "loads": [], "modules": {}} for rt in rts}
     plan = [(a, c) for a in args.areas.split(",") for c in args.conditions.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
         for i, (area, cond) in enumerate(plan):
-            for rt in RUNTIMES if i % 2 == 0 else RUNTIMES[::-1]:
+            for rt in rts if i % 2 == 0 else rts[::-1]:
                 r = _run_worker(rt, area, cond, args, Path(tmp))
                 results[rt]["rows"].update(r["rows"])
                 results[rt]["loads"].append(r["load_start"])
@@ -117,34 +118,45 @@ def _fmt(v: float | None, digits: int = 2) -> str:
 
 
 def compare(results: dict[str, dict[str, Any]]) -> tuple[str, dict[str, Any]]:
-    """The comparison table (markdown) and the totals."""
+    """The comparison table (markdown; every runtime against torch, the first) and the totals."""
     from wildnav.geo import distance_m
 
-    lines = ["| area / condition | views | fixes torch | fixes onnx | same fix set | max position diff m | "
-             "max sigma diff | median s/photo with heading: torch, onnx | without heading: torch, onnx | "
-             "cpu s/photo with heading: torch, onnx | cpu without heading: torch, onnx | localizer built s: torch, "
-             "onnx |", "|---" * 11 + "|"]
-    tot = {"views": 0, "same_set": 0, "rows": 0, "max_pos": 0.0, "max_sigma_rel": 0.0, "fixes": {}, "wrong_new": 0}
-    times: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
-    cpu_all: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
-    for key in results["torch"]["rows"]:
-        rows = {rt: results[rt]["rows"][key] for rt in RUNTIMES}
-        ph = {rt: {p["name"]: p for p in rows[rt]["photos"]} for rt in RUNTIMES}
-        names = list(ph["torch"])
-        fixes = {rt: {n for n in names if ph[rt][n]["status"] == "fix"} for rt in RUNTIMES}
-        same = fixes["torch"] == fixes["onnx"]
+    rts = list(results)
+    ref, others = rts[0], rts[1:]
+
+    def cells(d: dict[str, float | None], digits: int = 2) -> str:
+        return ", ".join(_fmt(d[rt], digits) for rt in rts)
+
+    names_rt = ", ".join(rts)
+    lines = [f"| area / condition | views | {' | '.join(f'fixes {rt}' for rt in rts)} | same fix set | max position "
+             f"diff m | max sigma diff | median s/photo with heading: {names_rt} | without heading: {names_rt} | "
+             f"cpu s/photo with heading: {names_rt} | cpu without heading: {names_rt} | localizer built s: "
+             f"{names_rt} |", "|---" * (10 + len(rts)) + "|"]
+    tot: dict[str, Any] = {"views": 0, "same_set": 0, "rows": 0, "max_pos": 0.0, "max_sigma_rel": 0.0, "fixes": {},
+                           "wrong_new": 0}
+    times: dict[str, list[float]] = {rt: [] for rt in rts}
+    cpu_all: dict[str, list[float]] = {rt: [] for rt in rts}
+    for key in results[ref]["rows"]:
+        rows = {rt: results[rt]["rows"][key] for rt in rts}
+        ph = {rt: {p["name"]: p for p in rows[rt]["photos"]} for rt in rts}
+        names = list(ph[ref])
+        fixes = {rt: {n for n in names if ph[rt][n]["status"] == "fix"} for rt in rts}
+        same = all(fixes[rt] == fixes[ref] for rt in others)
         pos, sig = [], []
-        for n in fixes["torch"] & fixes["onnx"]:
-            a, b = ph["torch"][n], ph["onnx"][n]
-            pos.append(distance_m(a["longitude"], a["latitude"], b["longitude"], b["latitude"]))
-            if a["sigma_m"] and b["sigma_m"]:
-                sig.append(abs(b["sigma_m"] - a["sigma_m"]) / a["sigma_m"])
-        tot["wrong_new"] += sum(1 for n in fixes["onnx"] - fixes["torch"] if (ph["onnx"][n]["error_m"] or 0) > 50)
-        med = {rt: _median([ph[rt][n]["time_s"] for n in names if not ph[rt][n]["no_heading"]]) for rt in RUNTIMES}
-        med_nh = {rt: _median([ph[rt][n]["time_s"] for n in names if ph[rt][n]["no_heading"]]) for rt in RUNTIMES}
-        cpu = {rt: _median([ph[rt][n]["cpu_s"] for n in names if not ph[rt][n]["no_heading"]]) for rt in RUNTIMES}
-        cpu_nh = {rt: _median([ph[rt][n]["cpu_s"] for n in names if ph[rt][n]["no_heading"]]) for rt in RUNTIMES}
-        for rt in RUNTIMES:
+        for rt in others:
+            for n in fixes[ref] & fixes[rt]:
+                a, b = ph[ref][n], ph[rt][n]
+                pos.append(distance_m(a["longitude"], a["latitude"], b["longitude"], b["latitude"]))
+                if a["sigma_m"] and b["sigma_m"]:
+                    sig.append(abs(b["sigma_m"] - a["sigma_m"]) / a["sigma_m"])
+            tot["wrong_new"] += sum(1 for n in fixes[rt] - fixes[ref] if (ph[rt][n]["error_m"] or 0) > 50)
+
+        def med(field: str, no_heading: bool, ph: dict[str, Any] = ph, names: list[str] = names
+                ) -> dict[str, float | None]:
+            return {rt: _median([ph[rt][n][field] for n in names if bool(ph[rt][n]["no_heading"]) == no_heading])
+                    for rt in rts}
+
+        for rt in rts:
             times[rt] += [ph[rt][n]["time_s"] for n in names if not ph[rt][n]["no_heading"]]
             cpu_all[rt] += [ph[rt][n]["cpu_s"] for n in names if not ph[rt][n]["no_heading"]]
             tot["fixes"][rt] = tot["fixes"].get(rt, 0) + len(fixes[rt])
@@ -153,14 +165,13 @@ def compare(results: dict[str, dict[str, Any]]) -> tuple[str, dict[str, Any]]:
         tot["same_set"] += int(same)
         tot["max_pos"] = max(tot["max_pos"], max(pos, default=0.0))
         tot["max_sigma_rel"] = max(tot["max_sigma_rel"], max(sig, default=0.0))
-        lines.append(f"| {key} | {len(names)} | {len(fixes['torch'])} | {len(fixes['onnx'])} | "
+        lines.append(f"| {key} | {len(names)} | {' | '.join(str(len(fixes[rt])) for rt in rts)} | "
                      f"{'yes' if same else '**no**'} | {_fmt(max(pos, default=None), 3)} | "
-                     f"{_fmt(100 * max(sig) if sig else None, 1)} % | {_fmt(med['torch'])}, {_fmt(med['onnx'])} | "
-                     f"{_fmt(med_nh['torch'])}, {_fmt(med_nh['onnx'])} | {_fmt(cpu['torch'])}, {_fmt(cpu['onnx'])} | "
-                     f"{_fmt(cpu_nh['torch'])}, {_fmt(cpu_nh['onnx'])} | "
-                     f"{_fmt(rows['torch']['load_s'])}, {_fmt(rows['onnx']['load_s'])} |")  # fmt: skip
-    tot["median_with_heading"] = {rt: _median(times[rt]) for rt in RUNTIMES}
-    tot["cpu_with_heading"] = {rt: _median(cpu_all[rt]) for rt in RUNTIMES}
+                     f"{_fmt(100 * max(sig) if sig else None, 1)} % | {cells(med('time_s', False))} | "
+                     f"{cells(med('time_s', True))} | {cells(med('cpu_s', False))} | {cells(med('cpu_s', True))} | "
+                     f"{cells({rt: rows[rt]['load_s'] for rt in rts})} |")  # fmt: skip
+    tot["median_with_heading"] = {rt: _median(times[rt]) for rt in rts}
+    tot["cpu_with_heading"] = {rt: _median(cpu_all[rt]) for rt in rts}
     return "\n".join(lines), tot
 
 
@@ -179,11 +190,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ttff-only", action="store_true", help="only the time to the first fix")
     ap.add_argument("--save", type=Path, help="also write each runtime's per-photo outcomes here (torch.json, "
                     "onnx.json)")
-    ap.add_argument("--worker", choices=RUNTIMES, help=argparse.SUPPRESS)
+    ap.add_argument("--runtimes", default=",".join(RUNTIMES), help="comma list, torch first (the reference): "
+                    "torch, onnx, openvino")
+    ap.add_argument("--worker", choices=("torch", "onnx", "openvino"), help=argparse.SUPPRESS)
     ap.add_argument("--json", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         return _worker(args)
+    args.runtimes = [r.strip() for r in args.runtimes.split(",") if r.strip()]
+    if args.runtimes[0] != "torch":
+        ap.error("--runtimes must start with torch (the reference)")
     from bench import bench_real as br
 
     if not br.areas_available():
@@ -207,13 +223,13 @@ def main(argv: list[str] | None = None) -> int:
                 (args.save / f"{rt}.json").write_text(json.dumps(r, indent=1, default=str))
         table, tot = compare(results)
         print(table)
-        med = tot["median_with_heading"]
-        print(f"\n{tot['views']} views: fixes torch {tot['fixes']['torch']}, onnx {tot['fixes']['onnx']}; same fix set "
-              f"in {tot['same_set']} of {tot['rows']} rows; new wrong fixes (> 50 m) {tot['wrong_new']}; max position "
-              f"diff {tot['max_pos']:.3f} m; max sigma diff {100 * tot['max_sigma_rel']:.1f} %; median s/photo with "
-              f"heading torch {_fmt(med['torch'])}, onnx {_fmt(med['onnx'])} (cpu "
-              f"{_fmt(tot['cpu_with_heading']['torch'])}, {_fmt(tot['cpu_with_heading']['onnx'])})")  # fmt: skip
-        for rt in RUNTIMES:
+        med, cpu = tot["median_with_heading"], tot["cpu_with_heading"]
+        print(f"\n{tot['views']} views: fixes {', '.join(f'{rt} {n}' for rt, n in tot['fixes'].items())}; same fix "
+              f"set in {tot['same_set']} of {tot['rows']} rows; new wrong fixes (> 50 m) {tot['wrong_new']}; max "
+              f"position diff {tot['max_pos']:.3f} m; max sigma diff {100 * tot['max_sigma_rel']:.1f} %; median "
+              f"s/photo with heading {', '.join(f'{rt} {_fmt(v)}' for rt, v in med.items())} (cpu "
+              f"{', '.join(_fmt(v) for v in cpu.values())})")  # fmt: skip
+        for rt in args.runtimes:
             r = results[rt]
             print(f"{rt} workers: load {min(r['loads']):.2f}-{max(r['loads']):.2f} at their starts; modules loaded "
                   f"{r['modules']}")
@@ -222,17 +238,18 @@ def main(argv: list[str] | None = None) -> int:
         spec = br._map_for(area, cond, found[area])
         vs = br.ensure_views(area, found[area], {"low": "low", "repro": "repro"}.get(cond, "main"), args.views)
         photo = next(p for p in vs.photos if not vs.no_heading[p.name])
-        got: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
+        rts = args.runtimes
+        got: dict[str, list[float]] = {rt: [] for rt in rts}
         statuses = set()
         for i in range(args.ttff):
-            for rt in (RUNTIMES if i % 2 == 0 else RUNTIMES[::-1]):
+            for rt in (rts if i % 2 == 0 else rts[::-1]):
                 s, status = time_to_first_fix(spec.folder, photo, rt, args.onnx_dir, args.threads)
                 got[rt].append(s)
                 statuses.add((rt, status))
         print(f"\ntime to the first fix (one-photo `wildnav run`, {area} {cond} map, {photo.name}; process start to "
               f"its CSV row; load average {os.getloadavg()[0]:.2f} at the end):")
         print("| runtime | runs | median s | min s | max s | row status |\n|---|---|---|---|---|---|")
-        for rt in RUNTIMES:
+        for rt in rts:
             st = ", ".join(sorted(s for r, s in statuses if r == rt))
             print(f"| {rt} | {len(got[rt])} | {statistics.median(got[rt]):.2f} | {min(got[rt]):.2f} | "
                   f"{max(got[rt]):.2f} | {st} |")

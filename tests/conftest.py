@@ -128,3 +128,16 @@ def small_world_map(small_world: Path, tmp_path_factory: pytest.TempPathFactory)
 def small_world_map_copy(small_world_map: Path, tmp_path: Path) -> Path:
     """A private copy of ``small_world_map`` (same name, mtimes kept, so its tile index stays fresh)."""
     return copy_map(small_world_map, tmp_path / "maps" / small_world_map.name)
+
+
+@pytest.fixture(scope="session")
+def onnx_dir(request: pytest.FixtureRequest) -> Path:
+    """ALIKED-n16 and its LightGlue exported by ``wildnav models export`` (about a minute on 2 cores the first
+    time; later sessions find them up to date)."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    from wildnav.features.onnx_export import export_models
+
+    out = Path(request.config.cache.mkdir("wildnav-onnx-models"))
+    export_models(out)
+    return out

@@ -44,8 +44,10 @@ PARALLEL_PAGES = 2
 
 
 @pytest.fixture(scope="session")
-def cli_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
-    """Environment for the docs' commands: this venv's console scripts first, caches and config in a temp dir."""
+def cli_env(tmp_path_factory: pytest.TempPathFactory, onnx_dir: Path) -> dict[str, str]:
+    """Environment for the docs' commands: this venv's console scripts first, caches and config in a temp dir;
+    the ONNX models exported once per test cache (``onnx_dir``), as a user who ran ``wildnav models export``
+    has them (``tilegen pack`` packs them instead of exporting for a minute)."""
     if not (BIN / "tilegen").is_file() or not (BIN / "wildnav").is_file():
         pytest.skip(f"console scripts not in {BIN}: run `make install` and the tests with .venv/bin/python")
     home = tmp_path_factory.mktemp("docs-home")
@@ -57,6 +59,7 @@ def cli_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
         "COLUMNS": "200", "NO_COLOR": "1", "TERM": "dumb", "PYTHONUNBUFFERED": "1",
         # two pages run at once: one thread each
         "WILDNAV_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
+        "WILDNAV_ONNX_DIR": str(onnx_dir),
     })  # fmt: skip
     probe = run_command("python -c 'import tilegen, wildnav; print(tilegen.__file__); print(wildnav.__file__)'",
                         home, env, 60)  # fmt: skip

@@ -21,18 +21,6 @@ def _two_threads():
 
 
 @pytest.fixture(scope="session")
-def onnx_dir(request: pytest.FixtureRequest) -> Path:
-    """ALIKED-n16 and its LightGlue exported by ``wildnav models export`` (about a minute on 2 cores the first
-    time; later sessions find them up to date)."""
-    pytest.importorskip("onnxscript")
-    from wildnav.features.onnx_export import export_models
-
-    out = Path(request.config.cache.mkdir("wildnav-onnx-models"))
-    export_models(out)
-    return out
-
-
-@pytest.fixture(scope="session")
 def aliked_world_map(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``tilegen build --features aliked`` of the shared small world (320x240 tiles, one worker)."""
     from typer.testing import CliRunner

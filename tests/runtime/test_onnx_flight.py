@@ -87,3 +87,37 @@ def test_run_with_runtime_onnx_and_no_models_is_one_error_line(aliked_world_map:
 def test_auto_runtime_picks_onnx_where_exported(aliked_world_map: Path, onnx_dir: Path, runtime: str):
     _, note = build_localizer(aliked_world_map, "aliked", runtime=runtime, onnx_dir=onnx_dir)
     assert "runtime onnx" in note
+
+
+def test_openvino_runtime_gives_the_onnx_runtime_fixes(aliked_world_map: Path, aliked_flight: list[Path],
+                                                       onnx_dir: Path):
+    """OpenVINO on the same exported models: the same fixes as ONNX Runtime (so as torch, above)."""
+    pytest.importorskip("openvino")
+    onnx_fixes = _fixes(aliked_world_map, aliked_flight, "onnx", onnx_dir)
+    ov_fixes = _fixes(aliked_world_map, aliked_flight, "openvino", onnx_dir)
+    assert {n: v[0] for n, v in ov_fixes.items()} == {n: v[0] for n, v in onnx_fixes.items()}
+    for name, (status, lat, lon, sigma) in onnx_fixes.items():
+        if status == "fix":
+            _, lat2, lon2, sigma2 = ov_fixes[name]
+            assert distance_m(lon, lat, lon2, lat2) < 0.1, name
+            assert abs(sigma2 - sigma) <= 0.05 * sigma, name
+
+
+def test_openvino_session_returns_copies_in_graph_order(onnx_dir: Path):
+    """An OpenVINO session answers like an ONNX Runtime one: the same outputs, in the same order, and each call's
+    arrays its own (the infer request reuses its buffers)."""
+    pytest.importorskip("openvino")
+    import numpy as np
+
+    from wildnav.features.onnx_models import session
+
+    path = onnx_dir / "aliked-n16.onnx"
+    ort_s, ov_s = session(path, threads=2), session(path, threads=2, backend="openvino")
+    rng = np.random.default_rng(1)
+    a, b = (rng.integers(0, 256, (96, 128, 3), dtype=np.uint8) for _ in range(2))
+    first = ov_s.run(None, {"image": a})
+    second = ov_s.run(None, {"image": b})
+    for got, want in zip(first, ort_s.run(None, {"image": a}), strict=True):
+        assert got.shape == want.shape
+        assert np.abs(got - want).max() <= 1e-4 * max(1.0, float(np.abs(want).max()))
+    assert not np.shares_memory(first[0], second[0])

@@ -47,8 +47,9 @@ def run(
     fmt: str = typer.Option("csv", "--format", help="csv (wildnav run columns) or wildnav (original layout)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda (ONNX Runtime: its CUDA provider)."),
     runtime: str = typer.Option(DEFAULT_RUNTIME, "--runtime", help="What runs the learned models: torch, onnx (ONNX "
-                                "Runtime on the models `wildnav models export` wrote; no torch imported) or auto "
-                                "(onnx where onnxruntime and the exported models are present). docs/runtime.md."),
+                                "Runtime on the exported models: the bundle's, or `wildnav models export`'s; no torch "
+                                "imported), openvino (OpenVINO on the same models) or auto (onnx where onnxruntime "
+                                "and the models are present, else openvino, else torch). docs/runtime.md."),
     onnx_dir: Path | None = typer.Option(None, "--onnx-dir", help="Folder of the exported ONNX models (default: "
                                          "$WILDNAV_ONNX_DIR or the user model cache's onnx/)."),
     min_confidence: float = typer.Option(0.5, "--min-confidence", help="Fixes below this become low_confidence."),

@@ -94,13 +94,14 @@ class OnnxAlikedExtractor(Extractor):
     runtime = "onnx"
 
     def __init__(self, name: str, conf: dict[str, Any], device: str, folder: str | Path,
-                 threads: int | None = None, expected_sha256: str | None = None) -> None:
+                 threads: int | None = None, expected_sha256: str | None = None, backend: str = "onnx") -> None:
         if conf["grayscale"]:
             raise WeightsError(f"configuration {name}: the ONNX runtime's ALIKED takes colour images only")
         dense_path, head_path = exported_files(folder, conf["variant"])
         metas = [read_meta(p) if p.is_file() else {} for p in (dense_path, head_path)]
-        self.dense = session(dense_path, device, threads)
-        self.head = session(head_path, device, threads)
+        self.runtime = backend  # onnx (ONNX Runtime) or openvino
+        self.dense = session(dense_path, device, threads, backend)
+        self.head = session(head_path, device, threads, backend)
         for p, meta in zip((dense_path, head_path), metas, strict=True):
             check_source(p, meta, expected_sha256)
         sha = str(metas[0].get("source_sha256", ""))
@@ -138,4 +139,4 @@ class OnnxAlikedExtractor(Extractor):
 
     def _make_matcher(self) -> Matcher:
         m = self.conf["matcher"]
-        return OnnxLightGlueMatcher(self.folder, m, self.device, self.threads)
+        return OnnxLightGlueMatcher(self.folder, m, self.device, self.threads, self.runtime)

@@ -56,12 +56,12 @@ class OnnxLightGlueMatcher(Matcher):
     """LightGlue (ALIKED weights) from the exported ``.onnx`` files in ``folder`` (``<folder>/aliked_lightglue/``)."""
 
     def __init__(self, folder: str | Path, conf: dict[str, Any], device: str = "cpu", threads: int | None = None,
-                 ) -> None:
+                 backend: str = "onnx") -> None:
         if conf.get("weights") != LIGHTGLUE_WEIGHTS:
             raise WeightsError(f"the ONNX runtime has LightGlue for {LIGHTGLUE_WEIGHTS} only, not "
                                f"{conf.get('weights')}")
         self.files = {p.stem: p for p in exported_files(folder, LIGHTGLUE_WEIGHTS)}
-        self.device, self.threads = device, threads
+        self.device, self.threads, self.backend = device, threads, backend
         self.filter_threshold = float(conf["filter_threshold"])
         self.depth_confidence = float(conf["depth_confidence"])
         self.width_confidence = float(conf["width_confidence"])
@@ -72,16 +72,16 @@ class OnnxLightGlueMatcher(Matcher):
             raise WeightsError(f"the LightGlue ONNX files in {folder}/{LIGHTGLUE_WEIGHTS} come from different weights; "
                                "export them again with `wildnav models export`")
         self.weights_sha256 = shas.pop() if shas else ""
-        self.encode = session(self.files["encode"], device, threads)
+        self.encode = session(self.files["encode"], device, threads, backend)
         # every layer now (not on the first photo); a layer's assignment head when a match first stops there
-        self.layers = [session(self.files[f"layer{i}"], device, threads) for i in range(LIGHTGLUE_LAYERS)]
+        self.layers = [session(self.files[f"layer{i}"], device, threads, backend) for i in range(LIGHTGLUE_LAYERS)]
         self._assign: dict[int, Any] = {}
         self.last_stop = 0  # layers run by the last match (diagnostics)
 
     def assign(self, layer: int) -> Any:
         """The log-assignment session after ``layer``."""
         if layer not in self._assign:
-            self._assign[layer] = session(self.files[f"assign{layer}"], self.device, self.threads)
+            self._assign[layer] = session(self.files[f"assign{layer}"], self.device, self.threads, self.backend)
         return self._assign[layer]
 
     def match(self, f0: Features, f1: Features) -> Matches:

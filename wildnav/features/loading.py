@@ -65,10 +65,10 @@ def get_extractor(
     """
     conf = resolve_conf(name, overrides)
     rt = resolve_runtime(runtime, name, conf, onnx_dir)
-    if rt == "onnx":
+    if rt in ("onnx", "openvino"):
         if weights is not None:
-            raise InvalidInputError("--weights replaces a torch weight file; the ONNX runtime reads exported models")
-        return _onnx_extractor(name, conf, device, configure_threads(threads, torch_threads=False), onnx_dir)
+            raise InvalidInputError(f"--weights replaces a torch weight file; the {rt} runtime reads exported models")
+        return _onnx_extractor(name, conf, device, configure_threads(threads, torch_threads=False), onnx_dir, rt)
     require_torch(name, conf, runtime, onnx_dir)
     configure_threads(threads, torch_threads=torch_installed())
     dev = resolve_device(device)
@@ -83,16 +83,16 @@ def get_extractor(
 
 
 def _onnx_extractor(name: str, conf: dict[str, Any], device: str, threads: int | None,
-                    onnx_dir: str | Path | None) -> Extractor:
+                    onnx_dir: str | Path | None, backend: str = "onnx") -> Extractor:
     folder = Path(onnx_dir).expanduser() if onnx_dir else default_onnx_dir()
-    _, dev = providers_for(device)
-    key = (name, f"onnx:{dev}", f"{folder.resolve()}:{threads}", json.dumps(conf, sort_keys=True))
+    dev = providers_for(device)[1] if backend == "onnx" else (device or "cpu").lower()
+    key = (name, f"{backend}:{dev}", f"{folder.resolve()}:{threads}", json.dumps(conf, sort_keys=True))
     with MODEL_LOCK:
         ext = _EXTRACTORS.get(key)
         if ext is None:
-            ext = OnnxAlikedExtractor(name, conf, dev, folder, threads)
+            ext = OnnxAlikedExtractor(name, conf, dev, folder, threads, backend=backend)
             _EXTRACTORS[key] = ext
-            log.info("loaded %r (ONNX Runtime, %s)", ext, folder)
+            log.info("loaded %r (%s, %s)", ext, "ONNX Runtime" if backend == "onnx" else "OpenVINO", folder)
         return ext
 
 

@@ -147,14 +147,66 @@ _SESSIONS: dict[tuple[str, str, int], Any] = {}
 _SESSION_LOCK = threading.Lock()
 
 
-def session(path: str | Path, device: str = "cpu", threads: int | None = None) -> Any:
-    """An ``onnxruntime.InferenceSession`` of ``path`` (loaded once per process, device and thread count); a missing
-    or unreadable file is a one-line :class:`WeightsError`."""
+#: what runs the exported models: ONNX Runtime, or OpenVINO (which reads the same .onnx files)
+BACKENDS = ("onnx", "openvino")
+
+
+class OpenVinoSession:
+    """An OpenVINO compiled model behind ONNX Runtime's ``run(None, feeds)``: its outputs in graph order, copied
+    (an infer request reuses its output buffers), one call at a time."""
+
+    def __init__(self, compiled: Any) -> None:
+        self._request = compiled.create_infer_request()
+        self._outputs = list(compiled.outputs)
+        self._lock = threading.Lock()
+
+    def run(self, output_names: Any, feeds: dict[str, Any]) -> list[Any]:
+        import numpy as np
+
+        if output_names is not None:
+            raise ValueError("OpenVinoSession.run returns every output: pass None")
+        with self._lock:
+            result = self._request.infer(feeds)
+            return [np.array(result[o], copy=True) for o in self._outputs]
+
+
+def _openvino_session(path: Path, device: str, n: int) -> OpenVinoSession:
+    import openvino as ov
+
+    if (device or "cpu").lower() != "cpu":
+        raise InvalidInputError(f"--runtime openvino runs on the CPU here, not {device!r}")
+    props: dict[str, Any] = {"INFERENCE_PRECISION_HINT": "f32"}  # the same float32 arithmetic as the other runtimes
+    if n:
+        props["INFERENCE_NUM_THREADS"] = n
+    try:
+        return OpenVinoSession(ov.Core().compile_model(str(path), "CPU", props))
+    except Exception as exc:  # a truncated or corrupt file
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+        raise WeightsError(f"ONNX model {path} cannot be loaded by OpenVINO ({first[:160]}); export it again with "
+                           "`wildnav models export`") from None
+
+
+def session(path: str | Path, device: str = "cpu", threads: int | None = None, backend: str = "onnx") -> Any:
+    """An ``onnxruntime.InferenceSession`` of ``path`` (``backend`` ``openvino``: an :class:`OpenVinoSession`),
+    loaded once per process, backend, device and thread count; a missing or unreadable file is a one-line
+    :class:`WeightsError`."""
+    if backend not in BACKENDS:
+        raise InvalidInputError(f"ONNX model backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    path = Path(path)
+    n = int(threads or 0)
+    if backend == "openvino":
+        key = (str(path.resolve()), "openvino:cpu", n)
+        with _SESSION_LOCK:
+            if key not in _SESSIONS:
+                if not path.is_file():
+                    raise WeightsError(f"ONNX model {path} not found: export it with `wildnav models export --out "
+                                       f"{_export_root(path)}`")
+                _SESSIONS[key] = _openvino_session(path, device, n)
+            return _SESSIONS[key]
+
     import onnxruntime as ort
 
-    path = Path(path)
     providers, used = providers_for(device)
-    n = int(threads or 0)
     key = (str(path.resolve()), used, n)
     with _SESSION_LOCK:
         if key in _SESSIONS:

@@ -1,5 +1,5 @@
-"""Which runtime runs the learned models of a flight: torch (kornia) or ONNX Runtime (the exported models,
-:mod:`wildnav.features.onnx_models`), by name or ``auto``."""
+"""Which runtime runs the learned models of a flight: torch (kornia), ONNX Runtime or OpenVINO (both on the
+exported models, :mod:`wildnav.features.onnx_models`), by name or ``auto``."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from wildnav.features.onnx_models import (
     read_meta,
 )
 
-RUNTIMES = ("auto", "torch", "onnx")
+RUNTIMES = ("auto", "torch", "onnx", "openvino")
 #: ``wildnav run``'s default (bench/RESULTS.md "runtime": ONNX Runtime is the faster on 2 CPU cores, same fixes)
 DEFAULT_RUNTIME = "auto"
 
@@ -24,6 +24,11 @@ DEFAULT_RUNTIME = "auto"
 def onnxruntime_installed() -> bool:
     """Whether ``import onnxruntime`` would work (checked without importing it)."""
     return importlib.util.find_spec("onnxruntime") is not None
+
+
+def openvino_installed() -> bool:
+    """Whether ``import openvino`` would work (checked without importing it)."""
+    return importlib.util.find_spec("openvino") is not None
 
 
 def torch_installed() -> bool:
@@ -70,19 +75,29 @@ def onnx_exported(conf: dict[str, Any], onnx_dir: str | Path | None = None) -> b
 
 
 def resolve_runtime(runtime: str, name: str, conf: dict[str, Any], onnx_dir: str | Path | None = None) -> str:
-    """``torch`` or ``onnx`` for configuration ``name``: ``auto`` is onnx when onnxruntime is installed and the
-    configuration's models are exported, else torch; ``onnx`` for a configuration without ONNX models is an error."""
+    """``torch``, ``onnx`` or ``openvino`` for configuration ``name``: ``auto`` is onnx when onnxruntime is
+    installed and the configuration's models are exported, else openvino when that is installed (and the models
+    are exported), else torch; ``onnx`` or ``openvino`` for a configuration without ONNX models is an error."""
     if runtime not in RUNTIMES:
         raise InvalidInputError(f"--runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
     if runtime == "torch":
         return "torch"
     if not onnx_supported(conf):
-        if runtime == "onnx":
-            raise InvalidInputError(f"--runtime onnx: configuration {name} has no ONNX models (ALIKED with "
+        if runtime in ("onnx", "openvino"):
+            raise InvalidInputError(f"--runtime {runtime}: configuration {name} has no ONNX models (ALIKED with "
                                     "LightGlue only); use --runtime torch or auto")
         return "torch"
     if runtime == "onnx":
         if not onnxruntime_installed():
             raise InvalidInputError("--runtime onnx needs onnxruntime: pip install 'wildnav[onnx]'")
         return "onnx"
-    return "onnx" if onnxruntime_installed() and onnx_exported(conf, onnx_dir) else "torch"
+    if runtime == "openvino":
+        if not openvino_installed():
+            raise InvalidInputError("--runtime openvino needs OpenVINO: pip install 'wildnav[openvino]'")
+        return "openvino"
+    if onnx_exported(conf, onnx_dir):
+        if onnxruntime_installed():
+            return "onnx"
+        if openvino_installed():
+            return "openvino"
+    return "torch"
