@@ -44,7 +44,7 @@ nav:
       - Flight bundles: bundle.md
   - At flight time:
       - wildnav run: run.md
-      - "Runtimes: torch or ONNX": runtime.md
+      - "Runtimes: torch, ONNX Runtime, OpenVINO": runtime.md
       - Speed at scale and tracking: scale.md
       - MAVLink bridge: mavlink.md
   - Simulation, demo and forecast: simulate.md
