@@ -7,6 +7,7 @@ import json
 import math
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,8 @@ from tests.conftest import ROOT
 from wildnav.accuracy import result_sigma_m
 from wildnav.geo import distance_m
 from wildnav.localize import build_localizer, localize_file
+
+Fixes = dict[str, tuple[str, float, float, float]]  # photo -> (status, latitude, longitude, sigma_m)
 
 
 def _fixes(map_dir: Path, photos: list[Path], runtime: str, onnx_dir: Path,
@@ -29,9 +32,22 @@ def _fixes(map_dir: Path, photos: list[Path], runtime: str, onnx_dir: Path,
     return out
 
 
-def test_onnx_runtime_gives_the_torch_fixes(aliked_world_map: Path, aliked_flight: list[Path], onnx_dir: Path):
-    torch_fixes = _fixes(aliked_world_map, aliked_flight, "torch", onnx_dir)
-    onnx_fixes = _fixes(aliked_world_map, aliked_flight, "onnx", onnx_dir)
+@pytest.fixture(scope="module")
+def fixes_by_runtime(aliked_world_map: Path, aliked_flight: list[Path], onnx_dir: Path) -> Callable[[str], Fixes]:
+    """The flight's outcomes per runtime, each localized once for this module."""
+    cache: dict[str, Fixes] = {}
+
+    def get(runtime: str) -> Fixes:
+        if runtime not in cache:
+            cache[runtime] = _fixes(aliked_world_map, aliked_flight, runtime, onnx_dir)
+        return cache[runtime]
+
+    return get
+
+
+def test_onnx_runtime_gives_the_torch_fixes(fixes_by_runtime: Callable[[str], Fixes]):
+    torch_fixes = fixes_by_runtime("torch")
+    onnx_fixes = fixes_by_runtime("onnx")
     assert sum(s == "fix" for s, *_ in torch_fixes.values()) >= 3
     assert {n: v[0] for n, v in onnx_fixes.items()} == {n: v[0] for n, v in torch_fixes.items()}
     for name, (status, lat, lon, sigma) in torch_fixes.items():
@@ -89,12 +105,11 @@ def test_auto_runtime_picks_onnx_where_exported(aliked_world_map: Path, onnx_dir
     assert "runtime onnx" in note
 
 
-def test_openvino_runtime_gives_the_onnx_runtime_fixes(aliked_world_map: Path, aliked_flight: list[Path],
-                                                       onnx_dir: Path):
+def test_openvino_runtime_gives_the_onnx_runtime_fixes(fixes_by_runtime: Callable[[str], Fixes]):
     """OpenVINO on the same exported models: the same fixes as ONNX Runtime (so as torch, above)."""
     pytest.importorskip("openvino")
-    onnx_fixes = _fixes(aliked_world_map, aliked_flight, "onnx", onnx_dir)
-    ov_fixes = _fixes(aliked_world_map, aliked_flight, "openvino", onnx_dir)
+    onnx_fixes = fixes_by_runtime("onnx")
+    ov_fixes = fixes_by_runtime("openvino")
     assert {n: v[0] for n, v in ov_fixes.items()} == {n: v[0] for n, v in onnx_fixes.items()}
     for name, (status, lat, lon, sigma) in onnx_fixes.items():
         if status == "fix":
