@@ -114,19 +114,21 @@ class OnnxAlikedExtractor(Extractor):
         self.top_k = -1 if threshold > 0 else int(conf["max_keypoints"])
         self.n_limit = int(conf["max_keypoints"]) if int(conf["max_keypoints"]) > 0 else 20000
 
-    def dense_map(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The network on an ``H x W x 3`` uint8 image: feature map ``(H, W, 128)`` (not normalised:
-        the head normalises what it reads) and score map ``(H, W)``."""
-        fmap, smap = self.dense.run(None, {"image": np.ascontiguousarray(image, np.uint8)})
-        return fmap, smap[0, 0]
+    def dense_map(self, image: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The network on an ``H x W x 3`` uint8 image: the score map ``(H, W)`` and the feature map's four branches
+        (``(1, 32, h_i, w_i)``, padded; the head reads the feature map from them)."""
+        smap, *branches = self.dense.run(None, {"image": np.ascontiguousarray(image, np.uint8)})
+        return smap, branches
 
     def _detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         h, w = image.shape[:2]
-        fmap, smap = self.dense_map(image)
+        smap4, branches = self.dense_map(image)
+        smap = smap4[0, 0]
         kn, scores = detect(smap, int(self.conf["nms_radius"]), self.top_k, float(self.conf["detection_threshold"]),
                             self.n_limit)  # fmt: skip
         if len(kn):
-            (desc,) = self.head.run(None, {"feature_map": fmap, "keypoints": kn})
+            feeds = {"score_map": smap4, "keypoints": kn, **{f"b{i + 1}": b for i, b in enumerate(branches)}}
+            (desc,) = self.head.run(None, feeds)
         else:
             desc = np.zeros((0, self.descriptor_dim), np.float32)
         wh = np.array([w - 1, h - 1], np.float32)

@@ -128,29 +128,48 @@ def _unit_rows(rows: Any) -> Any:
     return rows / rows.norm(p=2, dim=1, keepdim=True).clamp_min(1e-12)
 
 
-def _bilinear_rows(flat: Any, h: Any, w: Any, ix: Any, iy: Any) -> Any:
-    """``grid_sample(bilinear, align_corners=True, zeros)`` of an ``(H*W, C)`` map at pixel positions ``ix, iy``
-    ``(M,)``: four row gathers, where the ``(C, H, W)`` grid sample reads each channel of a point from another cache
-    line."""
+def _upsampled_rows(branch: Any, ys: Any, xs: Any, hp: Any, wp: Any) -> Any:
+    """Rows ``(M, C)`` of ``branch`` ``(1, C, hb, wb)`` upsampled bilinearly (``align_corners=True``) to ``hp x wp``,
+    read at the integer pixels ``ys, xs`` ``(M,)`` only: what ALIKED's ``nn.Upsample`` gives there, without the
+    full-resolution map."""
     import torch
 
-    x0, y0 = torch.floor(ix), torch.floor(iy)
-    x1, y1 = x0 + 1, y0 + 1
-    out = None
-    for xx, yy, weight in ((x0, y0, (x1 - ix) * (y1 - iy)), (x1, y0, (ix - x0) * (y1 - iy)),
-                           (x0, y1, (x1 - ix) * (iy - y0)), (x1, y1, (ix - x0) * (iy - y0))):  # fmt: skip
-        valid = (xx >= 0) & (xx <= w - 1) & (yy >= 0) & (yy <= h - 1)
-        idx = (yy.clamp(0, h - 1) * w + xx.clamp(0, w - 1)).long()
-        v = _unit_rows(flat.index_select(0, idx)) * (weight * valid.to(weight.dtype))[:, None]
-        out = v if out is None else out + v
-    return out
+    c, hb, wb = branch.shape[1], branch.shape[2], branch.shape[3]
+    fy = ys.to(torch.float32) * ((hb - 1) / (hp - 1))
+    fx = xs.to(torch.float32) * ((wb - 1) / (wp - 1))
+    y0, x0 = torch.floor(fy), torch.floor(fx)
+    ly, lx = (fy - y0)[:, None], (fx - x0)[:, None]
+    y0, x0 = y0.long().clamp(0, hb - 1), x0.long().clamp(0, wb - 1)
+    y1, x1 = (y0 + 1).clamp(max=hb - 1), (x0 + 1).clamp(max=wb - 1)
+    flat = branch.reshape(c, hb * wb).transpose(0, 1)
+
+    def at(yy: Any, xx: Any) -> Any:
+        return flat.index_select(0, yy * wb + xx)
+
+    top = at(y0, x0) * (1 - lx) + at(y0, x1) * lx
+    bottom = at(y1, x0) * (1 - lx) + at(y1, x1) * lx
+    return top * (1 - ly) + bottom * ly
+
+
+def _feature_rows(branches: list[Any], ys: Any, xs: Any) -> Any:
+    """Rows ``(M, 4 C)`` of ALIKED's feature map (``cat(b1, up2 b2, up8 b3, up32 b4)``, not normalised) at the
+    padded integer pixels ``ys, xs``."""
+    import torch
+
+    b1 = branches[0]
+    hp, wp = b1.shape[2], b1.shape[3]
+    first = b1.reshape(b1.shape[1], hp * wp).transpose(0, 1).index_select(0, ys * wp + xs)
+    return torch.cat([first, *(_upsampled_rows(b, ys, xs, hp, wp) for b in branches[1:])], dim=1)
 
 
 def export_aliked(variant: str, out: Path, source: Path, sha: str) -> list[Path]:
     """Export ALIKED ``variant``'s dense network and descriptor head into ``out``.
 
-    The feature map leaves the network as ``(H, W, C)``, not yet normalised, and the head is kornia's ``SDDH``
-    written with row gathers on it, normalising the rows it reads (the same values; checked here against kornia).
+    The network never builds the full-resolution 128-channel feature map: it returns the score map and the four
+    gated branches at their own resolutions (the score head's first 1x1 convolution applied to each branch before
+    the upsampling, which commutes with it), and the head, kornia's ``SDDH``, reads the feature map's rows at the
+    pixels it samples from the branches, normalising them there. The same values to float rounding (checked here
+    against kornia); the network's memory is about a quarter.
     """
     torch, nn = _torch_modules()
     from kornia.core.ops import _copied_literal
@@ -167,9 +186,8 @@ def export_aliked(variant: str, out: Path, source: Path, sha: str) -> list[Path]
             super().__init__()
             self.model = model
 
-        def forward(self, image: Any) -> tuple[Any, Any]:
-            """kornia ``ALIKED.extract_dense_map`` without the feature map's normalisation (the head normalises the
-            rows it reads: the same values, without a pass over the whole ``H x W x 128`` map)."""
+        def forward(self, image: Any) -> tuple[Any, ...]:
+            """kornia ``ALIKED.extract_dense_map``'s score map, and its feature map as the four branches."""
             m = self.model
             x = image.permute(2, 0, 1)[None].float() / 255.0
             padder = InputPadder(x.shape[-2], x.shape[-1], 2**5)
@@ -178,38 +196,52 @@ def export_aliked(variant: str, out: Path, source: Path, sha: str) -> list[Path]
             x2 = m.block2(m.pool2(x1))
             x3 = m.block3(m.pool4(x2))
             x4 = m.block4(m.pool4(x3))
-            x1, x2, x3, x4 = (m.gate(conv(t)) for conv, t in ((m.conv1, x1), (m.conv2, x2), (m.conv3, x3),
-                                                               (m.conv4, x4)))  # fmt: skip
-            x1234 = torch.cat([x1, m.upsample2(x2), m.upsample8(x3), m.upsample32(x4)], dim=1)
-            score_map = torch.sigmoid(m.score_head(x1234))
-            return padder.unpad(x1234)[0].permute(1, 2, 0), padder.unpad(score_map)
+            b = [m.gate(conv(t)) for conv, t in ((m.conv1, x1), (m.conv2, x2), (m.conv3, x3), (m.conv4, x4))]
+            w = m.score_head[0].weight.split(b[0].shape[1], dim=1)  # its first layer: a 1x1 convolution, no bias
+            s = (fn.conv2d(b[0], w[0]) + m.upsample2(fn.conv2d(b[1], w[1])) + m.upsample8(fn.conv2d(b[2], w[2]))
+                 + m.upsample32(fn.conv2d(b[3], w[3])))  # fmt: skip
+            score_map = torch.sigmoid(m.score_head[1:](s))
+            return padder.unpad(score_map), b[0], b[1], b[2], b[3]
 
     class Head(nn.Module):
         def __init__(self) -> None:
             super().__init__()
             self.sd = sddh
 
-        def forward(self, feature_map: Any, keypoints: Any) -> Any:
+        def forward(self, score_map: Any, b1: Any, b2: Any, b3: Any, b4: Any, keypoints: Any) -> Any:
             sd = self.sd
-            h, w, c = feature_map.shape
-            flat = feature_map.reshape(h * w, c)
-            wh = _copied_literal([[w - 1, h - 1]], device=flat.device, dtype=torch.float32)
+            branches = [b1, b2, b3, b4]
+            h, w = score_map.shape[2], score_map.shape[3]  # the image; the branches are padded around it
+            top, left = (b1.shape[2] - h) // 2, (b1.shape[3] - w) // 2
+            wh = _copied_literal([[w - 1, h - 1]], device=b1.device, dtype=torch.float32)
             max_offset = max(h, w) / 4.0
             conv_offset, gate, conv_1x1 = sd.offset_conv
             kw = (keypoints / 2 + 0.5) * wh
             corner = (kw.long() - 1).clamp(min=0)  # kornia get_patches: the 3x3 window at the keypoint's pixel
             cx, cy = corner[:, 0].clamp(max=w - 4), corner[:, 1].clamp(max=h - 4)
-            r = torch.arange(3, device=flat.device)
-            idx = (cy[:, None, None] + r[None, :, None]) * w + (cx[:, None, None] + r[None, None, :])
+            r = torch.arange(3, device=b1.device)
+            ys = (cy[:, None, None] + r[None, :, None]).expand(-1, 3, 3).reshape(-1)
+            xs = (cx[:, None, None] + r[None, None, :]).expand(-1, 3, 3).reshape(-1)
             n = keypoints.shape[0]
-            patch = _unit_rows(flat.index_select(0, idx.reshape(-1))).reshape(n, 9, c).permute(0, 2, 1)
+            c = b1.shape[1] * 4
+            patch = _unit_rows(_feature_rows(branches, ys + top, xs + left)).reshape(n, 9, c).permute(0, 2, 1)
             patch = patch.reshape(n, c * 9)
             offset = gate(fn.linear(patch, conv_offset.weight.flatten(1), conv_offset.bias))
             offset = fn.linear(offset, conv_1x1.weight.flatten(1), conv_1x1.bias).clamp(-max_offset, max_offset)
             pos = kw.unsqueeze(1) + offset.view(n, 2, sd.n_pos).permute(0, 2, 1)
             pos = (2.0 * pos / wh[None] - 1).reshape(n * sd.n_pos, 2)
             ix, iy = ((pos[:, 0] + 1) / 2) * (w - 1), ((pos[:, 1] + 1) / 2) * (h - 1)
-            feats = _bilinear_rows(flat, h, w, ix, iy).reshape(n, sd.n_pos, c)
+            # grid_sample(bilinear, align_corners=True, zeros) of the normalised map: its four neighbours' rows
+            x0, y0 = torch.floor(ix), torch.floor(iy)
+            x1, y1 = x0 + 1, y0 + 1
+            feats = None
+            for xx, yy, weight in ((x0, y0, (x1 - ix) * (y1 - iy)), (x1, y0, (ix - x0) * (y1 - iy)),
+                                   (x0, y1, (x1 - ix) * (iy - y0)), (x1, y1, (ix - x0) * (iy - y0))):  # fmt: skip
+                valid = (xx >= 0) & (xx <= w - 1) & (yy >= 0) & (yy <= h - 1)
+                rows = _feature_rows(branches, yy.clamp(0, h - 1).long() + top, xx.clamp(0, w - 1).long() + left)
+                v = _unit_rows(rows) * (weight * valid.to(weight.dtype))[:, None]
+                feats = v if feats is None else feats + v
+            feats = feats.reshape(n, sd.n_pos, c)
             feats = torch.selu(fn.linear(feats, sd.sf_conv.weight.flatten(1)))
             return fn.normalize(feats.flatten(1) @ sd.agg_weights.flatten(0, 1), p=2.0, dim=1)
 
@@ -221,16 +253,17 @@ def export_aliked(variant: str, out: Path, source: Path, sha: str) -> list[Path]
         kpts = torch.rand(60, 2) * 2 - 1
         kpts[0], kpts[1] = -1.0, 1.0  # the corners: the clamps of the window
         ref = sddh(fmap, [kpts])[0][0]
-        fmap_hwc, smap2 = Dense()(image)
-        fmap_hwc = fmap_hwc.contiguous()
-        if (Head()(fmap_hwc, kpts) - ref).abs().max() > 1e-5 or (smap2 - smap).abs().max() > 1e-5:
+        smap2, *branches = Dense()(image)
+        if (Head()(smap2, *branches, kpts) - ref).abs().max() > 1e-5 or (smap2 - smap).abs().max() > 1e-5:
             raise WeightsError(f"{variant}: the export's form of the network or head differs from kornia's")
-        _export(Dense(), (image,), dense_path, ["image"], ["feature_map", "score_map"],
-                {"image": {0: "height", 1: "width"}, "feature_map": {0: "height", 1: "width"},
-                 "score_map": {2: "height", 3: "width"}}, source, sha, variant)  # fmt: skip
-        _export(Head(), (fmap_hwc, kpts), head_path, ["feature_map", "keypoints"], ["descriptors"],
-                {"feature_map": {0: "height", 1: "width"}, "keypoints": {0: "n"}, "descriptors": {0: "n"}},
+        names = ["b1", "b2", "b3", "b4"]
+        branch_axes = {nm: {2: f"{nm}_height", 3: f"{nm}_width"} for nm in names}
+        _export(Dense(), (image,), dense_path, ["image"], ["score_map", *names],
+                {"image": {0: "height", 1: "width"}, "score_map": {2: "height", 3: "width"}, **branch_axes},
                 source, sha, variant)  # fmt: skip
+        _export(Head(), (smap2, *branches, kpts), head_path, ["score_map", *names, "keypoints"], ["descriptors"],
+                {"score_map": {2: "height", 3: "width"}, **branch_axes, "keypoints": {0: "n"},
+                 "descriptors": {0: "n"}}, source, sha, variant)  # fmt: skip
     return [dense_path, head_path]
 
 

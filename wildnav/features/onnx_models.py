@@ -19,8 +19,9 @@ from wildnav.mapformat import BundleFolder, MapFolder
 log = logging.getLogger(__name__)
 
 OPSET = 19
-EXPORT_FORMAT = 2  # bump when the exported graphs change (an export of another format is redone); 2: the
-# feature map leaves the network as (H, W, C), normalised by the head
+EXPORT_FORMAT = 3  # bump when the exported graphs change (an export of another format is redone); 2: the
+# feature map leaves the network as (H, W, C), normalised by the head; 3: ALIKED's network returns its four branches
+# and the head reads the feature map's rows from them (no full-resolution map: about a quarter of the memory)
 ALIKED_VARIANTS = ("aliked-n16", "aliked-n16rot", "aliked-n32", "aliked-t16")
 LIGHTGLUE_WEIGHTS = "aliked_lightglue"
 LIGHTGLUE_LAYERS = 9

@@ -52,7 +52,8 @@ def require_torch(name: str, conf: dict[str, Any], runtime: str, onnx_dir: str |
         why = "onnxruntime is not installed either"
     else:
         folder = Path(onnx_dir).expanduser() if onnx_dir else default_onnx_dir()
-        why = f"no exported ONNX models were found (the map carries none, and {folder} has none)"
+        why = (f"no exported ONNX models of this wildnav's export format were found in the map or in {folder}: "
+               "pack the bundle again with this version")
     raise InvalidInputError(f"configuration {name} needs torch and kornia, which are not installed ({why}): fly a "
                             "bundle packed with its ONNX models (tilegen pack), or pip install 'wildnav[full]'")
 
