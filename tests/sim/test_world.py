@@ -51,3 +51,24 @@ def test_rejects_bad_arguments(tmp_path):
     with pytest.raises(InvalidInputError):
         generate_world(tmp_path / "x.tif", size_px=256, crs="EPSG:4326")
     assert not (tmp_path / "x.tif").exists()
+
+
+def test_a_lake_world_has_its_water_in_the_middle_and_the_default_keeps_the_shoreline(tmp_path):
+    from wildnav.world.layout import LABEL_WATER
+
+    shore, lake = _plan_layout(400, 400, 1.0, 3), _plan_layout(400, 400, 1.0, 3, lake_radius_m=120.0)
+    assert shore.lake is None and lake.lake == (200.0, 200.0, 120.0)
+    c = shore.coarse_label.shape[0] // 2
+    assert lake.coarse_label[c, c] == LABEL_WATER
+    corners = lake.coarse_label[[0, 0, -1, -1], [0, -1, 0, -1]]
+    assert (corners != LABEL_WATER).all()  # 280 m from the centre: land
+    assert (shore.coarse_label == LABEL_WATER).any() and shore.coarse_label[c, c] != LABEL_WATER
+    p = generate_world(tmp_path / "lake.tif", size_px=256, gsd_m=1.0, seed=3, lake_radius_m=60.0, overviews=False)
+    with rasterio.open(p) as src:
+        assert src.tags()["LAKE_RADIUS_M"] == "60"
+        mid = src.read(window=rasterio.windows.Window(108, 108, 40, 40)).astype(float)
+    assert mid.std(axis=(1, 2)).max() < 8 and mid[2].mean() > mid[0].mean()  # smooth, blue-grey water
+    d = generate_world(tmp_path / "d.tif", size_px=256, gsd_m=1.0, seed=3, overviews=False)
+    assert "LAKE_RADIUS_M" not in rasterio.open(d).tags()
+    with pytest.raises(InvalidInputError, match="lake radius"):
+        generate_world(tmp_path / "x.tif", size_px=256, gsd_m=1.0, lake_radius_m=200.0)

@@ -54,6 +54,7 @@ def world_in_state(raster: str | Path, state: WorldState, *, progress: bool = Fa
     try:
         seed = int(tags["SEED"])
         origin = tuple(float(v) for v in tags["ORIGIN_LONLAT"].strip("()").split(","))
+        lake = float(tags.get("LAKE_RADIUS_M", 0.0))
     except (KeyError, ValueError) as exc:
         raise InvalidInputError(f"{raster}: its SEED / ORIGIN_LONLAT tags are missing or unreadable") from exc
     out = raster.with_name(f"{raster.stem}.{state.slug()}.tif")
@@ -62,12 +63,13 @@ def world_in_state(raster: str | Path, state: WorldState, *, progress: bool = Fa
             have = ds.tags()
             same = (ds.width, ds.height, ds.transform) == (width, height, t) and all(
                 have.get(k) == v for k, v in {**state.tags(), "SEED": tags["SEED"],
-                                              "ORIGIN_LONLAT": tags["ORIGIN_LONLAT"]}.items())  # fmt: skip
+                                              "ORIGIN_LONLAT": tags["ORIGIN_LONLAT"],
+                                              "LAKE_RADIUS_M": tags.get("LAKE_RADIUS_M")}.items())  # fmt: skip
         if same and (state.change <= 0 or changes_path(out).is_file()):
             return out
     log.info("rendering %s in %s", raster.name, state.slug())
     generate_world(out, size_px=(width, height), gsd_m=float(t.a), crs=crs, origin_lonlat=(origin[0], origin[1]),
-                   seed=seed, overviews=overviews, progress=progress, state=state)  # fmt: skip
+                   seed=seed, overviews=overviews, progress=progress, state=state, lake_radius_m=lake)  # fmt: skip
     return out
 
 

@@ -40,7 +40,6 @@ from wildnav.world.layout import (
     _Layout,
     _plan_layout,
     _value_noise,
-    _water_signed,
     _white,
 )
 from wildnav.world.state import LABEL_FELLED, Changes, WorldState, apply_changes
@@ -146,7 +145,7 @@ def _render_block(L: _Layout, x0: int, y0: int, w: int, h: int, state: WorldStat
         img[sl] = img[sl] * (1 - a) + col * a
 
     # Water with a sand/rock shore: smooth, almost featureless.
-    sd = _water_signed(L.shore_angle, L.shore_offset, gx, gy, _coarse_upsample(L.coarse_wobble, X0, Y0, W, H))
+    sd = L.water_signed(gx, gy, _coarse_upsample(L.coarse_wobble, X0, Y0, W, H))
     shore_w = 3.0 * m
     if sd.max() > -2 * shore_w:
         sand = np.clip(1 - np.abs(sd + shore_w * 0.3) / shore_w, 0, 1)[..., None]
@@ -210,7 +209,7 @@ def _render_block(L: _Layout, x0: int, y0: int, w: int, h: int, state: WorldStat
     lab = _coarse_lookup(L.coarse_label, tx, ty)
     dens = _coarse_lookup(L.coarse_density, tx, ty)
     keep = ((lab == LABEL_FOREST) & (r2 < dens)) | ((lab == LABEL_CLEARING) & (r2 < 0.12))
-    sdt = _water_signed(L.shore_angle, L.shore_offset, tx, ty, _coarse_lookup(L.coarse_wobble, tx, ty))
+    sdt = L.water_signed(tx, ty, _coarse_lookup(L.coarse_wobble, tx, ty))
     keep &= sdt < -4 * m
     shadow_vec = -sun / np.hypot(*sun)
     x, y, a_, b_ = tx[keep] - X0, ty[keep] - Y0, r3[keep], r4[keep]
@@ -299,6 +298,7 @@ def generate_world(
     overviews: bool = True,
     progress: bool = False,
     state: WorldState | None = None,
+    lake_radius_m: float = 0.0,
 ) -> Path:
     """Write a synthetic wild-area RGB GeoTIFF of ``size_px`` = (width, height) pixels and return its path.
 
@@ -307,12 +307,18 @@ def generate_world(
     overviews, written atomically. Same arguments -> same pixels. ``state`` renders the same area in another
     season, sun or with changed ground (:mod:`wildnav.world.state`); a changed world also gets
     ``NAME.changes.tif`` beside it: the changed cells (1) at the layout's resolution (8 world pixels).
+    ``lake_radius_m`` > 0 puts a round lake (wobbly shore) of that radius at the centre instead of the shoreline in
+    a corner, e.g. water between two points to plan round (``bench/bench_plan.py``); 0, the default, leaves every
+    byte as it was.
     """
     width, height = (size_px, size_px) if isinstance(size_px, int) else (int(size_px[0]), int(size_px[1]))
     if width < 64 or height < 64:
         raise InvalidInputError(f"world size must be at least 64x64 px, got {width}x{height}")
     if not 0.01 <= gsd_m <= 10:
         raise InvalidInputError(f"world GSD must be in [0.01, 10] m/px, got {gsd_m}")
+    if not 0 <= lake_radius_m < min(width, height) * gsd_m / 2:
+        raise InvalidInputError(f"lake radius must be in [0, {min(width, height) * gsd_m / 2:g}) m (half the "
+                                f"world's short side), got {lake_radius_m:g}")
     crs_obj = CRS.from_user_input(crs) if crs is not None else None
     if crs_obj is None:
 
@@ -322,7 +328,7 @@ def generate_world(
     cx, cy = from_lonlat(crs_obj, origin_lonlat[0], origin_lonlat[1])
     transform = Affine(gsd_m, 0, float(cx) - width * gsd_m / 2, 0, -gsd_m, float(cy) + height * gsd_m / 2)
     state = state or WorldState()
-    layout, changes = apply_changes(_plan_layout(width, height, gsd_m, seed), state)
+    layout, changes = apply_changes(_plan_layout(width, height, gsd_m, seed, lake_radius_m), state)
     path = Path(path)
     profile = {
         "driver": "GTiff", "width": width, "height": height, "count": 3, "dtype": "uint8", "crs": crs_obj,
@@ -339,6 +345,8 @@ def generate_world(
     with atomic_path(path) as tmp:
         with rasterio.open(tmp, "w", **profile) as dst:
             dst.update_tags(SOFTWARE="wildnav.world", SEED=str(seed), ORIGIN_LONLAT=f"{origin_lonlat}")
+            if lake_radius_m > 0:
+                dst.update_tags(LAKE_RADIUS_M=f"{lake_radius_m:g}")
             if not state.is_default:
                 dst.update_tags(**state.tags(), CHANGED_SHARE=f"{changes.share:.4f}")
             for x, y in it:

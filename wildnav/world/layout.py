@@ -107,6 +107,11 @@ class _Layout:
     coarse_label: np.ndarray  # uint8 per coarse cell: 0 forest, 1 water, 2 field, 3 road/yard, 4 clearing
     coarse_density: np.ndarray  # float32 tree density 0..1
     coarse_wobble: np.ndarray  # float32 shoreline displacement (px) per coarse cell
+    lake: tuple[float, float, float] | None = None  # (cx, cy, radius) px: a round lake instead of the shoreline
+
+    def water_signed(self, x: np.ndarray, y: np.ndarray, wobble: np.ndarray) -> np.ndarray:
+        """Positive on the water side of the shore (px), for the shoreline or the lake."""
+        return _water_signed(self.shore_angle, self.shore_offset, x, y, wobble, self.lake)
 
 
 LABEL_FOREST, LABEL_WATER, LABEL_FIELD, LABEL_ROAD, LABEL_CLEARING = 0, 1, 2, 3, 4
@@ -118,12 +123,17 @@ def _rect(cx: float, cy: float, w: float, h: float, angle: float) -> np.ndarray:
     return pts @ np.array([[c, s], [-s, c]]) + np.array([cx, cy])
 
 
-def _water_signed(layout_angle: float, offset: float, x: np.ndarray, y: np.ndarray, wobble: np.ndarray) -> np.ndarray:
-    """Positive on the water side of the shoreline."""
+def _water_signed(layout_angle: float, offset: float, x: np.ndarray, y: np.ndarray, wobble: np.ndarray,
+                  lake: tuple[float, float, float] | None = None) -> np.ndarray:  # fmt: skip
+    """Positive on the water side of the shoreline (or inside the round ``lake`` (cx, cy, radius) px)."""
+    if lake is not None:
+        return lake[2] - np.hypot(x - lake[0], y - lake[1]) + wobble
     return x * math.cos(layout_angle) + y * math.sin(layout_angle) - offset + wobble
 
 
-def _plan_layout(width: int, height: int, gsd_m: float, seed: int) -> _Layout:
+def _plan_layout(width: int, height: int, gsd_m: float, seed: int, lake_radius_m: float = 0.0) -> _Layout:
+    """The layout of a world; ``lake_radius_m`` > 0: a round lake of that radius at the centre instead of the
+    shoreline in a corner (the same draws from the seed, so land features elsewhere stay where they were)."""
     rng = np.random.default_rng(seed)
     m = 1.0 / gsd_m  # pixels per metre
     cw, ch = math.ceil(width / COARSE), math.ceil(height / COARSE)
@@ -137,7 +147,8 @@ def _plan_layout(width: int, height: int, gsd_m: float, seed: int) -> _Layout:
     ys = (np.arange(ch) + 0.5) * COARSE
     gx, gy = np.meshgrid(xs, ys)
     wobble = (_fbm(COARSE // 2, COARSE // 2, cw, ch, 220 * m, seed + 7, 4, COARSE) - 0.5) * 90 * m
-    water = _water_signed(shore_angle, shore_offset, gx, gy, wobble) > 0
+    lake = (width / 2, height / 2, lake_radius_m * m) if lake_radius_m > 0 else None
+    water = _water_signed(shore_angle, shore_offset, gx, gy, wobble, lake) > 0
     label = np.full((ch, cw), LABEL_FOREST, np.uint8)
     label[water] = LABEL_WATER
     density = 0.45 + 0.9 * _fbm(COARSE // 2, COARSE // 2, cw, ch, 90 * m, seed + 11, 3, COARSE)
@@ -237,4 +248,4 @@ def _plan_layout(width: int, height: int, gsd_m: float, seed: int) -> _Layout:
                      math.atan2(*(b.polygon[1] - b.polygon[0])[::-1]))
         cv2.fillPoly(label, [np.round(yard / COARSE * 16).astype(np.int32)], LABEL_ROAD, shift=4)
     return _Layout(width, height, gsd_m, seed, shore_angle, shore_offset, fields, roads, road_width_px, buildings,
-                   label, density, wobble.astype(np.float32))
+                   label, density, wobble.astype(np.float32), lake)
