@@ -95,8 +95,30 @@ def test_keep_out_areas_are_avoided(tmp_path):
     assert not route.report.meets_gap  # the corridor is closed: only the water is left
     from matplotlib.path import Path as MplPath
 
-    xs, ys = transformer(WGS84, CRS).transform([lo for _, lo in route.waypoints], [la for la, _ in route.waypoints])
-    assert not MplPath(box).contains_points(np.column_stack([xs, ys])).any()
+    assert not MplPath(box).contains_points(along_route(route.waypoints)).any()  # every 5 m, not only its corners
+
+
+def test_a_keep_out_area_on_the_straight_line_is_flown_round_not_cut(tmp_path):
+    from matplotlib.path import Path as MplPath
+
+    fc = Forecast.read(write_forecast(tmp_path / "f.tif"))
+    a, b = latlon(4, 3), latlon(5, 21)  # north to south, west of the lake: good ground all the way
+    box = np.array([[X0 + 1.7 * SPACING, Y0 - 10.3 * SPACING], [X0 + 7.6 * SPACING, Y0 - 10.9 * SPACING],
+                    [X0 + 7.2 * SPACING, Y0 - 13.4 * SPACING], [X0 + 2.1 * SPACING, Y0 - 12.8 * SPACING]])  # fmt: skip
+    route, straight = plan_transit(fc, a, b, max_gap_s=20.0, keep_out=[box])
+    assert MplPath(box).contains_points(along_route(straight.waypoints)).any()  # the straight line crosses it
+    assert not MplPath(box).contains_points(along_route(route.waypoints, 1.0)).any()
+    assert route.waypoints[0] == pytest.approx(a) and route.waypoints[-1] == pytest.approx(b)
+
+
+def along_route(waypoints: list[tuple[float, float]], step_m: float = 5.0) -> np.ndarray:
+    """Points every ``step_m`` along a (lat, lon) polyline, in the test CRS."""
+    xs, ys = transformer(WGS84, CRS).transform([lo for _, lo in waypoints], [la for la, _ in waypoints])
+    out = []
+    for (x0, y0), (x1, y1) in itertools.pairwise(zip(xs, ys, strict=True)):
+        n = max(int(np.hypot(x1 - x0, y1 - y0) / step_m), 1) + 1
+        out.append(np.column_stack([np.linspace(x0, x1, n), np.linspace(y0, y1, n)]))
+    return np.vstack(out)
 
 
 def test_the_mission_files_load_as_qgc_and_mavwp_read_them(tmp_path):

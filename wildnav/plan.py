@@ -192,6 +192,34 @@ def _clear(xy: np.ndarray, gx: np.ndarray, gy: np.ndarray, res: float, passable:
     return True
 
 
+def _near_polygons(x: np.ndarray, y: np.ndarray, polys: list[np.ndarray], margin: float) -> np.ndarray:
+    """Whether each point (x, y) lies inside one of ``polys`` or within ``margin`` of its edges."""
+    from matplotlib.path import Path as MplPath
+
+    pts = np.column_stack([np.ravel(x), np.ravel(y)])
+    hit = np.zeros(len(pts), bool)
+    for poly in polys:
+        hit |= MplPath(poly).contains_points(pts)
+        if margin > 0:
+            ring = np.vstack([poly, poly[:1]])
+            for a, b in itertools.pairwise(ring):
+                d = b - a
+                t = np.clip(((pts - a) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
+                hit |= np.hypot(*(pts - a - t[:, None] * d).T) < margin
+    return hit.reshape(np.shape(x))
+
+
+def _clear_of(xy: np.ndarray, polys: list[np.ndarray] | None, step_m: float = 1.0) -> bool:
+    """Whether the polyline ``xy`` keeps out of every polygon of ``polys`` (sampled every ``step_m``)."""
+    if not polys:
+        return True
+    for (x0, y0), (x1, y1) in itertools.pairwise(xy):
+        n = max(int(math.hypot(x1 - x0, y1 - y0) / step_m), 1) + 1
+        if _near_polygons(np.linspace(x0, x1, n), np.linspace(y0, y1, n), polys, 0.0).any():
+            return False
+    return True
+
+
 def plan_transit(forecast: Forecast, start: tuple[float, float], goal: tuple[float, float], *, speed_mps: float = 10.0,
                  interval_s: float = 2.0, max_gap_s: float = 20.0, keep_out: list[np.ndarray] | None = None,
                  resolution_m: float | None = None) -> tuple[Route, Route]:  # fmt: skip
@@ -209,20 +237,19 @@ def plan_transit(forecast: Forecast, start: tuple[float, float], goal: tuple[flo
     gy = np.arange(max(y0, y1) - res / 2, min(y0, y1), -res)
     mx, my = np.meshgrid(gx, gy)
     p = forecast.sample(mx, my)
-    passable = np.isfinite(p)
-    if keep_out:
-        from matplotlib.path import Path as MplPath
-
-        pts = np.column_stack([mx.ravel(), my.ravel()])
-        for poly in keep_out:
-            passable &= ~MplPath(poly).contains_points(pts).reshape(mx.shape)
+    on_map = np.isfinite(p)
+    passable = on_map.copy()
+    if keep_out:  # a cell within one cell of a keep-out area is closed too: no move between open cells cuts it
+        passable &= ~_near_polygons(mx, my, keep_out, res)
 
     def cell(latlon: tuple[float, float], what: str) -> tuple[int, int]:
         x, y = to_map.transform(latlon[1], latlon[0])
         c, r = round((x - gx[0]) / res), round((gy[0] - y) / res)
-        if not (0 <= r < len(gy) and 0 <= c < len(gx)) or not passable[r, c]:
-            raise InvalidInputError(f"--{what} {latlon[0]:.6f},{latlon[1]:.6f} is off the forecast's map "
-                                    "(or in a keep-out area)")  # fmt: skip
+        if not (0 <= r < len(gy) and 0 <= c < len(gx)) or not on_map[r, c]:
+            raise InvalidInputError(f"--{what} {latlon[0]:.6f},{latlon[1]:.6f} is off the forecast's map")
+        if keep_out and _near_polygons(np.array([x]), np.array([y]), keep_out, 0.0)[0]:
+            raise InvalidInputError(f"--{what} {latlon[0]:.6f},{latlon[1]:.6f} is in a keep-out area")
+        passable[r, c] = True  # a start or goal beside a keep-out area
         return r, c
 
     a, b = cell(start, "from"), cell(goal, "to")
@@ -232,7 +259,7 @@ def plan_transit(forecast: Forecast, start: tuple[float, float], goal: tuple[flo
     sr, spts = evaluate(forecast, straight_xy, speed_mps=speed_mps, interval_s=interval_s, max_gap_s=max_gap_s,
                         to_wgs84=to_wgs)  # fmt: skip
     straight = Route([start, goal], sr, 0.0, spts)  # the given points exactly, not their round trip through the CRS
-    if sr.meets_gap and _clear(straight_xy, gx, gy, res, passable):  # nothing is shorter
+    if sr.meets_gap and _clear(straight_xy, gx, gy, res, on_map) and _clear_of(straight_xy, keep_out):  # the shortest
         return straight, straight
     best: Route | None = None
     pz = np.nan_to_num(p, nan=0.0)
@@ -245,7 +272,10 @@ def plan_transit(forecast: Forecast, start: tuple[float, float], goal: tuple[flo
         path = np.array(mcp.traceback(b), float)
         xy = np.column_stack([gx[path[:, 1].astype(int)], gy[path[:, 0].astype(int)]])
         xy[0], xy[-1] = (sx, sy), (ex, ey)
-        route = _route(forecast, _simplify(xy, res / 2), weight, speed_mps=speed_mps, interval_s=interval_s,
+        simple = _simplify(xy, res / 2)
+        if not _clear_of(simple, keep_out):  # the simplified polyline cut a keep-out corner: keep every cell
+            simple = xy
+        route = _route(forecast, simple, weight, speed_mps=speed_mps, interval_s=interval_s,
                        max_gap_s=max_gap_s, to_wgs84=to_wgs)  # fmt: skip
         if route.report.meets_gap:
             return route, straight
