@@ -168,7 +168,69 @@ def run_case(case: Case, photometric: str, seed: int) -> dict[str, Any]:
     planned, straight = rows
     return {"case": case.name, "rows": rows, "plan_s": plan_s, "plan_rc": res.returncode, "max_gap_s": case.max_gap_s,
             "photometric": photometric, "longer": planned["length_m"] / straight["length_m"] - 1.0,
-            "png": out / "route.png"}  # fmt: skip
+            "png": flown_figure(out / "flown.png", case.raster, fc, out, f"{case.name}: planned and straight, flown "
+                                f"and localized with --track (max gap {case.max_gap_s:g} s)")}  # fmt: skip
+
+
+def flown_figure(path: Path, raster: Path, forecast_tif: Path, plan_dir: Path, title: str) -> Path:
+    """The raster under the forecast's heat map, with both routes and their photos, marked by what ``wildnav run
+    --track`` made of them (fix: a dot, no fix: a red cross), for docs/plan.md."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    import rasterio
+    from rasterio.enums import Resampling
+    from rasterio.vrt import WarpedVRT
+
+    from wildnav.atomic import atomic_path
+    from wildnav.geo import WGS84, transformer
+    from wildnav.plan import Forecast
+
+    fc = Forecast.read(forecast_tif)
+    h, w = fc.fix_rate.shape
+    x0, y0 = fc.transform * (0, 0)
+    x1, y1 = fc.transform * (w, h)
+    to_map = transformer(WGS84, fc.crs)
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    with rasterio.open(raster) as src, WarpedVRT(src, crs=fc.crs) as vrt:
+        f = max(vrt.width, vrt.height) / 600
+        img = vrt.read([1, 2, 3], out_shape=(3, round(vrt.height / f), round(vrt.width / f)),
+                       resampling=Resampling.average)  # fmt: skip
+        b = vrt.bounds
+    ax.imshow(np.moveaxis(img, 0, -1), extent=(b.left, b.right, b.bottom, b.top))
+    im = ax.imshow(np.ma.masked_invalid(fc.fix_rate), extent=(x0, x1, y1, y0), cmap="RdYlGn", vmin=0, vmax=1,
+                   alpha=0.35)  # fmt: skip
+    ax.set_xlim(min(x0, x1), max(x0, x1))
+    ax.set_ylim(min(y0, y1), max(y0, y1))
+    fig.colorbar(im, ax=ax, label="forecast fix rate", shrink=0.8)
+    gj = json.loads((plan_dir / "route.geojson").read_text())
+    for name, colour in (("straight", "k"), ("planned", "b")):
+        line = next(f for f in gj["features"] if f["properties"].get("route") == name and f["geometry"]["type"]
+                    == "LineString")  # fmt: skip
+        xs, ys = to_map.transform(*zip(*line["geometry"]["coordinates"], strict=True))
+        ax.plot(xs, ys, colour + ("--" if name == "straight" else "-"), lw=1.2, label=name)
+        with (plan_dir / f"results-{name}.csv").open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        px, py = to_map.transform([float(r["true_longitude"]) for r in rows], [float(r["true_latitude"]) for r in rows])
+        fixed = np.array([r["status"] == "fix" for r in rows])
+        px, py = np.asarray(px), np.asarray(py)
+        ax.scatter(px[fixed], py[fixed], s=10, c=colour, zorder=3)
+        ax.scatter(px[~fixed], py[~fixed], s=22, c="r", marker="x", zorder=3)
+    ax.scatter([], [], s=10, c="grey", label="photo: fix")
+    ax.scatter([], [], s=22, c="r", marker="x", label="photo: no fix")
+    ax.set_title(title, fontsize=9)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_aspect("equal")
+    ax.legend(loc="lower right", fontsize=7)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return path
 
 
 def demo_timing() -> list[dict[str, Any]]:

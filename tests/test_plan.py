@@ -253,3 +253,24 @@ def test_the_cli_plans_a_survey_from_a_geojson_polygon(tmp_path):
                           "--forecast", str(f_ok), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert res.returncode != 0 and "either --from and --to" in res.stderr
+
+
+def test_a_survey_cuts_a_keep_out_area_out_of_its_lines_and_flies_round_it(tmp_path):
+    from matplotlib.path import Path as MplPath
+
+    from wildnav.plan import plan_survey, plan_survey_direction
+
+    fc = Forecast.read(write_forecast(tmp_path / "f.tif"))
+    area = [latlon(1, 5), latlon(11, 5), latlon(11, 21), latlon(1, 21), latlon(1, 5)]  # west of the lake, 500 x 800 m
+    box = np.array([[X0 + 4.3 * SPACING, Y0 - 10.2 * SPACING], [X0 + 8.1 * SPACING, Y0 - 9.6 * SPACING],
+                    [X0 + 8.4 * SPACING, Y0 - 14.3 * SPACING], [X0 + 4.6 * SPACING, Y0 - 14.9 * SPACING]])  # fmt: skip
+    free, _ = plan_survey(fc, area, spacing_m=60.0)
+    assert MplPath(box).contains_points(along_route(free.waypoints)).any()  # without the keep-out: over it
+    route, table = plan_survey(fc, area, spacing_m=60.0, keep_out=[box])
+    assert len(table) == 12 and route.report.meets_gap
+    assert not MplPath(box).contains_points(along_route(route.waypoints, 1.0)).any()
+    pts = along_route(route.waypoints)
+    south, north = pts[pts[:, 1] < Y0 - 15 * SPACING], pts[pts[:, 1] > Y0 - 9.5 * SPACING]
+    assert len(south) and len(north)  # the lines on both sides of it are still flown
+    ns = plan_survey_direction(fc, area, 0.0, 60.0, 10.0, 2.0, 20.0, [box])
+    assert not MplPath(box).contains_points(along_route(ns.waypoints, 1.0)).any()

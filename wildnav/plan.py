@@ -220,6 +220,19 @@ def _clear_of(xy: np.ndarray, polys: list[np.ndarray] | None, step_m: float = 1.
     return True
 
 
+def _search_resolution(forecast: Forecast) -> float:
+    """The search grid's cell: half the forecast's spacing, at most 25 m."""
+    return min(forecast.spacing_m / 2.0, 25.0)
+
+
+def _search_grid(forecast: Forecast, res: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cell centres (x ascending, y descending) of a ``res`` grid over the forecast's extent."""
+    h, w = forecast.fix_rate.shape
+    x0, y0 = forecast.transform @ (0, 0)
+    x1, y1 = forecast.transform @ (w, h)
+    return np.arange(min(x0, x1) + res / 2, max(x0, x1), res), np.arange(max(y0, y1) - res / 2, min(y0, y1), -res)
+
+
 def plan_transit(forecast: Forecast, start: tuple[float, float], goal: tuple[float, float], *, speed_mps: float = 10.0,
                  interval_s: float = 2.0, max_gap_s: float = 20.0, keep_out: list[np.ndarray] | None = None,
                  resolution_m: float | None = None) -> tuple[Route, Route]:  # fmt: skip
@@ -229,12 +242,8 @@ def plan_transit(forecast: Forecast, start: tuple[float, float], goal: tuple[flo
     if speed_mps <= 0 or interval_s <= 0 or max_gap_s <= 0:
         raise InvalidInputError("--speed, --interval and --max-gap-s must be positive")
     to_map, to_wgs = transformer(WGS84, forecast.crs), transformer(forecast.crs, WGS84)
-    res = resolution_m or min(forecast.spacing_m / 2.0, 25.0)
-    h, w = forecast.fix_rate.shape
-    x0, y0 = forecast.transform @ (0, 0)
-    x1, y1 = forecast.transform @ (w, h)
-    gx = np.arange(min(x0, x1) + res / 2, max(x0, x1), res)
-    gy = np.arange(max(y0, y1) - res / 2, min(y0, y1), -res)
+    res = resolution_m or _search_resolution(forecast)
+    gx, gy = _search_grid(forecast, res)
     mx, my = np.meshgrid(gx, gy)
     p = forecast.sample(mx, my)
     on_map = np.isfinite(p)
@@ -431,10 +440,12 @@ def _sweep_lines(ring: np.ndarray, spacing_m: float, angle_deg: float) -> list[n
 
 
 def plan_survey(forecast: Forecast, area_ll: list[tuple[float, float]], *, spacing_m: float, speed_mps: float = 10.0,
-                interval_s: float = 2.0, max_gap_s: float = 20.0) -> tuple[Route, list[dict[str, Any]]]:  # fmt: skip
+                interval_s: float = 2.0, max_gap_s: float = 20.0,
+                keep_out: list[np.ndarray] | None = None) -> tuple[Route, list[dict[str, Any]]]:  # fmt: skip
     """A lawn-mower survey of the polygon ``area_ll`` ((lat, lon) ring): the line direction of
     :data:`SURVEY_ANGLES_DEG` whose route has the smallest worst gap (then the most expected fixes, then the
-    shortest); returns it and every direction's report."""
+    shortest); returns it and every direction's report. ``keep_out`` polygons (map CRS) are cut out of the lines
+    (with a margin of one search cell) and flown round by the shortest path (:class:`_Detours`)."""
     if spacing_m <= 0:
         raise InvalidInputError(f"--spacing must be positive, got {spacing_m:g}")
     if len(area_ll) < 3:
@@ -442,10 +453,11 @@ def plan_survey(forecast: Forecast, area_ll: list[tuple[float, float]], *, spaci
     ring = _area_ring(forecast, area_ll)
     if not np.isfinite(forecast.sample(ring[:, 0], ring[:, 1])).any():
         raise InvalidInputError("--area lies off the forecast's map")
+    detours = _Detours(forecast, keep_out) if keep_out else None
     best: tuple[tuple[float, float, float], Route] | None = None
     table = []
     for angle in SURVEY_ANGLES_DEG:
-        route = _survey_route(forecast, ring, float(angle), spacing_m, speed_mps, interval_s, max_gap_s)
+        route = _survey_route(forecast, ring, float(angle), spacing_m, speed_mps, interval_s, max_gap_s, detours)
         rep = route.report
         table.append({"angle_deg": angle, **rep.as_dict()})
         key = (rep.worst_gap_s, -rep.expected_fixes, rep.length_m)
@@ -461,10 +473,12 @@ def read_area(path: str | Path) -> list[tuple[float, float]]:
 
 
 def plan_survey_direction(forecast: Forecast, area_ll: list[tuple[float, float]], angle_deg: float, spacing_m: float,
-                          speed_mps: float, interval_s: float, max_gap_s: float) -> Route:  # fmt: skip
+                          speed_mps: float, interval_s: float, max_gap_s: float,
+                          keep_out: list[np.ndarray] | None = None) -> Route:  # fmt: skip
     """The survey with its lines along ``angle_deg`` (to compare the chosen direction with)."""
     ring = _area_ring(forecast, area_ll)
-    return _survey_route(forecast, ring, angle_deg, spacing_m, speed_mps, interval_s, max_gap_s)
+    detours = _Detours(forecast, keep_out) if keep_out else None
+    return _survey_route(forecast, ring, angle_deg, spacing_m, speed_mps, interval_s, max_gap_s, detours)
 
 
 def _area_ring(forecast: Forecast, area_ll: list[tuple[float, float]]) -> np.ndarray:
@@ -474,10 +488,64 @@ def _area_ring(forecast: Forecast, area_ll: list[tuple[float, float]]) -> np.nda
     return ring if np.allclose(ring[0], ring[-1]) else np.vstack([ring, ring[:1]])
 
 
+class _Detours:
+    """Shortest paths round keep-out areas (``MCP_Geometric`` on the search grid, cost 1 per metre; cells within one
+    cell of a keep-out area closed), for the joins of a survey that would cross one."""
+
+    def __init__(self, forecast: Forecast, keep_out: list[np.ndarray]) -> None:
+        self.keep_out, self.res = keep_out, _search_resolution(forecast)
+        self.gx, self.gy = _search_grid(forecast, self.res)
+        mx, my = np.meshgrid(self.gx, self.gy)
+        self.open = ~_near_polygons(mx, my, keep_out, self.res)
+
+    def clip(self, a: np.ndarray, b: np.ndarray) -> list[np.ndarray]:
+        """The stretches of the segment ``a``-``b`` farther than 1.5 cells from every keep-out area (sampled every
+        metre), as (2, 2) arrays in the segment's direction."""
+        n = max(int(math.hypot(*(b - a))), 1) + 1
+        t = np.linspace(0.0, 1.0, n)
+        pts = a + t[:, None] * (b - a)
+        ok = ~_near_polygons(pts[:, 0], pts[:, 1], self.keep_out, 1.5 * self.res)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(np.int8), [0]])))
+        return [np.array([pts[i], pts[j - 1]]) for i, j in zip(edges[::2], edges[1::2], strict=True) if j - 1 > i]
+
+    def join(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """A polyline from ``a`` to ``b`` that keeps out of the keep-out areas (the segment itself when it does)."""
+        seg = np.array([a, b])
+        if _clear_of(seg, self.keep_out):
+            return seg
+        from skimage.graph import MCP_Geometric
+
+        def cell(p: np.ndarray) -> tuple[int, int]:
+            c = int(np.clip(round((p[0] - self.gx[0]) / self.res), 0, len(self.gx) - 1))
+            return int(np.clip(round((self.gy[0] - p[1]) / self.res), 0, len(self.gy) - 1)), c
+
+        ca, cb = cell(a), cell(b)
+        passable = self.open.copy()
+        passable[ca], passable[cb] = True, True
+        mcp = MCP_Geometric(np.where(passable, 1.0, np.inf), fully_connected=True)
+        cum, _ = mcp.find_costs([ca], [cb])
+        if not np.isfinite(cum[cb]):
+            raise InvalidInputError("a survey line cannot be reached round the keep-out areas")
+        path = np.array(mcp.traceback(cb), int)
+        xy = np.vstack([a, np.column_stack([self.gx[path[:, 1]], self.gy[path[:, 0]]])[1:-1], b])
+        simple = _simplify(xy, self.res / 2)
+        return simple if _clear_of(simple, self.keep_out) else xy
+
+
 def _survey_route(forecast: Forecast, ring: np.ndarray, angle_deg: float, spacing_m: float, speed_mps: float,
-                  interval_s: float, max_gap_s: float) -> Route:  # fmt: skip
+                  interval_s: float, max_gap_s: float, detours: _Detours | None = None) -> Route:  # fmt: skip
     lines = _sweep_lines(ring, spacing_m, angle_deg)
     if not lines:
         raise InvalidInputError(f"--area is narrower than one --spacing ({spacing_m:g} m)")
-    return _route(forecast, np.vstack(lines), angle_deg, speed_mps=speed_mps, interval_s=interval_s,
+    xy = np.vstack(lines)
+    if detours is not None:
+        stretches = [s for line in lines for a, b in zip(line[::2], line[1::2], strict=True)
+                     for s in detours.clip(a, b)]  # fmt: skip
+        if not stretches:
+            raise InvalidInputError("--keep-out covers the whole --area")
+        parts = [stretches[0]]
+        for prev, nxt in itertools.pairwise(stretches):
+            parts += [detours.join(prev[-1], nxt[0])[1:-1], nxt]
+        xy = np.vstack([p for p in parts if len(p)])
+    return _route(forecast, xy, angle_deg, speed_mps=speed_mps, interval_s=interval_s,
                   max_gap_s=max_gap_s, to_wgs84=transformer(forecast.crs, WGS84))  # fmt: skip

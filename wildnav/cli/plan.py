@@ -71,11 +71,9 @@ def plan(
     fc = Forecast.read(forecast)
     rings_xy, rings_ll = read_keep_out(keep_out, fc.crs) if keep_out else (None, None)
     if area_ll is not None:
-        if keep_out:
-            typer.echo("warning: --keep-out is not used by surveys yet", err=True)
         route, table = plan_survey(fc, area_ll, spacing_m=spacing, speed_mps=speed, interval_s=interval,
-                                   max_gap_s=max_gap)  # fmt: skip
-        other = plan_survey_direction(fc, area_ll, 0.0, spacing, speed, interval, max_gap)
+                                   max_gap_s=max_gap, keep_out=rings_xy)  # fmt: skip
+        other = plan_survey_direction(fc, area_ll, 0.0, spacing, speed, interval, max_gap, rings_xy)
         name_other = "north-south lines"
         typer.echo(f"survey: lines at {route.weight:.0f} deg from north chosen of {len(table)} directions")
     else:
