@@ -121,12 +121,36 @@ def along_route(waypoints: list[tuple[float, float]], step_m: float = 5.0) -> np
     return np.vstack(out)
 
 
+# The keys QGroundControl's Plan loader requires, with their JSON types (docs.qgroundcontrol.com, "Plan File
+# Format"; MissionController / SimpleMissionItem / GeoFenceController / RallyPointController load).
+QGC_PLAN = {"fileType": str, "version": int, "groundStation": str, "mission": dict, "geoFence": dict,
+            "rallyPoints": dict}  # fmt: skip
+QGC_MISSION = {"version": int, "firmwareType": int, "vehicleType": int, "cruiseSpeed": (int, float),
+               "hoverSpeed": (int, float), "plannedHomePosition": list, "items": list}  # fmt: skip
+QGC_SIMPLE_ITEM = {"type": str, "autoContinue": bool, "command": int, "doJumpId": int, "frame": int, "params": list}
+QGC_FENCE = {"version": int, "circles": list, "polygons": list}
+QGC_FENCE_POLYGON = {"version": int, "inclusion": bool, "polygon": list}
+QGC_RALLY = {"version": int, "points": list}
+
+
 def test_the_mission_files_load_as_qgc_and_mavwp_read_them(tmp_path):
     fc = Forecast.read(write_forecast(tmp_path / "f.tif"))
     route, _ = plan_transit(fc, A, B)
     plan = json.loads(write_qgc_plan(tmp_path / "r.plan", route, altitude_m=120.0, speed_mps=10.0,
                                      keep_out=[[A, B, (A[0] + 0.001, A[1])]]).read_text())  # fmt: skip
     assert plan["fileType"] == "Plan" and plan["version"] == 1 and plan["groundStation"] == "QGroundControl"
+    for obj, spec in ((plan, QGC_PLAN), (plan["mission"], QGC_MISSION), (plan["geoFence"], QGC_FENCE),
+                      (plan["rallyPoints"], QGC_RALLY), *((i, QGC_SIMPLE_ITEM) for i in plan["mission"]["items"]),
+                      *((f, QGC_FENCE_POLYGON) for f in plan["geoFence"]["polygons"])):  # fmt: skip
+        for key, types in spec.items():
+            assert key in obj, key
+            assert isinstance(obj[key], types) and (types is bool or not isinstance(obj[key], bool)), (key, obj[key])
+    number = (int, float)
+    assert all(isinstance(v, number) for v in plan["mission"]["plannedHomePosition"])
+    for item in plan["mission"]["items"]:
+        assert all(v is None or (isinstance(v, number) and not isinstance(v, bool)) for v in item["params"])
+    for fence in plan["geoFence"]["polygons"]:
+        assert all(len(v) == 2 and all(isinstance(c, number) for c in v) for v in fence["polygon"])
     mission = plan["mission"]
     assert mission["version"] == 2 and mission["firmwareType"] in (3, 12) and mission["vehicleType"] == 2
     assert len(mission["plannedHomePosition"]) == 3
