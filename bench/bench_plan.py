@@ -64,6 +64,7 @@ class Case:
     max_gap_s: float = MAX_GAP_S
     speed: float = SPEED
     interval: float = INTERVAL
+    altitude: float = ALTITUDE
 
 
 def _env() -> dict[str, str]:
@@ -103,11 +104,12 @@ def lake_case() -> Case:
     return Case("lake", world, map_dir, (la, oa), (lb, ob))
 
 
-REAL_ENDS: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {}  # area -> (start, goal), filled below
+REAL_FLIGHT = {"altitude": 60.0, "speed": 5.0, "interval": 2.0, "max_gap_s": 10.0}  # low and slow: a field fills a view
 
 
-def real_case(area: str) -> Case | None:
-    """A real area's native map (bench_real's, built when absent) and its transit; None without the data."""
+def real_case(area: str, photometric: str) -> Case | None:
+    """A real area's native map (bench_real's, built when absent) and the transit :func:`pick_transit` chooses on
+    its forecast; None without the data."""
     from bench.bench_real import MapSpec, areas_available, ensure_map
 
     areas = areas_available()
@@ -115,19 +117,55 @@ def real_case(area: str) -> Case | None:
         return None
     spec = MapSpec(area, "native", areas[area])
     ensure_map(spec, ["aliked"])
-    if area not in REAL_ENDS:
-        raise SystemExit(f"bench_plan: no transit chosen for {area} (REAL_ENDS)")
-    start, goal = REAL_ENDS[area]
-    return Case(area, areas[area], spec.folder, start, goal)
+    fc = forecast_for(spec.folder, area, photometric, REAL_FLIGHT["altitude"])
+    start, goal = pick_transit(fc, **{k: v for k, v in REAL_FLIGHT.items() if k != "altitude"})
+    return Case(area, areas[area], spec.folder, start, goal, **REAL_FLIGHT)
 
 
-def forecast_for(map_dir: Path, name: str, photometric: str) -> Path:
-    """The map's forecast at the flight's photometric level (run once, then reused)."""
+def pick_transit(forecast_tif: Path, *, speed: float, interval: float, max_gap_s: float, min_m: float = 250.0,
+                 max_m: float = 500.0) -> tuple[tuple[float, float], tuple[float, float]]:  # fmt: skip
+    """The transit between two grid points that fix (one point away from the forecast's edge), ``min_m``-``max_m``
+    apart, whose straight line has the longest expected gap among those the plan meets ``max_gap_s`` on within
+    30 % more length: chosen on the forecast alone, before anything is flown."""
+    import itertools
+
+    import numpy as np
+
+    from wildnav.geo import WGS84, transformer
+    from wildnav.plan import Forecast, evaluate, plan_transit
+
+    fc = Forecast.read(forecast_tif)
+    p = fc.fix_rate
+    h, w = p.shape
+    to_wgs = transformer(fc.crs, WGS84)
+    inner = [(r, c) for r in range(1, h - 1) for c in range(1, w - 1)
+             if p[r, c] >= 0.5 and np.isfinite(p[r - 1:r + 2, c - 1:c + 2]).all()]  # fmt: skip
+    xy = {rc: np.array(fc.transform * (rc[1] + 0.5, rc[0] + 0.5)) for rc in inner}
+    scored = []
+    for a, b in itertools.combinations(inner, 2):
+        d = float(np.hypot(*(xy[a] - xy[b])))
+        if min_m <= d <= max_m:
+            rep, _ = evaluate(fc, np.array([xy[a], xy[b]]), speed_mps=speed, interval_s=interval, max_gap_s=max_gap_s,
+                              to_wgs84=to_wgs)  # fmt: skip
+            if not rep.meets_gap:
+                scored.append((rep.worst_gap_s, -d, a, b))
+    ll = {rc: tuple(to_wgs.transform(*xy[rc])[::-1]) for rc in inner}
+    for _, _, a, b in sorted(scored, reverse=True)[:40]:
+        route, straight = plan_transit(fc, ll[a], ll[b], speed_mps=speed, interval_s=interval, max_gap_s=max_gap_s)
+        if route.report.meets_gap and route.report.length_m <= 1.3 * straight.report.length_m:
+            log.info("transit %s -> %s: straight gap %.0f s", a, b, straight.report.worst_gap_s)
+            return ll[a], ll[b]
+    raise SystemExit(f"bench_plan: no transit on {forecast_tif} whose straight line misses {max_gap_s:g} s and "
+                     "whose plan meets it")
+
+
+def forecast_for(map_dir: Path, name: str, photometric: str, altitude: float = ALTITUDE) -> Path:
+    """The map's forecast at the flight's photometric level and height (run once, then reused)."""
     from wildnav.forecast import run_forecast
 
-    out = OUT / name / f"forecast-{photometric}.tif"
+    out = OUT / name / f"forecast-{photometric}-{altitude:g}m.tif"
     if not out.is_file():
-        rep = run_forecast(map_dir, out, spacing_m=FORECAST_SPACING_M, altitude_m=ALTITUDE, photometric=photometric,
+        rep = run_forecast(map_dir, out, spacing_m=FORECAST_SPACING_M, altitude_m=altitude, photometric=photometric,
                            max_points=400, seed=0)  # fmt: skip
         log.info("forecast %s: %d points, %.2f s/point", name, len(rep.evaluated), rep.seconds_per_point)
     return out
@@ -137,12 +175,12 @@ def run_case(case: Case, photometric: str, seed: int) -> dict[str, Any]:
     """Plan, fly both routes, localize them with --track: the plan's reports and the measured gaps."""
     from wildnav.plancheck import measured_gaps
 
-    fc = forecast_for(case.map_dir, case.name, photometric)
-    out = OUT / case.name / f"plan-{photometric}"
+    fc = forecast_for(case.map_dir, case.name, photometric, case.altitude)
+    out = OUT / case.name / f"plan-{photometric}-{case.altitude:g}m"
     common = ["--speed", f"{case.speed:g}", "--interval", f"{case.interval:g}"]
     res, plan_s = wildnav("plan", "--map", str(case.map_dir), "--forecast", str(fc), "--from",
                           f"{case.start[0]:.7f},{case.start[1]:.7f}", "--to", f"{case.goal[0]:.7f},{case.goal[1]:.7f}",
-                          "--max-gap-s", f"{case.max_gap_s:g}", "--altitude", f"{ALTITUDE:g}", *common,
+                          "--max-gap-s", f"{case.max_gap_s:g}", "--altitude", f"{case.altitude:g}", *common,
                           "--out", str(out))  # fmt: skip
     print(res.stdout, end="", flush=True)
     gj = json.loads((out / "route.geojson").read_text())
@@ -152,7 +190,7 @@ def run_case(case: Case, photometric: str, seed: int) -> dict[str, Any]:
     for name in ("planned", "straight"):
         flight = out / f"flight-{name}"
         wildnav("simulate", "--raster", str(case.raster), "--route", str(out / "route.geojson"), "--route-name", name,
-                *common, "--altitude", f"{ALTITUDE:g}", "--photometric", photometric, "--seed", str(seed),
+                *common, "--altitude", f"{case.altitude:g}", "--photometric", photometric, "--seed", str(seed),
                 "--out", str(flight))  # fmt: skip
         csv_path = out / f"results-{name}.csv"
         t0 = time.perf_counter()
@@ -303,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
     t0, load0 = time.time(), os.getloadavg()[0]
     cases = [lake_case()]
     if not args.no_real:
-        real = real_case(args.area)
+        real = real_case(args.area, args.photometric)
         if real is None:
             print(f"bench_plan: {args.area} is not in ../shared/data/real/areas: the real area is skipped")
         else:
