@@ -12,14 +12,21 @@ fixes and worst gap.
 
 Cases:
 
+* ``demo``: the demo map (``make demo``'s, made when absent), 5 m/s, a 8 s gap allowed: A and B 250 m apart either
+  side of the corner of its lake (north-west), the straight line across the water's edge.
 * ``lake``: a procedural world (``wildnav.world.generate_world``, seed 0, 1200 x 800 m at 0.3 m/px) with a round
   lake of 210 m radius in the middle (``lake_radius_m``) instead of the demo's shoreline in a corner; A and B
   450 m west and east of the lake's centre, so the straight line crosses 420 m of water.
 * a real area of ``../shared/data/real/areas`` (``--area``, default ``ontario-rural``: a creek and uniform fields),
-  its map built at the native GSD as bench_real builds it (cached in bench/out/real); the flights are rendered
-  from the original mosaic. Skipped when the data is absent.
-* ``demo``: the time ``wildnav plan`` takes on the demo map (``make demo``'s, made when absent) once its forecast
-  exists (issue 23: at most 10 s on 2 cores): a transit and a survey, the whole command (Python start included).
+  its map built at the native GSD as bench_real builds it (cached in bench/out/real); flown at 60 m and 5 m/s (a
+  field then fills a view) with a 10 s gap allowed; the flights are rendered from the original mosaic. Skipped
+  when the data is absent.
+* timing: the time ``wildnav plan`` takes on the demo map once its forecast (``wildnav forecast``'s default,
+  photometric strong) exists (issue 23: at most 10 s on 2 cores): a transit and a survey, the whole command
+  (Python start included).
+
+The real area's transit is chosen on its forecast alone (:func:`pick_transit`), so its length criterion holds by
+construction there; its flown gaps and fix counts are what it measures.
 
 Prints the tables and writes them to bench/RESULTS.md, section "plan" (``--no-record``: print only).
 """
@@ -30,6 +37,7 @@ import argparse
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -189,6 +197,7 @@ def run_case(case: Case, photometric: str, seed: int) -> dict[str, Any]:
     rows = []
     for name in ("planned", "straight"):
         flight = out / f"flight-{name}"
+        shutil.rmtree(flight, ignore_errors=True)  # no photos of an earlier route left in it
         wildnav("simulate", "--raster", str(case.raster), "--route", str(out / "route.geojson"), "--route-name", name,
                 *common, "--altitude", f"{case.altitude:g}", "--photometric", photometric, "--seed", str(seed),
                 "--out", str(flight))  # fmt: skip
@@ -271,6 +280,23 @@ def flown_figure(path: Path, raster: Path, forecast_tif: Path, plan_dir: Path, t
     return path
 
 
+DEMO_ENDS = ((3, 1), (0, 5))  # forecast grid (row, col): the straight line cuts the corner of the lake
+DEMO_FLIGHT = {"speed": 5.0, "interval": 2.0, "max_gap_s": 8.0}
+
+
+def demo_case(photometric: str) -> Case:
+    """The demo map (``make demo``'s, made when absent): a transit whose straight line cuts the lake's corner."""
+    from bench.bench_sitl import DEMO_MAP, DEMO_WORLD, ensure_demo
+    from wildnav.geo import WGS84, transformer
+    from wildnav.plan import Forecast
+
+    ensure_demo()
+    fc = Forecast.read(forecast_for(DEMO_MAP, "demo", photometric))
+    back = transformer(fc.crs, WGS84)
+    a, b = (tuple(back.transform(*(fc.transform * (c + 0.5, r + 0.5)))[::-1]) for r, c in DEMO_ENDS)
+    return Case("demo", DEMO_WORLD, DEMO_MAP, a, b, **DEMO_FLIGHT)
+
+
 def demo_timing() -> list[dict[str, Any]]:
     """``wildnav plan`` on the demo map, its forecast made first (not timed): a transit and a survey."""
     from bench.bench_sitl import DEMO_MAP, ensure_demo
@@ -292,8 +318,8 @@ def demo_timing() -> list[dict[str, Any]]:
     ring = [[float(v.split(",")[1]), float(v.split(",")[0])] for v in corners]
     area.write_text(json.dumps({"type": "Polygon", "coordinates": [ring]}))
     jobs = {
-        "transit (from the water's edge to the north-east corner)": ["--from", ll(3, 0), "--to", ll(0, cols - 1),
-                                                                     "--speed", "5", "--max-gap-s", "6"],
+        "transit (the demo case's, 250 m round the lake's corner)": [
+            "--from", ll(*DEMO_ENDS[0]), "--to", ll(*DEMO_ENDS[1]), "--speed", "5", "--max-gap-s", "8"],
         "survey (12 directions, 60 m lines)": ["--area", str(area), "--spacing", "60"],
     }  # fmt: skip
     out = []
@@ -332,14 +358,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--area", default="ontario-rural", help="the real area (../shared/data/real/areas)")
     ap.add_argument("--no-real", action="store_true", help="the procedural world only")
-    ap.add_argument("--no-demo", action="store_true", help="no demo-map timing")
+    ap.add_argument("--no-demo", action="store_true", help="no timing of wildnav plan on the demo map's forecast")
     ap.add_argument("--photometric", default="mild", help="the flights' and the forecasts' level")
     ap.add_argument("--seed", type=int, default=1, help="the flights' seed")
     ap.add_argument("--no-record", action="store_true", help="print the tables only")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     t0, load0 = time.time(), os.getloadavg()[0]
-    cases = [lake_case()]
+    cases = [demo_case(args.photometric), lake_case()]
     if not args.no_real:
         real = real_case(args.area, args.photometric)
         if real is None:
