@@ -10,10 +10,11 @@ this is optimistic where the ground is uniformly poor, which the deterministic w
 The search (:func:`plan_transit`) is scikit-image's minimum-cost path (``MCP_Geometric``) on the forecast grid,
 upsampled to ``resolution_m``, with a cost per metre of ``1 + weight * (1 - p)`` (cells outside the forecast
 and inside keep-out polygons are impassable). ``weight`` grows through :data:`WEIGHTS` until the route's worst
-gap meets ``max_gap_s``; the straight line when it meets the gap (nothing is shorter), else the shortest route that
-meets it of the first weight that does and :data:`BISECT_STEPS` weights bisected between it and the last that did
-not (the length jumps with the weight: a weight between two can give a much shorter route); when none does, the
-route with the smallest worst gap is returned with ``meets_gap`` False and its worst stretch named.
+gap meets ``max_gap_s``; the straight line when it meets the gap (nothing is shorter), else the first route that
+meets it wins (weights between two of them can give shorter routes, nearer poor ground: bench_plan measured one
+on a real area that kept the forecast's gap and missed it in flight, so the planner stays on the coarse steps);
+when none does, the route with the smallest worst gap is returned with ``meets_gap`` False and its worst stretch
+named.
 
 Writers: QGroundControl ``.plan`` (:func:`write_qgc_plan`), QGC WPL 110 ``.waypoints``
 (:func:`write_waypoints`, read by Mission Planner, MAVProxy and pymavlink's ``mavwp``), GeoJSON
@@ -41,7 +42,6 @@ from wildnav.geo import WGS84, transformer
 
 log = logging.getLogger(__name__)
 WEIGHTS = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0)  # cost per metre of 1 - p, tried in turn
-BISECT_STEPS = 5  # between the last weight that missed the gap and the first that met it
 LOCALIZABLE_P = 0.5  # a photo with at least this forecast fix rate counts as an expected fix for the worst gap
 MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_TAKEOFF = 16, 22
 MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
@@ -290,23 +290,10 @@ def plan_transit(forecast: Forecast, start: tuple[float, float], goal: tuple[flo
                       to_wgs84=to_wgs)  # fmt: skip
 
     best: Route | None = None
-    missed = None  # the largest weight tried whose route missed the gap
     for weight in WEIGHTS:
         route = solve(weight)
         if route.report.meets_gap:
-            if missed is None:
-                return route, straight
-            lo, hi = missed, weight  # the route's length jumps with the weight: look between the two for a shorter one
-            for _ in range(BISECT_STEPS):
-                mid = (lo + hi) / 2
-                r = solve(mid)
-                if r.report.meets_gap:
-                    hi = mid
-                    route = r if r.report.length_m < route.report.length_m else route
-                else:
-                    lo = mid
             return route, straight
-        missed = weight
         if best is None or route.report.worst_gap_s < best.report.worst_gap_s:
             best = route
     assert best is not None
