@@ -157,7 +157,7 @@ def pick_transit(forecast_tif: Path, *, speed: float, interval: float, max_gap_s
                               to_wgs84=to_wgs)  # fmt: skip
             if not rep.meets_gap:
                 scored.append((rep.worst_gap_s, -d, a, b))
-    ll = {rc: tuple(to_wgs.transform(*xy[rc])[::-1]) for rc in inner}
+    ll = {rc: tuple(round(v, 7) for v in to_wgs.transform(*xy[rc])[::-1]) for rc in inner}  # as run_case passes them
     for _, _, a, b in sorted(scored, reverse=True)[:40]:
         route, straight = plan_transit(fc, ll[a], ll[b], speed_mps=speed, interval_s=interval, max_gap_s=max_gap_s)
         if route.report.meets_gap and route.report.length_m <= 1.3 * straight.report.length_m:
