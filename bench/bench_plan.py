@@ -378,9 +378,9 @@ def main(argv: list[str] | None = None) -> int:
     print(body)
     if not args.no_record:
         when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(t0))
-        cmd = " ".join(argv if argv is not None else sys.argv[1:])
-        record("plan", f"{load_note()} at the end\n\n`.venv/bin/python bench/bench_plan.py {cmd}`".rstrip()
-                       + f" ({when}, {time.time() - t0:.0f} s, load average {load0:.1f} at the start, 2 CPU cores; "
+        cmd = " ".join([".venv/bin/python bench/bench_plan.py", *(argv if argv is not None else sys.argv[1:])])
+        record("plan", f"{load_note()} at the end\n\n`{cmd}`"
+                       f" ({when}, {time.time() - t0:.0f} s, load average {load0:.1f} at the start, 2 CPU cores; "
                        f"flights and forecasts at photometric {args.photometric}, seed {args.seed}):\n\n{body}\n")
     return 0
 
