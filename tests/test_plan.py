@@ -298,3 +298,26 @@ def test_a_survey_cuts_a_keep_out_area_out_of_its_lines_and_flies_round_it(tmp_p
     assert len(south) and len(north)  # the lines on both sides of it are still flown
     ns = plan_survey_direction(fc, area, 0.0, 60.0, 10.0, 2.0, 20.0, [box])
     assert not MplPath(box).contains_points(along_route(ns.waypoints, 1.0)).any()
+
+
+def test_measured_gaps_from_a_track_csv_count_as_the_plan_counts(tmp_path):
+    from wildnav.plancheck import gaps_from_fixes, measured_gaps
+
+    rows = [("fix", "1.0"), ("no_fix:few_features", ""), ("no_fix:few_matches", ""), ("fix", "80.0"),
+            ("fix", "0.5"), ("no_fix:rejected_by_track", "")]  # fmt: skip
+    path = tmp_path / "results.csv"
+    lines = [f"DJI_{i:04d}.JPG,{s},{e}\n" for i, (s, e) in enumerate(rows)]
+    path.write_text("filename,status,error_m\n" + "".join(lines))
+    m = measured_gaps(path, 2.0)
+    assert (m.photos, m.fixes, m.wrong_fixes) == (6, 3, 1)  # the 80 m fix is a fix, and wrong
+    assert m.worst_gap_s == 6.0 and m.worst_gap_photos == (1, 2)  # two misses between fixes: 3 intervals
+    lead = gaps_from_fixes([False, False, False, True], 2.0)
+    assert lead.worst_gap_s == 8.0 and lead.worst_gap_photos == (0, 2)  # from the start, as the plan counts it
+    assert gaps_from_fixes([True] * 4, 2.0).worst_gap_s == 0.0
+    fc = Forecast.read(write_forecast(tmp_path / "f.tif"))
+    _, straight = plan_transit(fc, A, B, speed_mps=10.0, interval_s=2.0, max_gap_s=20.0)
+    forecast_fixed = [pr >= 0.5 for _, _, pr in straight.photo_points]  # a flight that fixes where the forecast says
+    assert gaps_from_fixes(forecast_fixed, 2.0).worst_gap_s == straight.report.worst_gap_s > 20
+    with pytest.raises(InvalidInputError, match="status"):
+        (tmp_path / "x.csv").write_text("a,b\n1,2\n")
+        measured_gaps(tmp_path / "x.csv", 2.0)
