@@ -95,8 +95,42 @@ def test_keep_out_areas_are_avoided(tmp_path):
     assert not route.report.meets_gap  # the corridor is closed: only the water is left
     from matplotlib.path import Path as MplPath
 
-    xs, ys = transformer(WGS84, CRS).transform([lo for _, lo in route.waypoints], [la for la, _ in route.waypoints])
-    assert not MplPath(box).contains_points(np.column_stack([xs, ys])).any()
+    assert not MplPath(box).contains_points(along_route(route.waypoints)).any()  # every 5 m, not only its corners
+
+
+def test_a_keep_out_area_on_the_straight_line_is_flown_round_not_cut(tmp_path):
+    from matplotlib.path import Path as MplPath
+
+    fc = Forecast.read(write_forecast(tmp_path / "f.tif"))
+    a, b = latlon(4, 3), latlon(5, 21)  # north to south, west of the lake: good ground all the way
+    box = np.array([[X0 + 1.7 * SPACING, Y0 - 10.3 * SPACING], [X0 + 7.6 * SPACING, Y0 - 10.9 * SPACING],
+                    [X0 + 7.2 * SPACING, Y0 - 13.4 * SPACING], [X0 + 2.1 * SPACING, Y0 - 12.8 * SPACING]])  # fmt: skip
+    route, straight = plan_transit(fc, a, b, max_gap_s=20.0, keep_out=[box])
+    assert MplPath(box).contains_points(along_route(straight.waypoints)).any()  # the straight line crosses it
+    assert not MplPath(box).contains_points(along_route(route.waypoints, 1.0)).any()
+    assert route.waypoints[0] == pytest.approx(a) and route.waypoints[-1] == pytest.approx(b)
+
+
+def along_route(waypoints: list[tuple[float, float]], step_m: float = 5.0) -> np.ndarray:
+    """Points every ``step_m`` along a (lat, lon) polyline, in the test CRS."""
+    xs, ys = transformer(WGS84, CRS).transform([lo for _, lo in waypoints], [la for la, _ in waypoints])
+    out = []
+    for (x0, y0), (x1, y1) in itertools.pairwise(zip(xs, ys, strict=True)):
+        n = max(int(np.hypot(x1 - x0, y1 - y0) / step_m), 1) + 1
+        out.append(np.column_stack([np.linspace(x0, x1, n), np.linspace(y0, y1, n)]))
+    return np.vstack(out)
+
+
+# The keys QGroundControl's Plan loader requires, with their JSON types (docs.qgroundcontrol.com, "Plan File
+# Format"; MissionController / SimpleMissionItem / GeoFenceController / RallyPointController load).
+QGC_PLAN = {"fileType": str, "version": int, "groundStation": str, "mission": dict, "geoFence": dict,
+            "rallyPoints": dict}  # fmt: skip
+QGC_MISSION = {"version": int, "firmwareType": int, "vehicleType": int, "cruiseSpeed": (int, float),
+               "hoverSpeed": (int, float), "plannedHomePosition": list, "items": list}  # fmt: skip
+QGC_SIMPLE_ITEM = {"type": str, "autoContinue": bool, "command": int, "doJumpId": int, "frame": int, "params": list}
+QGC_FENCE = {"version": int, "circles": list, "polygons": list}
+QGC_FENCE_POLYGON = {"version": int, "inclusion": bool, "polygon": list}
+QGC_RALLY = {"version": int, "points": list}
 
 
 def test_the_mission_files_load_as_qgc_and_mavwp_read_them(tmp_path):
@@ -105,6 +139,18 @@ def test_the_mission_files_load_as_qgc_and_mavwp_read_them(tmp_path):
     plan = json.loads(write_qgc_plan(tmp_path / "r.plan", route, altitude_m=120.0, speed_mps=10.0,
                                      keep_out=[[A, B, (A[0] + 0.001, A[1])]]).read_text())  # fmt: skip
     assert plan["fileType"] == "Plan" and plan["version"] == 1 and plan["groundStation"] == "QGroundControl"
+    for obj, spec in ((plan, QGC_PLAN), (plan["mission"], QGC_MISSION), (plan["geoFence"], QGC_FENCE),
+                      (plan["rallyPoints"], QGC_RALLY), *((i, QGC_SIMPLE_ITEM) for i in plan["mission"]["items"]),
+                      *((f, QGC_FENCE_POLYGON) for f in plan["geoFence"]["polygons"])):  # fmt: skip
+        for key, types in spec.items():
+            assert key in obj, key
+            assert isinstance(obj[key], types) and (types is bool or not isinstance(obj[key], bool)), (key, obj[key])
+    number = (int, float)
+    assert all(isinstance(v, number) for v in plan["mission"]["plannedHomePosition"])
+    for item in plan["mission"]["items"]:
+        assert all(v is None or (isinstance(v, number) and not isinstance(v, bool)) for v in item["params"])
+    for fence in plan["geoFence"]["polygons"]:
+        assert all(len(v) == 2 and all(isinstance(c, number) for c in v) for v in fence["polygon"])
     mission = plan["mission"]
     assert mission["version"] == 2 and mission["firmwareType"] in (3, 12) and mission["vehicleType"] == 2
     assert len(mission["plannedHomePosition"]) == 3
@@ -231,3 +277,47 @@ def test_the_cli_plans_a_survey_from_a_geojson_polygon(tmp_path):
                           "--forecast", str(f_ok), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert res.returncode != 0 and "either --from and --to" in res.stderr
+
+
+def test_a_survey_cuts_a_keep_out_area_out_of_its_lines_and_flies_round_it(tmp_path):
+    from matplotlib.path import Path as MplPath
+
+    from wildnav.plan import plan_survey, plan_survey_direction
+
+    fc = Forecast.read(write_forecast(tmp_path / "f.tif"))
+    area = [latlon(1, 5), latlon(11, 5), latlon(11, 21), latlon(1, 21), latlon(1, 5)]  # west of the lake, 500 x 800 m
+    box = np.array([[X0 + 4.3 * SPACING, Y0 - 10.2 * SPACING], [X0 + 8.1 * SPACING, Y0 - 9.6 * SPACING],
+                    [X0 + 8.4 * SPACING, Y0 - 14.3 * SPACING], [X0 + 4.6 * SPACING, Y0 - 14.9 * SPACING]])  # fmt: skip
+    free, _ = plan_survey(fc, area, spacing_m=60.0)
+    assert MplPath(box).contains_points(along_route(free.waypoints)).any()  # without the keep-out: over it
+    route, table = plan_survey(fc, area, spacing_m=60.0, keep_out=[box])
+    assert len(table) == 12 and route.report.meets_gap
+    assert not MplPath(box).contains_points(along_route(route.waypoints, 1.0)).any()
+    pts = along_route(route.waypoints)
+    south, north = pts[pts[:, 1] < Y0 - 15 * SPACING], pts[pts[:, 1] > Y0 - 9.5 * SPACING]
+    assert len(south) and len(north)  # the lines on both sides of it are still flown
+    ns = plan_survey_direction(fc, area, 0.0, 60.0, 10.0, 2.0, 20.0, [box])
+    assert not MplPath(box).contains_points(along_route(ns.waypoints, 1.0)).any()
+
+
+def test_measured_gaps_from_a_track_csv_count_as_the_plan_counts(tmp_path):
+    from wildnav.plancheck import gaps_from_fixes, measured_gaps
+
+    rows = [("fix", "1.0"), ("no_fix:few_features", ""), ("no_fix:few_matches", ""), ("fix", "80.0"),
+            ("fix", "0.5"), ("no_fix:rejected_by_track", "")]  # fmt: skip
+    path = tmp_path / "results.csv"
+    lines = [f"DJI_{i:04d}.JPG,{s},{e}\n" for i, (s, e) in enumerate(rows)]
+    path.write_text("filename,status,error_m\n" + "".join(lines))
+    m = measured_gaps(path, 2.0)
+    assert (m.photos, m.fixes, m.wrong_fixes) == (6, 3, 1)  # the 80 m fix is a fix, and wrong
+    assert m.worst_gap_s == 6.0 and m.worst_gap_photos == (1, 2)  # two misses between fixes: 3 intervals
+    lead = gaps_from_fixes([False, False, False, True], 2.0)
+    assert lead.worst_gap_s == 8.0 and lead.worst_gap_photos == (0, 2)  # from the start, as the plan counts it
+    assert gaps_from_fixes([True] * 4, 2.0).worst_gap_s == 0.0
+    fc = Forecast.read(write_forecast(tmp_path / "f.tif"))
+    _, straight = plan_transit(fc, A, B, speed_mps=10.0, interval_s=2.0, max_gap_s=20.0)
+    forecast_fixed = [pr >= 0.5 for _, _, pr in straight.photo_points]  # a flight that fixes where the forecast says
+    assert gaps_from_fixes(forecast_fixed, 2.0).worst_gap_s == straight.report.worst_gap_s > 20
+    with pytest.raises(InvalidInputError, match="status"):
+        (tmp_path / "x.csv").write_text("a,b\n1,2\n")
+        measured_gaps(tmp_path / "x.csv", 2.0)
