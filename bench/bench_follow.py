@@ -142,6 +142,10 @@ def run(minutes: float, rate: float, window_min: float, width: int) -> str:
     span = samples[-1][0] if samples else 0.0
     rss_first = [m for t, m in samples if t <= 60 * window_min]
     rss_last = [m for t, m in samples if t >= span - 60 * window_min]
+    with (work / "rss.csv").open("w") as fh:  # the whole trajectory, to tell a plateau from a leak
+        fh.write("seconds,rss_mb\n" + "".join(f"{t:.1f},{m:.1f}\n" for t, m in samples))
+    quarter = [statistics.median([m for t, m in samples if q * span / 4 <= t < (q + 1) * span / 4] or [0.0])
+               for q in range(4)]
     t1, t2 = med(first), med(last)
     r1, r2 = statistics.median(rss_first), statistics.median(rss_last)
     lines = [
@@ -159,8 +163,9 @@ def run(minutes: float, rate: float, window_min: float, width: int) -> str:
         f"| fixes | {fixes(first)} | {fixes(last)} | | |",
         "",
         f"Photos written {len(sent)} in {sent[-1] if sent else 0:.0f} s, localized {n}; run {span / 60:.1f} min; "
-        f"peak RSS (VmHWM) {(hwm or 0) / 1e3:.0f} MB; RSS min / max over the run "
-        f"{min(m for _, m in samples):.0f} / {max(m for _, m in samples):.0f} MB.",
+        f"peak RSS (VmHWM) {(hwm or 0) * 1024 / 1e6:.0f} MB; RSS min / max over the run "
+        f"{min(m for _, m in samples):.0f} / {max(m for _, m in samples):.0f} MB; median RSS per quarter of the run "
+        f"{' / '.join(f'{q:.0f}' for q in quarter)} MB (every sample: run/rss.csv).",
     ]
     return "\n".join(lines)
 
