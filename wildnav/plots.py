@@ -200,7 +200,7 @@ def make_plots(
             continue
         try:
             photo, _ = load_photo(by_name[r.filename])
-            tile, _ = read_tile_rgb(localizer.folder, localizer.tiles[r.tile])
+            tile, _ = read_tile_rgb(localizer.folder, localizer.tiles.get(r.detail.tile) or localizer.tiles[r.tile])
         except (ImageReadError, KeyError) as exc:
             log.warning("match picture of %s skipped: %s", r.filename, exc)
             continue

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from wildnav.atomic import write_text_atomic
 from wildnav.errors import InvalidInputError
 from wildnav.geo import distance_m
@@ -37,6 +39,9 @@ RESULT_COLUMNS = (
     "speed_mps",
     "course_deg",
     "sigma_m",
+    # issue 22 (appended): which imagery layer gave the result, and its homography for `tilegen refresh`
+    "layer",  # base (the map's original imagery) or the name of a refreshed layer (tilegen refresh)
+    "homography",  # 9 numbers, row-major, photo pixel (x, y, 1) of the file as it is -> pixel of `tile`
 )
 # issue 13: appended after RESULT_COLUMNS only by `wildnav run --mavlink` / `--camera` (values from result.extra)
 LIVE_COLUMNS = (
@@ -156,7 +161,20 @@ def result_row(r: LocalizationResult) -> list[str]:
         _f(r.extra.get("speed_mps"), 2),
         _f(r.extra.get("course_deg"), 1),
         _f(r.extra.get("sigma_m"), 2),
+        str(r.extra.get("layer") or ("base" if r.tile else "")),
+        homography_text(r.detail.photo_to_tile if r.detail is not None else None),
     ]
+
+
+def homography_text(h: Any) -> str:
+    """A 3x3 homography as 9 space-separated numbers (row-major, scaled so that h[2][2] = 1); empty for None."""
+    if h is None:
+        return ""
+    m = np.asarray(h, np.float64).reshape(3, 3)
+    if not np.all(np.isfinite(m)) or abs(m[2, 2]) < 1e-12:
+        return ""
+    return " ".join(f"{v:.9g}" for v in (m / m[2, 2]).ravel())
+
 
 
 def _extra_cell(value: Any) -> str:

@@ -10,6 +10,7 @@ from tilegen.cli import inspect as _inspect  # noqa: F401  isort: skip
 from tilegen.cli import index as _index  # noqa: F401  isort: skip
 from tilegen.cli import features as _features  # noqa: F401  isort: skip
 from tilegen.cli import bundle as _bundle  # noqa: F401  isort: skip
+from tilegen.cli import refresh as _refresh  # noqa: F401  isort: skip
 
 
 def main() -> None:

@@ -150,4 +150,5 @@ def match_detail(h: Hypothesis) -> MatchDetail:
         h.view.rotation_deg,
         footprint_scale(h.h, work_w, work_h),
         h.nadir_sigma_px,
+        h.h @ h.view.affine,
     )

@@ -23,6 +23,7 @@ from wildnav.index import StaleIndexError, TileIndex, rebuild_index
 from wildnav.localize.base import PhotoLocalizer
 from wildnav.localize.config import LocalizerConfig
 from wildnav.localize.fallback import SEPARATOR, FallbackLocalizer
+from wildnav.localize.layered import layers_note, with_layers
 from wildnav.localize.levels import LevelledLocalizer
 from wildnav.localize.localizer import Localizer
 from wildnav.mapformat import MapFolder, MapManifest, open_map
@@ -114,7 +115,7 @@ def level_localizer(
     """One cache level's localizer and its ranking note (see :func:`build_localizer`)."""
     if use_index is False:
         exhaustive = _assemble(folder, manifest, ext, conf, photo_extractor=photo_extractor)
-        return exhaustive, "ranking: exhaustive (--no-index)"
+        return exhaustive, "ranking: exhaustive (--no-index)" + layers_note(exhaustive.manifest)
     try:
         index = TileIndex.load(folder, manifest, ext.name, ext.config_hash)
         note = f"ranking: tile index ({len(index)} tiles, {index.meta.total} vectors, {index.meta.factory})"
@@ -122,13 +123,14 @@ def level_localizer(
         if use_index is None:
             if len(manifest.tiles) >= AUTO_INDEX_MIN_TILES:
                 log.warning("%s; ranking every tile instead (slower on a large map)", exc)
-            return (_assemble(folder, manifest, ext, conf, photo_extractor=photo_extractor),
-                    f"ranking: exhaustive (no usable tile index: {exc})")
+            loc = _assemble(folder, manifest, ext, conf, photo_extractor=photo_extractor)
+            return loc, f"ranking: exhaustive (no usable tile index: {exc})" + layers_note(loc.manifest)
         index = rebuild_index(folder, manifest, ext.name, ext.config_hash, exc)
         note = f"ranking: tile index, rebuilt ({len(index)} tiles, {index.meta.total} vectors)"
-    lazy = LazyTileFeatures(folder, manifest, ext)
+    lazy: Mapping[str, Features] = LazyTileFeatures(folder, manifest, ext)
+    manifest, lazy, index, lnote = with_layers(folder, manifest, ext, lazy, index, lazy=True)
     return _assemble(folder, manifest, ext, conf, tile_features=lazy, index=index,
-                     photo_extractor=photo_extractor), note  # fmt: skip
+                     photo_extractor=photo_extractor), note + lnote  # fmt: skip
 
 
 def single_localizer(
@@ -169,7 +171,10 @@ def _assemble(
     config: LocalizerConfig = conf.pop("config", None) or LocalizerConfig.from_kwargs(**conf)
     t0 = time.perf_counter()
     given = tile_features is not None
-    feats = tile_features if tile_features is not None else load_tile_features(folder, manifest, ext)
+    feats = tile_features
+    if feats is None:  # every cache read, the refreshed layers' too (wildnav.localize.layered)
+        feats = load_tile_features(folder, manifest, ext)
+        manifest, feats, index, _ = with_layers(folder, manifest, ext, feats, index, lazy=False)
     loc = Localizer(folder, manifest, ext, feats, config, index=index, photo_extractor=photo_extractor)
     if not given:  # every cache read: the dense ranking stack now, not on the first photo
         _ = loc.ranker.index

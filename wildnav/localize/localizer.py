@@ -32,7 +32,7 @@ from wildnav.localize.result import LocalizationResult, Prior, unreadable_result
 from wildnav.localize.verification import Hypothesis, Verifier
 from wildnav.localize.views import View, ViewPlanner, camera_for, extract_view, feature_gsd_m
 from wildnav.localize.views import ground_gsd_m as photo_ground_gsd_m
-from wildnav.mapformat import MapFolder, MapManifest, TileRecord
+from wildnav.mapformat import MapFolder, MapManifest, TileRecord, split_layered_id
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
 
@@ -240,6 +240,8 @@ class Localizer(PhotoLocalizer):
         result.extra["verified_tiles"] = len(hyps)
         result.extra["full_matcher_tiles"] = sum(h.method == "full" for h in hyps)
         result.extra["stage_s"] = stages
+        if result.tile is not None:  # a refreshed layer's tile: the result names the grid tile and the layer apart
+            result.tile, result.extra["layer"] = split_layered_id(result.tile)
         return result
 
 
@@ -247,3 +249,5 @@ def _to_photo_pixels(result: LocalizationResult, factor: float) -> None:
     """Express a result's photo-side points in full-size photo pixels (the photo was decoded ``1/factor``)."""
     if result.detail is not None:
         result.detail.photo_points = result.detail.photo_points * factor
+        if result.detail.photo_to_tile is not None:
+            result.detail.photo_to_tile = result.detail.photo_to_tile @ np.diag([1.0 / factor, 1.0 / factor, 1.0])

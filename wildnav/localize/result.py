@@ -56,6 +56,7 @@ class MatchDetail:
     rotation_deg: float
     work_px_tile_px: float = float("nan")  # tile pixels per working-photo pixel (the homography's mean scale)
     nadir_sigma_px: float = 0.0  # 1-sigma of the homography pose's nadir when it placed the fix (tile px)
+    photo_to_tile: np.ndarray | None = None  # (3, 3) homography: ORIGINAL photo px -> tile px (tilegen refresh)
 
 
 @dataclass

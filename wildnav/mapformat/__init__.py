@@ -9,6 +9,8 @@ Layout of a map folder (format ``wildnav-map`` version 1; every file name is in 
       tiles/<tile-id>.tif    RGB GeoTIFF with an internal mask band (nodata is masked, never black)
       features/<conf>/<tile-id>.npz           feature caches (wildnav.features.cache)
       features/<conf>/index.json, index.faiss the tile index (wildnav.index)
+      layers/<name>/         a refreshed imagery layer (format version 2, wildnav.mapformat.layers): a map
+                             folder of the tiles a flight's photos covered, in the same grid
 
 A flight bundle (``NAME.wnav``, :mod:`~wildnav.mapformat.bundle`) holds the same members in a checksummed ZIP.
 
@@ -43,6 +45,19 @@ from wildnav.mapformat.imagery import (
     read_tile_rgb,
     require_full_imagery,
 )
+from wildnav.mapformat.layers import (
+    BASE_LAYER,
+    LAYER_SEP,
+    LayerFolder,
+    LayerRecord,
+    check_layer_name,
+    freshest_layer,
+    layer_records,
+    layer_tile,
+    layered_id,
+    open_layers,
+    split_layered_id,
+)
 from wildnav.mapformat.manifest import MapManifest, TileRecord, map_csv_text, settings_hash, tile_id
 from wildnav.mapformat.names import (
     ATTRIBUTION_NAME,
@@ -59,20 +74,25 @@ from wildnav.mapformat.names import (
     INDEX_LISTS,
     INDEX_META,
     INDEX_TRAINED,
+    LAYERED_FORMAT_VERSION,
+    LAYERS_DIR,
     MANIFEST_NAME,
     MAP_FORMAT,
     MAP_FORMAT_VERSION,
     PREVIEWS_DIR,
+    READABLE_FORMAT_VERSIONS,
     SUMS_NAME,
     TILES_DIR,
 )
 
 __all__ = [
-    "ATTRIBUTION_NAME", "BUNDLE_FORMAT", "BUNDLE_MANIFEST", "BUNDLE_SUFFIX", "BUNDLE_VERSION", "CACHE_SUFFIX",
-    "CORNER_NAMES", "CSV_COLUMNS", "CSV_NAME", "FEATURES_DIR", "FIXED_MTIME", "FIXED_MTIME_NS", "INDEX_FILE",
-    "INDEX_LISTS", "INDEX_META", "INDEX_TRAINED", "MANIFEST_NAME", "MAP_FORMAT", "MAP_FORMAT_VERSION",
-    "PREVIEWS_DIR", "SUMS_NAME", "TILES_DIR", "TILE_MODES", "BundleFolder", "BundleInfo", "BundleProblem",
-    "MapFolder", "MapManifest", "TileRecord", "imagery_kind", "is_bundle_file", "load_map", "map_csv_text",
-    "no_imagery_message", "open_map", "parse_sums", "preview_path", "read_tile_rgb", "require_full_imagery",
-    "settings_hash", "sha256_file", "sums_text", "tile_id", "truncation_report",
+    "ATTRIBUTION_NAME", "BASE_LAYER", "BUNDLE_FORMAT", "BUNDLE_MANIFEST", "BUNDLE_SUFFIX", "BUNDLE_VERSION",
+    "CACHE_SUFFIX", "CORNER_NAMES", "CSV_COLUMNS", "CSV_NAME", "FEATURES_DIR", "FIXED_MTIME", "FIXED_MTIME_NS",
+    "INDEX_FILE", "INDEX_LISTS", "INDEX_META", "INDEX_TRAINED", "LAYERED_FORMAT_VERSION", "LAYERS_DIR", "LAYER_SEP",
+    "MANIFEST_NAME", "MAP_FORMAT", "MAP_FORMAT_VERSION", "PREVIEWS_DIR", "READABLE_FORMAT_VERSIONS", "SUMS_NAME",
+    "TILES_DIR", "TILE_MODES", "BundleFolder", "BundleInfo", "BundleProblem", "LayerFolder", "LayerRecord",
+    "MapFolder", "MapManifest", "TileRecord", "check_layer_name", "freshest_layer", "imagery_kind",
+    "is_bundle_file", "layer_records", "layer_tile", "layered_id", "load_map", "map_csv_text", "no_imagery_message",
+    "open_layers", "open_map", "parse_sums", "preview_path", "read_tile_rgb", "require_full_imagery",
+    "settings_hash", "sha256_file", "split_layered_id", "sums_text", "tile_id", "truncation_report",
 ]  # fmt: skip

@@ -19,7 +19,15 @@ from pyproj import CRS
 
 from wildnav.errors import MapFormatError
 from wildnav.geo import LngLatBbox, local_transformer, lonlat_to_pixel, pixel_to_lonlat, quads_meet_disc
-from wildnav.mapformat.names import CORNER_NAMES, CSV_COLUMNS, MANIFEST_NAME, MAP_FORMAT, MAP_FORMAT_VERSION
+from wildnav.mapformat.names import (
+    CORNER_NAMES,
+    CSV_COLUMNS,
+    LAYERED_FORMAT_VERSION,
+    MANIFEST_NAME,
+    MAP_FORMAT,
+    MAP_FORMAT_VERSION,
+    READABLE_FORMAT_VERSIONS,
+)
 
 
 def tile_id(row: int, col: int) -> str:
@@ -152,6 +160,8 @@ class MapManifest:
     tiles: list[TileRecord] = field(default_factory=list)
     format: str = MAP_FORMAT
     format_version: int = MAP_FORMAT_VERSION
+    # refreshed imagery layers, oldest first (format version 2; wildnav.mapformat.layers.LayerRecord.to_json)
+    layers: list[dict[str, Any]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         for t in self.tiles:  # every tile of a map answers in the map's CRS
@@ -193,7 +203,8 @@ class MapManifest:
     def to_json(self) -> dict[str, Any]:
         d: dict[str, Any] = {
             "format": self.format,
-            "format_version": self.format_version,
+            # a map with layers is version 2 (an older wildnav refuses it); one without stays readable by version 1
+            "format_version": LAYERED_FORMAT_VERSION if self.layers else self.format_version,
             "name": self.name,
             "crs": self.crs,
             "gsd_m": self.gsd_m,
@@ -212,6 +223,8 @@ class MapManifest:
             "features": self.features,
             "tiles": [t.to_json() for t in self.tiles],
         }
+        if self.layers:
+            d["layers"] = self.layers
         return d
 
     @classmethod
@@ -219,10 +232,10 @@ class MapManifest:
         if d.get("format") != MAP_FORMAT:
             raise MapFormatError(f"not a wildnav map manifest (format={d.get('format')!r})")
         version = d.get("format_version")
-        if version != MAP_FORMAT_VERSION:
-            raise MapFormatError(
-                f"map format version {version} is not supported (this wildnav reads {MAP_FORMAT_VERSION})"
-            )
+        if version not in READABLE_FORMAT_VERSIONS:
+            readable = ", ".join(str(v) for v in READABLE_FORMAT_VERSIONS)
+            raise MapFormatError(f"map format version {version} is not supported (this wildnav reads versions "
+                                 f"{readable}); update wildnav to read this map")
         try:
             width, height = (int(v) for v in d["tile_size_px"])
             return cls(
@@ -244,6 +257,8 @@ class MapManifest:
                 grid=dict(d.get("grid", {})),
                 features=dict(d.get("features", {})),
                 tiles=[TileRecord.from_json(t) for t in d.get("tiles", [])],
+                format_version=int(version),
+                layers=[dict(x) for x in d.get("layers", [])] if version == LAYERED_FORMAT_VERSION else [],
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise MapFormatError(f"malformed {MANIFEST_NAME}: {exc!r}") from exc

@@ -5,13 +5,16 @@ A map folder and a flight bundle hold the same members; a bundle adds :data:`BUN
 """
 
 MAP_FORMAT = "wildnav-map"
-MAP_FORMAT_VERSION = 1
+MAP_FORMAT_VERSION = 1  # what `tilegen build` writes: a map of one imagery layer
+LAYERED_FORMAT_VERSION = 2  # a map with refreshed imagery layers (layers/<name>/, `tilegen refresh`)
+READABLE_FORMAT_VERSIONS = (MAP_FORMAT_VERSION, LAYERED_FORMAT_VERSION)  # what this wildnav reads
 
 MANIFEST_NAME = "map.json"  # the manifest (MapManifest)
 CSV_NAME = "map.csv"  # the original wildnav layout (CSV_COLUMNS)
 ATTRIBUTION_NAME = "ATTRIBUTION.txt"
 TILES_DIR = "tiles"  # tiles/<tile-id>.tif
 FEATURES_DIR = "features"  # features/<conf>/<tile-id>.npz, and the tile index beside them
+LAYERS_DIR = "layers"  # layers/<name>/: a refreshed imagery layer, itself a map folder of the touched tiles
 PREVIEWS_DIR = "previews"  # previews/<tile-id>.jpg (a bundle packed with --tiles preview)
 CACHE_SUFFIX = ".npz"
 
