@@ -286,6 +286,7 @@ def plan_bundle(
             if m.sha256 != t.sha256:
                 raise BundleError(f"map {root}: {t.file} does not match its sha256 in map.json (run tilegen verify)")
             members.append(m)
+    members += _layer_members(folder, manifest, confs, tiles)  # a refreshed map's layers (tilegen refresh)
     members.sort(key=lambda m: m.name)
     info = BundleInfo(name=manifest.name, map_settings_hash=manifest.settings_hash, extractors=entries, tiles=tiles,
                       tile_count=len(manifest.tiles), area_km2=round(tiles_area_km2(manifest), 6),
@@ -504,3 +505,26 @@ def _fsync_dir(path: Path) -> None:
 
 
 __all__ = ["FIXED_MTIME", "BundlePlan", "Member", "PackReport", "pack", "parse_size", "plan_bundle", "unpack"]
+
+
+def _layer_members(folder: MapFolder, manifest: MapManifest, confs: list[str], tiles: str) -> list[Member]:
+    """The members of a refreshed map's layers (``layers/<name>/``): each layer's ``map.json``, its caches of the
+    packed confs, their tile index files, and its tiles with ``--tiles full`` (previews are of the original only)."""
+    from wildnav.mapformat import layer_records
+
+    out: list[Member] = []
+    for rec in layer_records(manifest):
+        lroot = folder.root / rec.path
+        lm = MapFolder(lroot).load()
+        out.append(_file_member(f"{rec.path}/{MANIFEST_NAME}", lroot / MANIFEST_NAME))
+        for conf in confs:
+            cdir = lroot / "features" / conf
+            for t in lm.tiles:
+                if (cdir / f"{t.id}.npz").is_file():
+                    out.append(_file_member(f"{rec.path}/features/{conf}/{t.id}.npz", cdir / f"{t.id}.npz"))
+            for name in ("index.faiss", INDEX_META):
+                if (cdir / name).is_file():
+                    out.append(_file_member(f"{rec.path}/features/{conf}/{name}", cdir / name))
+        if tiles == "full":
+            out += [_file_member(f"{rec.path}/{t.file}", lroot / t.file) for t in lm.tiles]
+    return out

@@ -14,7 +14,7 @@ from rasterio.errors import RasterioError
 from wildnav.atomic import is_partial
 from wildnav.features.cache import verify_caches
 from wildnav.geo import GEOD
-from wildnav.mapformat import MapFolder, MapManifest, sha256_file
+from wildnav.mapformat import MapFolder, MapManifest, layer_records, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +81,24 @@ def map_summary(root: str | Path) -> dict[str, Any]:
         "sources": m.sources,
         "features": feats,
         "disk_bytes": _disk_bytes(folder.root),
+        "layers": [{"name": r.name, "captured": r.captured, "created": r.created, "tiles": len(r.tiles),
+                    "photos_used": len(r.flight.get("photos_used", [])),
+                    "photos_refused": r.flight.get("photos_refused", len(r.refused)),
+                    "results": r.flight.get("results")} for r in layer_records(m)],
+        "stale": stale_scores(m),
     }
+
+
+def stale_scores(m: MapManifest) -> dict[str, dict[str, Any]]:
+    """Per tile the newest refresh's verdict: ``stale`` (share of the tile's area where its fixed photos disagree
+    with the original imagery), ``coverage`` (share the photos covered), the layer and its capture time. Tiles no
+    refresh saw are left out (unknown)."""
+    out: dict[str, dict[str, Any]] = {}
+    for rec in layer_records(m):  # oldest first: the newest verdict wins
+        for tid, q in rec.quality.items():
+            out[tid] = {"stale": q.get("stale"), "coverage": q.get("coverage"), "photos": q.get("photos"),
+                        "layer": rec.name, "captured": rec.captured}
+    return dict(sorted(out.items()))
 
 
 def _cache_problems(folder: MapFolder, manifest: MapManifest) -> list[Problem]:

@@ -78,13 +78,16 @@ class RefreshConfig:
     so 0.9 (the calibrated probability that a fix is right, docs/run.md); sigma 3 m (20 px at 0.15 m: a layer
     misplaced by more would move later fixes by as much); 50 inliers (the bench's right fixes have 60-450, the
     acceptance floor is far lower). Neighbours: the ``neighbours`` fixes before and after in capture time; a fix
-    must be reachable from most of them at ``max_speed_mps`` (plus 3 sigma and ``slack_m``), else it is refused.
+    must be reachable from most of them at ``max_speed_mps``, and lie near the path most pairs of them predict
+    (linear in time: off by at most ``max_accel_mps2`` / 2 x dt1 x dt2, the bound for a bounded acceleration),
+    both plus 3 sigma and ``slack_m``; else it is refused.
     """
 
     min_confidence: float = 0.9
     max_sigma_m: float = 3.0
     min_inliers: int = 50
     max_speed_mps: float = 25.0
+    max_accel_mps2: float = 3.0
     neighbours: int = 2
     slack_m: float = 5.0
     time_resolution_s: float = 1.0  # EXIF capture times have 1 s resolution
@@ -99,6 +102,8 @@ class RefreshConfig:
             raise InvalidInputError(f"--min-inliers must be at least 4, got {self.min_inliers}")
         if not self.max_speed_mps > 0:
             raise InvalidInputError(f"--max-speed must be positive, got {self.max_speed_mps}")
+        if not self.max_accel_mps2 > 0:
+            raise InvalidInputError(f"--max-accel must be positive, got {self.max_accel_mps2}")
         if self.neighbours < 1:
             raise InvalidInputError(f"--neighbours must be at least 1, got {self.neighbours}")
 
@@ -267,20 +272,39 @@ def screen_fixes(
     to_map = transformer(WGS84, manifest.crs)
     xy = np.array([to_map.transform(f.longitude, f.latitude) for f in passed], float).reshape(-1, 2)
     k = config.neighbours
+    ts = np.array([f.t or 0.0 for f in passed], float)
+    sig = np.array([f.sigma_m or 0.0 for f in passed], float)
     accepted = []
     for i, f in enumerate(passed):
         near = [j for j in range(max(0, i - k), min(len(passed), i + k + 1)) if j != i]
-        agree = 0
-        for j in near:
-            g = passed[j]
-            dt = max(abs((f.t or 0.0) - (g.t or 0.0)), config.time_resolution_s)
-            reach = config.max_speed_mps * dt + 3.0 * math.hypot(f.sigma_m or 0.0, g.sigma_m or 0.0) + config.slack_m
-            agree += float(np.hypot(*(xy[i] - xy[j]))) <= reach
         if len(near) < 2:
             refused[f.filename] = f"unchecked: {len(near)} neighbour(s) along the flight, 2 needed to check it"
-        elif 2 * agree <= len(near):
-            refused[f.filename] = (f"disagrees_with_neighbours: reachable from {agree} of its {len(near)} neighbours "
+            continue
+        reach = 0
+        for j in near:  # reachable at the maximum speed
+            dt = max(abs(ts[i] - ts[j]), config.time_resolution_s)
+            allowed = config.max_speed_mps * dt + 3.0 * math.hypot(sig[i], sig[j]) + config.slack_m
+            reach += float(np.hypot(*(xy[i] - xy[j]))) <= allowed
+        pairs = fits = 0
+        for a in range(len(near)):  # on the path two neighbours predict, within the maximum acceleration
+            for b in range(a + 1, len(near)):
+                j, jj = near[a], near[b]
+                if abs(ts[jj] - ts[j]) < config.time_resolution_s:
+                    continue
+                u = (ts[i] - ts[j]) / (ts[jj] - ts[j])
+                pred = xy[j] + u * (xy[jj] - xy[j])
+                d1 = max(abs(ts[i] - ts[j]), config.time_resolution_s)
+                d2 = max(abs(ts[i] - ts[jj]), config.time_resolution_s)
+                allowed = (0.5 * config.max_accel_mps2 * d1 * d2 + 3.0 * math.sqrt(sig[i] ** 2 + sig[j] ** 2
+                           + sig[jj] ** 2) + config.slack_m)  # fmt: skip
+                pairs += 1
+                fits += float(np.hypot(*(xy[i] - pred))) <= allowed
+        if 2 * reach <= len(near):
+            refused[f.filename] = (f"disagrees_with_neighbours: reachable from {reach} of its {len(near)} neighbours "
                                    f"at {config.max_speed_mps:g} m/s")  # fmt: skip
+        elif pairs and 2 * fits <= pairs:
+            refused[f.filename] = (f"disagrees_with_neighbours: off the path {pairs - fits} of {pairs} pairs of its "
+                                   f"neighbours predict (within {config.max_accel_mps2:g} m/s^2)")  # fmt: skip
         else:
             accepted.append(f)
     return accepted, refused

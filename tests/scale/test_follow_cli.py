@@ -37,7 +37,8 @@ def test_follow_processes_a_photo_written_while_running(small_world_map, sift_fl
     header = next(csv.reader(out.open()))
     issue4 = ["filename", "status", "latitude", "longitude", "heading_deg", "confidence", "inliers", "tile",
               "error_m", "true_latitude", "true_longitude", "time_s"]
-    assert header[:12] == issue4 and header[12:] == ["speed_mps", "course_deg", "sigma_m"]
+    assert header[:12] == issue4 and header[12:15] == ["speed_mps", "course_deg", "sigma_m"]
+    assert header[15:] == ["layer", "homography"]  # issue 22, appended
     assert tuple(header) == RESULT_COLUMNS
     lines = [ln for ln in res.output.splitlines() if ln.startswith(shots[1].name)]
     assert lines, res.output  # one line printed per photo as it is processed

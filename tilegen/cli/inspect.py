@@ -54,6 +54,16 @@ def info(
             typer.echo(f"features   {conf}: {f['tiles_cached']}/{f['tiles_total']} tiles cached{km}")
     else:
         typer.echo(f"features   none (compute with: tilegen features --map {map_dir} --extractor aliked)")
+    for lay in s["layers"]:
+        typer.echo(f"layer      {lay['name']}: {lay['tiles']} tile(s) refreshed from {lay['photos_used']} photo(s) "
+                   f"captured {lay['captured']} ({lay['photos_refused']} refused; {lay['results']})")
+    if s["stale"]:
+        typer.echo(f"stale      {'tile':<12} {'stale':>6} {'covered':>8}  newest layer (share of the tile where the "
+                   "fixed photos disagree with the original imagery)")
+        for tid, q in s["stale"].items():
+            typer.echo(f"           {tid:<12} {q['stale']:>6.2f} {q['coverage']:>7.0%}  {q['layer']}")
+    elif s["format"].endswith("v1"):
+        typer.echo("stale      unknown (no refresh yet: tilegen refresh MAP --photos DIR --results CSV)")
     typer.echo(f"disk       {_mb(s['disk_bytes'])}")
 
 

@@ -32,6 +32,8 @@ def refresh(
                                     "inliers stay out."),
     max_speed: float = typer.Option(_DEFAULTS.max_speed_mps, "--max-speed", help="Ground speed in m/s a fix must be "
                                     "reachable at from most of its neighbours along the flight (capture times)."),
+    max_accel: float = typer.Option(_DEFAULTS.max_accel_mps2, "--max-accel", help="Acceleration in m/s^2 a fix may "
+                                    "depart by from the path its neighbours predict."),
     neighbours: int = typer.Option(_DEFAULTS.neighbours, "--neighbours", help="Fixes before and after each photo "
                                    "it is checked against."),
     extractor: list[str] = typer.Option([], "--extractor", "-e", help="Extractor confs to cache on the layer (with "
@@ -45,7 +47,7 @@ def refresh(
     neighbours along the flight is refused. Resumable: re-run the same command after an interruption.
     """
     cfg = RefreshConfig(min_confidence=min_confidence, max_sigma_m=max_sigma, min_inliers=min_inliers,
-                        max_speed_mps=max_speed, neighbours=neighbours)  # fmt: skip
+                        max_speed_mps=max_speed, max_accel_mps2=max_accel, neighbours=neighbours)  # fmt: skip
     report = refresh_map(map_dir, photos, results, config=cfg, layer=layer, extractors=extractor or None,
                          device=device, progress=progress and sys.stderr.isatty())  # fmt: skip
     for line in report.lines():

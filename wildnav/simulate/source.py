@@ -17,7 +17,7 @@ from rasterio.windows import Window
 
 from wildnav.errors import MapFormatError, SourceError
 from wildnav.geo import GEOD, WGS84, transformer
-from wildnav.mapformat import MANIFEST_NAME, MapFolder, is_bundle_file, require_full_imagery
+from wildnav.mapformat import MANIFEST_NAME, MapFolder, is_bundle_file, open_layers, require_full_imagery
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +28,8 @@ log = logging.getLogger(__name__)
 
 
 class GeoSource:
-    """Read-only access to georeferenced RGB imagery: one raster file, or all tiles of a map folder."""
+    """Read-only access to georeferenced RGB imagery: one raster file, or all tiles of a map folder (a refreshed map:
+    where its newest layer has pixels, those)."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -43,7 +44,10 @@ class GeoSource:
                     raise MapFormatError(f"map {self.path} has no tiles")
 
                 require_full_imagery(folder, manifest, "rendering views from a map (simulate --map, forecast)")
-                self._datasets = [rasterio.open(folder.tile_path(t)) for t in manifest.tiles]
+                # a refreshed map: the newest layer's pixels first, then older layers', then the original imagery
+                # (read() takes each pixel from the first dataset that holds it)
+                fresh = [lf.tile_path(t) for _, lf, lm in reversed(open_layers(folder, manifest)) for t in lm.tiles]
+                self._datasets = [rasterio.open(p) for p in [*fresh, *(folder.tile_path(t) for t in manifest.tiles)]]
                 self.crs = CRS.from_user_input(manifest.crs)
             else:
                 if not self.path.is_file():
