@@ -42,6 +42,7 @@ nav:
       - Local features and caches: features.md
       - Cluster builds: cluster.md
       - Flight bundles: bundle.md
+      - "Maps that age: tilegen refresh": refresh.md
   - At flight time:
       - wildnav run: run.md
       - "Runtimes: torch or ONNX": runtime.md

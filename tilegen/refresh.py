@@ -425,15 +425,16 @@ def _iso(t: float) -> str:
     return datetime.fromtimestamp(t, timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
-def map_confs(folder: MapFolder, manifest: MapManifest, extractors: Iterable[str] | None) -> list[str]:
-    """The extractor confs the layer gets caches of: those asked for (with their pyramid levels the map has), else
-    every conf the map has caches of."""
+def map_confs(folder: MapFolder, manifest: MapManifest, extractors: Iterable[str] | None, levels: bool = True
+              ) -> list[str]:
+    """The extractor confs the layer gets caches of: those asked for (with their pyramid levels the map has, unless
+    ``levels`` is False), else every conf the map has caches of."""
     have = [c for c in manifest.features if folder.features_dir(c).is_dir()]
     if not extractors:
         if not have:
             raise MapFormatError(f"map {folder.root} has no feature caches: a refreshed layer could not be matched")
         return have
-    wanted = sorted({c for c in have if level_base(c) in set(extractors)} | set(extractors))
+    wanted = sorted({c for c in have if levels and level_base(c) in set(extractors)} | set(extractors))
     missing = [c for c in wanted if c not in have]
     if missing:
         raise InvalidInputError(f"map {folder.root} has no {missing[0]} caches (it has {', '.join(have) or 'none'})")
@@ -482,6 +483,7 @@ def refresh_map(
     config: RefreshConfig | None = None,
     layer: str | None = None,
     extractors: Iterable[str] | None = None,
+    levels: bool = True,
     device: str = "cpu",
     progress: bool = False,
 ) -> RefreshReport:
@@ -512,7 +514,7 @@ def refresh_map(
         first = next(iter(refused.items()), ("-", "no rows"))
         raise InvalidInputError(f"no fix of {results} may enter the map ({len(refused)} refused; first: {first[0]}: "
                                 f"{first[1]})")  # fmt: skip
-    confs = map_confs(folder, manifest, extractors)
+    confs = map_confs(folder, manifest, extractors, levels)
     results_sha = sha256_file(results)
     captured = _iso(max(f.t or 0.0 for f in accepted))
     name = check_layer_name(layer) if layer else _default_layer_name(manifest, captured, results_sha, folder.root)

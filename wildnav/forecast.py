@@ -1,7 +1,8 @@
 """Localizability forecast: where on a map will a drone be able to localize, before it takes off?
 
-Views are simulated on a regular grid over the map, from the map's own tiles (so the forecast is an upper
-bound for same-season imagery; ``photometric="strong"`` imitates another day), each is localized with the
+Views are simulated on a regular grid over the map, from the map's own tiles (a refreshed map's freshest layer
+where it has pixels: :class:`wildnav.simulate.GeoSource`; so the forecast is an upper bound for imagery of that
+date; ``photometric="strong"`` imitates another day), each is localized with the
 map's cached features exactly as ``wildnav run`` does, and the outcome is written as
 
 * a GeoTIFF in the map's CRS, one pixel per grid point, bands ``fix_rate``, ``error_m``, ``confidence``
