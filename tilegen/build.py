@@ -433,7 +433,8 @@ def attribution_text(plan: BuildPlan) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _manifest(plan: BuildPlan, records: dict[str, TileRecord], missing: list[str], created: str) -> MapManifest:
+def _manifest(plan: BuildPlan, records: dict[str, TileRecord], missing: list[str], created: str,
+              layers: list[dict[str, Any]] | None = None) -> MapManifest:
     g = plan.grid
     grid_json = g.to_json()
     grid_json["empty"] = sorted(plan.empty)
@@ -455,6 +456,7 @@ def _manifest(plan: BuildPlan, records: dict[str, TileRecord], missing: list[str
         missing=sorted(missing),
         grid=grid_json,
         tiles=[records[k] for k in sorted(records)],
+        layers=list(layers or []),
     )
     if plan.features != "none":
         for level in feature_levels_of(plan.features, plan.levels):
@@ -604,6 +606,7 @@ def build_map(
     if previous is not None and not resume:
         log.info("%s holds this map already: resuming", folder.root)
     created = previous.created if previous else _now()
+    layers = previous.layers if previous is not None else []  # a refreshed map keeps its layers (tilegen refresh)
     records: dict[str, TileRecord] = {}
     if previous is not None:
         planned = {t.tile_id for t in plan.tasks}
@@ -619,7 +622,7 @@ def build_map(
     )
     missing: set[str] = {t.tile_id for t in todo}
     write_text_atomic(folder.root / ATTRIBUTION_NAME, attribution_text(plan))
-    folder.save(_manifest(plan, records, sorted(missing), created))
+    folder.save(_manifest(plan, records, sorted(missing), created, layers))
     bar = _Progress(len(todo), progress)
     last_save = time.monotonic()
     failed: dict[str, str] = {}
@@ -652,11 +655,11 @@ def build_map(
                 log.warning("tile %s missing: %s", res.tile_id, res.message)
             bar.update(res.status)
             if time.monotonic() - last_save >= MANIFEST_SAVE_EVERY_S:
-                folder.save(_manifest(plan, records, sorted(missing), created))
+                folder.save(_manifest(plan, records, sorted(missing), created, layers))
                 last_save = time.monotonic()
     finally:
         bar.close()
-        folder.save(_manifest(plan, records, sorted(missing), created))
+        folder.save(_manifest(plan, records, sorted(missing), created, layers))
     report.missing = sorted(missing)
     report.messages = failed
     report.complete = not missing

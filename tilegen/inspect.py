@@ -12,9 +12,10 @@ from pyproj import CRS
 from rasterio.errors import RasterioError
 
 from wildnav.atomic import is_partial
+from wildnav.errors import WildnavError
 from wildnav.features.cache import verify_caches
 from wildnav.geo import GEOD
-from wildnav.mapformat import MapFolder, MapManifest, layer_records, sha256_file
+from wildnav.mapformat import LayerFolder, MapFolder, MapManifest, layer_records, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -146,6 +147,20 @@ def verify_map(root: str | Path, *, check_caches: bool = True) -> tuple[MapManif
                 problems.append(Problem("orphan", p.stem, f"{p} is not listed in map.json"))
     for tid in m.missing:
         problems.append(Problem("incomplete", tid, f"tile {tid} was planned but never written (re-run the build)"))
+    for rec in layer_records(m):  # a refreshed map's layers: their tiles against their own map.json
+        try:
+            lm = LayerFolder(folder, rec.name).load()
+        except WildnavError as exc:
+            problems.append(Problem("layer", rec.name, str(exc)))
+            continue
+        listed = {t.id: t for t in lm.tiles}
+        for tid in rec.tiles:
+            t = listed.get(tid)
+            path = folder.root / rec.path / (t.file if t else f"tiles/{tid}.tif")
+            if t is None or not path.is_file():
+                problems.append(Problem("missing-file", f"{tid}@{rec.name}", f"{path} is missing"))
+            elif sha256_file(path) != t.sha256:
+                problems.append(Problem("checksum", f"{tid}@{rec.name}", f"{path} does not match its layer's sha256"))
     if check_caches:
         cache = _cache_problems(folder, m)
         if cache:

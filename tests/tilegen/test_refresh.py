@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from tests.worldkit import copy_map
+from tests.worldkit import MAP_TILE_SIZE, copy_map
 from tilegen.cli import app as tilegen_app
 from wildnav.cli import app as wildnav_app
 from wildnav.errors import MapFormatError
@@ -71,7 +71,7 @@ def _refresh(map_dir: Path, photos: Path, results: Path, *extra: str) -> str:
 
 
 def test_refresh_writes_a_layer_and_leaves_the_originals_byte_identical(
-    flight: tuple[Path, Path], small_world_map: Path, tmp_path: Path
+    flight: tuple[Path, Path], small_world: Path, small_world_map: Path, tmp_path: Path
 ) -> None:
     photos, results = flight
     fixes = [r for r in _rows(results) if r["status"] == "fix"]
@@ -101,6 +101,13 @@ def test_refresh_writes_a_layer_and_leaves_the_originals_byte_identical(
     assert info.exit_code == 0 and "stale" in info.output and rec.tiles[0] in info.output
     # the same flight again: the layer is there, nothing is rewritten
     assert "0 tile(s) written" in _refresh(m, photos, results)
+    verify = runner.invoke(tilegen_app, ["verify", str(m), "--no-caches"])
+    assert verify.exit_code == 0, verify.output  # the layer's tiles against its own checksums too
+    # re-running the map's build (resume) keeps its layers
+    res = runner.invoke(tilegen_app, ["-q", "build", "--source", str(small_world), "--out", str(m), "--tile-size",
+                                      MAP_TILE_SIZE, "--features", "sift", "--workers", "1"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert [r.name for r in layer_records(MapFolder(m).load())] == [LAYER] and _originals(m) == before
 
 
 def test_a_wrong_fix_injected_into_results_is_refused(
