@@ -187,6 +187,22 @@ def test_a_refreshed_map_localizes_on_its_new_layer_and_the_csv_names_it(
     rows = _rows(out)
     on_layer = [r for r in rows if r["status"] == "fix" and r["layer"] == LAYER]
     assert on_layer and all("@" not in r["tile"] for r in rows)  # the grid tile id and the layer, apart
+    # rendering from the map (wildnav forecast, simulate --map) takes the freshest layer's pixels where it has them
+    import rasterio
+
+    from wildnav.simulate import GeoSource
+
+    (rec,) = layer_records(MapFolder(m).load())
+    with rasterio.open(m / "tiles" / f"{rec.tiles[0]}.tif") as ds:
+        base_rgb = ds.read([1, 2, 3])
+    with rasterio.open(m / LAYERS_DIR / LAYER / "tiles" / f"{rec.tiles[0]}.tif") as ds:
+        layer_rgb, valid = ds.read([1, 2, 3]), ds.dataset_mask() > 0
+        r, c = (int(v[len(v) // 2]) for v in np.nonzero(valid & (layer_rgb != base_rgb).any(axis=0)))
+        x, y = ds.transform @ (c + 0.5, r + 0.5)
+    with GeoSource(m) as src:
+        rgb, ok, t = src.read(np.array([x]), np.array([y]), 1.0)
+    col, row = (int(v) for v in ~t @ (x, y))
+    assert ok[row, col] and (rgb[row, col] == layer_rgb[:, r, c]).all()
     # a flight bundle packed from the refreshed map carries the layer
     bundle = tmp_path / "m.wnav"
     assert runner.invoke(tilegen_app, ["pack", str(m), "--out", str(bundle)]).exit_code == 0
