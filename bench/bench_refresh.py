@@ -232,8 +232,12 @@ def plot(cell: str, results: dict[str, Any], map_dir: Path) -> Path:
             x, y = proj.transform(*t.corner_lonlats().T)
             ax.fill(x, y, facecolor="#9ecae1" if (key == "r2" and t.id in refreshed) else "none",
                     edgecolor="#bbbbbb", lw=0.5, alpha=0.5)
+        f1 = results["r1"]["results"]
+        if key == "r2":
+            ax.plot(*proj.transform([r.true_longitude for r in f1], [r.true_latitude for r in f1]), "--",
+                    color="#3182bd", lw=0.8, label="flight 1")  # fmt: skip
         tx, ty = proj.transform([r.true_longitude for r in rows], [r.true_latitude for r in rows])
-        ax.plot(tx, ty, "-", color="green", lw=1, label="truth")
+        ax.plot(tx, ty, "-", color="green", lw=1, label="flight 2 (truth)")
         fx = [(r.longitude, r.latitude) for r in rows if r.is_fix]
         if fx:
             x, y = proj.transform(*zip(*fx, strict=True))
@@ -247,7 +251,9 @@ def plot(cell: str, results: dict[str, Any], map_dir: Path) -> Path:
         ax.set_aspect("equal")
         ax.tick_params(labelsize=7)
     axes[0].legend(fontsize=7, loc="lower left")
+    axes[1].legend(fontsize=7, loc="lower left")
     fig.suptitle(f"{cell}: flight 2 (north-south) after flight 1 (east-west) refreshed the blue tiles", fontsize=9)
+    # the tiles are drawn in the map centre's local frame (metres east and north)
     fig.tight_layout()
     PLOT.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(PLOT)
@@ -282,7 +288,7 @@ def run_cell(name: str, world: Path, base_map: Path, st: str, state: WorldState,
     r2p = fly(base_map, f2, ext, work / "r2p.csv")
     own = fly(own_state_map(name, world, state, base_map, [ext], real), f2, ext, work / "own.csv")
     row = cell_row(name, st, ext, r1, r2, r2p, own, len(q), stale, time.time() - t0)
-    return row, {"r2": r2, "r2p": r2p}, refreshed
+    return row, {"r1": r1, "r2": r2, "r2p": r2p}, refreshed
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -136,4 +136,7 @@ def result_sigma_m(result: Any, gsd_m: float, *, map_floor_gsd: float = MAP_FLOO
         sigma = math.hypot(sigma, kwargs.get("inflation", 1.0) * pose_px * gsd_m)
     if sigma is not None:
         sigma = math.hypot(sigma, map_floor_gsd * gsd_m)
+        layer = float(getattr(detail, "layer_sigma_m", 0.0) or 0.0)
+        if math.isfinite(layer) and layer > 0:  # a refreshed layer is placed as well as the fixes it was made from
+            sigma = math.hypot(sigma, layer)
     return sigma

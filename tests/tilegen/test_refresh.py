@@ -187,6 +187,9 @@ def test_a_refreshed_map_localizes_on_its_new_layer_and_the_csv_names_it(
     rows = _rows(out)
     on_layer = [r for r in rows if r["status"] == "fix" and r["layer"] == LAYER]
     assert on_layer and all("@" not in r["tile"] for r in rows)  # the grid tile id and the layer, apart
+    quality = layer_records(MapFolder(m).load())[0].quality
+    for r in on_layer:  # a fix on the layer is no better placed than the fixes the layer was made from
+        assert float(r["sigma_m"]) >= quality[r["tile"]]["max_sigma_m"] - 0.01
     # rendering from the map (wildnav forecast, simulate --map) takes the freshest layer's pixels where it has them
     import rasterio
 

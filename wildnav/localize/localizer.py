@@ -73,6 +73,10 @@ class Localizer(PhotoLocalizer):
         ).startswith("sift")
         self.matcher_type = str(conf_of.get("matcher", {}).get("type", "lightglue"))
         self.load_time_s = 0.0  # set by the factory: the caches' load
+        #: per refreshed layer, per tile: the largest sigma_m of the fixes its imagery came from (added to a fix's)
+        self.layer_sigmas = {str(d.get("name")): {t: float(q.get("max_sigma_m") or 0.0)
+                                                  for t, q in dict(d.get("quality", {})).items()}
+                             for d in manifest.layers}  # fmt: skip
         self.config = config or LocalizerConfig()  # builds the stages
 
     @property
@@ -242,6 +246,8 @@ class Localizer(PhotoLocalizer):
         result.extra["stage_s"] = stages
         if result.tile is not None:  # a refreshed layer's tile: the result names the grid tile and the layer apart
             result.tile, result.extra["layer"] = split_layered_id(result.tile)
+            if result.detail is not None and result.extra["layer"] in self.layer_sigmas:
+                result.detail.layer_sigma_m = self.layer_sigmas[result.extra["layer"]].get(result.tile, 0.0)
         return result
 
 

@@ -57,6 +57,7 @@ class MatchDetail:
     work_px_tile_px: float = float("nan")  # tile pixels per working-photo pixel (the homography's mean scale)
     nadir_sigma_px: float = 0.0  # 1-sigma of the homography pose's nadir when it placed the fix (tile px)
     photo_to_tile: np.ndarray | None = None  # (3, 3) homography: ORIGINAL photo px -> tile px (tilegen refresh)
+    layer_sigma_m: float = 0.0  # 1-sigma placement of a refreshed layer's imagery (the fixes it was made from)
 
 
 @dataclass
