@@ -297,6 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--states", default=",".join(PROC_STATES), help="procedural states, comma list")
     ap.add_argument("--worlds", default="demo,w9")
     ap.add_argument("--no-real", action="store_true", help="procedural worlds only")
+    ap.add_argument("--areas", default="", help="real areas, comma list (default: all present)")
     ap.add_argument("--photos1", type=int, default=16)
     ap.add_argument("--photos2", type=int, default=12)
     ap.add_argument("--plot", default="demo/winter/sift", help="the cell of docs/img/refresh_loop.png")
@@ -307,12 +308,14 @@ def main(argv: list[str] | None = None) -> int:
     t0, load0 = time.time(), os.getloadavg()[0]
     cells: list[tuple[str, Path, Path, str, WorldState, float | None, bool]] = []
     worlds = ensure_worlds(exts)
-    for name in args.worlds.split(","):
+    for name in [w for w in args.worlds.split(",") if w]:
         world, map_dir = worlds[name]
         for st in args.states.split(","):
             cells.append((name, world, map_dir, st, STATES[st], None, False))
     if not args.no_real:
         for area, source in areas_available().items():
+            if args.areas and area not in args.areas.split(","):
+                continue
             spec = MapSpec(area, "box", source, None, VIEW_BOX_M)
             ensure_map(spec, exts)
             for st in REAL_STATES:

@@ -32,7 +32,7 @@ from wildnav.localize.result import LocalizationResult, Prior, unreadable_result
 from wildnav.localize.verification import Hypothesis, Verifier
 from wildnav.localize.views import View, ViewPlanner, camera_for, extract_view, feature_gsd_m
 from wildnav.localize.views import ground_gsd_m as photo_ground_gsd_m
-from wildnav.mapformat import MapFolder, MapManifest, TileRecord, split_layered_id
+from wildnav.mapformat import LAYER_SEP, MapFolder, MapManifest, TileRecord, split_layered_id
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
 
@@ -220,19 +220,25 @@ class Localizer(PhotoLocalizer):
             return LocalizationResult(name, "no_fix:few_features", message="no usable keypoints in the photo")
         ranked.sort(key=lambda vs: -vs[1].score)
         budget = cfg.ranking.top_k if len(views) == 1 else cfg.ranking.top_k + 1
-        picked = [vs for vs in ranked if vs[1].score > 0][:budget]
+        picked = [vs for vs in _best_layer(ranked) if vs[1].score > 0][:budget]
         if not picked:
             return LocalizationResult(name, "no_fix:few_matches", message="no tile shares descriptors with the photo")
         hyps: list[Hypothesis] = []
         skipped: list[Skipped] = []
         t = time.perf_counter()
-        for i, (v, s) in enumerate(picked):
+        handoffs = LAYER_HANDOFFS
+        i = -1
+        while i + 1 < len(picked):
+            i += 1
+            v, s = picked[i]
             hyps.append(
                 self.verifier.verify(
                     v, self.tiles[s.tile], s.score, nadir, camera=cam, altitude_m=meta.altitude_m if meta else None,
                     attitude_known=attitude_known,
                 )
             )
+            if handoffs and _handoff(hyps[-1], ranked, picked, i, self.tiles):
+                handoffs -= 1
             if not cfg.decision.early_stop:
                 continue
             rest = skippable(hyps, [score for _, score in picked[i + 1 :]], self.tiles, cfg.decision, prior)
@@ -249,6 +255,40 @@ class Localizer(PhotoLocalizer):
             if result.detail is not None and result.extra["layer"] in self.layer_sigmas:
                 result.detail.layer_sigma_m = self.layer_sigmas[result.extra["layer"]].get(result.tile, 0.0)
         return result
+
+
+#: A layer tile's hypothesis whose nadir falls outside it (``outside_tile``) hands the photo on to the tile that holds
+#: it, this many times per photo: a refreshed layer covers only what the last flight saw, so the photo's best-sharing
+#: layer tile is often not the one under the camera (bench/RESULTS.md "refresh").
+LAYER_HANDOFFS = 2
+
+
+def _handoff(hyp: Hypothesis, ranked: list[tuple[View, TileScore]], picked: list[tuple[View, TileScore]], i: int,
+             tiles: Mapping[str, TileRecord]) -> bool:
+    """After a layer tile's ``outside_tile`` hypothesis, put the best-ranked candidate (same view) whose footprint
+    holds its ground point next in ``picked``, unless its grid tile is picked already; whether one was put."""
+    if hyp.reason != "outside_tile" or hyp.lonlat is None or LAYER_SEP not in hyp.tile.id:
+        return False
+    view = picked[i][0]
+    taken = {(id(v), split_layered_id(s.tile)[0]) for v, s in picked}
+    for v, s in ranked:
+        if v is view and (id(v), split_layered_id(s.tile)[0]) not in taken and tiles[s.tile].contains(*hyp.lonlat):
+            picked.insert(i + 1, (v, s))
+            return True
+    return False
+
+
+def _best_layer(ranked: list[tuple[View, TileScore]]) -> list[tuple[View, TileScore]]:
+    """``ranked`` (best first) with one candidate per view and grid tile: of a tile and its refreshed layers' twins,
+    the best-ranked only (the others show the same ground: they would take the places of other tiles)."""
+    seen: set[tuple[int, str]] = set()
+    out = []
+    for v, s in ranked:
+        key = (id(v), split_layered_id(s.tile)[0])
+        if key not in seen:
+            seen.add(key)
+            out.append((v, s))
+    return out
 
 
 def _to_photo_pixels(result: LocalizationResult, factor: float) -> None:
