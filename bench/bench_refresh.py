@@ -5,8 +5,9 @@
 
 Per cell (world, state, extractor), with the map of the old state (summer, 45 deg sun from the north-west):
 
-- **R1**: flight 1 (lawn-mower lines east-west, ``--photos1`` photos, 120 m, 3 s apart) in the new state over the
-  old map (``wildnav run``'s code path: :class:`wildnav.flight.FlightSession`, results.csv with homographies);
+- **R1**: flight 1 (lawn-mower lines east-west and their turns, ``--photos1`` photos, 120 m, 30 m and 3 s apart)
+  in the new state over the old map (``wildnav run``'s code path: :class:`wildnav.flight.FlightSession`,
+  results.csv with homographies);
 - ``tilegen refresh`` of a copy of the map (hard links: the originals are never written) from flight 1's results
   by ALIKED (the default extractor: SIFT fixes nothing in winter, so a SIFT-only loop could never start), caching
   the cell's extractor only (base level);
@@ -59,7 +60,7 @@ _ = W9
 
 
 def lawnmower(source: Path, n: int, north_south: bool, box_m: float | None, margin_m: float) -> list[Any]:
-    """``n`` photos ``STEP_M`` apart along parallel lines (east-west, or north-south) joined by their turns, inside
+    """``n`` photos ``STEP_M`` apart along parallel lines (east-west, or north-south) and the turns between them, inside
     the source (or its central ``box_m`` square) less ``margin_m``; heading along the line."""
     import numpy as np
 
@@ -79,6 +80,15 @@ def lawnmower(source: Path, n: int, north_south: bool, box_m: float | None, marg
     pts: list[tuple[float, float, float]] = []
     for li in range(lines):
         c = (across - gap * (lines - 1)) / 2 + li * gap
+        if li:  # the turn to the next line, photographed on the way (every STEP_M, as along the lines)
+            turns = max(0, math.ceil(gap / STEP_M) - 1)
+            last = pts[-1]
+            for k in range(1, turns + 1):
+                u = k / (turns + 1)
+                if north_south:
+                    pts.append((last[0] + u * gap, last[1], 90.0))
+                else:
+                    pts.append((last[0], last[1] - u * gap, 180.0))
         for k in range(per_line):
             a = k * STEP_M if li % 2 == 0 else (per_line - 1 - k) * STEP_M
             a += (length - (per_line - 1) * STEP_M) / 2
@@ -100,7 +110,7 @@ def flights(name: str, source: Path, state: WorldState, n1: int, n2: int, box_m:
     margin = footprint_radius_m(camera_preset("h20t", width=1024), ALTITUDE, 7.5) + 5.0
     out = []
     for k, (n, ns) in enumerate(((n1, False), (n2, True)), start=1):
-        folder = OUT / "flights" / f"{name}-{state.slug()}-f{k}-n{n}"
+        folder = OUT / "flights" / f"{name}-{state.slug()}-f{k}-n{n}-t"  # -t: the turns are photographed
         if not (folder / TRUTH_NAME).is_file():
             simulate_flight(source, folder, waypoints=lawnmower(source, n, ns, box_m, margin), altitude_m=ALTITUDE,
                             photometric="mild", heading_noise_deg=5.0, tilt_noise_deg=2.5, seed=20 + k, state=state,
@@ -298,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--worlds", default="demo,w9")
     ap.add_argument("--no-real", action="store_true", help="procedural worlds only")
     ap.add_argument("--areas", default="", help="real areas, comma list (default: all present)")
-    ap.add_argument("--photos1", type=int, default=16)
+    ap.add_argument("--photos1", type=int, default=20)
     ap.add_argument("--photos2", type=int, default=12)
     ap.add_argument("--plot", default="demo/winter/sift", help="the cell of docs/img/refresh_loop.png")
     ap.add_argument("--no-record", action="store_true", help="print the table only")
