@@ -12,9 +12,10 @@ from pyproj import CRS
 from rasterio.errors import RasterioError
 
 from wildnav.atomic import is_partial
+from wildnav.errors import WildnavError
 from wildnav.features.cache import verify_caches
 from wildnav.geo import GEOD
-from wildnav.mapformat import MapFolder, MapManifest, sha256_file
+from wildnav.mapformat import LayerFolder, MapFolder, MapManifest, layer_records, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +82,24 @@ def map_summary(root: str | Path) -> dict[str, Any]:
         "sources": m.sources,
         "features": feats,
         "disk_bytes": _disk_bytes(folder.root),
+        "layers": [{"name": r.name, "captured": r.captured, "created": r.created, "tiles": len(r.tiles),
+                    "photos_used": len(r.flight.get("photos_used", [])),
+                    "photos_refused": r.flight.get("photos_refused", len(r.refused)),
+                    "results": r.flight.get("results")} for r in layer_records(m)],
+        "stale": stale_scores(m),
     }
+
+
+def stale_scores(m: MapManifest) -> dict[str, dict[str, Any]]:
+    """Per tile the newest refresh's verdict: ``stale`` (share of the tile's area where its fixed photos disagree
+    with the original imagery), ``coverage`` (share the photos covered), the layer and its capture time. Tiles no
+    refresh saw are left out (unknown)."""
+    out: dict[str, dict[str, Any]] = {}
+    for rec in layer_records(m):  # oldest first: the newest verdict wins
+        for tid, q in rec.quality.items():
+            out[tid] = {"stale": q.get("stale"), "coverage": q.get("coverage"), "photos": q.get("photos"),
+                        "layer": rec.name, "captured": rec.captured}
+    return dict(sorted(out.items()))
 
 
 def _cache_problems(folder: MapFolder, manifest: MapManifest) -> list[Problem]:
@@ -129,6 +147,20 @@ def verify_map(root: str | Path, *, check_caches: bool = True) -> tuple[MapManif
                 problems.append(Problem("orphan", p.stem, f"{p} is not listed in map.json"))
     for tid in m.missing:
         problems.append(Problem("incomplete", tid, f"tile {tid} was planned but never written (re-run the build)"))
+    for rec in layer_records(m):  # a refreshed map's layers: their tiles against their own map.json
+        try:
+            lm = LayerFolder(folder, rec.name).load()
+        except WildnavError as exc:
+            problems.append(Problem("layer", rec.name, str(exc)))
+            continue
+        listed = {t.id: t for t in lm.tiles}
+        for tid in rec.tiles:
+            t = listed.get(tid)
+            path = folder.root / rec.path / (t.file if t else f"tiles/{tid}.tif")
+            if t is None or not path.is_file():
+                problems.append(Problem("missing-file", f"{tid}@{rec.name}", f"{path} is missing"))
+            elif sha256_file(path) != t.sha256:
+                problems.append(Problem("checksum", f"{tid}@{rec.name}", f"{path} does not match its layer's sha256"))
     if check_caches:
         cache = _cache_problems(folder, m)
         if cache:

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from wildnav.atomic import write_text_atomic
 from wildnav.errors import InvalidInputError
 from wildnav.geo import distance_m
@@ -20,7 +22,7 @@ from wildnav.localize import LocalizationResult
 
 log = logging.getLogger(__name__)
 
-RESULT_COLUMNS = (
+BASE_COLUMNS = (
     "filename",
     "status",
     "latitude",
@@ -38,7 +40,15 @@ RESULT_COLUMNS = (
     "course_deg",
     "sigma_m",
 )
-# issue 13: appended after RESULT_COLUMNS only by `wildnav run --mavlink` / `--camera` (values from result.extra)
+# issue 22 (appended, after any LIVE_COLUMNS: the columns before keep their positions): which imagery layer gave
+# the result, and its homography for `tilegen refresh`
+LAYER_COLUMNS = (
+    "layer",  # base (the map's original imagery) or the name of a refreshed layer (tilegen refresh)
+    "homography",  # 9 numbers, row-major, photo pixel (x, y, 1) of the file as it is -> pixel of `tile`
+)
+#: the header of a plain results.csv; with --mavlink / --camera it is BASE_COLUMNS, LIVE_COLUMNS, LAYER_COLUMNS
+RESULT_COLUMNS = (*BASE_COLUMNS, *LAYER_COLUMNS)
+# issue 13: appended after BASE_COLUMNS only by `wildnav run --mavlink` / `--camera` (values from result.extra)
 LIVE_COLUMNS = (
     "heading_source",  # xmp | mavlink | none
     "attitude_source",
@@ -156,7 +166,20 @@ def result_row(r: LocalizationResult) -> list[str]:
         _f(r.extra.get("speed_mps"), 2),
         _f(r.extra.get("course_deg"), 1),
         _f(r.extra.get("sigma_m"), 2),
+        str(r.extra.get("layer") or ("base" if r.tile else "")),
+        homography_text(r.detail.photo_to_tile if r.detail is not None else None),
     ]
+
+
+def homography_text(h: Any) -> str:
+    """A 3x3 homography as 9 space-separated numbers (row-major, scaled so that h[2][2] = 1); empty for None."""
+    if h is None:
+        return ""
+    m = np.asarray(h, np.float64).reshape(3, 3)
+    if not np.all(np.isfinite(m)) or abs(m[2, 2]) < 1e-12:
+        return ""
+    return " ".join(f"{v:.9g}" for v in (m / m[2, 2]).ravel())
+
 
 
 def _extra_cell(value: Any) -> str:
@@ -193,7 +216,8 @@ def results_csv_text(
     corrected: bool = False,
     extra_columns: Sequence[str] = (),
 ) -> str:
-    """The results table; ``extra_columns`` (csv format only) are appended, read from each ``result.extra``."""
+    """The results table; ``extra_columns`` (csv format only, read from each ``result.extra``) come after
+    :data:`BASE_COLUMNS`, before :data:`LAYER_COLUMNS`."""
     if fmt not in FORMATS:
         raise InvalidInputError(f"unknown results format {fmt!r}; choose from {', '.join(FORMATS)}")
     buf = io.StringIO()
@@ -202,8 +226,11 @@ def results_csv_text(
         w.writerow(WILDNAV_COLUMNS)
         w.writerows(wildnav_row(r, corrected) for r in results)
     else:
-        w.writerow((*RESULT_COLUMNS, *extra_columns))
-        w.writerows([*result_row(r), *(_extra_cell(r.extra.get(c)) for c in extra_columns)] for r in results)
+        w.writerow((*BASE_COLUMNS, *extra_columns, *LAYER_COLUMNS))
+        n = len(BASE_COLUMNS)
+        for r in results:
+            row = result_row(r)
+            w.writerow([*row[:n], *(_extra_cell(r.extra.get(c)) for c in extra_columns), *row[n:]])
     return buf.getvalue()
 
 

@@ -15,7 +15,7 @@ from tests.mavlink.mavkit import AutopilotPeer
 from wildnav.cli import app as wildnav_app
 from wildnav.geo import distance_m
 from wildnav.mavlink import GPS_EPOCH_UNIX_S, GPS_LEAP_S, HDOP_UERE_M, SATELLITES_VISIBLE
-from wildnav.results import LIVE_COLUMNS, RESULT_COLUMNS
+from wildnav.results import BASE_COLUMNS, LAYER_COLUMNS, LIVE_COLUMNS, RESULT_COLUMNS
 from wildnav.tracking import capture_seconds
 
 
@@ -51,7 +51,7 @@ def test_every_fix_arrives_once_in_order_with_the_csv_position(small_world_map, 
         got = peer.messages("GPS_INPUT")
         beats = peer.messages("HEARTBEAT")
     header = next(csv.reader(out.open()))
-    assert tuple(header) == (*RESULT_COLUMNS, *LIVE_COLUMNS)
+    assert tuple(header) == (*BASE_COLUMNS, *LIVE_COLUMNS, *LAYER_COLUMNS)  # the live columns where they were
     assert len(fixes) == len(photos), table
     gps_fixes = [r.msg for r in got if r.msg.fix_type == 3]
     assert len(gps_fixes) == len(fixes)  # each fix once
