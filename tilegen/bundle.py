@@ -533,17 +533,6 @@ def _safe_name(name: str) -> str:
     return name
 
 
-def extract_member(bundle: BundleFolder, name: str, target: Path) -> None:
-    """Copy one member out of ``bundle`` into ``target`` (checked as it is read), with the bundle's fixed mtime."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with bundle.open_file(bundle.root / name) as src, open(target, "wb") as dst:
-        while block := src.read(1 << 20):
-            dst.write(block)
-        dst.flush()
-        os.fsync(dst.fileno())
-    os.utime(target, ns=(FIXED_MTIME_NS, FIXED_MTIME_NS))
-
-
 def unpack(bundle_path: str | Path, out: str | Path, progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None
            ) -> Path:
     """Extract a bundle into the new folder ``out``: complete and verified, or not there at all."""
@@ -568,7 +557,7 @@ def unpack(bundle_path: str | Path, out: str | Path, progress: Callable[[Iterabl
         try:
             tmp.chmod(0o755)
             for name in walk(sorted(names)):
-                extract_member(b, _safe_name(name), tmp / name)
+                b.extract_member(_safe_name(name), tmp / name)
             for d in sorted({p for p in tmp.rglob("*") if p.is_dir()}, reverse=True):
                 os.utime(d, ns=(FIXED_MTIME_NS, FIXED_MTIME_NS))
             if out.exists():

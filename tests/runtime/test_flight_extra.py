@@ -21,7 +21,7 @@ import pytest
 from tests.conftest import ROOT
 from wildnav.geo import distance_m
 
-SOURCES = ("pyproject.toml", "README.md", "LICENSE", "wildnav", "tilegen")
+SOURCES = ("pyproject.toml", "README.md", "wildnav", "tilegen")
 
 
 @pytest.fixture(scope="session")

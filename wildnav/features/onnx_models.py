@@ -84,11 +84,7 @@ def map_onnx_dir(folder: MapFolder) -> Path | None:
             continue  # a read-only cache: the temporary folder next
         try:
             for n in names:
-                target = tmp / n[len(prefix):]
-                target.parent.mkdir(parents=True, exist_ok=True)
-                with folder.open_file(folder.root / n) as src, open(target, "wb") as dst:
-                    while block := src.read(1 << 20):
-                        dst.write(block)
+                folder.extract_member(n, tmp / n[len(prefix):])
             if dest.exists():  # a half-made copy from a crash, or another process won the race
                 shutil.rmtree(dest, ignore_errors=True)
             tmp.rename(dest)
@@ -171,20 +167,48 @@ class OpenVinoSession:
             return [np.array(result[o], copy=True) for o in self._outputs]
 
 
+def _load_error(path: Path, exc: Exception, by: str) -> WeightsError:
+    """The one-line error for a model file ONNX Runtime or OpenVINO cannot load (a truncated or corrupt file)."""
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+    return WeightsError(f"ONNX model {path} cannot be loaded{by} ({first[:160]}); export it again with "
+                        "`wildnav models export`")
+
+
 def _openvino_session(path: Path, device: str, n: int) -> OpenVinoSession:
     import openvino as ov
 
-    if (device or "cpu").lower() != "cpu":
-        raise InvalidInputError(f"--runtime openvino runs on the CPU here, not {device!r}")
     props: dict[str, Any] = {"INFERENCE_PRECISION_HINT": "f32"}  # the same float32 arithmetic as the other runtimes
     if n:
         props["INFERENCE_NUM_THREADS"] = n
     try:
         return OpenVinoSession(ov.Core().compile_model(str(path), "CPU", props))
-    except Exception as exc:  # a truncated or corrupt file
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
-        raise WeightsError(f"ONNX model {path} cannot be loaded by OpenVINO ({first[:160]}); export it again with "
-                           "`wildnav models export`") from None
+    except Exception as exc:  # InvalidProtobuf, Fail, ...
+        raise _load_error(path, exc, " by OpenVINO") from None
+
+
+def _ort_session(path: Path, providers: list[str], used: str, n: int) -> Any:
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = n
+    so.inter_op_num_threads = 1
+    so.log_severity_level = 3
+    # no spin-waiting between runs: numpy (keypoint detection, LightGlue's decisions) and the other stages
+    # share these cores with the pool's threads (bench/RESULTS.md "runtime")
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    # one CPU arena for every session of the process, not one each: the sessions run one after the other, and
+    # nine LightGlue layers each holding their own peak cost hundreds of MB; no memory pattern (a planned block
+    # per session and input shape). bench/RESULTS.md "runtime": RSS of the demo flight 1204 -> 651 MB
+    _register_shared_arena(ort)
+    so.add_session_config_entry("session.use_env_allocators", "1")
+    so.enable_mem_pattern = False
+    options: list[dict[str, Any]] | None = None
+    if used.startswith("cuda"):
+        options = [{"device_id": int(used.partition(":")[2] or 0)}, {}]
+    try:
+        return ort.InferenceSession(str(path), so, providers=providers, provider_options=options)
+    except Exception as exc:  # InvalidProtobuf, Fail, ...
+        raise _load_error(path, exc, "") from None
 
 
 def session(path: str | Path, device: str = "cpu", threads: int | None = None, backend: str = "onnx") -> Any:
@@ -196,49 +220,20 @@ def session(path: str | Path, device: str = "cpu", threads: int | None = None, b
     path = Path(path)
     n = int(threads or 0)
     if backend == "openvino":
-        key = (str(path.resolve()), "openvino:cpu", n)
-        with _SESSION_LOCK:
-            if key not in _SESSIONS:
-                if not path.is_file():
-                    raise WeightsError(f"ONNX model {path} not found: export it with `wildnav models export --out "
-                                       f"{_export_root(path)}`")
-                _SESSIONS[key] = _openvino_session(path, device, n)
-            return _SESSIONS[key]
-
-    import onnxruntime as ort
-
-    providers, used = providers_for(device)
+        if (device or "cpu").lower() != "cpu":
+            raise InvalidInputError(f"--runtime openvino runs on the CPU here, not {device!r}")
+        providers, used = [], "openvino:cpu"
+    else:
+        providers, used = providers_for(device)
     key = (str(path.resolve()), used, n)
     with _SESSION_LOCK:
-        if key in _SESSIONS:
-            return _SESSIONS[key]
-        if not path.is_file():
-            raise WeightsError(f"ONNX model {path} not found: export it with `wildnav models export --out "
-                               f"{_export_root(path)}`")
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = n
-        so.inter_op_num_threads = 1
-        so.log_severity_level = 3
-        # no spin-waiting between runs: numpy (keypoint detection, LightGlue's decisions) and the other stages
-        # share these cores with the pool's threads (bench/RESULTS.md "runtime")
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        # one CPU arena for every session of the process, not one each: the sessions run one after the other, and
-        # nine LightGlue layers each holding their own peak cost hundreds of MB; no memory pattern (a planned block
-        # per session and input shape). bench/RESULTS.md "runtime": RSS of the demo flight 1204 -> 651 MB
-        _register_shared_arena(ort)
-        so.add_session_config_entry("session.use_env_allocators", "1")
-        so.enable_mem_pattern = False
-        options: list[dict[str, Any]] | None = None
-        if used.startswith("cuda"):
-            options = [{"device_id": int(used.partition(":")[2] or 0)}, {}]
-        try:
-            sess = ort.InferenceSession(str(path), so, providers=providers, provider_options=options)
-        except Exception as exc:  # InvalidProtobuf, Fail, ...: a truncated or corrupt file
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
-            raise WeightsError(f"ONNX model {path} cannot be loaded ({first[:160]}); export it again with "
-                               "`wildnav models export`") from None
-        _SESSIONS[key] = sess
-        return sess
+        if key not in _SESSIONS:
+            if not path.is_file():
+                raise WeightsError(f"ONNX model {path} not found: export it with `wildnav models export --out "
+                                   f"{_export_root(path)}`")
+            _SESSIONS[key] = (_openvino_session(path, device, n) if backend == "openvino"
+                              else _ort_session(path, providers, used, n))  # fmt: skip
+        return _SESSIONS[key]
 
 
 _SHARED_ARENA: list[bool] = []

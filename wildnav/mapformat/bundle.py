@@ -26,6 +26,7 @@ from __future__ import annotations
 import fnmatch
 import hashlib
 import json
+import os
 import struct
 import zipfile
 import zlib
@@ -271,6 +272,17 @@ class BundleFolder(MapFolder):
         except (zipfile.BadZipFile, ValueError, OSError) as exc:
             raise BundleError(f"bundle {self.root}: member {name} is unreadable ({exc})", name) from exc
         return _CheckedReader(raw, name, expected, self.root)
+
+    def extract_member(self, name: str, target: Path) -> None:
+        """Copy member ``name`` into the file ``target`` (checked against ``SHA256SUMS`` as it is read; flushed to
+        disk), with the bundle's fixed mtime."""
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with self.open_file(self.root / name) as src, open(target, "wb") as dst:
+            while block := src.read(1 << 20):
+                dst.write(block)
+            dst.flush()
+            os.fsync(dst.fileno())
+        os.utime(target, ns=(FIXED_MTIME_NS, FIXED_MTIME_NS))
 
     def open_file(self, path: Path) -> IO[bytes]:
         name = self.member(path)
