@@ -24,7 +24,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -33,8 +33,10 @@ from wildnav.camera import FULL_FRAME_DIAGONAL_MM, CameraModel
 from wildnav.errors import InvalidInputError
 from wildnav.framesource import Frame
 from wildnav.photometric import LEVELS, apply_photometric, draw_params
-from wildnav.simulate import GeoSource, ViewPose, render_view
 from wildnav.telemetry import MOUNTS, Telemetry
+
+if TYPE_CHECKING:  # the renderer is imported when a simulated camera starts, not with `wildnav run`
+    from wildnav.simulate import GeoSource
 
 log = logging.getLogger(__name__)
 PREFIX = "sim:"
@@ -96,6 +98,8 @@ class SimCamera:
 
     # -- frame-source interface (as FrameGrabber) ------------------------------------------------------------
     def start(self) -> SimCamera:
+        from wildnav.simulate import GeoSource
+
         self._geo = GeoSource(self.raster)
         return self
 
@@ -158,6 +162,8 @@ class SimCamera:
             if self._stopped:
                 return None
             if self._geo_odometry is None:
+                from wildnav.simulate import GeoSource
+
                 self._geo_odometry = GeoSource(self.raster)
         camera = self.camera.scaled(width / self.camera.width)
         image = self.render(pose, camera=camera, photometric="none", geo=self._geo_odometry)
@@ -170,6 +176,8 @@ class SimCamera:
                photometric: str | None = None, geo: GeoSource | None = None) -> np.ndarray | None:  # fmt: skip
         """The photo at ``pose`` (None while the height is unknown or the camera sees above the horizon);
         ``camera``, ``photometric`` and ``geo`` (the imagery) default to the camera's own."""
+        from wildnav.simulate import ViewPose, render_view
+
         odometry = geo is not None  # its frames' time is not the localizer's (render_s)
         geo = geo or self._geo
         if geo is None:

@@ -95,3 +95,26 @@ def test_other_index_version_and_broken_file_are_refused(small_map):
     faiss_path.unlink()
     with pytest.raises(StaleIndexError, match="no fake tile index"):
         TileIndex.load(small_map, manifest, CONF, HASH)
+
+
+def test_rejoined_index_is_byte_identical_and_sized_exactly():
+    """A bundle's index rebuilt from its caches (presized lists) equals FAISS's own add, list for list."""
+    import faiss
+
+    from wildnav.index.compact import index_sha256, join_index, split_index
+
+    rng = np.random.default_rng(3)
+    x = unit(rng.normal(size=(6000, 32))).astype(np.float32)
+    index = faiss.index_factory(32, "IVF40,SQ8")
+    index.train(x)
+    index.add(x)
+    trained, lists_npy = split_index(index)
+    lists = np.load(__import__("io").BytesIO(lists_npy))
+    chunks = [x[i: i + 700] for i in range(0, len(x), 700)]
+    joined = join_index(trained, lists, chunks, batch=1000)  # batches that cut lists across chunks
+    assert joined.ntotal == len(x)
+    assert index_sha256(joined) == index_sha256(index)
+    inv = faiss.downcast_InvertedLists(faiss.extract_index_ivf(joined).invlists)
+    assert all(inv.list_size(i) == np.count_nonzero(lists == i) for i in range(40))
+    with pytest.raises(StaleIndexError):  # the caches give fewer vectors than the lists name
+        join_index(trained, lists, chunks[:-1])

@@ -12,17 +12,9 @@ from typing import Any
 
 import typer
 
-from tilegen.build import build_map
 from wildnav.cli.app import app
 from wildnav.clikit import cli_errors
 from wildnav.errors import CacheMismatchError, InvalidInputError, MapMismatchError
-from wildnav.features import configure_threads
-from wildnav.localize import localize_file, single_localizer
-from wildnav.photos import order_by_capture_time
-from wildnav.plots import make_plots
-from wildnav.results import read_truth, score, summarize, truth_for, write_geojson, write_results_csv
-from wildnav.simulate import TRUTH_NAME, simulate_flight
-from wildnav.world import DEFAULT_CRS, generate_world
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +74,14 @@ def run_demo(
     echo: Callable[[str], None] = lambda s: None,
 ) -> DemoReport:
     """Run the four demo steps into ``out``; a re-run reuses the world and resumes the map build."""
+    # the pipeline's modules here, not at import: `wildnav --help` and `wildnav run` start without them
+    from tilegen.build import build_map
+    from wildnav.localize import localize_file, single_localizer
+    from wildnav.photos import order_by_capture_time
+    from wildnav.plots import make_plots
+    from wildnav.results import read_truth, score, summarize, truth_for, write_geojson, write_results_csv
+    from wildnav.simulate import TRUTH_NAME, simulate_flight
+    from wildnav.world import DEFAULT_CRS, generate_world
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -178,6 +178,7 @@ def demo(
 ) -> None:
     """Offline demo: generate a synthetic area, build its map, simulate a flight and localize it."""
     if threads is not None:
+        from wildnav.features import configure_threads
 
         configure_threads(threads)
     t0 = time.perf_counter()

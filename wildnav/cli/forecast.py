@@ -8,7 +8,6 @@ import typer
 
 from wildnav.cli.app import app
 from wildnav.clikit import cli_errors
-from wildnav.forecast import run_forecast
 
 
 @app.command()
@@ -27,6 +26,8 @@ def forecast(
     seed: int = typer.Option(0, "--seed", help="Random seed of headings, tilts and photometric changes."),
 ) -> None:
     """Forecast localizability over a map: GeoTIFF + PNG heat map of fix rate and error, per-tile CSV."""
+    from wildnav.forecast import run_forecast
+
 
     rep = run_forecast(
         map_dir, out, spacing_m=spacing, altitude_m=altitude, photometric=photometric, camera=camera, width=width,

@@ -8,7 +8,6 @@ import typer
 
 from wildnav.cli.app import app
 from wildnav.clikit import EXIT_FAILURE, cli_errors
-from wildnav.mavlink import MavlinkLink
 
 
 @app.command("mavlink-check")
@@ -23,6 +22,8 @@ def mavlink_check(
     compid: int = typer.Option(191, "--compid", min=1, max=255, help="Our component id (191 = onboard computer)."),
 ) -> None:
     """Connect to an autopilot, send our heartbeat, print its heartbeat, attitude and altitude; exit 1 if silent."""
+    from wildnav.mavlink import MavlinkLink
+
 
     link = MavlinkLink(url, source_system=sysid, source_component=compid)
     typer.echo(f"connecting to {url} (as {sysid}/{compid}); waiting up to {timeout:g} s", err=True)

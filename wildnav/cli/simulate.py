@@ -9,8 +9,6 @@ import typer
 from wildnav.cli.app import app
 from wildnav.clikit import cli_errors
 from wildnav.errors import InvalidInputError
-from wildnav.simulate import TRUTH_NAME, simulate_flight
-from wildnav.world.state import WorldState
 
 
 @app.command()
@@ -48,6 +46,9 @@ def simulate(
                                  "each photo changed."),
 ) -> None:
     """Simulate a drone flight: pinhole photos over flat ground with DJI metadata and the true poses."""
+    from wildnav.simulate import TRUTH_NAME, simulate_flight
+    from wildnav.world.state import WorldState
+
 
     if (raster is None) == (map_dir is None):
         raise InvalidInputError("give exactly one of --raster SOURCE.tif or --map maps/NAME")

@@ -57,6 +57,7 @@ def join_index(trained: bytes, lists: np.ndarray, vectors: Iterable[np.ndarray],
     ivf = index if isinstance(index, faiss.IndexIVF) else None
     done = waiting = 0
     pending: list[np.ndarray] = []
+    filled = presize_lists(ivf, lists) if ivf is not None else None
 
     def flush() -> None:
         nonlocal done, waiting
@@ -69,7 +70,10 @@ def join_index(trained: bytes, lists: np.ndarray, vectors: Iterable[np.ndarray],
             if done + len(x) > len(lists):
                 raise StaleIndexError(f"{INDEX_LISTS} names {len(lists)} vectors, the caches give more")
             assign = np.ascontiguousarray(lists[done: done + len(x)], np.int64)
-            ivf.add_core(len(x), faiss.swig_ptr(x), None, faiss.swig_ptr(assign))
+            if filled is None:
+                ivf.add_core(len(x), faiss.swig_ptr(x), None, faiss.swig_ptr(assign))
+            else:
+                write_entries(ivf, x, assign, done, filled)
         done += len(x)
 
     for chunk in vectors:
@@ -82,7 +86,45 @@ def join_index(trained: bytes, lists: np.ndarray, vectors: Iterable[np.ndarray],
         flush()
     if ivf is not None and done != len(lists):
         raise StaleIndexError(f"{INDEX_LISTS} names {len(lists)} vectors, the caches give {done}")
+    if filled is not None:
+        ivf.ntotal = done
     return index
+
+
+def presize_lists(ivf: Any, lists: np.ndarray) -> np.ndarray | None:
+    """Size every inverted list of the empty ``ivf`` to the vectors ``lists`` assigns it, and give the entries
+    written so far per list (zeros); None when its lists are not FAISS's in-memory array lists.
+
+    ``add_core`` appends entry by entry, and each list's vectors grow by doubling: up to twice the codes' size
+    stays allocated (bench/RESULTS.md "memory": the 1,000-tile map's index took 200 MB of RSS for 111 MB of
+    codes). Sized once, a list holds exactly its codes."""
+    faiss = faiss_module()
+    invlists = faiss.downcast_InvertedLists(ivf.invlists)
+    if not isinstance(invlists, faiss.ArrayInvertedLists) or invlists.compute_ntotal() != 0:
+        return None
+    counts = np.bincount(np.asarray(lists, np.int64), minlength=ivf.nlist)
+    if len(counts) != ivf.nlist:
+        raise StaleIndexError(f"{INDEX_LISTS} names lists beyond the index's {ivf.nlist}")
+    for lst in np.flatnonzero(counts):
+        invlists.resize(int(lst), int(counts[lst]))
+    return np.zeros(ivf.nlist, np.int64)
+
+
+def write_entries(ivf: Any, x: np.ndarray, assign: np.ndarray, first_id: int, filled: np.ndarray) -> None:
+    """Encode ``x`` (vectors ``first_id`` on, in their lists ``assign``) as ``add_core`` does and write them after
+    the entries each list already holds (``filled``, updated): each list keeps its vectors in id order."""
+    faiss = faiss_module()
+    n = len(x)
+    codes = np.empty((n, ivf.code_size), np.uint8)
+    ivf.encode_vectors(n, faiss.swig_ptr(x), faiss.swig_ptr(assign), faiss.swig_ptr(codes))
+    order = np.argsort(assign, kind="stable")
+    ids = np.ascontiguousarray(order + first_id, np.int64)
+    codes = np.ascontiguousarray(codes[order])
+    found, starts, counts = np.unique(assign[order], return_index=True, return_counts=True)
+    for lst, start, count in zip(found.tolist(), starts.tolist(), counts.tolist(), strict=True):
+        ivf.invlists.update_entries(lst, int(filled[lst]), count, faiss.swig_ptr(ids[start:]),
+                                    faiss.swig_ptr(codes[start:]))  # fmt: skip
+        filled[lst] += count
 
 
 def rejoin_index(folder: MapFolder, meta: IndexMeta, trained: bytes, lists_npy: bytes) -> Any:
