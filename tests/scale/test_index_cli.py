@@ -73,3 +73,22 @@ def test_prior_restricts_the_tiles_searched(small_world_map_copy: Path):
     assert ranker.last_searched == len(near)
     assert {s.tile for s in ranked} <= set(near) and ranked[0].tile == target.id
     assert feats.reads <= len(manifest.tiles)  # each cache read at most once
+
+
+def test_lazy_tile_features_keep_stored_descriptors_and_decode_equal(small_world_map: Path):
+    """The LRU keeps the descriptors as stored; each access gives what a decoding read gives."""
+    from wildnav.features.cache import read_tile_features
+
+    folder, manifest = load_map(small_world_map)
+    ext = get_extractor("sift")
+    lazy = LazyTileFeatures(folder, manifest, ext, cache_tiles=3)
+    tiles = manifest.tiles[:5]
+    for tile in [*tiles, *tiles[-2:]]:  # five reads, then two from the LRU
+        want = read_tile_features(folder, tile, ext)
+        got = lazy[tile.id]
+        assert got.descriptors.dtype == np.float32
+        np.testing.assert_array_equal(got.descriptors, want.descriptors)
+        np.testing.assert_array_equal(got.keypoints, want.keypoints)
+    assert lazy.reads == 5
+    stored = {f.descriptors.dtype for f in lazy._lru.values()}
+    assert stored == {np.dtype(ext.conf["descriptor_dtype"])}

@@ -218,17 +218,28 @@ def read_scored_descriptors(path: Path, folder: MapFolder | None = None) -> tupl
     return scores.astype(np.float32), decode_descriptors(desc)
 
 
-def load_cache_file(path: Path, folder: MapFolder | None = None) -> tuple[Features, dict[str, Any]]:
-    """Read and structurally check one cache file (descriptors decoded to float32); any fault is a
-    :class:`CacheCorruptError`.
+def load_cache_file(path: Path, folder: MapFolder | None = None, *, decode: bool = True
+                    ) -> tuple[Features, dict[str, Any]]:
+    """Read and structurally check one cache file (descriptors decoded to float32; ``decode`` False: as stored,
+    for :func:`decode_features`); any fault is a :class:`CacheCorruptError`.
 
     ``folder``: read ``path`` through that map's member access (a bundle read in place); default the file system.
     """
     data, meta = read_cache_arrays(path, folder)
     size = data["image_size"]
-    feats = Features(data["keypoints"], data["scores"].astype(np.float32), decode_descriptors(data["descriptors"]),
-                     (int(size[0]), int(size[1])))
+    desc = decode_descriptors(data["descriptors"]) if decode else data["descriptors"]
+    feats = Features(data["keypoints"], data["scores"].astype(np.float32), desc, (int(size[0]), int(size[1])))
     return feats, meta
+
+
+def decode_features(stored: Features) -> Features:
+    """Features read with ``decode=False``, their descriptors decoded to float32 (as a decoding read gives them)."""
+    return Features(stored.keypoints, stored.scores, decode_descriptors(stored.descriptors), stored.image_size)
+
+
+def descriptor_width(stored: np.ndarray) -> int:
+    """The descriptor dimension of a stored descriptor array (int4 packs two values a byte)."""
+    return int(stored.shape[1]) * (2 if stored.dtype == np.uint8 else 1)
 
 
 def _check_identity(
@@ -278,15 +289,16 @@ def write_tile_features(
     return path
 
 
-def read_tile_features(folder: MapFolder, tile: TileRecord, extractor: Any) -> Features:
-    """The validated cached features of ``tile`` for ``extractor``.
+def read_tile_features(folder: MapFolder, tile: TileRecord, extractor: Any, *, decode: bool = True) -> Features:
+    """The validated cached features of ``tile`` for ``extractor`` (``decode`` False: descriptors as stored, for
+    :func:`decode_features`).
 
     Raises :class:`CacheMissingError` (no file), :class:`CacheCorruptError` (unreadable) or
     :class:`CacheMismatchError` (other configuration, weights or tile), each naming the command that fixes it.
     """
     path = folder.cache_path(extractor.name, tile.id)
     try:
-        feats, meta = load_cache_file(path, folder)
+        feats, meta = load_cache_file(path, folder, decode=decode)
     except FileNotFoundError:
         raise CacheMissingError(
             f"tile {tile.id} has no {extractor.name} feature cache ({path}); compute it with "
@@ -306,8 +318,8 @@ def read_tile_features(folder: MapFolder, tile: TileRecord, extractor: Any) -> F
     if feats.image_size != (tile.width, tile.height):
         raise CacheMismatchError(f"feature cache {path} is for a {feats.image_size} image, tile is "
                                  f"{tile.width}x{tile.height}; recompute it with {hint}")
-    if feats.descriptors.shape[1] != extractor.descriptor_dim:
-        raise CacheCorruptError(f"feature cache {path} has {feats.descriptors.shape[1]}-D descriptors, "
+    if descriptor_width(feats.descriptors) != extractor.descriptor_dim:
+        raise CacheCorruptError(f"feature cache {path} has {descriptor_width(feats.descriptors)}-D descriptors, "
                                 f"expected {extractor.descriptor_dim}")
     return feats
 

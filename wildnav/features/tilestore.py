@@ -8,7 +8,7 @@ from typing import Any
 
 from wildnav.errors import MapFormatError
 from wildnav.features.base import Features
-from wildnav.features.cache import load_map_features, read_tile_features, recompute_hint
+from wildnav.features.cache import decode_features, load_map_features, read_tile_features, recompute_hint
 from wildnav.mapformat import MapFolder, MapManifest
 
 
@@ -23,7 +23,10 @@ def load_tile_features(folder: MapFolder, manifest: MapManifest, extractor: Any)
 
 
 class LazyTileFeatures(Mapping[str, Features]):
-    """Tile id -> validated cached features, read on first use and kept in a bounded LRU (flight-time memory)."""
+    """Tile id -> validated cached features, read on first use and kept in a bounded LRU (flight-time memory).
+
+    The LRU keeps the descriptors as the cache stores them (int8 by default: a quarter of float32) and decodes
+    them on each access (about 0.7 ms for a tile's; a flight on its track reads one tile a photo)."""
 
     def __init__(self, folder: MapFolder, manifest: MapManifest, extractor: Any, cache_tiles: int = 64) -> None:
         self.folder, self.extractor, self.cache_tiles = folder, extractor, cache_tiles
@@ -35,13 +38,13 @@ class LazyTileFeatures(Mapping[str, Features]):
         f = self._lru.get(tid)
         if f is not None:
             self._lru.move_to_end(tid)
-            return f
-        f = read_tile_features(self.folder, self._tiles[tid], self.extractor)
+            return decode_features(f)
+        f = read_tile_features(self.folder, self._tiles[tid], self.extractor, decode=False)
         self.reads += 1
         self._lru[tid] = f
         if len(self._lru) > self.cache_tiles:
             self._lru.popitem(last=False)
-        return f
+        return decode_features(f)
 
     def __contains__(self, tid: object) -> bool:
         return tid in self._tiles
