@@ -4,6 +4,7 @@ each in its own process; fix sets, position and sigma differences, time per phot
     .venv/bin/python bench/bench_runtime.py                                     # ontario-rural native + fine
     .venv/bin/python bench/bench_runtime.py --areas ontario-rural,changhua-urban --conditions native,fine --views 10
     .venv/bin/python bench/bench_runtime.py --ttff 5 --ttff-only
+    .venv/bin/python bench/bench_runtime.py --ttff 5 --ttff-only --ttff-map MAP --ttff-photo PHOTO   # any map
 
 The maps and views are those of ``bench/bench_real.py`` (built on first use, cached under ``bench/out/real/``); the
 ONNX models are exported into ``--onnx-dir`` when missing (``wildnav models export``). Per row and runtime, one
@@ -188,6 +189,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ttff", type=int, default=3, help="one-photo `wildnav run`s per runtime for the time to the "
                     "first fix (0: none)")
     ap.add_argument("--ttff-only", action="store_true", help="only the time to the first fix")
+    ap.add_argument("--ttff-map", type=Path, help="time to the first fix on this map folder or bundle instead (e.g. "
+                    "a 36-tile map of `tilegen build --features aliked --gsd 0.16`), with --ttff-photo")
+    ap.add_argument("--ttff-photo", type=Path, help="the one photo of --ttff-map's runs")
     ap.add_argument("--save", type=Path, help="also write each runtime's per-photo outcomes here (torch.json, "
                     "onnx.json)")
     ap.add_argument("--runtimes", default=",".join(RUNTIMES), help="comma list, torch first (the reference): "
@@ -234,19 +238,25 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{rt} workers: load {min(r['loads']):.2f}-{max(r['loads']):.2f} at their starts; modules loaded "
                   f"{r['modules']}")
     if args.ttff:
-        area, cond = args.areas.split(",")[0], args.conditions.split(",")[0]
-        spec = br._map_for(area, cond, found[area])
-        vs = br.ensure_views(area, found[area], {"low": "low", "repro": "repro"}.get(cond, "main"), args.views)
-        photo = next(p for p in vs.photos if not vs.no_heading[p.name])
+        if args.ttff_map is not None:
+            if args.ttff_photo is None:
+                ap.error("--ttff-map needs --ttff-photo")
+            map_dir, photo, what = args.ttff_map, args.ttff_photo, f"map {args.ttff_map}"
+        else:
+            area, cond = args.areas.split(",")[0], args.conditions.split(",")[0]
+            map_dir = br._map_for(area, cond, found[area]).folder
+            vs = br.ensure_views(area, found[area], {"low": "low", "repro": "repro"}.get(cond, "main"), args.views)
+            photo = next(p for p in vs.photos if not vs.no_heading[p.name])
+            what = f"{area} {cond} map"
         rts = args.runtimes
         got: dict[str, list[float]] = {rt: [] for rt in rts}
         statuses = set()
         for i in range(args.ttff):
             for rt in (rts if i % 2 == 0 else rts[::-1]):
-                s, status = time_to_first_fix(spec.folder, photo, rt, args.onnx_dir, args.threads)
+                s, status = time_to_first_fix(map_dir, photo, rt, args.onnx_dir, args.threads)
                 got[rt].append(s)
                 statuses.add((rt, status))
-        print(f"\ntime to the first fix (one-photo `wildnav run`, {area} {cond} map, {photo.name}; process start to "
+        print(f"\ntime to the first fix (one-photo `wildnav run`, {what}, {photo.name}; process start to "
               f"its CSV row; load average {os.getloadavg()[0]:.2f} at the end):")
         print("| runtime | runs | median s | min s | max s | row status |\n|---|---|---|---|---|---|")
         for rt in rts:

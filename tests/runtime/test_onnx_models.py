@@ -81,6 +81,29 @@ def test_missing_or_corrupt_onnx_is_one_clear_error(onnx_dir: Path, tmp_path: Pa
     assert "\n" not in str(err.value)
 
 
+def test_damaged_lightglue_layer_is_refused_before_the_flight(onnx_dir: Path, tmp_path: Path):
+    """Layer sessions are made on first use; their files are checked against the recorded sha256 at once."""
+    from wildnav.features.lightglue_onnx import OnnxLightGlueMatcher
+    from wildnav.features.onnx_models import clear_sessions
+
+    conf = resolve_conf("aliked")["matcher"]
+    broken = tmp_path / "broken"
+    shutil.copytree(onnx_dir, broken)
+    clear_sessions()
+    matcher = OnnxLightGlueMatcher(broken, conf)
+    assert matcher._layers == {}  # nothing loaded yet
+    layer = broken / LIGHTGLUE_WEIGHTS / "layer7.onnx"
+    data = bytearray(layer.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte: ONNX Runtime might even load it
+    layer.write_bytes(bytes(data))
+    with pytest.raises(WeightsError, match=r"layer7.onnx is damaged .*export it again") as err:
+        OnnxLightGlueMatcher(broken, conf)
+    assert "\n" not in str(err.value)
+    layer.unlink()
+    with pytest.raises(WeightsError, match=r"layer7.onnx not found: export it with `wildnav models export --out"):
+        OnnxLightGlueMatcher(broken, conf)
+
+
 def test_runtime_resolution(onnx_dir: Path, tmp_path: Path):
     aliked, sift = resolve_conf("aliked"), resolve_conf("sift")
     assert resolve_runtime("auto", "aliked", aliked, onnx_dir) == "onnx"

@@ -21,6 +21,7 @@ from wildnav.features.extractor import Matcher
 from wildnav.features.onnx_models import (
     LIGHTGLUE_LAYERS,
     LIGHTGLUE_WEIGHTS,
+    check_file,
     exported_files,
     read_meta,
     session,
@@ -73,10 +74,22 @@ class OnnxLightGlueMatcher(Matcher):
                                "export them again with `wildnav models export`")
         self.weights_sha256 = shas.pop() if shas else ""
         self.encode = session(self.files["encode"], device, threads, backend)
-        # every layer now (not on the first photo); a layer's assignment head when a match first stops there
-        self.layers = [session(self.files[f"layer{i}"], device, threads, backend) for i in range(LIGHTGLUE_LAYERS)]
+        # a layer's session when a match first reaches it, its assignment head when a match first stops there:
+        # loading all nine layers took 0.46 s of the time to the first fix, and the first photo often needs none
+        # (the coarse window's fast path) or stops after a few (bench/RESULTS.md "runtime")
+        # (their files are checked against the sha256 their export recorded now: a damaged one is refused before
+        # the flight, not at its first deep match)
+        for p in self.files.values():
+            check_file(p)
+        self._layers: dict[int, Any] = {}
         self._assign: dict[int, Any] = {}
         self.last_stop = 0  # layers run by the last match (diagnostics)
+
+    def layer(self, i: int) -> Any:
+        """The session of transformer layer ``i``."""
+        if i not in self._layers:
+            self._layers[i] = session(self.files[f"layer{i}"], self.device, self.threads, self.backend)
+        return self._layers[i]
 
     def assign(self, layer: int) -> Any:
         """The log-assignment session after ``layer``."""
@@ -98,8 +111,8 @@ class OnnxLightGlueMatcher(Matcher):
         ind = [np.arange(m), np.arange(n)]
         early, prune = self.depth_confidence > 0, self.width_confidence > 0
         i = 0
-        for i, layer in enumerate(self.layers):
-            out = layer.run(None, {"desc0": desc[0], "desc1": desc[1], "enc0": enc[0], "enc1": enc[1]})
+        for i in range(LIGHTGLUE_LAYERS):
+            out = self.layer(i).run(None, {"desc0": desc[0], "desc1": desc[1], "enc0": enc[0], "enc1": enc[1]})
             desc = [out[0], out[1]]
             if i == LIGHTGLUE_LAYERS - 1:
                 continue

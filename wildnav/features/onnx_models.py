@@ -14,7 +14,7 @@ from typing import Any
 
 from wildnav.errors import InvalidInputError, WeightsError
 from wildnav.features.weights import user_model_dir
-from wildnav.mapformat import BundleFolder, MapFolder
+from wildnav.mapformat import BundleFolder, MapFolder, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +114,18 @@ def read_meta(path: str | Path) -> dict[str, Any]:
         raise WeightsError(f"ONNX model {path}: metadata of another format; export it again with "
                            "`wildnav models export`")
     return meta
+
+
+def check_file(path: Path) -> None:
+    """A one-line WeightsError when the exported ``path`` is missing or its bytes are not those its export
+    recorded (``onnx_sha256`` in its ``.json``): what loading it later would find, checked now."""
+    if not path.is_file():
+        raise WeightsError(f"ONNX model {path} not found: export it with `wildnav models export --out "
+                           f"{_export_root(path)}`")
+    recorded = read_meta(path).get("onnx_sha256")
+    if recorded and sha256_file(path) != recorded:
+        raise WeightsError(f"ONNX model {path} is damaged (its sha256 is not the one its export recorded); export "
+                           "it again with `wildnav models export`")
 
 
 def check_source(path: Path, meta: dict[str, Any], expected_sha256: str | None) -> None:

@@ -183,7 +183,10 @@ def _assemble(
     if not given:  # every cache read: the dense ranking stack now, not on the first photo
         _ = loc.ranker.index
     loc.load_time_s = time.perf_counter() - t0
-    if config.warm_up:
+    # torch picks and allocates kernels on its first calls (seconds): warmed up now, not on the first photo. ONNX
+    # Runtime and OpenVINO prepare at session creation, and their first photo costs what a later one does, so a
+    # warm-up would only delay the first fix (bench/RESULTS.md "runtime": 0.2-0.5 s of it on a 36-tile map)
+    if config.warm_up and runtime_of(ext) == "torch":
         loc.warm_up()
     log.info("map %s: %d tiles, caches loaded in %.2f s", folder.root, len(loc.tiles), loc.load_time_s)
     return loc
