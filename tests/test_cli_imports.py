@@ -17,7 +17,8 @@ def test_cli_import_leaves_the_heavy_modules_out():
 
 
 def test_help_still_lists_every_command():
-    out = subprocess.run([sys.executable, "-c", "from wildnav.cli import main; main()", "--help"], capture_output=True, text=True, timeout=120)
+    cmd = [sys.executable, "-c", "from wildnav.cli import main; main()", "--help"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     for command in ("run", "simulate", "demo", "forecast", "models", "plan", "mavlink-check", "version"):
         assert command in out.stdout
