@@ -215,5 +215,12 @@ def test_cuda_without_its_provider_falls_back_to_the_cpu(caplog: pytest.LogCaptu
     assert "no CUDAExecutionProvider" in caplog.text
     monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
     assert providers_for("cuda:1") == (["CUDAExecutionProvider", "CPUExecutionProvider"], "cuda:1")
-    with pytest.raises(InvalidInputError, match="device must be cpu or cuda"):
-        providers_for("tpu")
+    with caplog.at_level("WARNING"):  # no TensorRT in this build: CUDA on the same GPU
+        assert providers_for("tensorrt:1") == (["CUDAExecutionProvider", "CPUExecutionProvider"], "cuda:1")
+    assert "no TensorrtExecutionProvider" in caplog.text
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["TensorrtExecutionProvider", "CUDAExecutionProvider",
+                                                                 "CPUExecutionProvider"])  # fmt: skip
+    assert providers_for("tensorrt")[0][0] == "TensorrtExecutionProvider"
+    for bad in ("tpu", "cuda:x"):
+        with pytest.raises(InvalidInputError, match="device must be cpu, cuda"):
+            providers_for(bad)

@@ -45,7 +45,8 @@ def run(
     geojson_path: Path | None = typer.Option(None, "--geojson", help="Write fixes, best guesses and truth as GeoJSON."),
     plots: Path | None = typer.Option(None, "--plots", help="Folder for the track/error figures and match pictures."),
     fmt: str = typer.Option("csv", "--format", help="csv (wildnav run columns) or wildnav (original layout)."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda (ONNX Runtime: its CUDA provider)."),
+    device: str = typer.Option("cpu", "--device", help="cpu, cuda[:N] or tensorrt[:N] (ONNX Runtime's CUDA or "
+                               "TensorRT provider; torch: cpu or cuda)."),
     runtime: str = typer.Option(DEFAULT_RUNTIME, "--runtime", help="What runs the learned models: torch, onnx (ONNX "
                                 "Runtime on the exported models: the bundle's, or `wildnav models export`'s; no torch "
                                 "imported), openvino (OpenVINO on the same models) or auto (onnx where onnxruntime "

@@ -23,6 +23,7 @@ from wildnav.features.onnx_models import (
     LIGHTGLUE_WEIGHTS,
     check_file,
     exported_files,
+    on_gpu,
     read_meta,
     session,
 )
@@ -66,7 +67,7 @@ class OnnxLightGlueMatcher(Matcher):
         self.filter_threshold = float(conf["filter_threshold"])
         self.depth_confidence = float(conf["depth_confidence"])
         self.width_confidence = float(conf["width_confidence"])
-        self.pruning_min = PRUNING_MIN_KPTS["cuda" if device.startswith("cuda") else "cpu"]
+        self.pruning_min = PRUNING_MIN_KPTS["cuda" if on_gpu(device) else "cpu"]
         self.thresholds = [confidence_threshold(i) for i in range(LIGHTGLUE_LAYERS)]
         shas = {str(read_meta(p).get("source_sha256")) for p in self.files.values() if p.is_file()}
         if len(shas) > 1:

@@ -137,19 +137,32 @@ def check_source(path: Path, meta: dict[str, Any], expected_sha256: str | None) 
 
 
 def providers_for(device: str) -> tuple[list[str], str]:
-    """ONNX Runtime execution providers for ``device`` (``cpu``, ``cuda[:N]``) and the device actually used: CUDA
-    falls back to the CPU with a warning when this onnxruntime build has no CUDA provider."""
+    """ONNX Runtime execution providers for ``device`` (``cpu``, ``cuda[:N]``, ``tensorrt[:N]``) and the device
+    actually used. TensorRT runs on CUDA with CUDA behind it for the operators it does not take; a provider this
+    onnxruntime build lacks falls back (TensorRT to CUDA, CUDA to the CPU) with a warning."""
     import onnxruntime as ort
 
     device = (device or "cpu").lower()
     if device == "cpu":
         return ["CPUExecutionProvider"], "cpu"
-    if not device.startswith("cuda"):
-        raise InvalidInputError(f"device must be cpu or cuda, got {device!r}")
-    if "CUDAExecutionProvider" not in ort.get_available_providers():
+    kind, _, index = device.partition(":")
+    if kind not in ("cuda", "tensorrt") or (index and not index.isdigit()):
+        raise InvalidInputError(f"device must be cpu, cuda[:N] or tensorrt[:N], got {device!r}")
+    available = ort.get_available_providers()
+    if kind == "tensorrt":
+        if "TensorrtExecutionProvider" in available and "CUDAExecutionProvider" in available:
+            return ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"], device
+        log.warning("TensorRT was requested but this onnxruntime build has no TensorrtExecutionProvider; trying CUDA")
+        device = "cuda" + (f":{index}" if index else "")
+    if "CUDAExecutionProvider" not in available:
         log.warning("CUDA was requested but this onnxruntime build has no CUDAExecutionProvider; using the CPU")
         return ["CPUExecutionProvider"], "cpu"
     return ["CUDAExecutionProvider", "CPUExecutionProvider"], device
+
+
+def on_gpu(device: str) -> bool:
+    """Whether ``device`` (as :func:`providers_for` gives it) runs on a GPU."""
+    return device.startswith(("cuda", "tensorrt"))
 
 
 _SESSIONS: dict[tuple[str, str, int], Any] = {}
@@ -215,8 +228,12 @@ def _ort_session(path: Path, providers: list[str], used: str, n: int) -> Any:
     so.add_session_config_entry("session.use_env_allocators", "1")
     so.enable_mem_pattern = False
     options: list[dict[str, Any]] | None = None
-    if used.startswith("cuda"):
-        options = [{"device_id": int(used.partition(":")[2] or 0)}, {}]
+    if on_gpu(used):
+        gpu = {"device_id": int(used.partition(":")[2] or 0)}
+        options = [gpu, {}]
+        if used.startswith("tensorrt"):  # engines built once per model and shape, kept beside the user's models
+            engines = user_model_dir() / "tensorrt-engines"
+            options = [{**gpu, "trt_engine_cache_enable": "True", "trt_engine_cache_path": str(engines)}, gpu, {}]
     try:
         return ort.InferenceSession(str(path), so, providers=providers, provider_options=options)
     except Exception as exc:  # InvalidProtobuf, Fail, ...
