@@ -18,13 +18,7 @@ import numpy as np
 from wildnav.errors import WeightsError
 from wildnav.features.base import Features, Matches
 from wildnav.features.extractor import Matcher
-from wildnav.features.onnx_models import (
-    LIGHTGLUE_LAYERS,
-    LIGHTGLUE_WEIGHTS,
-    exported_files,
-    read_meta,
-    session,
-)
+from wildnav.features.onnx_models import LIGHTGLUE_KEYS, LIGHTGLUE_LAYERS, exported_files, read_meta, session
 
 # kornia LightGlue.pruning_keypoint_thresholds: point pruning runs while an image has more points than this
 PRUNING_MIN_KPTS = {"cpu": -1, "cuda": 1536}
@@ -53,14 +47,16 @@ def filter_matches(scores: np.ndarray, threshold: float) -> tuple[np.ndarray, np
 
 
 class OnnxLightGlueMatcher(Matcher):
-    """LightGlue (ALIKED weights) from the exported ``.onnx`` files in ``folder`` (``<folder>/aliked_lightglue/``)."""
+    """LightGlue (the ``weights`` of ``conf``: ALIKED's or DISK's) from the exported ``.onnx`` files in
+    ``<folder>/<weights>/``."""
 
     def __init__(self, folder: str | Path, conf: dict[str, Any], device: str = "cpu", threads: int | None = None,
                  backend: str = "onnx") -> None:
-        if conf.get("weights") != LIGHTGLUE_WEIGHTS:
-            raise WeightsError(f"the ONNX runtime has LightGlue for {LIGHTGLUE_WEIGHTS} only, not "
-                               f"{conf.get('weights')}")
-        self.files = {p.stem: p for p in exported_files(folder, LIGHTGLUE_WEIGHTS)}
+        key = str(conf.get("weights"))
+        if key not in LIGHTGLUE_KEYS.values():
+            raise WeightsError(f"the ONNX runtime has LightGlue for {', '.join(LIGHTGLUE_KEYS.values())} only, not "
+                               f"{key}")
+        self.files = {p.stem: p for p in exported_files(folder, key)}
         self.device, self.threads, self.backend = device, threads, backend
         self.filter_threshold = float(conf["filter_threshold"])
         self.depth_confidence = float(conf["depth_confidence"])
@@ -69,7 +65,7 @@ class OnnxLightGlueMatcher(Matcher):
         self.thresholds = [confidence_threshold(i) for i in range(LIGHTGLUE_LAYERS)]
         shas = {str(read_meta(p).get("source_sha256")) for p in self.files.values() if p.is_file()}
         if len(shas) > 1:
-            raise WeightsError(f"the LightGlue ONNX files in {folder}/{LIGHTGLUE_WEIGHTS} come from different weights; "
+            raise WeightsError(f"the LightGlue ONNX files in {folder}/{key} come from different weights; "
                                "export them again with `wildnav models export`")
         self.weights_sha256 = shas.pop() if shas else ""
         self.encode = session(self.files["encode"], device, threads, backend)

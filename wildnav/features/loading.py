@@ -12,6 +12,7 @@ from wildnav.errors import InvalidInputError
 from wildnav.features.aliked import AlikedExtractor
 from wildnav.features.aliked_onnx import OnnxAlikedExtractor
 from wildnav.features.disk import DiskExtractor
+from wildnav.features.disk_onnx import OnnxDiskExtractor
 from wildnav.features.extractor import MODEL_LOCK, Extractor, configure_threads, resolve_device
 from wildnav.features.onnx_models import default_onnx_dir, providers_for
 from wildnav.features.registry import resolve_conf
@@ -90,7 +91,8 @@ def _onnx_extractor(name: str, conf: dict[str, Any], device: str, threads: int |
     with MODEL_LOCK:
         ext = _EXTRACTORS.get(key)
         if ext is None:
-            ext = OnnxAlikedExtractor(name, conf, dev, folder, threads, backend=backend)
+            cls = OnnxDiskExtractor if conf["model"] == "disk" else OnnxAlikedExtractor
+            ext = cls(name, conf, dev, folder, threads, backend=backend)
             _EXTRACTORS[key] = ext
             log.info("loaded %r (%s, %s)", ext, "ONNX Runtime" if backend == "onnx" else "OpenVINO", folder)
         return ext

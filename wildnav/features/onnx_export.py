@@ -1,5 +1,5 @@
-"""Export the learned models of the default flight (ALIKED and its LightGlue) to ONNX, for the ONNX Runtime path
-(:mod:`wildnav.features.onnx_models`).
+"""Export the learned models of a flight (ALIKED, DISK and the LightGlue of each) to ONNX, for the ONNX Runtime
+path (:mod:`wildnav.features.onnx_models`).
 
 What is exported, per weight file (``wildnav models export``):
 
@@ -7,10 +7,12 @@ What is exported, per weight file (``wildnav models export``):
   score map (dynamic ``H``, ``W``; the deformable convolutions become gathers);
   ``aliked-n16-sddh.onnx``: its descriptor head, from the feature map and ``N`` keypoints to ``N`` descriptors.
   Keypoint detection (NMS, threshold, soft-argmax) runs in numpy between the two.
-- ``aliked_lightglue/``: LightGlue cut at its layers so that the adaptive depth (early stopping) and width (point
-  pruning) run in numpy between them, as kornia decides them: ``encode.onnx`` (descriptor projection and positional
-  encoding of one image), ``layer<i>.onnx`` (transformer layer ``i``, its token confidences and matchability) and
-  ``assign<i>.onnx`` (the log assignment after layer ``i``, without the dustbins).
+- ``disk-depth.onnx``: DISK's U-Net from the uint8 image to the heatmap and the dense descriptors (dynamic ``H``,
+  ``W``); keypoint selection (strict-maximum NMS, threshold, top-n) and descriptor sampling run in numpy.
+- ``aliked_lightglue/`` and ``disk_lightglue/``: LightGlue cut at its layers so that the adaptive depth (early
+  stopping) and width (point pruning) run in numpy between them, as kornia decides them: ``encode.onnx`` (descriptor
+  projection and positional encoding of one image), ``layer<i>.onnx`` (transformer layer ``i``, its token
+  confidences and matchability) and ``assign<i>.onnx`` (the log assignment after layer ``i``, without the dustbins).
 
 Beside each ``X.onnx`` is ``X.json``: the opset, the inputs and outputs with their dynamic axes, and the sha256 of
 the source weight file, which the runtime checks against the map's caches. Files are written atomically; an export
@@ -35,11 +37,13 @@ from wildnav import __version__
 from wildnav.atomic import atomic_path, write_json_atomic
 from wildnav.errors import WeightsError
 from wildnav.features.onnx_models import (
-    ALIKED_VARIANTS,
+    DISK_WEIGHTS,
     EXPORT_FORMAT,
-    LIGHTGLUE_WEIGHTS,
+    EXTRACTOR_KEYS,
+    LIGHTGLUE_KEYS,
     OPSET,
     exported_files,
+    lightglue_key_for,
     read_meta,
 )
 from wildnav.features.weights import require_weights, weights_sha256
@@ -52,7 +56,7 @@ log = logging.getLogger(__name__)
 class ExportReport:
     """What :func:`export_models` did for one weight file."""
 
-    key: str  # the weight key (aliked-n16, aliked_lightglue)
+    key: str  # the weight key (aliked-n16, aliked_lightglue, disk-depth, disk_lightglue)
     source_sha256: str
     files: list[Path]
     exported: bool  # False: up to date, kept
@@ -357,19 +361,96 @@ def export_lightglue(features: str, out: Path, source: Path, sha: str, key: str)
     return files
 
 
+def _disk_torch(source: Path) -> Any:
+    from kornia.feature import DISK
+
+    from wildnav.features.matchers import load_checkpoint, load_into
+
+    state = load_checkpoint(source)
+    model = DISK()
+    load_into(model, state.get("extractor", state), source)
+    return model.eval()
+
+
+def _precise_instance_norms(module: Any) -> None:
+    """Replace the ``nn.InstanceNorm2d`` (no affine, no running statistics) inside ``module`` by the same
+    normalisation with its mean and variance reduced over the width, then the height: exported as one
+    ``InstanceNormalization`` (or one ``ReduceMean`` over ``H x W``), ONNX Runtime sums a 336 x 400 map in one float32
+    pass, and DISK's heatmap comes out 0.04 off the float64 reference (torch: 1e-3); reduced in two steps, 1.2e-3."""
+    _, nn = _torch_modules()
+
+    class InstanceNorm(nn.Module):
+        def __init__(self, eps: float) -> None:
+            super().__init__()
+            self.eps = eps
+
+        def forward(self, x: Any) -> Any:
+            c = x - x.mean(dim=3, keepdim=True).mean(dim=2, keepdim=True)
+            return c / ((c * c).mean(dim=3, keepdim=True).mean(dim=2, keepdim=True) + self.eps).sqrt()
+
+    for parent in list(module.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, nn.InstanceNorm2d):
+                if child.affine or child.track_running_stats:
+                    raise WeightsError("cannot export DISK: its U-Net has an affine or tracking instance norm")
+                setattr(parent, name, InstanceNorm(child.eps))
+
+
+def export_disk(out: Path, source: Path, sha: str) -> list[Path]:
+    """Export DISK's U-Net into ``out/disk-depth.onnx``: from the uint8 ``H x W x 3`` image (scaled to ``[0, 1]``
+    and zero-padded at the bottom and right to a multiple of 16, as ``pad_if_not_divisible`` does) to the heatmap
+    ``(1, 1, H, W)`` and the dense, unnormalised descriptors ``(1, 128, H, W)``, cropped back to the image. The
+    keypoint selection and the descriptor sampling run in numpy (:mod:`wildnav.features.disk_onnx`)."""
+    torch, nn = _torch_modules()
+    fn = torch.nn.functional
+    model = _disk_torch(source)
+    dim = model.desc_dim
+    unet = _disk_torch(source).unet
+    _precise_instance_norms(unet)
+
+    class Dense(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.unet = unet
+
+        def forward(self, image: Any) -> tuple[Any, Any]:
+            x = image.permute(2, 0, 1)[None].float() / 255.0
+            h, w = x.shape[-2], x.shape[-1]
+            x = fn.pad(x, (0, (16 - w % 16) % 16, 0, (16 - h % 16) % 16))
+            y = self.unet(x)
+            return y[:, dim:, :h, :w], y[:, :dim, :h, :w]
+
+    path = out / f"{DISK_WEIGHTS}.onnx"
+    with torch.inference_mode(False), torch.no_grad():
+        image = torch.randint(0, 256, (90, 125, 3), dtype=torch.uint8)
+        x = fn.pad(image.permute(2, 0, 1)[None].float() / 255.0, (0, 3, 0, 6))
+        heat, desc = model.heatmap_and_dense_descriptors(x)
+        heat2, desc2 = Dense()(image)
+        for got, want in ((heat2, heat[..., :90, :125]), (desc2, desc[..., :90, :125])):
+            if (got - want).abs().max() > 1e-5 * max(1.0, float(want.abs().max())):
+                raise WeightsError("disk-depth: the export's form of the network differs from kornia's")
+        _export(Dense(), (image,), path, ["image"], ["heatmap", "descriptors"],
+                {"image": {0: "height", 1: "width"}, "heatmap": {2: "height", 3: "width"},
+                 "descriptors": {2: "height", 3: "width"}}, source, sha, DISK_WEIGHTS)  # fmt: skip
+    return [path]
+
+
 def export_models(out: str | Path, *, variants: tuple[str, ...] = ("aliked-n16",), force: bool = False,
                   ) -> list[ExportReport]:
-    """Export ALIKED ``variants`` and ALIKED's LightGlue into ``out`` (made if missing).
+    """Export the extractors ``variants`` (ALIKED variants, ``disk-depth``) and the LightGlue of each one's
+    features into ``out`` (made if missing).
 
     An export already there whose recorded source sha256 equals that of the weights found now (and whose files are
     all present) is kept unless ``force``; one with another sha256 is redone.
     """
     out = Path(out).expanduser()
     out.mkdir(parents=True, exist_ok=True)
+    for key in variants:
+        if key not in EXTRACTOR_KEYS:
+            raise WeightsError(f"cannot export {key!r}: exportable models are {', '.join(EXTRACTOR_KEYS)}")
+    keys = list(dict.fromkeys([*variants, *(lightglue_key_for(v) for v in variants)]))
     reports = []
-    for key in (*variants, LIGHTGLUE_WEIGHTS):
-        if key not in ALIKED_VARIANTS and key != LIGHTGLUE_WEIGHTS:
-            raise WeightsError(f"cannot export {key!r}: exportable models are {', '.join(ALIKED_VARIANTS)}")
+    for key in keys:
         source = require_weights(key)
         sha = weights_sha256(source)
         paths = exported_files(out, key)
@@ -379,8 +460,11 @@ def export_models(out: str | Path, *, variants: tuple[str, ...] = ("aliked-n16",
             continue
         for p in paths:  # a stale export must not be half-read while it is redone
             p.with_suffix(".json").unlink(missing_ok=True)
-        if key == LIGHTGLUE_WEIGHTS:
-            files = export_lightglue("aliked", out, source, sha, key)
+        if key in LIGHTGLUE_KEYS.values():
+            features = next(f for f, k in LIGHTGLUE_KEYS.items() if k == key)
+            files = export_lightglue(features, out, source, sha, key)
+        elif key == DISK_WEIGHTS:
+            files = export_disk(out, source, sha)
         else:
             files = export_aliked(key, out, source, sha)
         log.info("exported %s (%s) to %s in %.1f s", key, source.name, out, time.perf_counter() - t0)

@@ -23,7 +23,12 @@ EXPORT_FORMAT = 3  # bump when the exported graphs change (an export of another 
 # feature map leaves the network as (H, W, C), normalised by the head; 3: ALIKED's network returns its four branches
 # and the head reads the feature map's rows from them (no full-resolution map: about a quarter of the memory)
 ALIKED_VARIANTS = ("aliked-n16", "aliked-n16rot", "aliked-n32", "aliked-t16")
+DISK_WEIGHTS = "disk-depth"  # DISK's U-Net: one file, ``disk-depth.onnx`` (wildnav.features.disk_onnx)
 LIGHTGLUE_WEIGHTS = "aliked_lightglue"
+#: LightGlue weights with an export (each in ``<key>/``), by the LightGlue feature type they match
+LIGHTGLUE_KEYS = {"aliked": LIGHTGLUE_WEIGHTS, "disk": "disk_lightglue"}
+#: the extractor weight keys ``wildnav models export`` takes, each exported with the LightGlue that matches it
+EXTRACTOR_KEYS = (*ALIKED_VARIANTS, DISK_WEIGHTS)
 LIGHTGLUE_LAYERS = 9
 LIGHTGLUE_FILES = ("encode", *(f"layer{i}" for i in range(LIGHTGLUE_LAYERS)),
                    *(f"assign{i}" for i in range(LIGHTGLUE_LAYERS)))
@@ -51,9 +56,31 @@ def export_members(key: str) -> list[str]:
 
 
 def _stems(key: str) -> list[str]:
-    if key == LIGHTGLUE_WEIGHTS:
+    if key in LIGHTGLUE_KEYS.values():
         return [f"{key}/{name}" for name in LIGHTGLUE_FILES]
+    if key == DISK_WEIGHTS:
+        return [key]
     return [key, f"{key}-sddh"]
+
+
+def lightglue_key_for(extractor_key: str) -> str:
+    """The LightGlue weight key that matches the features of extractor weight ``extractor_key``."""
+    return LIGHTGLUE_KEYS["disk" if extractor_key == DISK_WEIGHTS else "aliked"]
+
+
+def conf_model_keys(conf: dict[str, Any]) -> tuple[str, str] | None:
+    """The exported models a configuration runs on (its extractor's weight key, its LightGlue's), or None when it
+    has no ONNX path: ALIKED or DISK (``depth``) on colour images, matched by the LightGlue of its features."""
+    model, matcher = conf.get("model"), conf.get("matcher", {})
+    if model == "aliked" and conf.get("variant") in ALIKED_VARIANTS:
+        key = str(conf["variant"])
+    elif model == "disk" and conf.get("checkpoint") == "depth":
+        key = DISK_WEIGHTS
+    else:
+        return None
+    if conf.get("grayscale") or matcher.get("type") != "lightglue" or matcher.get("weights") != lightglue_key_for(key):
+        return None
+    return key, lightglue_key_for(key)
 
 
 def map_onnx_dir(folder: MapFolder) -> Path | None:
@@ -251,7 +278,7 @@ def _register_shared_arena(ort: Any) -> None:
 
 
 def _export_root(path: Path) -> Path:
-    return path.parent.parent if path.parent.name == LIGHTGLUE_WEIGHTS else path.parent
+    return path.parent.parent if path.parent.name in LIGHTGLUE_KEYS.values() else path.parent
 
 
 def clear_sessions() -> None:

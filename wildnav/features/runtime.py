@@ -8,13 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from wildnav.errors import InvalidInputError, WeightsError
-from wildnav.features.onnx_models import (
-    ALIKED_VARIANTS,
-    LIGHTGLUE_WEIGHTS,
-    default_onnx_dir,
-    exported_files,
-    read_meta,
-)
+from wildnav.features.onnx_models import conf_model_keys, default_onnx_dir, exported_files, read_meta
 
 RUNTIMES = ("auto", "torch", "onnx", "openvino")
 #: ``wildnav run``'s default (bench/RESULTS.md "runtime": ONNX Runtime is the faster on 2 CPU cores, same fixes)
@@ -59,16 +53,19 @@ def require_torch(name: str, conf: dict[str, Any], runtime: str, onnx_dir: str |
 
 
 def onnx_supported(conf: dict[str, Any]) -> bool:
-    """Whether a configuration has an ONNX path: ALIKED with its LightGlue, colour input."""
-    return (conf.get("model") == "aliked" and conf.get("variant") in ALIKED_VARIANTS and not conf.get("grayscale")
-            and conf.get("matcher", {}).get("weights") == LIGHTGLUE_WEIGHTS)  # fmt: skip
+    """Whether a configuration has an ONNX path: ALIKED or DISK with its LightGlue, colour input
+    (:func:`~wildnav.features.onnx_models.conf_model_keys`)."""
+    return conf_model_keys(conf) is not None
 
 
 def onnx_exported(conf: dict[str, Any], onnx_dir: str | Path | None = None) -> bool:
     """Whether every ``.onnx`` file the configuration needs is in ``onnx_dir`` with a readable ``.json`` of this
     export format (an export of an older format is not used by ``auto``)."""
     folder = Path(onnx_dir).expanduser() if onnx_dir else default_onnx_dir()
-    files = [*exported_files(folder, conf["variant"]), *exported_files(folder, LIGHTGLUE_WEIGHTS)]
+    keys = conf_model_keys(conf)
+    if keys is None:
+        return False
+    files = [p for key in keys for p in exported_files(folder, key)]
     try:
         return all(p.is_file() and read_meta(p) for p in files)
     except WeightsError:
@@ -85,8 +82,8 @@ def resolve_runtime(runtime: str, name: str, conf: dict[str, Any], onnx_dir: str
         return "torch"
     if not onnx_supported(conf):
         if runtime in ("onnx", "openvino"):
-            raise InvalidInputError(f"--runtime {runtime}: configuration {name} has no ONNX models (ALIKED with "
-                                    "LightGlue only); use --runtime torch or auto")
+            raise InvalidInputError(f"--runtime {runtime}: configuration {name} has no ONNX models (ALIKED or "
+                                    "DISK with LightGlue only); use --runtime torch or auto")
         return "torch"
     if runtime == "onnx":
         if not onnxruntime_installed():
