@@ -4,6 +4,7 @@ each in its own process; fix sets, position and sigma differences, time per phot
     .venv/bin/python bench/bench_runtime.py                                     # ontario-rural native + fine
     .venv/bin/python bench/bench_runtime.py --areas ontario-rural,changhua-urban --conditions native,fine --views 10
     .venv/bin/python bench/bench_runtime.py --ttff 5 --ttff-only
+    .venv/bin/python bench/bench_runtime.py --features disk --areas colorado-forest --conditions native --ttff 0
 
 The maps and views are those of ``bench/bench_real.py`` (built on first use, cached under ``bench/out/real/``); the
 ONNX models are exported into ``--onnx-dir`` when missing (``wildnav models export``). Per row and runtime, one
@@ -50,8 +51,8 @@ def _worker(args: argparse.Namespace) -> int:
             kind = {"low": "low", "repro": "repro"}.get(cond, "main")
             vs = br.ensure_views(area, found[area], kind, args.views)
             t0 = time.perf_counter()
-            loc = br.make_localizer(spec.folder, "aliked", {"runtime": args.worker, "onnx_dir": args.onnx_dir},
-                                    info["levels"]["aliked"])  # fmt: skip
+            loc = br.make_localizer(spec.folder, args.features, {"runtime": args.worker, "onnx_dir": args.onnx_dir},
+                                    info["levels"][args.features])  # fmt: skip
             load_s = time.perf_counter() - t0
             photos = [br.localize_photo(loc, p, truth_for(p.name, vs.truth), no_heading=vs.no_heading[p.name],
                                         no_meta=cond.endswith("nometa")) for p in vs.photos]  # fmt: skip
@@ -65,7 +66,7 @@ def _run_worker(runtime: str, area: str, cond: str, args: argparse.Namespace, tm
     dest = tmp / f"{runtime}-{area}-{cond}.json"
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", runtime, "--json", str(dest), "--areas",
            area, "--conditions", cond, "--views", str(args.views), "--threads", str(args.threads),
-           "--onnx-dir", str(args.onnx_dir)]  # fmt: skip
+           "--onnx-dir", str(args.onnx_dir), "--features", args.features]  # fmt: skip
     subprocess.run(cmd, check=True, cwd=ROOT)
     return json.loads(dest.read_text())
 
@@ -86,13 +87,15 @@ def run_workers(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     return results
 
 
-def time_to_first_fix(map_dir: Path, photo: Path, runtime: str, onnx_dir: Path, threads: int) -> tuple[float, str]:
+def time_to_first_fix(map_dir: Path, photo: Path, runtime: str, onnx_dir: Path, threads: int,
+                      features: str = "aliked") -> tuple[float, str]:
     """Seconds from starting ``wildnav run`` on one photo to its row in the results CSV, and the row's status."""
     wildnav = Path(sys.executable).parent / "wildnav"
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "fixes.csv"
         cmd = [str(wildnav), "run", "--map", str(map_dir), "--photos", str(photo), "--out", str(out), "--runtime",
-               runtime, "--onnx-dir", str(onnx_dir), "--threads", str(threads), "--no-progress"]  # fmt: skip
+               runtime, "--onnx-dir", str(onnx_dir), "--threads", str(threads), "--no-progress", "--extractor",
+               features]  # fmt: skip
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         elapsed, status = float("nan"), "no row"
@@ -183,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--conditions", default="native,fine", help="comma list of bench_real conditions")
     ap.add_argument("--views", type=int, default=10, help="views per area and condition")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--features", default="aliked", choices=("aliked", "disk"), help="the maps' features (their "
+                    "levels as tilegen build writes them)")
     ap.add_argument("--onnx-dir", type=Path, default=default_onnx_dir(), help="the exported models (exported "
                     "there when missing)")
     ap.add_argument("--ttff", type=int, default=3, help="one-photo `wildnav run`s per runtime for the time to the "
@@ -206,12 +211,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"no real data at {br.REAL}: nothing to measure")
         return 0
     from wildnav.features.onnx_export import describe, export_models
+    from wildnav.features.onnx_models import conf_model_keys
+    from wildnav.features.registry import resolve_conf
 
-    print(describe(export_models(args.onnx_dir)), flush=True)
+    keys = conf_model_keys(resolve_conf(args.features))
+    print(describe(export_models(args.onnx_dir, variants=(keys[0],) if keys else ())), flush=True)
     found = br.areas_available()
     for area in args.areas.split(","):  # maps and views built here once, with torch, before the timed workers
         for cond in args.conditions.split(","):
-            br.ensure_map(br._map_for(area, cond, found[area]), ["aliked"])
+            br.ensure_map(br._map_for(area, cond, found[area]), [args.features])
             br.ensure_views(area, found[area], {"low": "low", "repro": "repro"}.get(cond, "main"), args.views)
     print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} cores, {args.threads} threads", flush=True)
@@ -243,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         statuses = set()
         for i in range(args.ttff):
             for rt in (rts if i % 2 == 0 else rts[::-1]):
-                s, status = time_to_first_fix(spec.folder, photo, rt, args.onnx_dir, args.threads)
+                s, status = time_to_first_fix(spec.folder, photo, rt, args.onnx_dir, args.threads, args.features)
                 got[rt].append(s)
                 statuses.add((rt, status))
         print(f"\ntime to the first fix (one-photo `wildnav run`, {area} {cond} map, {photo.name}; process start to "

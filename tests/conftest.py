@@ -141,3 +141,17 @@ def onnx_dir(request: pytest.FixtureRequest) -> Path:
     out = Path(request.config.cache.mkdir("wildnav-onnx-models"))
     export_models(out)
     return out
+
+
+@pytest.fixture(scope="session")
+def disk_onnx_dir(onnx_dir: Path) -> Path:
+    """DISK's U-Net and its LightGlue exported into the same folder as ``onnx_dir`` (about a minute more the first
+    time); skipped where the DISK weights are absent."""
+    from wildnav.features.onnx_export import export_models
+    from wildnav.features.weights import find_weights
+
+    missing = [k for k in ("disk-depth", "disk_lightglue") if find_weights(k) is None]
+    if missing:
+        pytest.skip(f"DISK weights not present: {', '.join(missing)}")
+    export_models(onnx_dir, variants=("disk-depth",))
+    return onnx_dir

@@ -30,16 +30,16 @@ from wildnav.features import get_extractor
 from wildnav.features.cache import read_cache_arrays, verify_caches
 from wildnav.features.onnx_models import (
     EXPORT_FORMAT,
-    LIGHTGLUE_WEIGHTS,
     MAP_MODELS_DIR,
     OPSET,
+    conf_model_keys,
     default_onnx_dir,
     export_members,
+    lightglue_key_for,
     read_meta,
 )
 from wildnav.features.pyramid import DEFAULT_CAMERA, level_names, levels_for_flights
 from wildnav.features.registry import feature_levels, level_base, resolve_conf
-from wildnav.features.runtime import onnx_supported
 from wildnav.features.tilestore import load_tile_features
 from wildnav.index import (
     INDEX_LISTS,
@@ -330,18 +330,19 @@ def onnx_model_members(folder: MapFolder, manifest: MapManifest, confs: list[str
     ``bundle.json`` entry. Models missing from ``onnx_dir``, of another export format, or exported from other
     weights than the caches were made with are exported first (torch, kornia and the ``onnx`` extra). When they
     cannot be had: an error if ``required``, else a warning and no members."""
-    variants: dict[str, str] = {}  # ALIKED variant -> the weights sha256 its caches were made with
+    variants: dict[str, str] = {}  # extractor weight key -> the weights sha256 its caches were made with
     for conf in confs:
-        c = resolve_conf(conf)
-        if onnx_supported(c) and manifest.tiles:
+        model_keys = conf_model_keys(resolve_conf(conf))
+        if model_keys and manifest.tiles:
             _, meta = read_cache_arrays(folder.cache_path(conf, manifest.tiles[0].id), folder)
-            variants.setdefault(c["variant"], str(meta.get("weights_sha256", "")))
+            variants.setdefault(model_keys[0], str(meta.get("weights_sha256", "")))
     if not variants:
         if required:
-            raise InvalidInputError(f"--models onnx: none of {', '.join(confs)} has ONNX models (ALIKED only)")
+            raise InvalidInputError(f"--models onnx: none of {', '.join(confs)} has ONNX models (ALIKED or DISK "
+                                    "only)")
         return [], {}
     src = Path(onnx_dir).expanduser() if onnx_dir else default_onnx_dir()
-    keys = [*sorted(variants), LIGHTGLUE_WEIGHTS]
+    keys = [*sorted(variants), *dict.fromkeys(lightglue_key_for(v) for v in sorted(variants))]
     stale = [k for k in keys if not _exported_from(src, k, variants.get(k))]
     if stale:
         try:

@@ -57,3 +57,18 @@ def flight_bundle(aliked_world_map: Path, onnx_dir: Path, tmp_path_factory: pyte
     assert res.exit_code == 0, res.output
     assert "ONNX models" in res.output and "without torch" in res.output
     return out
+
+
+@pytest.fixture(scope="session")
+def disk_world_map(small_world: Path, disk_onnx_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``tilegen build --features disk`` of the shared small world (320x240 tiles, one worker: the ``disk`` level
+    only)."""
+    from typer.testing import CliRunner
+
+    from tilegen.cli import app as tilegen_app
+
+    out = tmp_path_factory.mktemp("disk_world_map") / "map"
+    res = CliRunner().invoke(tilegen_app, ["-q", "build", "--source", str(small_world), "--out", str(out),
+                                           "--tile-size", MAP_TILE_SIZE, "--features", "disk", "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    return out

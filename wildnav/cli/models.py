@@ -70,13 +70,16 @@ def export(
     out: Path | None = typer.Option(None, "--out", help="Folder for the .onnx files and their .json (default: "
                                     "$WILDNAV_ONNX_DIR or the user model cache's onnx/; `wildnav run --runtime onnx` "
                                     "reads it)."),
-    variant: list[str] = typer.Option(["aliked-n16"], "--variant", help="ALIKED variant(s) to export."),
+    variant: list[str] = typer.Option(["aliked-n16"], "--variant", help="Extractor(s) to export, each with the "
+                                      "LightGlue of its features: ALIKED variants (aliked-n16, ...) or disk-depth "
+                                      "(aliases: aliked, disk)."),
     force: bool = typer.Option(False, "--force", help="Export again even when the files are up to date."),
 ) -> None:
-    """Export ALIKED and its LightGlue to ONNX (opset 19) for the ONNX Runtime path (needs torch, kornia, onnx,
-    onnxscript). Each .onnx gets a .json with its opset, dynamic axes and the source weights' sha256; an export whose
-    recorded sha256 differs from the weights found now is redone, one that matches is kept."""
+    """Export ALIKED or DISK and its LightGlue to ONNX (opset 19) for the ONNX Runtime path (needs torch, kornia,
+    onnx, onnxscript). Each .onnx gets a .json with its opset, dynamic axes and the source weights' sha256; an export
+    whose recorded sha256 differs from the weights found now is redone, one that matches is kept."""
     from wildnav.features.onnx_export import describe, export_models  # lazy: imports torch and kornia
 
-    reports = export_models(out if out is not None else default_onnx_dir(), variants=tuple(variant), force=force)
+    variants = tuple(ALIASES.get(v, v) for v in variant)
+    reports = export_models(out if out is not None else default_onnx_dir(), variants=variants, force=force)
     typer.echo(describe(reports))
