@@ -6,8 +6,8 @@ Exports, into a temporary folder, DISK's U-Net as ``wildnav models export`` does
 returns the strict-maxima mask above the threshold (the NMS window's 24 shifted neighbours of the ``-inf``-padded
 heatmap, as kornia's 5x5 ``nms2d``), and times on a real tile (the first of bench_real's native map of the first
 area) at each canvas side, with ONNX Runtime on ``--threads`` threads: the network alone, the network with the
-mask, and the numpy selection (:func:`wildnav.features.disk_onnx.heatmap_keypoints`: NMS, threshold, top-n) split
-into its NMS and the rest. Medians of ``--repeats`` runs, alternating the variants; the keypoints of both ways are
+mask, the numpy selection (:func:`wildnav.features.disk_onnx.heatmap_keypoints`: NMS, threshold, top-n) and its
+NMS alone. Medians of ``--repeats`` runs, alternating the variants; the keypoints of both ways are
 checked equal. Prints a table; records nothing (bench/RESULTS.md "runtime" quotes a run)."""
 
 from __future__ import annotations
@@ -102,8 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         with_mask = session(Path(tmp) / "disk-nms.onnx", threads=args.threads)
         print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load average {os.getloadavg()[0]:.2f} on "
               f"{os.cpu_count()} cores, {args.threads} threads, a {area} native tile")
-        print("| canvas | network ms | network + NMS in graph ms | numpy NMS ms | numpy rest (threshold, top-n) ms "
-              "| numpy selection ms | in graph: selection left in numpy ms |\n|---|---|---|---|---|---|---|")
+        print("| canvas | network ms | network + NMS in graph ms | numpy NMS ms | numpy selection (NMS, threshold, "
+              "top-n) ms | NMS in graph: selection left in numpy ms |\n|---|---|---|---|---|---|")
         for side in (int(s) for s in args.sides.split(",")):
             img, _, _ = resize_for_model(tile, side)
             t: dict[str, list[float]] = {k: [] for k in ("net", "net_mask", "nms", "sel", "sel_mask")}
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
             if not np.array_equal(idx, cand):
                 print(f"  {side}: the keypoints of the two ways differ")
             print(f"| {img.shape[1]}x{img.shape[0]} | {_med(t['net']):.0f} | {_med(t['net_mask']):.0f} | "
-                  f"{_med(t['nms']):.1f} | {_med(t['sel']) - _med(t['nms']):.1f} | {_med(t['sel']):.1f} | "
+                  f"{_med(t['nms']):.1f} | {_med(t['sel']):.1f} | "
                   f"{_med(t['sel_mask']):.1f} |")
     return 0
 
