@@ -169,3 +169,13 @@ def test_pack_carries_the_disk_models_only(disk_world_map: Path, disk_onnx_dir: 
     loc, note = build_localizer(bundle, "disk", runtime="onnx")
     assert "runtime onnx" in note
     assert localize_file(loc, aliked_flight[0]).status == "fix"
+
+
+def test_openvino_disk_gives_the_onnx_runtime_keypoints(disk_onnx_dir: Path, disk_tiles: list[np.ndarray]):
+    pytest.importorskip("openvino")
+    onnx_ext = get_extractor("disk", threads=2, runtime="onnx", onnx_dir=disk_onnx_dir)
+    ov_ext = get_extractor("disk", threads=2, runtime="openvino", onnx_dir=disk_onnx_dir)
+    assert ov_ext.runtime == "openvino"
+    ko, so, do = onnx_ext._detect(disk_tiles[1])
+    kv, sv, dv = ov_ext._detect(disk_tiles[1])
+    assert np.array_equal(ko, kv) and np.abs(do - dv).max() < 1e-4

@@ -445,10 +445,11 @@ def export_models(out: str | Path, *, variants: tuple[str, ...] = ("aliked-n16",
     """
     out = Path(out).expanduser()
     out.mkdir(parents=True, exist_ok=True)
+    lightglues = tuple(LIGHTGLUE_KEYS.values())
     for key in variants:
-        if key not in EXTRACTOR_KEYS:
-            raise WeightsError(f"cannot export {key!r}: exportable models are {', '.join(EXTRACTOR_KEYS)}")
-    keys = list(dict.fromkeys([*variants, *(lightglue_key_for(v) for v in variants)]))
+        if key not in EXTRACTOR_KEYS and key not in lightglues:
+            raise WeightsError(f"cannot export {key!r}: exportable models are {', '.join(EXTRACTOR_KEYS + lightglues)}")
+    keys = list(dict.fromkeys([*variants, *(lightglue_key_for(v) for v in variants if v in EXTRACTOR_KEYS)]))
     reports = []
     for key in keys:
         source = require_weights(key)
