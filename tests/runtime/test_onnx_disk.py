@@ -179,3 +179,17 @@ def test_openvino_disk_gives_the_onnx_runtime_keypoints(disk_onnx_dir: Path, dis
     ko, so, do = onnx_ext._detect(disk_tiles[1])
     kv, sv, dv = ov_ext._detect(disk_tiles[1])
     assert np.array_equal(ko, kv) and np.abs(do - dv).max() < 1e-4
+    assert np.abs(so - sv).max() <= 1e-5 * np.abs(so).max() + 1e-4
+
+
+def test_missing_disk_models_name_the_export_command(tmp_path: Path):
+    from wildnav.errors import WeightsError
+    from wildnav.features.disk_onnx import OnnxDiskExtractor
+    from wildnav.features.lightglue_onnx import OnnxLightGlueMatcher
+
+    conf = resolve_conf("disk")
+    with pytest.raises(WeightsError, match=r"disk-depth\.onnx not found: export it with `wildnav models export --out "
+                       r".*nothing --variant disk`"):  # fmt: skip
+        OnnxDiskExtractor("disk", conf, "cpu", tmp_path / "nothing")
+    with pytest.raises(WeightsError, match=r"disk_lightglue/encode\.onnx not found: .*nothing --variant disk`"):
+        OnnxLightGlueMatcher(tmp_path / "nothing", conf["matcher"])

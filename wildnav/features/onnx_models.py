@@ -256,8 +256,7 @@ def session(path: str | Path, device: str = "cpu", threads: int | None = None, b
     with _SESSION_LOCK:
         if key not in _SESSIONS:
             if not path.is_file():
-                raise WeightsError(f"ONNX model {path} not found: export it with `wildnav models export --out "
-                                   f"{_export_root(path)}`")
+                raise WeightsError(f"ONNX model {path} not found: export it with `{_export_command(path)}`")
             _SESSIONS[key] = (_openvino_session(path, device, n) if backend == "openvino"
                               else _ort_session(path, providers, used, n))  # fmt: skip
         return _SESSIONS[key]
@@ -277,8 +276,12 @@ def _register_shared_arena(ort: Any) -> None:
     _SHARED_ARENA.append(True)
 
 
-def _export_root(path: Path) -> Path:
-    return path.parent.parent if path.parent.name in LIGHTGLUE_KEYS.values() else path.parent
+def _export_command(path: Path) -> str:
+    """The ``wildnav models export`` command that writes the missing model file ``path``."""
+    lightglue = path.parent.name in LIGHTGLUE_KEYS.values()
+    root = path.parent.parent if lightglue else path.parent
+    disk = path.stem == DISK_WEIGHTS or path.parent.name == LIGHTGLUE_KEYS["disk"]
+    return f"wildnav models export --out {root}{' --variant disk' if disk else ''}"
 
 
 def clear_sessions() -> None:
