@@ -24,6 +24,7 @@ This module imports torch and kornia (inside the functions): it builds models, t
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import logging
 import time
@@ -375,8 +376,8 @@ def _disk_torch(source: Path) -> Any:
 def _precise_instance_norms(module: Any) -> None:
     """Replace the ``nn.InstanceNorm2d`` (no affine, no running statistics) inside ``module`` by the same
     normalisation with its mean and variance reduced over the width, then the height: exported as one
-    ``InstanceNormalization`` (or one ``ReduceMean`` over ``H x W``), ONNX Runtime sums a 336 x 400 map in one float32
-    pass, and DISK's heatmap comes out 0.04 off the float64 reference (torch: 1e-3); reduced in two steps, 1.2e-3."""
+    ``InstanceNormalization`` (or one ``ReduceMean`` over ``H x W``), ONNX Runtime's float32 statistics of a whole
+    336 x 400 map put DISK's heatmap 0.04 off the float64 reference (torch: 1e-3); reduced in two steps, 1.2e-3."""
     _, nn = _torch_modules()
 
     class InstanceNorm(nn.Module):
@@ -405,7 +406,7 @@ def export_disk(out: Path, source: Path, sha: str) -> list[Path]:
     fn = torch.nn.functional
     model = _disk_torch(source)
     dim = model.desc_dim
-    unet = _disk_torch(source).unet
+    unet = copy.deepcopy(model.unet)  # kornia's own stays the reference below
     _precise_instance_norms(unet)
 
     class Dense(nn.Module):
