@@ -62,6 +62,12 @@ class VerificationConfig:
     ransac_iterations: int = 2000
     fast_verify: bool = True  # try a homography on the coarse window's mutual neighbours before the full matcher
     fast_min_inliers: int = 60  # ... accepted (no full matcher) only with this many inliers and every check passed
+    # the retry (wildnav.localize.retry): a top-ranked tile whose windowed, capped match ends with too few inliers is
+    # matched once more with every keypoint of the tile and the photo (no coarse window, no caps); defaults measured
+    # in bench/RESULTS.md "change" (retry without the coarse window and the cap)
+    retry_top: int = 1  # ... tiles among the first this many verified per photo (0: never)
+    retry_max: int = 1  # ... at most this many retries per photo
+    retry_budget_s: float = 2.0  # ... and none starts once the photo's retries took this long (s)
 
 
 @dataclass(frozen=True)

@@ -119,6 +119,7 @@ def decide(
         scale_error=scale_err,
         rank_score=best.rank_score,
     )
+    res.extra["method"] = best.method  # how its match was found: fast, full or retry (verification.Hypothesis)
     if best.lonlat is not None:
         res.guess_longitude, res.guess_latitude = best.lonlat
         res.heading_deg = best.heading_deg

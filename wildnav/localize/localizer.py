@@ -3,12 +3,14 @@
 Per photo (:meth:`Localizer.localize`): views (:mod:`~wildnav.localize.views`), features of each view extracted
 once with the map's extractor, candidate tiles (the map answers which meet the prior disc) ranked from the
 cached descriptors (:mod:`~wildnav.localize.ranking`), the best few verified
-(:mod:`~wildnav.localize.verification`, :mod:`~wildnav.localize.position`), and the decision
+(:mod:`~wildnav.localize.verification`, :mod:`~wildnav.localize.position`; a top-ranked tile with too few inliers
+retried with all its keypoints: :mod:`~wildnav.localize.retry`), and the decision
 (:mod:`~wildnav.localize.decision`).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from collections.abc import Mapping
@@ -29,6 +31,7 @@ from wildnav.localize.decision import Skipped, decide, skippable
 from wildnav.localize.position import PositionEstimator
 from wildnav.localize.ranking import TileRanker, TileScore, min_similarity_for
 from wildnav.localize.result import LocalizationResult, Prior, unreadable_result
+from wildnav.localize.retry import RetryBudget
 from wildnav.localize.verification import Hypothesis, Verifier
 from wildnav.localize.views import View, ViewPlanner, camera_for, extract_view, feature_gsd_m
 from wildnav.localize.views import ground_gsd_m as photo_ground_gsd_m
@@ -227,16 +230,17 @@ class Localizer(PhotoLocalizer):
         skipped: list[Skipped] = []
         t = time.perf_counter()
         handoffs = LAYER_HANDOFFS
+        retries = RetryBudget(cfg.verification)
         i = -1
         while i + 1 < len(picked):
             i += 1
             v, s = picked[i]
-            hyps.append(
-                self.verifier.verify(
-                    v, self.tiles[s.tile], s.score, nadir, camera=cam, altitude_m=meta.altitude_m if meta else None,
-                    attitude_known=attitude_known,
-                )
-            )
+            kw = {"camera": cam, "altitude_m": meta.altitude_m if meta else None, "attitude_known": attitude_known}
+            hyp = self.verifier.verify(v, self.tiles[s.tile], s.score, nadir, **kw)
+            if retries.wants(hyp, i):
+                again = functools.partial(self.verifier.verify, v, self.tiles[s.tile], s.score, nadir, **kw)
+                hyp = retries.run(hyp, functools.partial(again, exhaustive=True))
+            hyps.append(hyp)
             if handoffs and _handoff(hyps[-1], ranked, picked, i, self.tiles):
                 handoffs -= 1
             if not cfg.decision.early_stop:
@@ -248,7 +252,8 @@ class Localizer(PhotoLocalizer):
         stages["verify"] = time.perf_counter() - t
         result = decide(name, hyps, cfg.decision, cfg.acceptance, self.matcher_type, skipped)
         result.extra["verified_tiles"] = len(hyps)
-        result.extra["full_matcher_tiles"] = sum(h.method == "full" for h in hyps)
+        result.extra["full_matcher_tiles"] = sum(h.method in ("full", "retry") for h in hyps)
+        result.extra["retried_tiles"], result.extra["retry_s"] = retries.count, round(retries.spent_s, 4)
         result.extra["stage_s"] = stages
         if result.tile is not None:  # a refreshed layer's tile: the result names the grid tile and the layer apart
             result.tile, result.extra["layer"] = split_layered_id(result.tile)

@@ -4,7 +4,8 @@ Per (view, tile): the coarse window (:func:`wildnav.localize.ranking.coarse_wind
 keypoints near their mutual nearest neighbours; a homography on those neighbours alone is accepted when it has
 ``fast_min_inliers`` inliers and passes every check (no full matcher); else the full matcher (LightGlue, or
 mutual NN for SIFT) runs on the window. Then ``cv2.USAC_MAGSAC``, the position stage, and the acceptance checks
-of :mod:`wildnav.acceptance`.
+of :mod:`wildnav.acceptance`. ``verify(..., exhaustive=True)`` (the retry, :mod:`wildnav.localize.retry`): the full
+matcher on every keypoint of both, no fast path, no window, no caps.
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ class Hypothesis:
     lonlat: tuple[float, float] | None = None
     heading_deg: float | None = None
     reason: str | None = "few_matches"
-    method: str | None = None  # "fast": the coarse window's mutual neighbours; "full": the full matcher
+    method: str | None = None  # "fast": the window's mutual neighbours; "full": the full matcher; "retry": exhaustive
+    restricted: bool = False  # the full matcher saw only some keypoints (coarse window or caps): a retry may differ
 
 
 def capped(features: Features, rows: np.ndarray | None, cap: int) -> np.ndarray | None:
@@ -86,19 +88,24 @@ class Verifier:
         camera: CameraModel | None = None,
         altitude_m: float | None = None,
         attitude_known: bool = True,
+        exhaustive: bool = False,
     ) -> Hypothesis:
         """Full matcher + robust homography between a view and a tile; position and acceptance checks.
 
         With ``camera`` (intrinsics of the original photo) the position stage may place the nadir from the
         homography's pose, so a tilt the metadata does not record does not move the fix; else ``nadir_orig``
         (original photo px, from the recorded attitude) is used. Without ``attitude_known`` the tilt is an
-        uncertainty (:meth:`PositionEstimator.nadir_from_pose`)."""
+        uncertainty (:meth:`PositionEstimator.nadir_from_pose`). ``exhaustive``: every keypoint of both to the full
+        matcher (method ``"retry"``)."""
         cfg = self.config
         hyp = Hypothesis(view, tile, rank_score)
         f0 = view.features
         f1 = self.tile_features[tile.id]
         if f0 is None or len(f0) < 4 or len(f1) < 4:
             return hyp
+        if exhaustive:
+            return self.match_and_fit(hyp, f0, f1, "retry", nadir_orig=nadir_orig, camera=camera,
+                                      altitude_m=altitude_m, attitude_known=attitude_known)  # fmt: skip
         sub = None
         photo_sub = None
         window = cfg.coarse_window and len(f1) > cfg.coarse_window_min_keypoints
@@ -122,16 +129,19 @@ class Verifier:
                 photo_sub = np.flatnonzero(both.photo_keep)
         sub = capped(f1, sub, cfg.match_tile_keypoints)
         photo_sub = capped(f0, photo_sub, cfg.match_photo_keypoints)
+        hyp.restricted = sub is not None or photo_sub is not None
         if sub is not None:
             f1 = f1.subset(sub)
         if photo_sub is not None:
             f0 = f0.subset(photo_sub)
+        return self.match_and_fit(hyp, f0, f1, "full", nadir_orig=nadir_orig, camera=camera, altitude_m=altitude_m,
+                                  attitude_known=attitude_known)  # fmt: skip
+
+    def match_and_fit(self, hyp: Hypothesis, f0: Features, f1: Features, method: str, **fit_kw: Any) -> Hypothesis:
+        """The full matcher on ``f0`` (the view's) and ``f1`` (the tile's), then :meth:`fit`."""
         m = self.matcher.match(f0, f1)
-        hyp.method = "full"
-        return self.fit(
-            hyp, f0.keypoints[m.indices[:, 0]], f1.keypoints[m.indices[:, 1]], nadir_orig=nadir_orig, camera=camera,
-            altitude_m=altitude_m, attitude_known=attitude_known,
-        )  # fmt: skip
+        hyp.method = method
+        return self.fit(hyp, f0.keypoints[m.indices[:, 0]], f1.keypoints[m.indices[:, 1]], **fit_kw)
 
     def fit(
         self,
