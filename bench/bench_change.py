@@ -3,6 +3,7 @@
     .venv/bin/python bench/bench_change.py                           # both worlds, the real areas, ALIKED
     .venv/bin/python bench/bench_change.py --views 6 --no-real       # quicker
     .venv/bin/python bench/bench_change.py --extractors aliked,sift  # extractors side by side
+    .venv/bin/python bench/bench_change.py --options '{"retry_top": 0}' --worlds demo,ontario-rural  # no retry
 
 Procedural worlds (their map is summer, 45 deg sun from the north-west, unchanged): ``demo`` is the demo's
 world and map (``make demo`` first: it is made when absent), ``w9`` a second world (seed 9, 4200x3000 px at
@@ -17,13 +18,15 @@ shift (``summer`` = none), the only honest change without land cover and heights
 
 Views: ``--views`` per cell, 80-150 m, half a short flight and half random (bench_real's waypoints), compass
 noise 5 deg, unrecorded tilt 2.5 deg, mild photometric change; with heading. A fix > 50 m off is wrong; "within
-2 sigma" is of the fixes. Prints a table and writes it to bench/RESULTS.md, section "change" (``--no-record``:
-print only).
+2 sigma" is of the fixes; "retried" counts the views whose top-ranked tile was matched again with all its
+keypoints (wildnav.localize.retry), and in brackets the fixes that retry gave. Prints a table and writes it to
+bench/RESULTS.md, section "change" (``--no-record``: print only; ``--rows FILE``: every photo's outcome as JSON lines).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import os
@@ -100,12 +103,15 @@ def flight(source: Path, state: WorldState, name: str, views: int, seed: int, bo
     return out
 
 
-def run_cell(loc: Any, folder: Path) -> dict[str, Any]:
+def run_cell(loc: Any, folder: Path, rows_out: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """One cell's numbers (``rows_out``: every photo's outcome appended)."""
     from wildnav.results import read_truth
     from wildnav.simulate import TRUTH_NAME
 
     truth = read_truth(folder / TRUTH_NAME)
     rows = [localize_photo(loc, p, truth.get(p.name.lower())) for p in sorted(folder.glob("DJI_*.JPG"))]
+    if rows_out is not None:
+        rows_out.extend(rows)
     fixes = [r for r in rows if r["status"] == "fix" and r["error_m"] is not None]
     errs = [r["error_m"] for r in fixes]
     covered = [r for r in fixes if r["sigma_m"] and r["error_m"] <= 2 * r["sigma_m"]]
@@ -113,17 +119,21 @@ def run_cell(loc: Any, folder: Path) -> dict[str, Any]:
             "wrong": sum(e > WRONG_M for e in errs), "median_m": statistics.median(errs) if errs else math.nan,
             "within_2sigma": len(covered) / len(fixes) if fixes else math.nan,
             "s_per_photo": statistics.median([r["time_s"] for r in rows]) if rows else math.nan,
+            "mean_s": statistics.fmean([r["time_s"] for r in rows]) if rows else math.nan,
+            "retried": sum(bool(r.get("retried")) for r in rows),
+            "retry_fixes": sum(r.get("method") == "retry" for r in fixes),
             "no_fix": sorted({r["status"] for r in rows if r["status"] != "fix"})}  # fmt: skip
 
 
 def table(results: list[dict[str, Any]]) -> str:
     lines = ["| world | state | extractor | fixes | within 25 m | wrong (> 50 m) | median error | within 2 sigma "
-             "| s/photo | no_fix reasons |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| s/photo | mean s | retried (its fixes) | no_fix reasons |", "|---" * 12 + "|"]
     for r in results:
         v = r["views"]
         lines.append(f"| {r['world']} | {r['state']} | {r['extractor']} | {r['fixes']}/{v} | "
                      f"{100 * r['within25'] / v:.0f} % | {r['wrong']} | {r['median_m']:.2f} m | "
-                     f"{100 * r['within_2sigma']:.0f} % | {r['s_per_photo']:.2f} | {', '.join(r['no_fix']) or '-'} |")
+                     f"{100 * r['within_2sigma']:.0f} % | {r['s_per_photo']:.2f} | {r['mean_s']:.2f} | "
+                     f"{r['retried']} ({r['retry_fixes']}) | {', '.join(r['no_fix']) or '-'} |")
     return "\n".join(lines)
 
 
@@ -133,11 +143,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--extractors", default="aliked", help="comma list (the maps get their caches)")
     ap.add_argument("--states", default=",".join(STATES), help="procedural states, comma list")
     ap.add_argument("--no-real", action="store_true", help="procedural worlds only")
+    ap.add_argument("--worlds", default="", help="comma list of worlds and real areas (default: all)")
+    ap.add_argument("--options", default="", help='localizer options as JSON, e.g. \'{"retry_top": 0}\'')
+    ap.add_argument("--rows", type=Path, help="write every photo's outcome to this file (JSON lines)")
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--no-record", action="store_true", help="print the table only")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     extractors = [e for e in args.extractors.split(",") if e]
+    worlds = {w for w in args.worlds.split(",") if w}
+    options = json.loads(args.options) if args.options else None
+    photo_rows: list[dict[str, Any]] = []
     t0, load0 = time.time(), os.getloadavg()[0]
     results: list[dict[str, Any]] = []
     cells: list[tuple[str, Path, Path, str, WorldState, float | None]] = []
@@ -146,22 +162,31 @@ def main(argv: list[str] | None = None) -> int:
             cells.append((name, world, map_dir, st, STATES[st], None))
     if not args.no_real:
         for area, source in areas_available().items():
+            if worlds and area not in worlds:
+                continue
             spec = MapSpec(area, "box", source, None, VIEW_BOX_M)
             ensure_map(spec, extractors)
             for st in REAL_STATES:
                 cells.append((area, source, spec.folder, st, WorldState(season=st), VIEW_BOX_M))
     locs: dict[tuple[Path, str], Any] = {}
     for name, world, map_dir, st, state, box in cells:
+        if worlds and name not in worlds:
+            continue
         folder = flight(world, state, name, args.views, args.seed, box)
         for ext in extractors:
             key = (map_dir, ext)
             if key not in locs:
-                locs[key] = make_localizer(map_dir, ext, None)
-            r = {"world": name, "state": st, "extractor": ext, **run_cell(locs[key], folder)}
+                locs[key] = make_localizer(map_dir, ext, options)
+            n0 = len(photo_rows)
+            r = {"world": name, "state": st, "extractor": ext, **run_cell(locs[key], folder, photo_rows)}
+            for row in photo_rows[n0:]:
+                row.update(world=name, state=st, extractor=ext)
             results.append(r)
             print(table([r]).splitlines()[-1], flush=True)
     body = table(results)
     print(body)
+    if args.rows:
+        args.rows.write_text("".join(json.dumps(row, default=str) + "\n" for row in photo_rows))
     if not args.no_record:
         note = load_note()
         when, maps = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(t0)), REAL_OUT.relative_to(ROOT)
