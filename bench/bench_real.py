@@ -441,7 +441,8 @@ def localize_photo(loc: Any, path: Path, truth: Any, *, no_heading: bool = False
             "sigma_m": sigma, "time_s": elapsed, "cpu_s": cpu, "no_heading": no_heading, "inliers": res.inliers,
             "tile": res.tile, "message": res.message, "level": res.extra.get("level"),
             "stage_s": res.extra.get("stage_s"), "verified_tiles": res.extra.get("verified_tiles"),
-            "method": res.extra.get("method"), "retried": res.extra.get("retried_tiles")}
+            "method": res.extra.get("method"), "retried": res.extra.get("retried_tiles"),
+            "retry_s": res.extra.get("retry_s"), "retries": res.extra.get("retries")}
 
 
 def superpoint_available() -> bool:

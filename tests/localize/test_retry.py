@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -63,6 +64,7 @@ def test_no_retry_once_the_budget_is_spent(sift_localizer: Localizer, raster: Ra
 def _hyp(reason: str | None = "few_matches", inliers: int = 5, restricted: bool = True) -> Hypothesis:
     h = Hypothesis(None, None, 1.0)  # type: ignore[arg-type]  # the budget reads only the outcome
     h.reason, h.inliers, h.restricted = reason, inliers, restricted
+    h.tile = SimpleNamespace(id="t")  # type: ignore[assignment]
     return h
 
 

@@ -254,6 +254,8 @@ class Localizer(PhotoLocalizer):
         result.extra["verified_tiles"] = len(hyps)
         result.extra["full_matcher_tiles"] = sum(h.method in ("full", "retry") for h in hyps)
         result.extra["retried_tiles"], result.extra["retry_s"] = retries.count, round(retries.spent_s, 4)
+        if retries.log:
+            result.extra["retries"] = retries.log
         result.extra["stage_s"] = stages
         if result.tile is not None:  # a refreshed layer's tile: the result names the grid tile and the layer apart
             result.tile, result.extra["layer"] = split_layered_id(result.tile)

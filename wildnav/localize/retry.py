@@ -33,6 +33,8 @@ class RetryBudget:
         self.count = 0  # retries run for this photo
         self.spent_s = 0.0  # their wall time
         self.kept = 0  # retries whose hypothesis replaced the first
+        #: per retry: the tile, the first match's inliers and reason, the retry's inliers and reason
+        self.log: list[tuple[str, int, str | None, int, str | None]] = []
 
     def wants(self, hyp: Hypothesis, rank: int) -> bool:
         """Whether ``hyp``, the ``rank``-th verified of the photo (0: the first), is retried."""
@@ -52,6 +54,7 @@ class RetryBudget:
         again = verify()
         self.spent_s += time.perf_counter() - t
         self.count += 1
+        self.log.append((first.tile.id, first.inliers, first.reason, again.inliers, again.reason))
         if better(again, first):
             self.kept += 1
             return again
