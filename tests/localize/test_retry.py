@@ -16,9 +16,9 @@ from wildnav.localize.config import VerificationConfig
 from wildnav.localize.retry import RetryBudget, better
 from wildnav.localize.verification import Hypothesis, Verifier
 
-#: the full matcher on 12 tile keypoints: too few inliers on any tile (a stand-in for a cross-season tile whose
-#: strongest keypoints are not the ones the photo shares)
-CAPPED = {"fast_verify": False, "match_tile_keypoints": 12}
+#: the full matcher on 20 tile keypoints: 11 inliers on the right tile, under min_inliers (15); a stand-in for a
+#: cross-season tile whose strongest keypoints are not the ones the photo shares
+CAPPED = {"fast_verify": False, "match_tile_keypoints": 20}
 
 
 def _localize(loc: Localizer, raster: Raster, **options: Any):
@@ -61,7 +61,7 @@ def test_no_retry_once_the_budget_is_spent(sift_localizer: Localizer, raster: Ra
     assert r.status == "no_fix:few_matches" and r.extra["retried_tiles"] == 0
 
 
-def _hyp(reason: str | None = "few_matches", inliers: int = 5, restricted: bool = True) -> Hypothesis:
+def _hyp(reason: str | None = "few_matches", inliers: int = 8, restricted: bool = True) -> Hypothesis:
     h = Hypothesis(None, None, 1.0)  # type: ignore[arg-type]  # the budget reads only the outcome
     h.reason, h.inliers, h.restricted = reason, inliers, restricted
     h.tile = SimpleNamespace(id="t")  # type: ignore[assignment]
@@ -70,8 +70,10 @@ def _hyp(reason: str | None = "few_matches", inliers: int = 5, restricted: bool 
 
 def test_retry_is_only_for_restricted_top_ranked_tiles_with_too_few_inliers():
     budget = RetryBudget(VerificationConfig(retry_top=2, retry_max=5, retry_budget_s=10.0))
-    assert budget.wants(_hyp(), 0) and budget.wants(_hyp("degenerate_homography", 0), 1)
+    assert budget.wants(_hyp(), 0) and budget.wants(_hyp(), 1)
     assert not budget.wants(_hyp(), 2)  # ranked below retry_top
+    assert not budget.wants(_hyp(inliers=5), 0)  # below retry_min_inliers: nothing there to grow
+    assert not budget.wants(_hyp("degenerate_homography", 0), 0)
     assert not budget.wants(_hyp(None, 80), 0)  # accepted: nothing to retry
     assert not budget.wants(_hyp("outside_tile", 200), 0)  # enough inliers, failed a geometric check
     assert not budget.wants(_hyp(restricted=False), 0)  # the first match saw every keypoint already
@@ -91,7 +93,7 @@ def test_retries_stop_at_the_count_or_the_time_bound(retry_max: int):
         budget.run(_hyp(), slow)
         runs += 1
     assert runs == min(retry_max, 2)  # the second starts at 0.06 s < 0.1 s; none after 0.12 s
-    assert budget.count == runs and budget.kept == 0  # 3 inliers do not beat 5
+    assert budget.count == runs and budget.kept == 0  # 3 inliers do not beat 8
 
 
 def test_the_better_hypothesis_is_kept():

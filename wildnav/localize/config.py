@@ -66,6 +66,7 @@ class VerificationConfig:
     # matched once more with every keypoint of the tile and the photo (no coarse window, no caps); defaults measured
     # in bench/RESULTS.md "change" (retry without the coarse window and the cap)
     retry_top: int = 1  # ... tiles among the first this many verified per photo (0: never)
+    retry_min_inliers: int = 6  # ... whose first match kept at least this many inliers (4 fit any homography)
     retry_max: int = 1  # ... at most this many retries per photo
     retry_budget_s: float = 2.0  # ... and none starts once the photo's retries took this long (s)
 

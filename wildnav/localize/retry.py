@@ -3,13 +3,13 @@
 Two speed shortcuts of verification are tuned on same-season imagery: the coarse window (the tile keypoints near
 the photo's mutual nearest neighbours) and the caps on the keypoints the full matcher sees (the strongest first).
 Across seasons both can drop the matches that would fix the photo: the mutual neighbours collapse, and the
-strongest keypoints of one season are not those the other shares. So a hypothesis among the first
-``retry_top`` verified of a photo that ends with too few inliers (:data:`RETRY_REASONS`), on a match the window or
-a cap restricted, is verified again with every keypoint of the tile and the photo (``Verifier.verify(...,
-exhaustive=True)``), at most ``retry_max`` times per photo and none once the photo's retries took
-``retry_budget_s``. The retried hypothesis passes every acceptance check and the decision like any other; it
-replaces the first only when it is better (accepted, or more inliers). Measured in bench/RESULTS.md ("change",
-retry without the coarse window and the cap).
+strongest keypoints of one season are not those the other shares. So a hypothesis among the first ``retry_top``
+verified of a photo that ends with too few inliers (:data:`RETRY_REASONS`), but with at least
+``retry_min_inliers``, on a match that the window or a cap restricted, is verified again with every keypoint of
+the tile and the photo (``Verifier.verify(..., exhaustive=True)``): at most ``retry_max`` times per photo, and
+none once the photo's retries took ``retry_budget_s``. The retried hypothesis passes every acceptance check and
+the decision like any other; it replaces the first only when it is better (accepted, or more inliers). Measured
+in bench/RESULTS.md ("change": retry without the coarse window and the cap).
 """
 
 from __future__ import annotations
@@ -20,9 +20,10 @@ from collections.abc import Callable
 from wildnav.localize.config import VerificationConfig
 from wildnav.localize.verification import Hypothesis
 
-#: The rejections a retry may turn into a fix: too few inliers (or none that fit a homography). A hypothesis that
-#: found enough inliers and failed a geometric check would fail it again with more keypoints of the same place.
-RETRY_REASONS = ("few_matches", "degenerate_homography")
+#: The rejection a retry may turn into a fix: too few inliers. A hypothesis that found enough inliers and failed a
+#: geometric check would fail it again with more keypoints of the same place; one without any homography
+#: (``degenerate_homography``: no inliers) is below every ``retry_min_inliers`` floor.
+RETRY_REASONS = ("few_matches",)
 
 
 class RetryBudget:
@@ -43,6 +44,7 @@ class RetryBudget:
             rank < cfg.retry_top
             and hyp.restricted
             and hyp.reason in RETRY_REASONS
+            and hyp.inliers >= cfg.retry_min_inliers
             and self.count < cfg.retry_max
             and self.spent_s < cfg.retry_budget_s
         )
