@@ -63,12 +63,15 @@ class VerificationConfig:
     fast_verify: bool = True  # try a homography on the coarse window's mutual neighbours before the full matcher
     fast_min_inliers: int = 60  # ... accepted (no full matcher) only with this many inliers and every check passed
     # the retry (wildnav.localize.retry): a top-ranked tile whose windowed, capped match ends with too few inliers is
-    # matched once more with every keypoint of the tile and the photo (no coarse window, no caps); defaults measured
-    # in bench/RESULTS.md "change" (retry without the coarse window and the cap)
-    retry_top: int = 1  # ... tiles among the first this many verified per photo (0: never)
+    # matched once more with every keypoint of the tile and the photo (no coarse window, no caps). Measured in
+    # bench/RESULTS.md "change" (retry without the coarse window and the cap): on bench_change's 560 views
+    # (ALIKED, SIFT) retrying the first 3 tiles up to 3 times gave 1 fix more than the first tile once, for 3.5x
+    # the retries; no retry from 0-5 first inliers gave a fix, those it gave (real imagery, SIFT: hyderabad-semiarid
+    # and the cross pair) came from 6-12
+    retry_top: int = 1  # ... tiles among the first this many verified per localization (0: never)
     retry_min_inliers: int = 6  # ... whose first match kept at least this many inliers (4 fit any homography)
-    retry_max: int = 1  # ... at most this many retries per photo
-    retry_budget_s: float = 2.0  # ... and none starts once the photo's retries took this long (s)
+    retry_max: int = 1  # ... at most this many retries per localization (one cache level, one heading)
+    retry_budget_s: float = 2.0  # ... and none starts once they took this long (s; binds with retry_max > 1)
 
 
 @dataclass(frozen=True)
