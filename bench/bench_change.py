@@ -20,7 +20,8 @@ Views: ``--views`` per cell, 80-150 m, half a short flight and half random (benc
 noise 5 deg, unrecorded tilt 2.5 deg, mild photometric change; with heading. A fix > 50 m off is wrong; "within
 2 sigma" is of the fixes; "retried" counts the views whose top-ranked tile was matched again with all its
 keypoints (wildnav.localize.retry), and in brackets the fixes that retry gave. Prints a table and writes it to
-bench/RESULTS.md, section "change" (``--no-record``: print only; ``--rows FILE``: every photo's outcome as JSON lines).
+bench/RESULTS.md, section "change" (``--no-record``: print only; ``--rows FILE``: every photo's outcome as JSON lines;
+``--summary before=A.jsonl after=B.jsonl``: such files side by side, summed by world kind, extractor and season).
 """
 
 from __future__ import annotations
@@ -137,6 +138,32 @@ def table(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def summary(runs: dict[str, list[dict[str, Any]]], real: set[str]) -> str:
+    """The ``--rows`` files of several runs side by side, summed by kind of world (``real``: the real areas),
+    extractor and season (the map's, ``summer``, or another state), with what the retries cost."""
+
+    def group(r: dict[str, Any]) -> tuple[str, str, str]:
+        return ("real areas" if r["world"] in real else "procedural", r["extractor"],
+                "summer (same season)" if r["state"] == "summer" else "other states")  # fmt: skip
+
+    lines = ["| views | run | n | fixes | wrong (> 50 m) | within 2 sigma | mean s/photo | photos retried | fixes by "
+             "the retry | retry s per retried photo (mean, max) |", "|---" * 10 + "|"]  # fmt: skip
+    keys = sorted({group(r) for rows in runs.values() for r in rows},
+                  key=lambda k: (k[0] != "procedural", k[1], k[2] != "summer (same season)"))  # fmt: skip
+    for k in keys:
+        for name, rows in runs.items():
+            rs = [r for r in rows if group(r) == k]
+            fixes = [r for r in rs if r["status"] == "fix" and r["error_m"] is not None]
+            covered = sum(bool(r["sigma_m"]) and r["error_m"] <= 2 * r["sigma_m"] for r in fixes)
+            spent = [r.get("retry_s") or 0.0 for r in rs if r.get("retried")]
+            cost = f"{statistics.fmean(spent):.2f}, {max(spent):.2f}" if spent else "-"
+            lines.append(f"| {', '.join(k)} | {name} | {len(rs)} | {len(fixes)} | "
+                         f"{sum(r['error_m'] > WRONG_M for r in fixes)} | {100 * covered / max(1, len(fixes)):.0f} % | "
+                         f"{statistics.fmean(r['time_s'] for r in rs):.2f} | {len(spent)} | "
+                         f"{sum(r.get('method') == 'retry' for r in fixes)} | {cost} |")  # fmt: skip
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, default=10, help="views per cell")
@@ -146,10 +173,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--worlds", default="", help="comma list of worlds and real areas (default: all)")
     ap.add_argument("--options", default="", help='localizer options as JSON, e.g. \'{"retry_top": 0}\'')
     ap.add_argument("--rows", type=Path, help="write every photo's outcome to this file (JSON lines)")
+    ap.add_argument("--summary", nargs="+", metavar="NAME=ROWS",
+                    help="localize nothing: the --rows files of earlier runs side by side, summed (see summary())")
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--no-record", action="store_true", help="print the table only")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    if args.summary:
+        runs = {s.split("=", 1)[0]: [json.loads(line) for line in Path(s.split("=", 1)[-1]).read_text().splitlines()]
+                for s in args.summary}  # fmt: skip
+        print(summary(runs, set(areas_available())))
+        return 0
     extractors = [e for e in args.extractors.split(",") if e]
     worlds = {w for w in args.worlds.split(",") if w}
     options = json.loads(args.options) if args.options else None
