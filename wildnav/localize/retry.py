@@ -6,8 +6,9 @@ Across seasons both can drop the matches that would fix the photo: the mutual ne
 strongest keypoints of one season are not those the other shares. So a hypothesis among the first ``retry_top``
 verified of a photo that ends with too few inliers (:data:`RETRY_REASONS`), but with at least
 ``retry_min_inliers``, on a match that the window or a cap restricted, is verified again with every keypoint of
-the tile and the photo (``Verifier.verify(..., exhaustive=True)``): at most ``retry_max`` times per photo, and
-none once the photo's retries took ``retry_budget_s``. The retried hypothesis passes every acceptance check and
+the tile and the photo (``Verifier.verify(..., exhaustive=True)``): at most ``retry_max`` times per localization
+(one :meth:`Localizer.localize` call: one cache level, one heading), and none once its retries took
+``retry_budget_s``. The retried hypothesis passes every acceptance check and
 the decision like any other; it replaces the first only when it is better (accepted, or more inliers). Measured
 in bench/RESULTS.md ("change": retry without the coarse window and the cap).
 """
@@ -27,11 +28,12 @@ RETRY_REASONS = ("few_matches",)
 
 
 class RetryBudget:
-    """One photo's retries: whether a verified hypothesis gets one (:meth:`wants`), and running it (:meth:`run`)."""
+    """One localization's retries: whether a verified hypothesis gets one (:meth:`wants`), and running it
+    (:meth:`run`)."""
 
     def __init__(self, config: VerificationConfig) -> None:
         self.config = config
-        self.count = 0  # retries run for this photo
+        self.count = 0  # retries run so far
         self.spent_s = 0.0  # their wall time
         self.kept = 0  # retries whose hypothesis replaced the first
         #: per retry: the tile, the first match's inliers and reason, the retry's inliers and reason
