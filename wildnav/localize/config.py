@@ -65,9 +65,9 @@ class VerificationConfig:
     # the retry (wildnav.localize.retry): a top-ranked tile whose windowed, capped match ends with too few inliers is
     # matched once more with every keypoint of the tile and the photo (no coarse window, no caps). Measured in
     # bench/RESULTS.md "change" (retry without the coarse window and the cap): on bench_change's 560 views
-    # (ALIKED, SIFT) retrying the first 3 tiles up to 3 times gave 1 fix more than the first tile once, for 3.5x
-    # the retries; no retry from 0-5 first inliers gave a fix, those it gave (real imagery, SIFT: hyderabad-semiarid
-    # and the cross pair) came from 6-12
+    # (ALIKED, SIFT) retrying the first 3 tiles up to 3 times gave 1 fix more (SIFT) than the first tile once, for
+    # 35 retries against 9; no retry from 0-5 first inliers gave a fix, those it gave (real imagery, SIFT:
+    # hyderabad-semiarid and the cross pair) came from 6-12
     retry_top: int = 1  # ... tiles among the first this many verified per localization (0: never)
     retry_min_inliers: int = 6  # ... whose first match kept at least this many inliers (4 fit any homography)
     retry_max: int = 1  # ... at most this many retries per localization (one cache level, one heading)
