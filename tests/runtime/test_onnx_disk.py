@@ -3,7 +3,6 @@ matcher, and a small DISK map localized on both runtimes (the same fixes) and pa
 
 from __future__ import annotations
 
-import math
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -11,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from wildnav.accuracy import result_sigma_m
+from tests.runtime.runkit import Fixes, flight_fixes
 from wildnav.features import get_extractor
 from wildnav.features.onnx_models import LIGHTGLUE_FILES, MAP_MODELS_DIR, OPSET, exported_files, read_meta
 from wildnav.features.registry import resolve_conf
@@ -19,8 +18,6 @@ from wildnav.features.runtime import resolve_runtime
 from wildnav.geo import distance_m
 from wildnav.localize import build_localizer, localize_file
 from wildnav.photos import load_photo
-
-Fixes = dict[str, tuple[str, float, float, float]]  # photo -> (status, latitude, longitude, sigma_m)
 
 
 @pytest.fixture(scope="module")
@@ -109,24 +106,13 @@ def test_onnx_disk_matcher_equals_torch(disk_onnx_dir: Path, disk_tiles: list[np
     assert len(mt.match(f0, torch_ext.extract(rot)).indices) > 30
 
 
-def _fixes(map_dir: Path, photos: list[Path], runtime: str, onnx_dir: Path) -> Fixes:
-    loc, note = build_localizer(map_dir, "disk", runtime=runtime, onnx_dir=onnx_dir)
-    assert f"runtime {runtime}" in note
-    out = {}
-    for p in photos:
-        r = localize_file(loc, p)
-        sigma = r.extra.get("sigma_m") or (result_sigma_m(r, loc.manifest.gsd_m) if r.is_fix else None)
-        out[p.name] = (r.status, r.latitude or math.nan, r.longitude or math.nan, float(sigma or math.nan))
-    return out
-
-
 @pytest.fixture(scope="module")
 def disk_fixes(disk_world_map: Path, aliked_flight: list[Path], disk_onnx_dir: Path) -> Callable[[str], Fixes]:
     cache: dict[str, Fixes] = {}
 
     def get(runtime: str) -> Fixes:
         if runtime not in cache:
-            cache[runtime] = _fixes(disk_world_map, aliked_flight, runtime, disk_onnx_dir)
+            cache[runtime] = flight_fixes(disk_world_map, "disk", aliked_flight, runtime, disk_onnx_dir)
         return cache[runtime]
 
     return get

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import subprocess
 import sys
 from collections.abc import Callable
@@ -13,23 +12,9 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import ROOT
-from wildnav.accuracy import result_sigma_m
+from tests.runtime.runkit import Fixes, flight_fixes
 from wildnav.geo import distance_m
-from wildnav.localize import build_localizer, localize_file
-
-Fixes = dict[str, tuple[str, float, float, float]]  # photo -> (status, latitude, longitude, sigma_m)
-
-
-def _fixes(map_dir: Path, photos: list[Path], runtime: str, onnx_dir: Path,
-           ) -> dict[str, tuple[str, float, float, float]]:
-    loc, note = build_localizer(map_dir, "aliked", runtime=runtime, onnx_dir=onnx_dir)
-    assert f"runtime {runtime}" in note
-    out = {}
-    for p in photos:
-        r = localize_file(loc, p)
-        sigma = r.extra.get("sigma_m") or (result_sigma_m(r, loc.manifest.gsd_m) if r.is_fix else None)
-        out[p.name] = (r.status, r.latitude or math.nan, r.longitude or math.nan, float(sigma or math.nan))
-    return out
+from wildnav.localize import build_localizer
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +24,7 @@ def fixes_by_runtime(aliked_world_map: Path, aliked_flight: list[Path], onnx_dir
 
     def get(runtime: str) -> Fixes:
         if runtime not in cache:
-            cache[runtime] = _fixes(aliked_world_map, aliked_flight, runtime, onnx_dir)
+            cache[runtime] = flight_fixes(aliked_world_map, "aliked", aliked_flight, runtime, onnx_dir)
         return cache[runtime]
 
     return get
