@@ -379,6 +379,8 @@ class FlightSession:
         score(result, truth_row)
         if result.status in (UNREADABLE_IMAGE, CORRUPT_IMAGE):  # one line naming the file and what is wrong
             self._echo(f"warning: {result.message}", True)
+        if not o.plots:
+            drop_inlier_points(result)
         self.results.append(result)
         self._save()
         if o.live:
@@ -466,3 +468,15 @@ class FlightSession:
         if o.out is not None:
             echo(f"results: {o.out}", False)
         return self.results
+
+
+def drop_inlier_points(result: LocalizationResult) -> None:
+    """Forget a result's inlier pairs once its sigma is known (the tracker computed it) and nothing else will read
+    them: only the plots' match pictures do. Every CSV column, the homography included, stays. A long ``--follow``
+    flight keeps every result for its CSV, and their inliers grew its RSS by about 50 MB in 30 minutes at 2 Hz
+    (bench/RESULTS.md "follow")."""
+    detail = result.detail
+    if detail is not None and len(detail.photo_points):
+        detail.photo_points = detail.photo_points[:0].copy()
+        detail.tile_points = detail.tile_points[:0].copy()
+

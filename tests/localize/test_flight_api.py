@@ -49,6 +49,10 @@ def test_flight_from_python_matches_wildnav_run(sift_map: Path, flight, tmp_path
     assert by["p1.jpg"].error_m <= 2 * GSD and by["p2.jpg"].error_m is None  # p2 has no row in the truth CSV
     assert by["p4.jpg"].status.startswith("no_fix:") and by["p4.jpg"].latitude is None  # outside the map
     assert by["corrupt.jpg"].status == "no_fix:unreadable_image"
+    # without plots the session forgets each fix's inlier pairs; its sigma and homography stay in the CSV
+    fix_rows = [row for row in rows if row["status"] == "fix"]
+    assert fix_rows and all(row["sigma_m"] and len(row["homography"].split()) == 9 for row in fix_rows)
+    assert all(len(r.detail.photo_points) == 0 for r in results if r.detail is not None)
 
     # wildnav run on the same photos: the same statuses and positions
     cli_out = tmp_path / "cli.csv"
