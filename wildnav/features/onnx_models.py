@@ -143,15 +143,25 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     return meta
 
 
+#: files :func:`check_file` found intact, by (path, size, mtime): each pyramid level's matcher checks the same files
+_CHECKED: set[tuple[str, int, int]] = set()
+
+
 def check_file(path: Path) -> None:
     """A one-line WeightsError when the exported ``path`` is missing or its bytes are not those its export
-    recorded (``onnx_sha256`` in its ``.json``): what loading it later would find, checked now."""
+    recorded (``onnx_sha256`` in its ``.json``): what loading it later would find, checked now (once per process
+    for an unchanged file)."""
     if not path.is_file():
         raise WeightsError(f"ONNX model {path} not found: export it with `{_export_command(path)}`")
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key in _CHECKED:
+        return
     recorded = read_meta(path).get("onnx_sha256")
     if recorded and sha256_file(path) != recorded:
         raise WeightsError(f"ONNX model {path} is damaged (its sha256 is not the one its export recorded); export "
                            "it again with `wildnav models export`")
+    _CHECKED.add(key)
 
 
 def check_source(path: Path, meta: dict[str, Any], expected_sha256: str | None) -> None:
@@ -316,3 +326,4 @@ def clear_sessions() -> None:
     """Forget every loaded session (tests)."""
     with _SESSION_LOCK:
         _SESSIONS.clear()
+        _CHECKED.clear()
