@@ -238,8 +238,9 @@ class Localizer(PhotoLocalizer):
             kw = {"camera": cam, "altitude_m": meta.altitude_m if meta else None, "attitude_known": attitude_known}
             hyp = self.verifier.verify(v, self.tiles[s.tile], s.score, nadir, **kw)
             if retries.wants(hyp, i):
-                again = functools.partial(self.verifier.verify, v, self.tiles[s.tile], s.score, nadir, **kw)
-                hyp = retries.run(hyp, functools.partial(again, exhaustive=True))
+                again = functools.partial(self.verifier.verify, v, self.tiles[s.tile], s.score, nadir, **kw,
+                                          exhaustive=True)  # fmt: skip
+                hyp = retries.run(hyp, again)
             hyps.append(hyp)
             if handoffs and _handoff(hyps[-1], ranked, picked, i, self.tiles):
                 handoffs -= 1
