@@ -42,6 +42,7 @@ from wildnav.prior import map_centre
 from wildnav.results import (
     FORMATS,
     LIVE_COLUMNS,
+    ResultsTable,
     Summary,
     Truth,
     read_truth,
@@ -201,6 +202,7 @@ class FlightSession:
             bridge_config(o.mavlink, o.mavlink.rate_hz or DEFAULT_RATE_HZ)  # checks the bridge's options
         self.track = o.live if o.track is None else o.track
         self.results: list[LocalizationResult] = []
+        self._table: ResultsTable | None = None
         self.localizer: Any = None
         self.tracker: FlightTracker | None = None
         self.live_session: LiveSession | None = None
@@ -415,11 +417,23 @@ class FlightSession:
     def _extra_columns(self) -> Sequence[str]:
         return LIVE_COLUMNS if (self.options.mavlink is not None or self.options.camera is not None) else ()
 
-    def _save(self) -> None:
+    def _save(self, final: bool = False) -> None:
+        """Rewrite the results CSV: after a photo from the rows rendered so far (each row rendered once), at the
+        end from the results as they are then."""
         o = self.options
-        if o.out is not None:
+        if o.out is None:
+            return
+        if final:
             write_results_csv(o.out, self.results, o.fmt, corrected=bool(o.heading_offset),
                               extra_columns=self._extra_columns)  # fmt: skip
+            return
+        table = self._table
+        if table is None or len(table) > len(self.results):
+            table = self._table = ResultsTable(o.out, o.fmt, corrected=bool(o.heading_offset),
+                                               extra_columns=self._extra_columns)  # fmt: skip
+        for r in self.results[len(table):]:
+            table.add(r)
+        table.write()
 
     def _close(self) -> None:
         if self._state != "open":
@@ -434,7 +448,7 @@ class FlightSession:
         if self.live_session is not None:
             self.live_session.close()
         if self.results:
-            self._save()
+            self._save(final=True)
 
     def _finish(self) -> list[LocalizationResult]:
         if self._state != "closed":

@@ -209,6 +209,19 @@ def wildnav_row(r: LocalizationResult, corrected: bool = False) -> list[str]:
     ]
 
 
+def _csv_header(fmt: str, extra_columns: Sequence[str]) -> tuple[str, ...]:
+    if fmt not in FORMATS:
+        raise InvalidInputError(f"unknown results format {fmt!r}; choose from {', '.join(FORMATS)}")
+    return WILDNAV_COLUMNS if fmt == "wildnav" else (*BASE_COLUMNS, *extra_columns, *LAYER_COLUMNS)
+
+
+def _csv_cells(r: LocalizationResult, fmt: str, corrected: bool, extra_columns: Sequence[str]) -> list[str]:
+    if fmt == "wildnav":
+        return wildnav_row(r, corrected)
+    row, n = result_row(r), len(BASE_COLUMNS)
+    return [*row[:n], *(_extra_cell(r.extra.get(c)) for c in extra_columns), *row[n:]]
+
+
 def results_csv_text(
     results: Sequence[LocalizationResult],
     fmt: str = "csv",
@@ -218,19 +231,10 @@ def results_csv_text(
 ) -> str:
     """The results table; ``extra_columns`` (csv format only, read from each ``result.extra``) come after
     :data:`BASE_COLUMNS`, before :data:`LAYER_COLUMNS`."""
-    if fmt not in FORMATS:
-        raise InvalidInputError(f"unknown results format {fmt!r}; choose from {', '.join(FORMATS)}")
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    if fmt == "wildnav":
-        w.writerow(WILDNAV_COLUMNS)
-        w.writerows(wildnav_row(r, corrected) for r in results)
-    else:
-        w.writerow((*BASE_COLUMNS, *extra_columns, *LAYER_COLUMNS))
-        n = len(BASE_COLUMNS)
-        for r in results:
-            row = result_row(r)
-            w.writerow([*row[:n], *(_extra_cell(r.extra.get(c)) for c in extra_columns), *row[n:]])
+    w.writerow(_csv_header(fmt, extra_columns))
+    w.writerows(_csv_cells(r, fmt, corrected, extra_columns) for r in results)
     return buf.getvalue()
 
 
@@ -245,6 +249,34 @@ def write_results_csv(
     """Write the results table atomically."""
     write_text_atomic(path, results_csv_text(results, fmt, corrected=corrected, extra_columns=extra_columns))
     return Path(path)
+
+
+class ResultsTable:
+    """The results CSV of a flight that grows a photo at a time: each row is rendered once, when its result is
+    added, and :meth:`write` rewrites the file atomically from the rendered rows. :func:`write_results_csv` after
+    every photo rendered every row again: 0.11 s a photo after 3,600 photos (bench/RESULTS.md "follow")."""
+
+    def __init__(self, path: str | Path, fmt: str = "csv", *, corrected: bool = False,
+                 extra_columns: Sequence[str] = ()) -> None:  # fmt: skip
+        self.path, self.fmt, self.corrected, self.extra_columns = Path(path), fmt, corrected, tuple(extra_columns)
+        self._lines = [self._line(_csv_header(fmt, self.extra_columns))]
+
+    def __len__(self) -> int:
+        return len(self._lines) - 1
+
+    def _line(self, cells: Sequence[str]) -> str:
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerow(cells)
+        return buf.getvalue()
+
+    def add(self, result: LocalizationResult) -> None:
+        """Render ``result``'s row as it is now (a later change to the result is not seen)."""
+        self._lines.append(self._line(_csv_cells(result, self.fmt, self.corrected, self.extra_columns)))
+
+    def write(self) -> Path:
+        """Rewrite the file atomically: the header and every row added so far."""
+        write_text_atomic(self.path, "".join(self._lines))
+        return self.path
 
 
 def geojson(results: Sequence[LocalizationResult]) -> dict[str, Any]:

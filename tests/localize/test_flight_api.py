@@ -13,6 +13,7 @@ from wildnav.cli import app
 from wildnav.errors import InvalidInputError
 from wildnav.flight import FlightOptions, FlightSession
 from wildnav.geo import distance_m
+from wildnav.results import results_csv_text
 
 ORDER = ["p1.jpg", "p2.jpg", "p3.jpg", "p4.jpg", "corrupt.jpg"]  # capture-time order, the photo without a time last
 
@@ -91,6 +92,17 @@ def test_a_python_loop_of_process_steps(sift_map: Path, flight, tmp_path: Path):
     assert not list(tmp_path.iterdir())  # no out: no CSV
     with pytest.raises(RuntimeError, match="closed"):
         session.process(folder / "p4.jpg")
+
+
+def test_the_csv_after_each_photo_holds_every_row_so_far(sift_map: Path, flight, tmp_path: Path):
+    folder, _, _ = flight
+    out = tmp_path / "r.csv"
+    with FlightSession(sift_map, FlightOptions(extractor="sift", track=True, out=out)) as session:
+        for i, name in enumerate(ORDER, 1):
+            session.process(folder / name)
+            assert out.read_text() == results_csv_text(session.results)  # rows rendered once, as a full render
+            assert [r["filename"] for r in _rows(out)] == ORDER[:i]
+    assert out.read_text() == results_csv_text(session.results)
 
 
 def test_bad_options_fail_before_the_map_loads(flight, tmp_path: Path):

@@ -20,7 +20,7 @@ from wildnav.errors import InvalidInputError
 from wildnav.features.base import Features
 from wildnav.localize import LocalizationResult, LocalizerConfig
 from wildnav.localize.ranking import FALLBACK_WEIGHT, DescriptorIndex, mutual_nn_counts, rank_tiles, tile_scores
-from wildnav.results import RESULT_COLUMNS, Truth, geojson, results_csv_text, score, summarize
+from wildnav.results import RESULT_COLUMNS, ResultsTable, Truth, geojson, results_csv_text, score, summarize
 
 
 def _feats(desc: np.ndarray) -> Features:
@@ -146,6 +146,23 @@ def test_results_csv_and_summary():
     assert (s.photos, s.fixes, s.with_truth, s.within_10, s.within_25, s.wrong) == (3, 1, 2, 0, 1, 0)
     text = "\n".join(s.lines())
     assert "within 10 m" in text and "unreadable_image 1" in text
+
+
+@pytest.mark.parametrize("fmt", ["csv", "wildnav"])
+def test_results_table_grows_a_row_at_a_time_as_the_full_render(tmp_path, fmt):
+    rs = _results()
+    rs[0].extra["frame_age_s"] = 0.25
+    out = tmp_path / "r.csv"
+    table = ResultsTable(out, fmt, corrected=True, extra_columns=("frame_age_s",))
+    assert table.write() == out and out.read_text() == results_csv_text([], fmt, extra_columns=("frame_age_s",))
+    for i, r in enumerate(rs, 1):
+        table.add(r)
+        table.write()
+        assert len(table) == i
+        assert out.read_text() == results_csv_text(rs[:i], fmt, corrected=True, extra_columns=("frame_age_s",))
+    assert not [p for p in tmp_path.iterdir() if p != out]  # no temporary file left beside it
+    with pytest.raises(InvalidInputError, match="unknown results format"):
+        ResultsTable(out, "xml")
 
 
 def test_geojson_keeps_best_guesses():
