@@ -10,8 +10,10 @@ the demo world, one photo per second of capture time (whole EXIF seconds), as ma
 Then ``wildnav run --map demo.wnav --follow IN --out fixes.csv`` with default options (the runtime is ``auto``: the
 bundle's ONNX models), in its own process group, and a camera thread that writes the photos into ``IN`` at
 ``--rate`` (each as ``NAME.part``, renamed when complete). The flight process's RSS is sampled every 5 s (psutil,
-RSS of the process; VmHWM at the end). Per-photo time is the CSV's ``time_s``. Start and end are the first and the
-last ``--window`` minutes (default 5). Prints the table and records it in bench/RESULTS.md, section "follow".
+RSS of the process; VmHWM at the end), with its CPU time and the photos done. Per-photo time is the CSV's
+``time_s``; CPU time per photo, over the same photos, tells the code's own drift from the machine's. Start and
+end are the first and the last ``--window`` minutes (default 5). Prints the table and records it in
+bench/RESULTS.md, section "follow".
 """
 
 from __future__ import annotations
@@ -88,6 +90,25 @@ def _hwm_kb(pid: int) -> int | None:
     return None
 
 
+def _rows_done(csv_path: Path) -> int:
+    """Photos in the flight's CSV so far (it is rewritten atomically after each photo)."""
+    try:
+        with csv_path.open("rb") as fh:
+            return max(sum(1 for _ in fh) - 1, 0)
+    except OSError:
+        return 0
+
+
+def _cpu_per_photo(cpu: list[tuple[float, float, int, float]], p0: int, p1: int) -> float:
+    """The flight process's CPU seconds per photo over its photos ``p0`` to ``p1`` (the samples that first saw each
+    count: the camera's pauses and the follow timeout after the last photo do not count)."""
+    a = next((c for c in cpu if c[2] >= p0), None)
+    b = next((c for c in cpu if c[2] >= p1), None)
+    if a is None or b is None or b[2] <= a[2]:
+        return float("nan")
+    return (b[1] - a[1]) / (b[2] - a[2])
+
+
 def run(minutes: float, rate: float, window_min: float, width: int) -> str:
     import psutil
 
@@ -109,6 +130,7 @@ def run(minutes: float, rate: float, window_min: float, width: int) -> str:
     stop, sent = threading.Event(), []
     t_start = time.monotonic()
     samples: list[tuple[float, float]] = []  # (seconds since start, RSS MB)
+    cpu: list[tuple[float, float, int, float]] = []  # (seconds, the process's CPU seconds, photos done, load 1 min)
     cam = threading.Thread(target=camera, args=(photos, into, rate, stop, sent), daemon=True)
     try:
         time.sleep(3.0)  # the flight's start (imports, the bundle's models) before the first photo
@@ -116,7 +138,10 @@ def run(minutes: float, rate: float, window_min: float, width: int) -> str:
         hwm = None
         while flight.poll() is None:
             try:
-                samples.append((time.monotonic() - t_start, proc.memory_info().rss / 1e6))
+                now = time.monotonic() - t_start
+                samples.append((now, proc.memory_info().rss / 1e6))
+                times = proc.cpu_times()
+                cpu.append((now, times.user + times.system, _rows_done(out_csv), os.getloadavg()[0]))
                 hwm = _hwm_kb(flight.pid) or hwm
             except psutil.Error:
                 break
@@ -143,7 +168,14 @@ def run(minutes: float, rate: float, window_min: float, width: int) -> str:
     rss_first = [m for t, m in samples if t <= 60 * window_min]
     rss_last = [m for t, m in samples if t >= span - 60 * window_min]
     with (work / "rss.csv").open("w") as fh:  # the whole trajectory, to tell a plateau from a leak
-        fh.write("seconds,rss_mb\n" + "".join(f"{t:.1f},{m:.1f}\n" for t, m in samples))
+        fh.write("seconds,rss_mb,cpu_s,photos,load1\n" + "".join(
+            f"{t:.1f},{m:.1f},{c[1]:.2f},{c[2]},{c[3]:.2f}\n" for (t, m), c in zip(samples, cpu, strict=True)))
+    c1, c2 = _cpu_per_photo(cpu, 0, per_window), _cpu_per_photo(cpu, n - per_window, n)
+    tenths = [statistics.median(float(r["time_s"]) for r in rows[i * n // 10:(i + 1) * n // 10] or [{"time_s": 0}])
+              for i in range(10)]  # fmt: skip
+    cpu_tenths = [_cpu_per_photo(cpu, i * n // 10, (i + 1) * n // 10) for i in range(10)]
+    load_tenths = [statistics.mean([c[3] for c in cpu if i * span / 10 <= c[0] < (i + 1) * span / 10] or [0.0])
+                   for i in range(10)]  # fmt: skip
     quarter = [statistics.median([m for t, m in samples if q * span / 4 <= t < (q + 1) * span / 4] or [0.0])
                for q in range(4)]
     t1, t2 = med(first), med(last)
@@ -160,7 +192,15 @@ def run(minutes: float, rate: float, window_min: float, width: int) -> str:
         f"{100 * (t2 - t1) / t1:+.1f} % | <= 10 % |",
         f"| RSS of the flight process, median of 5 s samples | {r1:.0f} MB | {r2:.0f} MB | "
         f"{100 * (r2 - r1) / r1:+.1f} % | <= 10 % |",
+        f"| CPU time of the flight process per photo (5 s samples of its user + system time) | {c1:.3f} s | "
+        f"{c2:.3f} s | {100 * (c2 - c1) / c1:+.1f} % | |",
         f"| fixes | {fixes(first)} | {fixes(last)} | | |",
+        "",
+        "| tenth of the run | " + " | ".join(str(i + 1) for i in range(10)) + " |",
+        "|---|" + "---|" * 10,
+        "| median `time_s` | " + " | ".join(f"{v:.3f}" for v in tenths) + " |",
+        "| CPU s per photo | " + " | ".join(f"{v:.3f}" for v in cpu_tenths) + " |",
+        "| load average (1 min), mean | " + " | ".join(f"{v:.1f}" for v in load_tenths) + " |",
         "",
         f"Photos written {len(sent)} in {sent[-1] if sent else 0:.0f} s, localized {n}; run {span / 60:.1f} min; "
         f"peak RSS (VmHWM) {(hwm or 0) * 1024 / 1e6:.0f} MB; RSS min / max over the run "

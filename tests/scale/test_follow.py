@@ -10,7 +10,7 @@ import numpy as np
 from PIL import Image
 
 from tests.scale.scalekit import write_in_two_halves
-from wildnav.follow import follow_folder, has_end_marker
+from wildnav.follow import _candidates, follow_folder, has_end_marker
 
 
 def _jpeg_bytes() -> bytes:
@@ -51,3 +51,11 @@ def test_truncated_jpeg_is_not_complete(tmp_path):
     for p in follow_folder(tmp_path, idle_timeout_s=0.6, poll_s=0.05, settle_s=0.1, stop=stop):
         names.append(p.name)
     assert names == ["ok.jpg"]
+
+
+def test_a_poll_lists_only_the_photos_not_yet_seen(tmp_path):
+    for name in ("b.JPG", "a.jpg", "c.png", ".hidden.jpg", "d.part.jpg", "notes.txt"):
+        (tmp_path / name).write_bytes(b"x")
+    (tmp_path / "dir.jpg").mkdir()  # a folder named like a photo is not one
+    assert [p.name for p in _candidates(tmp_path)] == ["a.jpg", "b.JPG", "c.png"]
+    assert _candidates(tmp_path, {"a.jpg", "c.png"}) == [tmp_path / "b.JPG"]
