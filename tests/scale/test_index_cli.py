@@ -48,6 +48,15 @@ def test_tilegen_index_builds_then_is_up_to_date_then_rebuilds_stale(small_world
     res = runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift"])
     assert res.exit_code == 0 and "rebuilding" in res.output
     TileIndex.load(folder, manifest, "sift", ext.config_hash)
+    # another codec: the settings differ, so the index is rebuilt with it; a codec FAISS does not know is one line
+    res = runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift", "--codec", "SQ4"])
+    assert res.exit_code == 0 and "rebuilding" in res.output, res.output
+    index = TileIndex.load(folder, manifest, "sift", ext.config_hash)
+    assert index.meta.settings["codec"] == "SQ4" and index.meta.factory.endswith(",SQ4")
+    before = faiss_path.read_bytes()
+    res = runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift", "--codec", "SQ5"])
+    assert res.exit_code != 0 and "not a FAISS codec" in res.output and res.output.count("error:") == 1
+    assert faiss_path.read_bytes() == before  # the saved index is untouched
 
 
 def test_prior_restricts_the_tiles_searched(small_world_map_copy: Path):

@@ -16,12 +16,12 @@ from wildnav.mapformat import load_map
 
 
 def build_map_index(map_dir: Path, extractor: str, *, rebuild: bool = False, progress: bool = True,
-                    max_per_tile: int | None = None) -> str:
+                    max_per_tile: int | None = None, codec: str | None = None) -> str:
     """Build ``map_dir``'s ``extractor`` tile index unless an up-to-date one is there; return a one-line summary."""
 
     folder, manifest = load_map(map_dir)
     ext = get_extractor(extractor)
-    cfg = IndexConfig() if max_per_tile is None else IndexConfig(max_per_tile=max_per_tile)
+    cfg = IndexConfig(**{k: v for k, v in (("max_per_tile", max_per_tile), ("codec", codec)) if v is not None})
     if not rebuild:
         try:
             index = TileIndex.load(folder, manifest, ext.name, ext.config_hash, config=cfg)
@@ -52,6 +52,9 @@ def index(
     rebuild: bool = typer.Option(False, "--rebuild", help="Rebuild even when the saved index is up to date."),
     max_per_tile: int = typer.Option(1024, "--max-per-tile", help="Strongest descriptors of each tile indexed."),
     threads: int | None = typer.Option(None, "--threads", help="CPU threads for FAISS (default: all)."),
+    codec: str = typer.Option(IndexConfig.codec, "--codec",
+                              help="FAISS codec of the indexed descriptors after the inverted lists: SQ8 (a byte "
+                                   "a dimension), SQ6, SQ4 (half of SQ8's memory), PQ32, Flat."),
 ) -> None:
     """Build the global tile index (features/<conf>/index.faiss + index.json) that ranks tiles at flight time.
 
@@ -59,4 +62,4 @@ def index(
     """
 
     set_threads(threads)
-    typer.echo(build_map_index(map_dir, extractor, rebuild=rebuild, max_per_tile=max_per_tile))
+    typer.echo(build_map_index(map_dir, extractor, rebuild=rebuild, max_per_tile=max_per_tile, codec=codec))

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from wildnav.atomic import atomic_path, write_json_atomic
-from wildnav.errors import BundleError, MapFormatError
+from wildnav.errors import BundleError, InvalidInputError, MapFormatError
 from wildnav.features.base import Features
 from wildnav.features.cache import read_tile_features
 from wildnav.features.loading import get_extractor
@@ -60,6 +60,15 @@ def default_loader(folder: MapFolder, conf: str) -> FeatureLoader:
     """Read validated caches through :mod:`wildnav.features.cache` with the named extractor."""
     extractor = get_extractor(conf)
     return lambda tile: read_tile_features(folder, tile, extractor)
+
+
+def _check_codec(faiss: Any, dim: int, codec: str) -> None:
+    """One clear error for a codec FAISS cannot build for ``dim``-d vectors."""
+    try:
+        faiss.index_factory(dim, f"IVF8,{codec}", faiss.METRIC_L2)
+    except RuntimeError:
+        raise InvalidInputError(f"index codec {codec!r} is not a FAISS codec for {dim}-d vectors (e.g. SQ8, SQ6, "
+                                "SQ4, PQ32, Flat)") from None
 
 
 def build_index(
@@ -101,6 +110,8 @@ def build_index(
         if desc.shape[0]:
             if dim and desc.shape[1] != dim:
                 raise MapFormatError(f"tile {tile.id}: descriptor size {desc.shape[1]} != {dim}")
+            if not dim:  # the first tile's descriptors: the codec is checked before the others are read
+                _check_codec(faiss, desc.shape[1], cfg.codec)
             dim = desc.shape[1]
             chunks.append(desc)
         entries.append(IndexedTile(tile.id, start, int(desc.shape[0]), digest, size, mtime))
