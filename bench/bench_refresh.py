@@ -119,13 +119,17 @@ def flights(name: str, source: Path, state: WorldState, n1: int, n2: int, box_m:
     return out[0], out[1]
 
 
+#: localizer options of every flight (``--no-base-places``: a layer tile's fix is not placed by its original)
+CONF: dict[str, Any] = {}
+
+
 def fly(map_dir: Path, photos: Path, ext: str, out_csv: Path) -> dict[str, Any]:
     """``wildnav run --map MAP --photos PHOTOS --truth truth.csv --extractor EXT --out CSV`` (base level only)."""
     import wildnav.flight as wf
     from wildnav.localize import build_localizer
 
     real = wf.build_localizer
-    wf.build_localizer = lambda *a, **k: build_localizer(*a, **{**k, "levels": []})  # the base level only
+    wf.build_localizer = lambda *a, **k: build_localizer(*a, **{**k, "levels": [], **CONF})  # the base level only
     try:
         session = wf.FlightSession(map_dir, wf.FlightOptions(out=out_csv, extractor=ext, truth=photos / "truth.csv"),
                                    [photos])  # fmt: skip
@@ -139,6 +143,7 @@ def fly(map_dir: Path, photos: Path, ext: str, out_csv: Path) -> dict[str, Any]:
             "median_m": statistics.median(errs) if errs else math.nan,
             "cov2": len(cov) / len(fixes) if fixes else math.nan,
             "on_layer": sum(1 for r in fixes if r.extra.get("layer") not in (None, "base")),
+            "placed": sum(1 for r in fixes if r.extra.get("found_on_layer")),
             "results": rows}  # fmt: skip
 
 
@@ -209,14 +214,16 @@ def _c(d: dict) -> str:
 
 def table(rows: list[dict[str, Any]]) -> str:
     lines = ["| world | state | extractor | R1 | R2' (old map) | R2 (refreshed) | own-state | R2 / own | R2 on layer "
-             "| median err R1 / R2' / R2 / own (m) | 2 sigma R1 / R2' / R2 / own | wrong | layer tiles (stale) |",
+             "(+ found on it, placed by base) | median err R1 / R2' / R2 / own (m) | 2 sigma R1 / R2' / R2 / own "
+             "| wrong | layer tiles (stale) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         a, b, c, d = r["r1"], r["r2p"], r["r2"], r["own"]
         ratio = f"{100 * c['fixes'] / d['fixes']:.0f} %" if d["fixes"] else "-"
         wrong = sum(x["wrong"] for x in (a, b, c, d))
         lines.append(f"| {r['world']} | {r['state']} | {r['extractor']} | {_pct(a)} | {_pct(b)} | {_pct(c)} | "
-                     f"{_pct(d)} | {ratio} | {c['on_layer']}/{c['fixes']} | {_m(a)} / {_m(b)} / {_m(c)} / {_m(d)} | "
+                     f"{_pct(d)} | {ratio} | {c['on_layer']}/{c['fixes']} (+{c['placed']}) | "
+                     f"{_m(a)} / {_m(b)} / {_m(c)} / {_m(d)} | "
                      f"{_c(a)} / {_c(b)} / {_c(c)} / {_c(d)} | {wrong} | {r['tiles']} ({r['stale']:.2f}) |")
     return "\n".join(lines)
 
@@ -312,7 +319,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--photos2", type=int, default=12)
     ap.add_argument("--plot", default="demo/winter/sift", help="the cell of docs/img/refresh_loop.png")
     ap.add_argument("--no-record", action="store_true", help="print the table only")
+    ap.add_argument("--no-base-places", action="store_true",
+                    help="a refreshed layer tile's fix stays on the layer (the localizer before base_places)")
+    ap.add_argument("--no-twins", action="store_true",
+                    help="a refused layer tile does not hand its place to its twin (the localizer before it)")
+    ap.add_argument("--section", default="refresh", help="the bench/RESULTS.md section recorded")
     args = ap.parse_args(argv)
+    if args.no_base_places:
+        CONF["base_places"] = False
+    if args.no_twins:
+        CONF["twin_after_failure"] = False
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     exts = [e for e in args.extractors.split(",") if e]
     t0, load0 = time.time(), os.getloadavg()[0]
@@ -343,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_record:
         when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(t0))
         cmd = " ".join(argv or sys.argv[1:])
-        record("refresh", f"{load_note()}\n\n`.venv/bin/python bench/bench_refresh.py {cmd}` "
+        record(args.section, f"{load_note()}\n\n`.venv/bin/python bench/bench_refresh.py {cmd}` "
                           f"({when}, {time.time() - t0:.0f} s, load average {load0:.1f} at the start, 2 CPU cores; "
                           f"flight 1: {args.photos1} photos east-west, flight 2: {args.photos2} north-south, "
                           f"{ALTITUDE:.0f} m, {STEP_M:.0f} m / {INTERVAL_S:.0f} s apart):\n\n{body}\n")

@@ -192,3 +192,37 @@ def test_localizer_config_groups_take_flat_names():
         _ = cfg.no_such_option
     with pytest.raises(InvalidInputError, match="unknown localizer option"):
         cfg.updated(topk=5)
+
+
+def test_a_refused_tile_hands_its_place_to_its_twin_on_another_layer():
+    from types import SimpleNamespace as Ns
+
+    from wildnav.localize.localizer import _best_layer, _twin_next
+
+    v, w = object(), object()  # two views of the photo
+    ranked = [(v, Ns(tile="a@l1", score=9.0)), (v, Ns(tile="b", score=8.0)), (v, Ns(tile="a", score=7.0)),
+              (w, Ns(tile="a@l2", score=6.0)), (v, Ns(tile="a@l2", score=0.0))]  # fmt: skip
+    picked = _best_layer(ranked)
+    assert [(x is v, s.tile) for x, s in picked] == [(True, "a@l1"), (True, "b"), (False, "a@l2")]
+    refused, accepted = Ns(reason="few_matches", tile=Ns(id="a@l1")), Ns(reason=None, tile=Ns(id="a@l1"))
+    assert not _twin_next(accepted, ranked, list(picked), 0)  # an accepted hypothesis keeps its place
+    assert _twin_next(refused, ranked, picked, 0)
+    assert [s.tile for _, s in picked] == ["a@l1", "a", "b", "a@l2"]  # the original twin next, same view
+    # the twin refused as well: no other twin of that view shares a descriptor (a@l2 of view v scores 0)
+    assert not _twin_next(Ns(reason="few_matches", tile=Ns(id="a")), ranked, picked, 1)
+    assert not _twin_next(Ns(reason="few_matches", tile=Ns(id="b")), ranked, picked, 2)  # a tile without twins
+
+
+def test_layer_tiles_never_push_out_the_original_tiles_the_map_alone_would_verify():
+    from types import SimpleNamespace as Ns
+
+    from wildnav.localize.localizer import _base_kept, _best_layer
+
+    v = object()
+    ranked = [(v, Ns(tile=t, score=sc)) for t, sc in
+              (("x@l1", 9.0), ("y@l1", 8.5), ("x", 8.0), ("z", 7.0), ("y", 6.0), ("w", 5.0), ("q", 0.0))]  # fmt: skip
+    picked = _best_layer(ranked)[:2]  # budget 2: the two layer tiles take both places
+    assert [s.tile for _, s in picked] == ["x@l1", "y@l1"]
+    # the original map would verify x and z: x is there through its twin (and its refusal hands on), z is added
+    assert [s.tile for _, s in _base_kept(ranked, picked, 2)] == ["z"]
+    assert _base_kept(ranked, _best_layer(ranked)[:4], 2) == []  # both there already

@@ -185,11 +185,29 @@ def test_a_refreshed_map_localizes_on_its_new_layer_and_the_csv_names_it(
     assert res.exit_code == 0, res.output
     assert f"layers {LAYER}" in res.output
     rows = _rows(out)
-    on_layer = [r for r in rows if r["status"] == "fix" and r["layer"] == LAYER]
-    assert on_layer and all("@" not in r["tile"] for r in rows)  # the grid tile id and the layer, apart
+    assert all("@" not in r["tile"] for r in rows) and {r["layer"] for r in rows} <= {"base", LAYER, ""}
+    # the layer finds, the original imagery places: a layer tile's fix whose original tile verifies too rests on
+    # the original (base_places); without that rule the layer gives the fixes, and the CSV names it
+    from wildnav.accuracy import result_sigma_m
+    from wildnav.localize import build_localizer
+
     quality = layer_records(MapFolder(m).load())[0].quality
-    for r in on_layer:  # a fix on the layer is no better placed than the fixes the layer was made from
-        assert float(r["sigma_m"]) >= quality[r["tile"]]["max_sigma_m"] - 0.01
+    on_layer, placed = [], []
+    for base_places in (False, True):
+        loc, _ = build_localizer(m, "sift", base_places=base_places)
+        for p in sorted(photos.glob("*.JPG")):
+            r = loc.localize(p)
+            if r.is_fix and base_places and r.extra.get("found_on_layer") == LAYER:
+                placed.append(r)
+                assert r.extra.get("layer") in (None, "base")  # the original tile's fix
+            elif r.is_fix and not base_places and r.extra.get("layer") == LAYER:
+                on_layer.append(r)
+                # a fix on the layer is no better placed than the fixes the layer was made from
+                sigma = result_sigma_m(r, loc.manifest.gsd_m)
+                assert sigma is not None and sigma >= quality[r.tile]["max_sigma_m"] - 0.01
+    assert on_layer  # these photos are the layer's own: the layer matches them better than the original does
+    cli_layers = {r["filename"]: r["layer"] for r in rows if r["status"] == "fix"}
+    assert all(cli_layers.get(r.filename) == "base" for r in placed)
     # rendering from the map (wildnav forecast, simulate --map) takes the freshest layer's pixels where it has them
     import rasterio
 
@@ -212,7 +230,12 @@ def test_a_refreshed_map_localizes_on_its_new_layer_and_the_csv_names_it(
     res = runner.invoke(wildnav_app, ["run", "--map", str(bundle), "--photos", str(photos), "--out",
                                       str(tmp_path / "b.csv"), "--extractor", "sift", "--no-progress"])  # fmt: skip
     assert res.exit_code == 0, res.output
-    assert any(r["layer"] == LAYER for r in _rows(tmp_path / "b.csv"))
+    assert f"layers {LAYER}" in res.output
+
+    def same(rs: list[dict[str, str]]) -> list[tuple[str, ...]]:
+        return [(r["filename"], r["status"], r["latitude"], r["longitude"], r["layer"]) for r in rs]
+
+    assert same(_rows(tmp_path / "b.csv")) == same(rows)
 
 
 def test_map_format_versions(small_world_map: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -110,6 +110,8 @@ class DecisionConfig:
     early_stop_rank_ratio: float = 0.5  # skip a tile ranked below this x the accepted tile's score (see docs)
     early_stop_track_sigmas: float = 3.0  # ... skip all once a fix lies this many sigmas from the track's prediction
     early_stop_track_max_m: float = 25.0  # ... and at most this far from it (0: never stop on the track)
+    base_places: bool = True  # a layer tile's fix: its original verifies it too and matches as well -> the original
+    twin_after_failure: bool = True  # a refreshed map's tile that fails verification: its twin (another layer) next
 
 
 #: The stage groups of :class:`LocalizerConfig`, by attribute name.

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -20,10 +21,12 @@ from typing import Any
 import cv2
 import numpy as np
 
+from wildnav.accuracy import result_sigma_m
 from wildnav.camera import nadir_pixel
 from wildnav.errors import ImageReadError, InvalidInputError, MapFormatError
 from wildnav.features.base import Features
 from wildnav.features.extractor import MIN_IMAGE_PX
+from wildnav.geo import GEOD
 from wildnav.index import TileIndex
 from wildnav.localize.base import PhotoLocalizer
 from wildnav.localize.config import LocalizerConfig
@@ -224,18 +227,20 @@ class Localizer(PhotoLocalizer):
         ranked.sort(key=lambda vs: -vs[1].score)
         budget = cfg.ranking.top_k if len(views) == 1 else cfg.ranking.top_k + 1
         picked = [vs for vs in _best_layer(ranked) if vs[1].score > 0][:budget]
+        if self.layer_sigmas and cfg.decision.twin_after_failure:
+            picked += _base_kept(ranked, picked, budget)
         if not picked:
             return LocalizationResult(name, "no_fix:few_matches", message="no tile shares descriptors with the photo")
         hyps: list[Hypothesis] = []
         skipped: list[Skipped] = []
         t = time.perf_counter()
-        handoffs = LAYER_HANDOFFS
+        handoffs, twins = LAYER_HANDOFFS, (LAYER_TWINS if self.layer_sigmas else 0)
         retries = RetryBudget(cfg.verification)
+        kw = {"camera": cam, "altitude_m": meta.altitude_m if meta else None, "attitude_known": attitude_known}
         i = -1
         while i + 1 < len(picked):
             i += 1
             v, s = picked[i]
-            kw = {"camera": cam, "altitude_m": meta.altitude_m if meta else None, "attitude_known": attitude_known}
             hyp = self.verifier.verify(v, self.tiles[s.tile], s.score, nadir, **kw)
             if retries.wants(hyp, i):
                 again = functools.partial(self.verifier.verify, v, self.tiles[s.tile], s.score, nadir, **kw,
@@ -244,14 +249,27 @@ class Localizer(PhotoLocalizer):
             hyps.append(hyp)
             if handoffs and _handoff(hyps[-1], ranked, picked, i, self.tiles):
                 handoffs -= 1
+            elif twins and cfg.decision.twin_after_failure and _twin_next(hyps[-1], ranked, picked, i):
+                twins -= 1
             if not cfg.decision.early_stop:
                 continue
             rest = skippable(hyps, [score for _, score in picked[i + 1 :]], self.tiles, cfg.decision, prior)
             if rest is not None:
                 skipped = rest
                 break
+        pair = self._base_twin(hyps, nadir, kw) if cfg.decision.base_places and self.layer_sigmas else None
         stages["verify"] = time.perf_counter() - t
         result = decide(name, hyps, cfg.decision, cfg.acceptance, self.matcher_type, skipped)
+        if pair is not None and result.is_fix and result.tile == pair[0].tile.id:
+            # the layer found the photo and its original tile verified it too: where the original matches as well
+            # (its sigma <= the layer fix's sigma of the match alone), its exact registration places the photo; a
+            # layer carries the placement error of the flight it was made from. Against the layer's full sigma,
+            # the original's sigma won under a low sun too, where it covers its error badly (RESULTS "refresh")
+            base = decide(name, [h for h in hyps if h is not pair[0]], cfg.decision, cfg.acceptance,
+                          self.matcher_type, skipped)  # fmt: skip
+            if base.is_fix and base.tile == pair[1].tile.id and self._sigma(base) <= self._sigma(result, False):
+                base.extra["found_on_layer"] = split_layered_id(pair[0].tile.id)[1]
+                result = base
         result.extra["verified_tiles"] = len(hyps)
         result.extra["full_matcher_tiles"] = sum(h.method in ("full", "retry") for h in hyps)
         result.extra["retried_tiles"], result.extra["retry_s"] = retries.count, round(retries.spent_s, 4)
@@ -263,6 +281,37 @@ class Localizer(PhotoLocalizer):
             if result.detail is not None and result.extra["layer"] in self.layer_sigmas:
                 result.detail.layer_sigma_m = self.layer_sigmas[result.extra["layer"]].get(result.tile, 0.0)
         return result
+
+    def _base_twin(self, hyps: list[Hypothesis], nadir: tuple[float, float], kw: dict[str, Any]
+                   ) -> tuple[Hypothesis, Hypothesis] | None:
+        """When the best accepted hypothesis is a refreshed layer tile's: it and its original tile's hypothesis in
+        the same view (verified now unless it was already, and appended to ``hyps``), if that is accepted too and
+        agrees with it; else None."""
+        accepted = [h for h in hyps if h.reason is None]
+        if not accepted:
+            return None
+        best = max(accepted, key=lambda h: (h.inliers, h.rank_score))
+        grid = split_layered_id(best.tile.id)[0]
+        if grid == best.tile.id or grid not in self.tiles or best.lonlat is None:
+            return None
+        twin = next((h for h in hyps if h.tile.id == grid and h.view is best.view), None)
+        if twin is None:
+            twin = self.verifier.verify(best.view, self.tiles[grid], best.rank_score, nadir, **kw)
+            hyps.append(twin)
+        if twin.reason is not None or twin.lonlat is None:
+            return None
+        if GEOD.inv(best.lonlat[0], best.lonlat[1], twin.lonlat[0], twin.lonlat[1])[2] > self.config.acceptance.agree_m:
+            return None  # both stay: decide() weighs the disagreement
+        return best, twin
+
+    def _sigma(self, result: LocalizationResult, placement: bool = True) -> float:
+        """The fix's 1-sigma (:func:`wildnav.accuracy.result_sigma_m`); with ``placement``, a layer's placement
+        included, else its match alone; inf without one."""
+        if result.detail is not None and result.tile is not None:
+            grid, layer = split_layered_id(result.tile)
+            result.detail.layer_sigma_m = self.layer_sigmas.get(layer, {}).get(grid, 0.0) if placement else 0.0
+        sigma = result_sigma_m(result, self.manifest.gsd_m) if result.is_fix else None
+        return math.inf if sigma is None else sigma
 
 
 #: A layer tile's hypothesis whose nadir falls outside it (``outside_tile``) hands the photo on to the tile that holds
@@ -284,6 +333,37 @@ def _handoff(hyp: Hypothesis, ranked: list[tuple[View, TileScore]], picked: list
             picked.insert(i + 1, (v, s))
             return True
     return False
+
+
+#: A refreshed map's candidate that fails verification hands its place to its best-ranked twin (the same grid tile
+#: on another layer, or the original), this many times per photo: ranking keeps one of the twins (:func:`_best_layer`),
+#: and the one that shares more descriptors is not always the one that verifies (bench/RESULTS.md "refresh").
+LAYER_TWINS = 2
+
+
+def _twin_next(hyp: Hypothesis, ranked: list[tuple[View, TileScore]], picked: list[tuple[View, TileScore]],
+               i: int) -> bool:
+    """After a refused hypothesis, put the best-ranked twin of its tile (same view, same grid tile, not picked yet)
+    next in ``picked``; whether one was put."""
+    if hyp.reason is None:
+        return False
+    view, grid = picked[i][0], split_layered_id(hyp.tile.id)[0]
+    taken = {s.tile for v, s in picked if v is view}
+    for v, s in ranked:
+        if v is view and s.tile not in taken and s.score > 0 and split_layered_id(s.tile)[0] == grid:
+            picked.insert(i + 1, (v, s))
+            return True
+    return False
+
+
+def _base_kept(ranked: list[tuple[View, TileScore]], picked: list[tuple[View, TileScore]], budget: int
+               ) -> list[tuple[View, TileScore]]:
+    """The original tiles the map without its layers would verify (its best ``budget``) that ``picked`` lacks
+    (neither they nor a twin of theirs): a layer tile can share more descriptors with a photo of its season than
+    the right original tile does, and must not push that one out (bench/RESULTS.md "refresh")."""
+    have = {(id(v), split_layered_id(s.tile)[0]) for v, s in picked}
+    base = [(v, s) for v, s in ranked if LAYER_SEP not in s.tile and s.score > 0][:budget]
+    return [(v, s) for v, s in base if (id(v), s.tile) not in have]
 
 
 def _best_layer(ranked: list[tuple[View, TileScore]]) -> list[tuple[View, TileScore]]:
