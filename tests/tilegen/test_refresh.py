@@ -238,6 +238,42 @@ def test_a_refreshed_map_localizes_on_its_new_layer_and_the_csv_names_it(
     assert same(_rows(tmp_path / "b.csv")) == same(rows)
 
 
+def test_a_second_flight_is_placed_by_the_original_imagery_where_it_matches_as_well(
+    flight: tuple[Path, Path], small_world: Path, small_world_map: Path, tmp_path: Path
+) -> None:
+    """Flight 2 (another path, same season) over a map refreshed from flight 1: where a layer tile's fix is found,
+    the original tile verifies it too and matches at least as well, so the original's registration places it."""
+    from wildnav.geo import GEOD
+    from wildnav.localize import build_localizer
+    from wildnav.simulate import GeoSource, Waypoint, simulate_flight
+
+    photos, results = flight
+    m = copy_map(small_world_map, tmp_path / "map")
+    _refresh(m, photos, results)
+    with GeoSource(small_world) as src:
+        lon0, lat0 = src.center_lonlat
+    wps = []
+    for k in range(5):
+        lon, lat, _ = GEOD.fwd(lon0, lat0, 90.0, (k - 2) * 25.0)
+        lon, lat, _ = GEOD.fwd(lon, lat, 0.0, 12.0)  # 12 m north of flight 1's line
+        wps.append(Waypoint(float(lon), float(lat), 90.0))
+    simulate_flight(small_world, tmp_path / "f2", waypoints=wps, altitude_m=80.0, width=320, seed=2, interval_s=3.0)
+    truth = {r["filename"]: (float(r["longitude"]), float(r["latitude"])) for r in _rows(tmp_path / "f2" / "truth.csv")}
+    out: dict[bool, dict[str, object]] = {}
+    for base_places in (False, True):
+        loc, _ = build_localizer(m, "sift", base_places=base_places)
+        out[base_places] = {p.name: loc.localize(p) for p in sorted((tmp_path / "f2").glob("*.JPG"))}
+    placed = [r for r in out[True].values() if r.is_fix and r.extra.get("found_on_layer") == LAYER]
+    assert placed
+    for r in placed:
+        before = out[False][r.filename]
+        assert before.is_fix and before.extra.get("layer") == LAYER  # without the rule the layer gave it
+        assert r.extra.get("layer") in (None, "base")
+        lon, lat = truth[r.filename]
+        assert GEOD.inv(r.longitude, r.latitude, lon, lat)[2] <= 3.0  # the original's fix, a few map pixels off
+    assert [n for n, r in out[True].items() if r.is_fix] == [n for n, r in out[False].items() if r.is_fix]
+
+
 def test_map_format_versions(small_world_map: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The new wildnav reads a version-1 map unchanged; a reader of version 1 only refuses a refreshed map (version
     2) with one clear line; version 3 is refused the same way."""

@@ -268,8 +268,9 @@ class Localizer(PhotoLocalizer):
             base = decide(name, [h for h in hyps if h is not pair[0]], cfg.decision, cfg.acceptance,
                           self.matcher_type, skipped)  # fmt: skip
             if base.is_fix and base.tile == pair[1].tile.id and self._sigma(base) <= self._sigma(result, False):
-                base.extra["found_on_layer"] = split_layered_id(pair[0].tile.id)[1]
                 result = base
+        if pair is not None and result.tile == pair[1].tile.id:  # the original placed what the layer found
+            result.extra["found_on_layer"] = split_layered_id(pair[0].tile.id)[1]
         result.extra["verified_tiles"] = len(hyps)
         result.extra["full_matcher_tiles"] = sum(h.method in ("full", "retry") for h in hyps)
         result.extra["retried_tiles"], result.extra["retry_s"] = retries.count, round(retries.spent_s, 4)
