@@ -226,3 +226,23 @@ def test_layer_tiles_never_push_out_the_original_tiles_the_map_alone_would_verif
     # the original map would verify x and z: x is there through its twin (and its refusal hands on), z is added
     assert [s.tile for _, s in _base_kept(ranked, picked, 2)] == ["z"]
     assert _base_kept(ranked, _best_layer(ranked)[:4], 2) == []  # both there already
+
+
+def test_view_plan_searches_the_given_rotations_only_without_a_heading():
+    from wildnav.localize.config import ViewConfig
+    from wildnav.localize.views import ViewPlanner
+    from wildnav.metadata import PhotoMetadata
+
+    image = np.zeros((120, 160, 3), np.uint8)
+    planner = ViewPlanner(ViewConfig(), feature_gsd_m=1.0, tile_gsd_m=0.5, tile_long_side=1400)
+    bare = PhotoMetadata(path="p.png", width=160, height=120)
+    headed = PhotoMetadata(path="p.png", width=160, height=120, gimbal_yaw_deg=30.0, gimbal_pitch_deg=-90.0)
+    n_scales = len(ViewConfig().unknown_scale_fractions)  # no GSD: one view per unknown-scale fraction
+    full = sorted({v.rotation_deg for v in planner.plan(image, bare)})
+    assert full == [float(r) for r in range(0, 360, 45)]
+    given = planner.plan(image, bare, rotations=[270, 90.0])
+    assert [v.rotation_deg for v in given] == [270.0] * n_scales + [90.0] * n_scales  # in the order given
+    assert headed.heading_deg is not None  # a known heading wins over the given rotations
+    assert {v.rotation_deg for v in planner.plan(image, headed, rotations=[270.0])} == {headed.heading_deg}
+    invariant = ViewPlanner(ViewConfig(), 1.0, 0.5, 1400, rotation_invariant=True)
+    assert {v.rotation_deg for v in invariant.plan(image, bare, rotations=[270.0])} == {0.0}

@@ -5,8 +5,9 @@ best (view, tile) pairs of all of them: extraction alone costs 8x a photo with a
 not rotation-invariant, but they are scale-consistent across the pyramid: the photo seen on the next coarser
 level at that level's ground scale is a quarter of the pixels, and its ranking scores still tell the right
 rotation from the wrong ones. :func:`rank_rotations` scores every rotation there; the photo is then localized
-on its own level with the best ``HEADING_CANDIDATES`` rotations as if it had that heading, and only when none
-of them gives a fix does the full rotation search run (so recall cannot drop; a miss costs the pre-search more).
+on its own level with the best ``HEADING_CANDIDATES`` rotations as its only views, their (view, tile) pairs
+verified best first across them (one verification budget, as the full search has), and only when that gives no
+fix does the full rotation search run (a miss costs the pre-search more).
 """
 
 from __future__ import annotations
@@ -51,7 +52,3 @@ def rank_rotations(coarse: Any, image: np.ndarray, meta: PhotoMetadata | None, p
         out.append((float(view.rotation_deg), max((s.score for s in scores), default=0.0)))
     return sorted(out, key=lambda rs: -rs[1])
 
-
-def with_heading(meta: PhotoMetadata, heading_deg: float) -> PhotoMetadata:
-    """``meta`` with ``heading_deg`` as its heading (what :attr:`PhotoMetadata.heading_deg` then returns)."""
-    return replace(meta, override_heading_deg=(heading_deg - meta.heading_offset_deg) % 360.0)

@@ -16,7 +16,7 @@ import numpy as np
 from wildnav.errors import ImageReadError
 from wildnav.features.pyramid import pick_level
 from wildnav.localize.base import PhotoLocalizer
-from wildnav.localize.heading import HEADING_CANDIDATES, rank_rotations, with_heading
+from wildnav.localize.heading import HEADING_CANDIDATES, rank_rotations
 from wildnav.localize.localizer import Localizer
 from wildnav.localize.result import LocalizationResult, Prior, unreadable_result
 from wildnav.metadata import PhotoMetadata
@@ -90,20 +90,22 @@ class LevelledLocalizer(PhotoLocalizer):
     ) -> LocalizationResult | None:
         """A photo without a heading: its rotations ranked on the next coarser level
         (:func:`wildnav.localize.heading.rank_rotations`), then localized on ``level`` with the best ones as its
-        heading; the fix, or None (then the full rotation search runs)."""
+        only rotations, their (view, tile) pairs verified best first across them; the fix, or None (then the
+        full rotation search runs)."""
         i = self.levels.index(level)
         if i + 1 >= len(self.levels) or level.rotation_invariant:
             return None
         t0 = time.perf_counter()
         ranked = rank_rotations(self.levels[i + 1], image, metadata, prior)
-        for rotation, score in ranked[:HEADING_CANDIDATES]:
-            if score <= 0:
-                break
-            result = level.localize(image, with_heading(metadata, rotation), prior, filename=filename)
-            if result.is_fix:
-                result.extra["level"] = level.extractor.name
-                coarse = self.levels[i + 1].extractor.name
-                result.extra["heading_search"] = f"pre-search on {coarse}: {rotation:.0f} deg"
-                result.time_s = time.perf_counter() - t0
-                return result
-        return None
+        rotations = [rotation for rotation, score in ranked[:HEADING_CANDIDATES] if score > 0]
+        if not rotations:
+            return None
+        result = level.localize(image, metadata, prior, filename=filename, rotations=rotations)
+        if not result.is_fix:
+            return None
+        result.extra["level"] = level.extractor.name
+        coarse = self.levels[i + 1].extractor.name
+        rotation = result.detail.rotation_deg if result.detail is not None else rotations[0]
+        result.extra["heading_search"] = f"pre-search on {coarse}: {rotation:.0f} deg"
+        result.time_s = time.perf_counter() - t0
+        return result

@@ -14,7 +14,7 @@ import functools
 import logging
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -141,9 +141,10 @@ class Localizer(PhotoLocalizer):
         return [t for t in self.manifest.tiles_meeting_disc(prior.latitude, prior.longitude, prior.radius_m)
                 if t in self.tiles]  # fmt: skip
 
-    def plan_views(self, image: np.ndarray, meta: PhotoMetadata | None) -> list[View]:
-        """The rotated, scaled versions of ``image`` to extract features from."""
-        return self.views.plan(image, meta)
+    def plan_views(self, image: np.ndarray, meta: PhotoMetadata | None, rotations: Sequence[float] | None = None
+                   ) -> list[View]:  # fmt: skip
+        """The rotated, scaled versions of ``image`` to extract features from (:meth:`ViewPlanner.plan`)."""
+        return self.views.plan(image, meta, rotations)
 
     def ground_gsd_m(self, w0: int, h0: int, meta: PhotoMetadata | None) -> float | None:
         """Mean ground metres per pixel of a ``w0`` x ``h0`` photo, or None (:func:`views.ground_gsd_m`)."""
@@ -161,8 +162,10 @@ class Localizer(PhotoLocalizer):
         prior: Prior | None = None,
         *,
         filename: str | None = None,
+        rotations: Sequence[float] | None = None,
     ) -> LocalizationResult:
-        """Localize one photo (an RGB array or a file). Never raises for a bad photo: returns a ``no_fix``."""
+        """Localize one photo (an RGB array or a file). Never raises for a bad photo: returns a ``no_fix``.
+        Without a heading, ``rotations`` (clockwise degrees) are searched instead of every ``rotation_step_deg``."""
         t0 = time.perf_counter()
         name = filename or (Path(image_or_path).name if isinstance(image_or_path, (str, Path)) else "photo")
         try:
@@ -178,15 +181,16 @@ class Localizer(PhotoLocalizer):
                 image = np.ascontiguousarray(image[..., :3])
         except ImageReadError as exc:
             return unreadable_result(name, exc, time.perf_counter() - t0)
-        result = self._localize_image(image, metadata, prior, name)
+        result = self._localize_image(image, metadata, prior, name, rotations)
         if metadata is not None and metadata.width and image.shape[1] != metadata.width:  # decoded at reduced size
             _to_photo_pixels(result, metadata.width / image.shape[1])
         result.time_s = time.perf_counter() - t0
         return result
 
     def _localize_image(
-        self, image: np.ndarray, meta: PhotoMetadata | None, prior: Prior | None, name: str
-    ) -> LocalizationResult:
+        self, image: np.ndarray, meta: PhotoMetadata | None, prior: Prior | None, name: str,
+        rotations: Sequence[float] | None = None,
+    ) -> LocalizationResult:  # fmt: skip
         cfg = self.config
         candidates = self.candidate_tiles(prior)
         if not candidates:
@@ -203,7 +207,7 @@ class Localizer(PhotoLocalizer):
         attitude_known = meta is not None and meta.attitude_recorded
         stages = {"views": 0.0, "extract": 0.0, "rank": 0.0, "verify": 0.0}  # wall s per stage
         t = time.perf_counter()
-        views = self.plan_views(image, meta)
+        views = self.plan_views(image, meta, rotations)
         stages["views"] = time.perf_counter() - t
         ranked: list[tuple[View, TileScore]] = []
         small = [v for v in views if min(v.image.shape[:2]) < MIN_IMAGE_PX]

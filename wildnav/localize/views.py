@@ -9,6 +9,7 @@ ground (``gsd_factor`` 1), within the caps on the working side and the rotated c
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -145,13 +146,17 @@ class ViewPlanner:
     tile_long_side: int
     rotation_invariant: bool = False
 
-    def plan(self, image: np.ndarray, meta: PhotoMetadata | None) -> list[View]:
-        """The rotated, scaled versions of ``image`` to extract features from."""
+    def plan(self, image: np.ndarray, meta: PhotoMetadata | None, rotations: Sequence[float] | None = None
+             ) -> list[View]:  # fmt: skip
+        """The rotated, scaled versions of ``image`` to extract features from; without a heading, ``rotations``
+        (clockwise degrees) instead of the full search's when given."""
         cfg = self.config
         h0, w0 = image.shape[:2]
         heading = meta.heading_deg if meta is not None else None
         if heading is not None:
             rotations = [heading]
+        elif rotations is not None and not self.rotation_invariant:
+            rotations = [float(r) for r in rotations]
         elif self.rotation_invariant:
             rotations = [0.0]
         else:
