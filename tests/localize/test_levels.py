@@ -127,3 +127,38 @@ def test_a_bundle_packed_for_a_missions_heights_holds_only_its_levels(levelled_m
     assert r.is_fix, r
     lon, lat = truth_lonlat(raster, pose)
     assert distance_m(r.longitude, r.latitude, lon, lat) <= 4 * GSD
+
+
+def test_the_full_search_reuses_what_a_failed_presearch_computed(levelled_map: Path, fine_world, monkeypatch) -> None:
+    from wildnav.localize.work import PhotoWork
+
+    _, raster = fine_world
+    loc, _ = build_localizer(levelled_map, "aliked", use_index=False)
+    pose = pose_at(raster, 0.45, 0.55, 60.0, 130.0)
+    meta = meta_for(pose, heading=False)
+    image = render_view(raster, CAM, pose)
+    level = loc.level_for(image.shape, meta)
+    calls = {"extract": 0, "verify": 0}
+    extract, verify = level.extract_view, level.verifier.verify
+
+    def counted(name, fn):
+        def call(*a, **kw):
+            calls[name] += 1
+            return fn(*a, **kw)
+        return call
+
+    monkeypatch.setattr(level, "extract_view", counted("extract", extract))
+    monkeypatch.setattr(level.verifier, "verify", counted("verify", verify))
+    fresh = level.localize(image, meta)  # the full rotation search alone
+    alone = dict(calls)
+    work = PhotoWork()
+    level.localize(image, meta, rotations=[315.0, 135.0], work=work)  # a first pass on two of the rotations
+    calls.update(extract=0, verify=0)
+    again = level.localize(image, meta, work=work)  # the full search after it
+    assert fresh.is_fix and again.status == fresh.status
+    assert (again.latitude, again.longitude, again.inliers, again.confidence, again.tile) == (
+        fresh.latitude, fresh.longitude, fresh.inliers, fresh.confidence, fresh.tile)  # fmt: skip
+    assert again.extra["verified_tiles"] == fresh.extra["verified_tiles"]
+    n_views = alone["extract"] // 8  # views per rotation
+    assert n_views >= 1 and calls["extract"] == alone["extract"] - 2 * n_views  # 315 and 135 deg extracted once
+    assert calls["verify"] < alone["verify"]  # the fix's pair (135 deg) was verified by the first pass alone

@@ -19,6 +19,7 @@ from wildnav.localize.base import PhotoLocalizer
 from wildnav.localize.heading import HEADING_CANDIDATES, rank_rotations
 from wildnav.localize.localizer import Localizer
 from wildnav.localize.result import LocalizationResult, Prior, unreadable_result
+from wildnav.localize.work import PhotoWork
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import photo_input
 
@@ -69,14 +70,15 @@ class LevelledLocalizer(PhotoLocalizer):
         except ImageReadError as exc:  # a file that does not decode: no_fix:unreadable_image or corrupt_image
             return unreadable_result(filename or Path(str(image_or_path)).name, exc)
         level = self.level_for(image.shape, metadata)
+        work = PhotoWork()  # the pre-search's views and verifications, reused by the full search on its level
         if level is not None and metadata is not None and metadata.heading_deg is None:
-            found = self._by_heading_presearch(level, image, metadata, prior, filename)
+            found = self._by_heading_presearch(level, image, metadata, prior, filename, work)
             if found is not None:
                 return found
         tried = [level] if level is not None else sorted(self.levels, key=lambda loc: loc is not self.base)
         best: LocalizationResult | None = None
         for loc in tried:
-            result = loc.localize(image, metadata, prior, filename=filename)
+            result = loc.localize(image, metadata, prior, filename=filename, work=work if loc is level else None)
             result.extra["level"] = loc.extractor.name
             if best is None or (result.is_fix, result.confidence) > (best.is_fix, best.confidence):
                 best = result
@@ -86,7 +88,13 @@ class LevelledLocalizer(PhotoLocalizer):
         return best
 
     def _by_heading_presearch(
-        self, level: Localizer, image: np.ndarray, metadata: PhotoMetadata, prior: Prior | None, filename: str | None
+        self,
+        level: Localizer,
+        image: np.ndarray,
+        metadata: PhotoMetadata,
+        prior: Prior | None,
+        filename: str | None,
+        work: PhotoWork | None = None,
     ) -> LocalizationResult | None:
         """A photo without a heading: its rotations ranked on the next coarser level
         (:func:`wildnav.localize.heading.rank_rotations`), then localized on ``level`` with the best ones as its
@@ -100,7 +108,7 @@ class LevelledLocalizer(PhotoLocalizer):
         rotations = [rotation for rotation, score in ranked[:HEADING_CANDIDATES] if score > 0]
         if not rotations:
             return None
-        result = level.localize(image, metadata, prior, filename=filename, rotations=rotations)
+        result = level.localize(image, metadata, prior, filename=filename, rotations=rotations, work=work)
         if not result.is_fix:
             return None
         result.extra["level"] = level.extractor.name

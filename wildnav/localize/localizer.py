@@ -38,6 +38,7 @@ from wildnav.localize.retry import RetryBudget
 from wildnav.localize.verification import Hypothesis, Verifier
 from wildnav.localize.views import View, ViewPlanner, camera_for, extract_view, feature_gsd_m
 from wildnav.localize.views import ground_gsd_m as photo_ground_gsd_m
+from wildnav.localize.work import PhotoWork
 from wildnav.mapformat import LAYER_SEP, MapFolder, MapManifest, TileRecord, split_layered_id
 from wildnav.metadata import PhotoMetadata
 from wildnav.photos import load_photo
@@ -163,9 +164,12 @@ class Localizer(PhotoLocalizer):
         *,
         filename: str | None = None,
         rotations: Sequence[float] | None = None,
+        work: PhotoWork | None = None,
     ) -> LocalizationResult:
         """Localize one photo (an RGB array or a file). Never raises for a bad photo: returns a ``no_fix``.
-        Without a heading, ``rotations`` (clockwise degrees) are searched instead of every ``rotation_step_deg``."""
+        Without a heading, ``rotations`` (clockwise degrees) are searched instead of every ``rotation_step_deg``;
+        ``work`` keeps what this photo's localizations on this level computed, for the next one (same metadata and
+        prior: :class:`~wildnav.localize.work.PhotoWork`)."""
         t0 = time.perf_counter()
         name = filename or (Path(image_or_path).name if isinstance(image_or_path, (str, Path)) else "photo")
         try:
@@ -181,7 +185,7 @@ class Localizer(PhotoLocalizer):
                 image = np.ascontiguousarray(image[..., :3])
         except ImageReadError as exc:
             return unreadable_result(name, exc, time.perf_counter() - t0)
-        result = self._localize_image(image, metadata, prior, name, rotations)
+        result = self._localize_image(image, metadata, prior, name, rotations, work)
         if metadata is not None and metadata.width and image.shape[1] != metadata.width:  # decoded at reduced size
             _to_photo_pixels(result, metadata.width / image.shape[1])
         result.time_s = time.perf_counter() - t0
@@ -189,7 +193,7 @@ class Localizer(PhotoLocalizer):
 
     def _localize_image(
         self, image: np.ndarray, meta: PhotoMetadata | None, prior: Prior | None, name: str,
-        rotations: Sequence[float] | None = None,
+        rotations: Sequence[float] | None = None, work: PhotoWork | None = None,
     ) -> LocalizationResult:  # fmt: skip
         cfg = self.config
         candidates = self.candidate_tiles(prior)
@@ -208,6 +212,8 @@ class Localizer(PhotoLocalizer):
         stages = {"views": 0.0, "extract": 0.0, "rank": 0.0, "verify": 0.0}  # wall s per stage
         t = time.perf_counter()
         views = self.plan_views(image, meta, rotations)
+        if work is not None:
+            views = work.reuse_views(views)
         stages["views"] = time.perf_counter() - t
         ranked: list[tuple[View, TileScore]] = []
         small = [v for v in views if min(v.image.shape[:2]) < MIN_IMAGE_PX]
@@ -219,12 +225,13 @@ class Localizer(PhotoLocalizer):
             if min(view.image.shape[:2]) < MIN_IMAGE_PX:
                 continue
             t = time.perf_counter()
-            feats = self.extract_view(view)
+            feats = view.features if view.features is not None else self.extract_view(view)
             stages["extract"] += time.perf_counter() - t
             if len(feats) < 4:
                 continue
             t = time.perf_counter()
-            ranked.extend((view, s) for s in self.ranker(feats, candidates))
+            scores = self.ranker(feats, candidates) if work is None else work.rank(self.ranker, view, candidates)
+            ranked.extend((view, s) for s in scores)
             stages["rank"] += time.perf_counter() - t
         if not ranked:
             return LocalizationResult(name, "no_fix:few_features", message="no usable keypoints in the photo")
@@ -241,14 +248,14 @@ class Localizer(PhotoLocalizer):
         handoffs, twins = LAYER_HANDOFFS, (LAYER_TWINS if self.layer_sigmas else 0)
         retries = RetryBudget(cfg.verification)
         kw = {"camera": cam, "altitude_m": meta.altitude_m if meta else None, "attitude_known": attitude_known}
+        verify = self.verifier.verify if work is None else functools.partial(work.verify, self.verifier.verify)
         i = -1
         while i + 1 < len(picked):
             i += 1
             v, s = picked[i]
-            hyp = self.verifier.verify(v, self.tiles[s.tile], s.score, nadir, **kw)
+            hyp = verify(v, self.tiles[s.tile], s.score, nadir, **kw)
             if retries.wants(hyp, i):
-                again = functools.partial(self.verifier.verify, v, self.tiles[s.tile], s.score, nadir, **kw,
-                                          exhaustive=True)  # fmt: skip
+                again = functools.partial(verify, v, self.tiles[s.tile], s.score, nadir, **kw, exhaustive=True)
                 hyp = retries.run(hyp, again)
             hyps.append(hyp)
             if handoffs and _handoff(hyps[-1], ranked, picked, i, self.tiles):
