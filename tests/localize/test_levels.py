@@ -162,3 +162,19 @@ def test_the_full_search_reuses_what_a_failed_presearch_computed(levelled_map: P
     n_views = alone["extract"] // 8  # views per rotation
     assert n_views >= 1 and calls["extract"] == alone["extract"] - 2 * n_views  # 315 and 135 deg extracted once
     assert calls["verify"] < alone["verify"]  # the fix's pair (135 deg) was verified by the first pass alone
+
+
+def test_photo_without_heading_on_the_coarsest_level_is_presearched_on_its_central_crops(levelled_map: Path,
+                                                                                          fine_world) -> None:
+    _, raster = fine_world
+    # a 60k px canvas budget: the 170 m photo lands on aliked-400, the coarsest level, whose views the pre-search
+    # cuts to their central 40k px
+    loc, _ = build_localizer(levelled_map, "aliked", use_index=False, max_work_pixels=60_000)
+    pose = pose_at(raster, 0.5, 0.5, 170.0, 130.0)
+    meta = meta_for(pose, heading=False)
+    assert loc.level_for((CAM.height, CAM.width), meta).extractor.name == "aliked-400"
+    r = loc.localize(render_view(raster, CAM, pose), meta)
+    assert r.is_fix, r
+    assert r.extra["heading_search"].startswith("pre-search on aliked-400 (central crops): 135")
+    lon, lat = truth_lonlat(raster, pose)
+    assert distance_m(r.longitude, r.latitude, lon, lat) <= 4 * 0.875  # 4 px of the coarse level's features

@@ -246,3 +246,22 @@ def test_view_plan_searches_the_given_rotations_only_without_a_heading():
     assert {v.rotation_deg for v in planner.plan(image, headed, rotations=[270.0])} == {headed.heading_deg}
     invariant = ViewPlanner(ViewConfig(), 1.0, 0.5, 1400, rotation_invariant=True)
     assert {v.rotation_deg for v in invariant.plan(image, bare, rotations=[270.0])} == {0.0}
+
+
+def test_central_crop_keeps_the_views_scale_and_maps_photo_pixels_to_it():
+    from wildnav.localize.heading import central_crop
+    from wildnav.localize.views import make_view
+
+    rng = np.random.default_rng(0)
+    photo = rng.integers(0, 255, (300, 400, 3), np.uint8)
+    view = make_view(photo, 45.0, 0.8)
+    crop = central_crop(view, 40_000)
+    h, w = crop.image.shape[:2]
+    H, W = view.image.shape[:2]
+    assert h * w <= 40_000 and abs(w / h - W / H) < 0.02  # the budget, in the view's aspect
+    assert crop.scale == view.scale and crop.rotation_deg == view.rotation_deg and crop.features is None
+    x0, y0 = (W - w) // 2, (H - h) // 2
+    assert np.array_equal(crop.image, view.image[y0 : y0 + h, x0 : x0 + w])
+    p = np.array([200.0, 150.0, 1.0])  # the photo's centre lands where the view puts it, less the cut
+    assert np.allclose((crop.affine @ p)[:2], (view.affine @ p)[:2] - (x0, y0))
+    assert central_crop(view, H * W) is not view and central_crop(view, H * W).image is view.image  # small: whole

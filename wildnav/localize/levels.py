@@ -100,11 +100,12 @@ class LevelledLocalizer(PhotoLocalizer):
         (:func:`wildnav.localize.heading.rank_rotations`), then localized on ``level`` with the best ones as its
         only rotations, their (view, tile) pairs verified best first across them; the fix, or None (then the
         full rotation search runs)."""
-        i = self.levels.index(level)
-        if i + 1 >= len(self.levels) or level.rotation_invariant:
+        if level.rotation_invariant:
             return None
+        i = self.levels.index(level)
+        coarse = self.levels[i + 1] if i + 1 < len(self.levels) else level  # the coarsest: its views' centres
         t0 = time.perf_counter()
-        ranked = rank_rotations(self.levels[i + 1], image, metadata, prior)
+        ranked = rank_rotations(coarse, image, metadata, prior, crop=coarse is level)
         rotations = [rotation for rotation, score in ranked[:HEADING_CANDIDATES] if score > 0]
         if not rotations:
             return None
@@ -112,8 +113,8 @@ class LevelledLocalizer(PhotoLocalizer):
         if not result.is_fix:
             return None
         result.extra["level"] = level.extractor.name
-        coarse = self.levels[i + 1].extractor.name
+        where = coarse.extractor.name + (" (central crops)" if coarse is level else "")
         rotation = result.detail.rotation_deg if result.detail is not None else rotations[0]
-        result.extra["heading_search"] = f"pre-search on {coarse}: {rotation:.0f} deg"
+        result.extra["heading_search"] = f"pre-search on {where}: {rotation:.0f} deg"
         result.time_s = time.perf_counter() - t0
         return result
