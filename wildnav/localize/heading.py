@@ -7,10 +7,9 @@ level at that level's ground scale is a quarter of the pixels, and its ranking s
 rotation from the wrong ones. A photo on the coarsest level has no coarser one: its rotations are scored on its
 own level, each view cut to its centre at the same scale (:func:`central_crop`; a smaller canvas of the same
 photo would be a coarser scale than the level's features). :func:`rank_rotations` scores every rotation; the
-photo is then localized
-on its own level with the best ``HEADING_CANDIDATES`` rotations as its only views, their (view, tile) pairs
-verified best first across them (one verification budget, as the full search has), and only when that gives no
-fix does the full rotation search run (a miss costs the pre-search more).
+photo is then localized on its own level with the best ``HEADING_CANDIDATES`` rotations as its only views, their
+(view, tile) pairs verified best first across them (one verification budget, as the full search has), and only
+when that gives no fix does the full rotation search run (a miss costs the pre-search more).
 """
 
 from __future__ import annotations
@@ -59,7 +58,6 @@ def rank_rotations(coarse: Any, image: np.ndarray, meta: PhotoMetadata | None, p
         scores = coarse.ranker(feats, candidates)
         out.append((float(view.rotation_deg), max((s.score for s in scores), default=0.0)))
     return sorted(out, key=lambda rs: -rs[1])
-
 
 
 def central_crop(view: View, max_pixels: int) -> View:

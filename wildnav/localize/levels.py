@@ -70,8 +70,9 @@ class LevelledLocalizer(PhotoLocalizer):
         except ImageReadError as exc:  # a file that does not decode: no_fix:unreadable_image or corrupt_image
             return unreadable_result(filename or Path(str(image_or_path)).name, exc)
         level = self.level_for(image.shape, metadata)
-        work = PhotoWork()  # the pre-search's views and verifications, reused by the full search on its level
+        work = None  # the pre-search's views, rankings and verifications, reused by the full search on its level
         if level is not None and metadata is not None and metadata.heading_deg is None:
+            work = PhotoWork()
             found = self._by_heading_presearch(level, image, metadata, prior, filename, work)
             if found is not None:
                 return found
@@ -96,10 +97,10 @@ class LevelledLocalizer(PhotoLocalizer):
         filename: str | None,
         work: PhotoWork | None = None,
     ) -> LocalizationResult | None:
-        """A photo without a heading: its rotations ranked on the next coarser level
-        (:func:`wildnav.localize.heading.rank_rotations`), then localized on ``level`` with the best ones as its
-        only rotations, their (view, tile) pairs verified best first across them; the fix, or None (then the
-        full rotation search runs)."""
+        """A photo without a heading: its rotations ranked on the next coarser level, or on ``level``'s central
+        crops when it is the coarsest (:func:`wildnav.localize.heading.rank_rotations`), then localized on ``level``
+        with the best ones as its only rotations, their (view, tile) pairs verified best first across them; the fix,
+        or None (then the full rotation search runs, reusing ``work``)."""
         if level.rotation_invariant:
             return None
         i = self.levels.index(level)
