@@ -379,7 +379,8 @@ def _exported_from(folder: Path, key: str, weights_sha256: str | None) -> bool:
     except WeightsError:
         return False
     files = all((folder / rel).is_file() for rel in export_members(key))
-    return files and all(not weights_sha256 or m.get("source_sha256") == weights_sha256 for m in metas)
+    return files and all(m.get("format") == EXPORT_FORMAT and (not weights_sha256 or m.get("source_sha256") ==
+                                                                weights_sha256) for m in metas)  # fmt: skip
 
 
 def _index_members(folder: MapFolder, conf: str, meta: Any, faiss_path: Path) -> tuple[list[Member], str]:

@@ -63,6 +63,26 @@ def test_export_with_another_source_sha_is_redone(onnx_dir: Path, tmp_path: Path
     assert not _up_to_date(paths, sha)
 
 
+def test_an_export_of_the_previous_format_is_read_and_exported_again(onnx_dir: Path, tmp_path: Path):
+    from wildnav.features.onnx_export import _up_to_date
+    from wildnav.features.onnx_models import EXPORT_FORMAT, READ_FORMATS
+    from wildnav.features.weights import require_weights, weights_sha256
+
+    copy = tmp_path / "onnx"
+    shutil.copytree(onnx_dir, copy)
+    paths = exported_files(copy, LIGHTGLUE_WEIGHTS)
+    sha = weights_sha256(require_weights(LIGHTGLUE_WEIGHTS))
+    meta_path = paths[0].with_suffix(".json")
+    meta = json.loads(meta_path.read_text())
+    assert meta["format"] == EXPORT_FORMAT and _up_to_date(paths, sha)
+    meta_path.write_text(json.dumps({**meta, "format": 3}))  # format 3: the attention in one piece, same outputs
+    assert 3 in READ_FORMATS and read_meta(paths[0])["format"] == 3
+    assert not _up_to_date(paths, sha)  # `wildnav models export` and `tilegen pack` make it format 4
+    meta_path.write_text(json.dumps({**meta, "format": 2}))
+    with pytest.raises(WeightsError, match="another format"):
+        read_meta(paths[0])
+
+
 def test_missing_or_corrupt_onnx_is_one_clear_error(onnx_dir: Path, tmp_path: Path):
     from wildnav.features.aliked_onnx import OnnxAlikedExtractor
     from wildnav.features.onnx_models import clear_sessions
@@ -159,6 +179,11 @@ def test_onnx_matcher_equals_torch(onnx_dir: Path, tile_images: list[np.ndarray]
             zip(map(tuple, b.indices.tolist()), b.scores, strict=True))
         assert all(abs(st[k] - so[k]) < 1e-4 for k in pairs_t)
     assert len(mt.match(f0, f0).indices) > 100 and mo.last_stop >= 1
+    for n in (1, 2, 3, 5):  # fewer keypoints than the attention's query chunks: empty chunks
+        tiny = Features(f0.keypoints[:n], f0.scores[:n], f0.descriptors[:n], f0.image_size)
+        a, b = mt.match(tiny, f0), mo.match(tiny, f0)
+        assert {tuple(p) for p in a.indices.tolist()} == {tuple(p) for p in b.indices.tolist()}
+        assert np.allclose(np.sort(a.scores), np.sort(b.scores), atol=1e-4)
     empty = Features.empty((w, h), 128)
     assert len(mo.match(f0, empty).indices) == 0
 

@@ -288,11 +288,40 @@ def _lightglue_torch(features: str, source: Path) -> Any:
     return model.eval()
 
 
+#: the query chunks of each exported attention (LightGlue's self and cross attention): a chunk's rows attend to every
+#: key, so each output row is the one-piece attention's bit for bit, but only a chunk's score matrix lives at a time
+#: (one layer matching 1,024 photo keypoints to a tile's 2,048: 181 MB of ONNX Runtime memory in one piece, 67 MB in
+#: four chunks; bench/RESULTS.md "runtime")
+ATTENTION_CHUNKS = 4
+
+
+def _query_chunked_attention(chunks: int) -> Any:
+    """A module for kornia's LightGlue ``Attention`` (no mask, the CPU path) that attends ``chunks`` query slices
+    one after the other: the exported graph holds one slice's ``(heads, rows, keys)`` scores at a time."""
+    torch, nn = _torch_modules()
+
+    class QueryChunkedAttention(nn.Module):
+        def forward(self, q: Any, k: Any, v: Any, mask: Any = None) -> Any:
+            if mask is not None:
+                raise WeightsError("the ONNX export of LightGlue takes no attention mask")
+            step = (q.shape[2] + chunks - 1) // chunks
+            k, v = k.contiguous(), v.contiguous()
+            return torch.cat([torch.nn.functional.scaled_dot_product_attention(
+                q[:, :, i * step:(i + 1) * step].contiguous(), k, v) for i in range(chunks)], dim=2)  # fmt: skip
+
+    return QueryChunkedAttention()
+
+
 def export_lightglue(features: str, out: Path, source: Path, sha: str, key: str) -> list[Path]:
-    """Export LightGlue for ``features`` cut at its layers (module docstring) into ``out/<key>/``."""
+    """Export LightGlue for ``features`` cut at its layers (module docstring) into ``out/<key>/``, each attention
+    in :data:`ATTENTION_CHUNKS` query chunks (checked here against kornia's layers)."""
     torch, nn = _torch_modules()
     model = _lightglue_torch(features, source)
     n_layers = model.conf.n_layers
+    reference = copy.deepcopy(model.transformers)
+    for block in model.transformers:
+        block.self_attn.inner_attn = _query_chunked_attention(ATTENTION_CHUNKS)
+        block.cross_attn.inner_attn = _query_chunked_attention(ATTENTION_CHUNKS)
 
     class Encode(nn.Module):
         def __init__(self) -> None:
@@ -347,6 +376,10 @@ def export_lightglue(features: str, out: Path, source: Path, sha: str, key: str)
                              source, sha, key))  # fmt: skip
         x0, e0 = model.input_proj(d0), model.posenc(k0)  # the layers' example inputs
         x1, e1 = torch.randn(1, n, dim), model.posenc(k1)
+        for i in range(n_layers):
+            got, ref = model.transformers[i](x0, x1, e0, e1), reference[i](x0, x1, e0, e1)
+            if any((a - b).abs().max() > 1e-5 for a, b in zip(got, ref, strict=True)):
+                raise WeightsError(f"{key}: the export's chunked attention of layer {i} differs from kornia's")
         for i in range(n_layers):
             last = i == n_layers - 1
             outs = ["out0", "out1"] + ([] if last else ["token0", "token1", "matchability0", "matchability1"])
@@ -481,6 +514,9 @@ def _up_to_date(paths: list[Path], sha: str) -> bool:
         try:
             meta = read_meta(p)
         except WeightsError:
+            return False
+        if meta.get("format") != EXPORT_FORMAT:
+            log.info("%s is of export format %s, not %s: exporting again", p, meta.get("format"), EXPORT_FORMAT)
             return False
         if meta.get("source_sha256") != sha:
             log.info("%s was exported from weights with sha256 %s, not %s: exporting again", p,

@@ -19,9 +19,13 @@ from wildnav.mapformat import BundleFolder, MapFolder, sha256_file
 log = logging.getLogger(__name__)
 
 OPSET = 19
-EXPORT_FORMAT = 3  # bump when the exported graphs change (an export of another format is redone); 2: the
+EXPORT_FORMAT = 4  # bump when the exported graphs change (an export of another format is redone); 2: the
 # feature map leaves the network as (H, W, C), normalised by the head; 3: ALIKED's network returns its four branches
-# and the head reads the feature map's rows from them (no full-resolution map: about a quarter of the memory)
+# and the head reads the feature map's rows from them (no full-resolution map: about a quarter of the memory);
+# 4: LightGlue's attention in query chunks (the same outputs bit for bit, about a third of the memory)
+#: export formats the runtime reads: format 3's graphs give the same outputs as 4's (with more memory), so a bundle
+#: packed before 4 still flies; ``wildnav models export`` and ``tilegen pack`` export again what is not of 4
+READ_FORMATS = (3, EXPORT_FORMAT)
 ALIKED_VARIANTS = ("aliked-n16", "aliked-n16rot", "aliked-n32", "aliked-t16")
 DISK_WEIGHTS = "disk-depth"  # DISK's U-Net: one file, ``disk-depth.onnx`` (wildnav.features.disk_onnx)
 LIGHTGLUE_WEIGHTS = "aliked_lightglue"
@@ -137,7 +141,7 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     except (OSError, ValueError) as exc:
         raise WeightsError(f"ONNX model {path}: cannot read its metadata {meta_path.name} ({exc.__class__.__name__}); "
                            "export it again with `wildnav models export`") from None
-    if not isinstance(meta, dict) or meta.get("format") != EXPORT_FORMAT:
+    if not isinstance(meta, dict) or meta.get("format") not in READ_FORMATS:
         raise WeightsError(f"ONNX model {path}: metadata of another format; export it again with "
                            "`wildnav models export`")
     return meta

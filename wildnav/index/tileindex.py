@@ -174,7 +174,8 @@ class TileIndex:
         self.config = config or IndexConfig()
         self.tile_ids = [t.id for t in meta.tiles]
         counts = np.array([t.count for t in meta.tiles], np.float64)
-        self.vector_tile = np.repeat(np.arange(len(counts), dtype=np.int64), counts.astype(np.int64))
+        # the tile of every vector: int32 (3.5 MB for the 1,000-tile map's 866,000 vectors, half of int64)
+        self.vector_tile = np.repeat(np.arange(len(counts), dtype=np.int32), counts.astype(np.int64))
         self.starts = np.array([t.start for t in meta.tiles], np.int64)
         self.counts = counts.astype(np.int64)
         mean = counts[counts > 0].mean() if (counts > 0).any() else 1.0
