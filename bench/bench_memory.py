@@ -34,12 +34,13 @@ OUT = ROOT / "bench" / "out" / "memory"
 BIN = Path(sys.executable).parent
 
 
-def ensure_map(grid: tuple[int, int]) -> tuple[Path, Path]:
-    """The assembled map folder (with its tile index) and its bundle (with the ONNX models)."""
+def ensure_map(grid: tuple[int, int], codec: str | None = None) -> tuple[Path, Path]:
+    """The assembled map folder (with its tile index, ``tilegen index --codec codec`` when given) and its bundle
+    (with the ONNX models)."""
     import bench.bench_scale as bs
     from wildnav.mapformat import MapFolder
 
-    name = f"map{grid[0] * grid[1]}"
+    name = f"map{grid[0] * grid[1]}" + (f"_{codec}" if codec else "")
     folder = OUT / name
     bundle = OUT / f"{name}.wnav"
     if not bundle.is_file():
@@ -47,7 +48,9 @@ def ensure_map(grid: tuple[int, int]) -> tuple[Path, Path]:
         demo = MapFolder(DEMO_MAP)
         copies = -(-grid[0] * grid[1] // len(demo.load().tiles))
         bs.assemble_big_map(demo, [demo] * copies, name=name, grid=grid)
-        subprocess.run([str(BIN / "tilegen"), "index", "--map", str(folder), "--extractor", "aliked"], check=True)
+        codec_args = ["--codec", codec] if codec else []
+        subprocess.run([str(BIN / "tilegen"), "index", "--map", str(folder), "--extractor", "aliked", *codec_args],
+                       check=True)  # fmt: skip
         subprocess.run([str(BIN / "tilegen"), "pack", str(folder), "--out", str(bundle), "--models", "onnx",
                         "--no-load-check"], check=True)  # fmt: skip
     return folder, bundle
@@ -73,11 +76,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--grid", default="40x25", help="COLSxROWS of the assembled map")
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--codec", help="the tile index's codec (tilegen index --codec; default: tilegen's default)")
     ap.add_argument("--no-record", action="store_true")
     a = ap.parse_args()
     grid = tuple(int(v) for v in a.grid.lower().split("x"))
     ensure_demo()
-    folder, bundle = ensure_map((grid[0], grid[1]))
+    folder, bundle = ensure_map((grid[0], grid[1]), a.codec)
     photos = str(DEMO / "flight")
     load_start = load_note()
     runs: dict[str, list[tuple[float, float, float, int]]] = {"onnx": [], "torch": []}
@@ -89,7 +93,8 @@ def main() -> int:
             print(rt, runs[rt][-1], flush=True)
     n_tiles = grid[0] * grid[1]
     when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    lines = [f"`.venv/bin/python bench/bench_memory.py --grid {a.grid}` ({when}; "
+    codec_flag = f" --codec {a.codec}" if a.codec else ""
+    lines = [f"`.venv/bin/python bench/bench_memory.py --grid {a.grid}{codec_flag}` ({when}; "
              f"{load_start} at the start, {load_note()} at the end; {n_tiles}-tile map with its tile index, the demo "
              f"flight's 15 photos, each run a fresh process)", "",
              "| runtime | command | peak RSS (median of runs) | wall s | median s/photo | fixes | goal |",
