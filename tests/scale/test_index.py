@@ -46,9 +46,9 @@ def test_round_trip_and_rank(small_map):
 
 
 def test_ivf_index_on_larger_map(tmp_path):
-    folder = make_map(tmp_path / "big", rows=8, cols=10, per_tile=300)  # 24,000 vectors: IVF + SQ8
+    folder = make_map(tmp_path / "big", rows=8, cols=10, per_tile=300)  # 24,000 vectors: IVF + SQ4 (the default codec)
     manifest, _, meta = _build(folder)
-    assert meta.factory.startswith("IVF") and meta.factory.endswith("SQ8")
+    assert meta.factory.startswith("IVF") and meta.factory.endswith("SQ4")
     index = TileIndex.load(folder, manifest, CONF, HASH)
     hits = sum(index.rank(_photo_of(folder, t.id, seed=i), top_k=10)[0][0] == t.id
                for i, t in enumerate(manifest.tiles[::7]))

@@ -49,10 +49,11 @@ def test_tilegen_index_builds_then_is_up_to_date_then_rebuilds_stale(small_world
     assert res.exit_code == 0 and "rebuilding" in res.output
     TileIndex.load(folder, manifest, "sift", ext.config_hash)
     # another codec: the settings differ, so the index is rebuilt with it; a codec FAISS does not know is one line
-    res = runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift", "--codec", "SQ4"])
+    assert TileIndex.load(folder, manifest, "sift", ext.config_hash).meta.factory.endswith(",SQ4")  # the default
+    res = runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift", "--codec", "SQ8"])
     assert res.exit_code == 0 and "rebuilding" in res.output, res.output
     index = TileIndex.load(folder, manifest, "sift", ext.config_hash)
-    assert index.meta.settings["codec"] == "SQ4" and index.meta.factory.endswith(",SQ4")
+    assert index.meta.settings["codec"] == "SQ8" and index.meta.factory.endswith(",SQ8")
     before = faiss_path.read_bytes()
     res = runner.invoke(tilegen_app, ["index", "--map", str(sift_map), "--extractor", "sift", "--codec", "SQ5"])
     assert res.exit_code != 0 and "not a FAISS codec" in res.output and res.output.count("error:") == 1

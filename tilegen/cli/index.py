@@ -53,8 +53,8 @@ def index(
     max_per_tile: int = typer.Option(1024, "--max-per-tile", help="Strongest descriptors of each tile indexed."),
     threads: int | None = typer.Option(None, "--threads", help="CPU threads for FAISS (default: all)."),
     codec: str = typer.Option(IndexConfig.codec, "--codec",
-                              help="FAISS codec of the indexed descriptors after the inverted lists: SQ8 (a byte "
-                                   "a dimension), SQ6, SQ4 (half of SQ8's memory), PQ32, Flat."),
+                              help="FAISS codec of the indexed descriptors after the inverted lists: SQ4 (4 bits a "
+                                   "dimension), SQ6, SQ8 (twice SQ4's memory), PQ32, Flat."),
 ) -> None:
     """Build the global tile index (features/<conf>/index.faiss + index.json) that ranks tiles at flight time.
 

@@ -2,7 +2,7 @@
 
 Ranking a photo against every tile with a dense matrix product costs ``tiles x keypoints``. The index
 instead holds the strongest ``max_per_tile`` descriptors of every tile in one FAISS inverted-file index
-(``IVF<nlist>,SQ8`` by default, ``nlist`` growing with the square root of the number of vectors, so a
+(``IVF<nlist>,SQ4`` by default, ``nlist`` growing with the square root of the number of vectors, so a
 query scans a number of vectors that grows sub-linearly with the map). A photo's descriptors vote for the
 tiles of their nearest neighbours; each query descriptor spreads one vote over the distinct tiles it hits
 (an idf-like weight: a descriptor that is near many tiles says little), and a tile's votes are divided by
