@@ -9,7 +9,11 @@ and footprints (``bench.bench_scale.assemble_big_map``; the index and the lazily
 then ``tilegen pack`` with its ONNX models. Each run is a fresh process, as the README runs it: ``wildnav run --map
 map1000.wnav`` (default options: the runtime is ``auto``, the bundle's ONNX models) and ``wildnav run --map map1000
 --runtime torch`` (the map folder), alternating, ``--repeats`` times each. Peak RSS is the child's ``ru_maxrss``
-(``os.wait4``). Prints the table and records it in bench/RESULTS.md, section "memory".
+(``os.wait4``); beside it the peaks of its anonymous and file-backed parts (``RssAnon``, ``RssFile`` of
+``/proc/PID/status``, sampled every 10 ms). The file-backed part (the libraries' code and data, mapped) depends on
+what the page cache holds when the process starts, through the kernel's fault-around: the same run peaked 45 MB
+higher right after an install than an hour later (bench/RESULTS.md "runtime", session 7); the anonymous part does
+not. Prints the table and records it in bench/RESULTS.md, section "memory".
 """
 
 from __future__ import annotations
@@ -20,8 +24,10 @@ import os
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script
@@ -56,20 +62,51 @@ def ensure_map(grid: tuple[int, int], codec: str | None = None) -> tuple[Path, P
     return folder, bundle
 
 
-def run_once(args: list[str], out_csv: Path) -> tuple[float, float, float, int]:
-    """(peak RSS MB, wall s, median time_s, fixes) of one ``wildnav run`` process."""
+class Run(NamedTuple):
+    """One ``wildnav run`` process: peak RSS and the peaks of its anonymous and file-backed parts (MB)."""
+
+    rss: float
+    anon: float
+    file: float
+    wall: float
+    median_s: float
+    fixes: int
+
+
+def sample_rss(pid: int, peaks: dict[str, float], stop: threading.Event) -> None:
+    """Track the peaks of ``RssAnon`` and ``RssFile`` (MB) of ``pid`` until ``stop`` is set or it exits."""
+    path = Path(f"/proc/{pid}/status")
+    while not stop.is_set():
+        try:
+            fields = dict(line.split(":", 1) for line in path.read_text().splitlines() if ":" in line)
+        except OSError:
+            return
+        for key in ("RssAnon", "RssFile"):
+            if key in fields:
+                peaks[key] = max(peaks.get(key, 0.0), int(fields[key].split()[0]) / 1e3)
+        stop.wait(0.01)
+
+
+def run_once(args: list[str], out_csv: Path) -> Run:
+    """One ``wildnav run`` process, as the README runs it."""
     t0 = time.perf_counter()
     proc = subprocess.Popen([str(BIN / "wildnav"), "run", *args, "--out", str(out_csv), "--no-progress"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=OUT)  # fmt: skip
+    peaks: dict[str, float] = {}
+    stop = threading.Event()
+    sampler = threading.Thread(target=sample_rss, args=(proc.pid, peaks, stop), daemon=True)
+    sampler.start()
     _, status, usage = os.wait4(proc.pid, 0)
+    stop.set()
+    sampler.join()
     proc.returncode = os.waitstatus_to_exitcode(status)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"wildnav run {' '.join(args)} exited {proc.returncode}")
     with out_csv.open() as fh:
         rows = list(csv.DictReader(fh))
-    return (usage.ru_maxrss / 1e3, wall, statistics.median(float(r["time_s"]) for r in rows),
-            sum(r["status"] == "fix" for r in rows))
+    return Run(usage.ru_maxrss / 1e3, peaks.get("RssAnon", 0.0), peaks.get("RssFile", 0.0), wall,
+               statistics.median(float(r["time_s"]) for r in rows), sum(r["status"] == "fix" for r in rows))
 
 
 def main() -> int:
@@ -84,7 +121,7 @@ def main() -> int:
     folder, bundle = ensure_map((grid[0], grid[1]), a.codec)
     photos = str(DEMO / "flight")
     load_start = load_note()
-    runs: dict[str, list[tuple[float, float, float, int]]] = {"onnx": [], "torch": []}
+    runs: dict[str, list[Run]] = {"onnx": [], "torch": []}
     for i in range(a.repeats):
         for rt in (("onnx", "torch") if i % 2 == 0 else ("torch", "onnx")):
             args = ["--map", str(bundle), "--photos", photos] if rt == "onnx" else \
@@ -97,14 +134,16 @@ def main() -> int:
     lines = [f"`.venv/bin/python bench/bench_memory.py --grid {a.grid}{codec_flag}` ({when}; "
              f"{load_start} at the start, {load_note()} at the end; {n_tiles}-tile map with its tile index, the demo "
              f"flight's 15 photos, each run a fresh process)", "",
-             "| runtime | command | peak RSS (median of runs) | wall s | median s/photo | fixes | goal |",
-             "|---|---|---|---|---|---|---|"]
+             "| runtime | command | peak RSS (median of runs) | of it anonymous / file-backed, peaks | wall s | "
+             "median s/photo | fixes | goal |",
+             "|---|---|---|---|---|---|---|---|"]
     for rt, cmd in (("onnx", f"`wildnav run --map {bundle.name}` (default: auto -> the bundle's ONNX models)"),
                     ("torch", f"`wildnav run --map {folder.name} --runtime torch`")):
         rs = runs[rt]
-        lines.append(f"| {rt} | {cmd} | {statistics.median(r[0] for r in rs):.0f} MB "
-                     f"({', '.join(f'{r[0]:.0f}' for r in rs)}) | {statistics.median(r[1] for r in rs):.1f} | "
-                     f"{statistics.median(r[2] for r in rs):.3f} | {rs[0][3]}/15 | "
+        lines.append(f"| {rt} | {cmd} | {statistics.median(r.rss for r in rs):.0f} MB "
+                     f"({', '.join(f'{r.rss:.0f}' for r in rs)}) | {statistics.median(r.anon for r in rs):.0f} / "
+                     f"{statistics.median(r.file for r in rs):.0f} MB | {statistics.median(r.wall for r in rs):.1f} | "
+                     f"{statistics.median(r.median_s for r in rs):.3f} | {rs[0].fixes}/15 | "
                      f"{'<= 400 MB' if rt == 'onnx' else ''} |")
     body = "\n".join(lines)
     print(body)
