@@ -10,10 +10,9 @@ then ``tilegen pack`` with its ONNX models. Each run is a fresh process, as the 
 map1000.wnav`` (default options: the runtime is ``auto``, the bundle's ONNX models) and ``wildnav run --map map1000
 --runtime torch`` (the map folder), alternating, ``--repeats`` times each. Peak RSS is the child's ``ru_maxrss``
 (``os.wait4``); beside it the peaks of its anonymous and file-backed parts (``RssAnon``, ``RssFile`` of
-``/proc/PID/status``, sampled every 10 ms). The file-backed part (the libraries' code and data, mapped) depends on
-what the page cache holds when the process starts, through the kernel's fault-around: the same run peaked 45 MB
-higher right after an install than an hour later (bench/RESULTS.md "runtime", session 7); the anonymous part does
-not. Prints the table and records it in bench/RESULTS.md, section "memory".
+``/proc/PID/status``, sampled every 10 ms). The same bundle on the same machine peaked at 478 MB once and
+at 430-434 MB an hour later (bench/RESULTS.md "runtime", session 7): compare rows measured side by side.
+Prints the table and records it in bench/RESULTS.md, section "memory".
 """
 
 from __future__ import annotations
