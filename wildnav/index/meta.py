@@ -31,7 +31,7 @@ class IndexConfig:
     max_per_tile: int = 1024  # strongest descriptors of each tile kept in the index
     # FAISS vector codec after the IVF coarse quantizer ("Flat", "SQ8", "SQ4", "PQ32", ...). SQ4: on 1,000 distinct
     # tiles it ranks real, winter and degraded views as SQ8 does (the same recall, the same 40 cold-start fixes)
-    # in half the codes; the 1,000-tile flight 534 -> 478 MB (bench/RESULTS.md "runtime", issue 21).
+    # in half the codes; the 1,000-tile flight 487 -> 434 MB; its search 105 -> 171 ms (bench/RESULTS.md "runtime").
     codec: str = "SQ4"
     nlist: int | None = None  # IVF lists; None: ~2 sqrt(N), at most N / 39
     flat_below: int = 4096  # fewer vectors than this: exact flat search, no training
