@@ -55,6 +55,36 @@ def test_ivf_index_on_larger_map(tmp_path):
     assert hits == len(manifest.tiles[::7])
 
 
+def test_lists_on_disk_give_the_in_memory_neighbours(tmp_path):
+    import faiss
+
+    from wildnav.index.ondisk import OnDiskLists
+
+    folder = make_map(tmp_path / "big", rows=8, cols=10, per_tile=300)  # 24,000 vectors: IVF + SQ4
+    manifest, _, meta = _build(folder)
+    on_disk = TileIndex.load(folder, manifest, CONF, HASH)
+    in_memory = TileIndex.load(folder, manifest, CONF, HASH, config=IndexConfig(lists_on_disk=False))
+    assert isinstance(on_disk.index, OnDiskLists) and not isinstance(in_memory.index, OnDiskLists)
+    assert on_disk.index.ivf.invlists.compute_ntotal() == 0  # the lists left memory
+    allowed = [t.id for t in manifest.tiles[:30]]
+    for i, t in enumerate(manifest.tiles[::9]):
+        photo = _photo_of(folder, t.id, seed=i)
+        np.testing.assert_array_equal(on_disk.scores(photo), in_memory.scores(photo))
+        np.testing.assert_array_equal(on_disk.scores(photo, allowed), in_memory.scores(photo, allowed))
+    # many small shards: the same neighbours and distances as FAISS's own search, row by row
+    index = faiss.read_index(str(index_paths(folder, CONF)[0]))
+    faiss.extract_index_ivf(index).nprobe = 12
+    q = unit(np.random.default_rng(3).normal(size=(200, meta.dim))).astype(np.float32)
+    want_d, want_i = index.search(q, 8)
+    shards = OnDiskLists(faiss.read_index(str(index_paths(folder, CONF)[0])), shard_bytes=4096)
+    shards.ivf.nprobe = 12
+    assert len(shards.shards) > 20
+    got_d, got_i = shards.search(q, 8)
+    np.testing.assert_array_equal(np.sort(got_i, axis=1), np.sort(want_i, axis=1))
+    np.testing.assert_allclose(got_d, want_d, rtol=1e-6)
+    shards.close()
+
+
 def test_allowed_tiles_restrict_the_ranking(small_map):
     manifest, _, _ = _build(small_map)
     index = TileIndex.load(small_map, manifest, CONF, HASH)

@@ -51,6 +51,7 @@ from wildnav.index.meta import (
     nlist_of,
     strongest_rows,
 )
+from wildnav.index.ondisk import OnDiskLists
 from wildnav.mapformat import INDEX_LISTS, INDEX_TRAINED, MapFolder, MapManifest, TileRecord, sha256_file
 
 log = logging.getLogger(__name__)
@@ -182,8 +183,11 @@ class TileIndex:
         self.norm = 1.0 / np.sqrt(np.maximum(counts, 1.0) / mean)
         self._pos = {tid: i for i, tid in enumerate(self.tile_ids)}
         ivf = faiss_module().try_extract_index_ivf(index)
+        self.is_ivf = ivf is not None
         if ivf is not None:
             ivf.nprobe = self.config.nprobe
+            if self.config.lists_on_disk and ivf.ntotal:
+                self.index = OnDiskLists(index)
 
     def __len__(self) -> int:
         return len(self.tile_ids)
@@ -249,8 +253,7 @@ class TileIndex:
         k = min(cfg.neighbours, self.index.ntotal)
         if allowed is not None:
             sel = self._selector(allowed)
-            ivf = faiss.try_extract_index_ivf(self.index)
-            params = (faiss.SearchParametersIVF(sel=sel, nprobe=cfg.nprobe) if ivf is not None
+            params = (faiss.SearchParametersIVF(sel=sel, nprobe=cfg.nprobe) if self.is_ivf
                       else faiss.SearchParameters(sel=sel))
             dist, ids = self.index.search(q, k, params=params)
         else:
