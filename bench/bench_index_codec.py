@@ -17,7 +17,9 @@ Queries, each extracted once and ranked by every codec's index:
 * **synthetic**: the scale benchmark's random views of ``map40`` (its poses, seed 7).
 
 Per codec: the codes' size, the index's recall of a true cell in the top 1 / 3 / 10 (views with >= 8 keypoints),
-the recall after the exact re-ranking of the top 10 (its top 3 go to LightGlue), and, with ``--localize N``, the
+the recall after the exact re-ranking of the top 10 (its top 3 go to LightGlue), the index search's time with its
+lists on disk (as a flight holds them, :mod:`wildnav.index.ondisk`) and in memory (and whether their votes
+differ), and, with ``--localize N``, the
 fixes of a cold-start ``localize`` (no prior, the index over all 1,000 tiles) on the first N real views. Prints the
 table and records it in bench/RESULTS.md, section "index codec".
 """
@@ -173,7 +175,7 @@ def main() -> None:
     log.setLevel(logging.INFO)
     from wildnav.features import configure_threads
     from wildnav.geo import distance_m
-    from wildnav.index import set_threads
+    from wildnav.index import IndexConfig, TileIndex, set_threads
     from wildnav.mapformat import MapFolder
 
     configure_threads(args.threads)
@@ -191,6 +193,12 @@ def main() -> None:
                "real hard": real_views(big, args.real_views, season="hard"),
                "synthetic": synthetic_views(MapFolder(bs.OUT / "map40"), MapFolder(big).load(), args.synthetic_views)}
     log.info("%d real and %d synthetic views", len(queries["real"]), len(queries["synthetic"]))
+    # the same indexes with their lists in memory: the search time against the flight's lists on disk, and its votes
+    in_memory = {c: TileIndex.load(MapFolder(f), MapFolder(f).load(), locs[c][1].tile_index.meta.conf,
+                                   locs[c][1].tile_index.meta.config_hash, config=IndexConfig(lists_on_disk=False))
+                 for c, f in folders.items()}  # fmt: skip
+    search_ms: dict[str, dict[str, list[float]]] = {c: {"disk": [], "memory": []} for c in codecs}
+    votes_differ = dict.fromkeys(codecs, 0)
     base_loc = locs[codecs[0]][0]
     stats: dict[str, dict[str, dict[str, int]]] = {c: {} for c in codecs}
     for kind, views in queries.items():
@@ -202,7 +210,13 @@ def main() -> None:
             for c in codecs:
                 rk = locs[c][1]
                 s = stats[c].setdefault(kind, {"n": 0, "top1": 0, "top3": 0, "top10": 0, "exact1": 0, "exact3": 0})
+                t0 = time.perf_counter()
                 scores = rk.tile_index.scores(feats)
+                t1 = time.perf_counter()
+                scores_in_memory = in_memory[c].scores(feats)
+                search_ms[c]["disk"].append(1e3 * (t1 - t0))
+                search_ms[c]["memory"].append(1e3 * (time.perf_counter() - t1))
+                votes_differ[c] += int(not np.array_equal(scores, scores_in_memory))
                 is_true = np.array([t in true for t in rk.tile_index.tile_ids])
                 s.setdefault("margins", []).append(float(scores[is_true].max() / max(scores[~is_true].max(), 1e-9)))
                 ids = [t for t, _ in rk.tile_index.rank(feats, top_k=10)]
@@ -220,6 +234,10 @@ def main() -> None:
                    if res.guess_longitude is not None else float("nan"))  # fmt: skip
             fixes[c].append((name, res.status, err))
     table = format_table(codecs, folders, stats, fixes)
+    table += ("\n\n| codec | index search ms, lists on disk (the flight's) / in memory: median of the views "
+              "| views whose votes differ |\n|---|---|---|\n")
+    table += "\n".join(f"| {c} | {np.median(search_ms[c]['disk']):.0f} / {np.median(search_ms[c]['memory']):.0f} | "
+                       f"{votes_differ[c]} of {len(search_ms[c]['disk'])} |" for c in codecs)
     seconds = time.perf_counter() - t_start
     note = (f"`.venv/bin/python bench/bench_index_codec.py --codecs {args.codecs} --real-views {args.real_views} "
             f"--synthetic-views {args.synthetic_views} --localize {args.localize}` "

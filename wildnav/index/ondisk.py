@@ -7,8 +7,9 @@ queries to their lists once (the coarse quantizer), then fills the empty index w
 (``shard_bytes`` of codes), searches each with FAISS's ``search_preassigned`` and keeps the ``k`` nearest over the
 shards. Every vector is compared with the same query as in memory, so the neighbours are the same (tested), except
 among vectors at exactly the same distance at the ``k``-th place (identical descriptors in two tiles), where the
-smaller id is kept and FAISS keeps the one it met first. Costs, on bench_scale's 840,000 vectors (SQ4): about 70 ms more
-a search (the shards read and copied in), about 20 MB while it runs instead of the 62 MB of codes and ids all along.
+smaller id is kept and FAISS keeps the one it met first. Costs, on bench_scale's 840,000 vectors (SQ4): a search of
+a real view's descriptors 187 ms against 104 ms (the shards read and copied in), about 20 MB while it runs instead
+of the 62 MB of codes and ids all along.
 """
 
 from __future__ import annotations
