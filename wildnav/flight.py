@@ -105,6 +105,7 @@ class FlightOptions:
     extractor: str = "aliked"  # the map's feature caches; "A+B": a photo A cannot fix is tried with B
     device: str = "cpu"
     use_index: bool | None = None  # the map's tile index: True (build when missing), None (when fresh), False
+    index_lists: str = "disk"  # where the index's lists wait between searches: disk (wildnav.index.ondisk) or memory
     min_confidence: float = 0.5
     top_k: int = 3
     fmt: str = "csv"  # csv or wildnav (the original layout)
@@ -236,7 +237,7 @@ class FlightSession:
         o = self.options
         localizer, ranking_note = build_localizer(
             self.map_dir, o.extractor, o.device, o.use_index, min_confidence=o.min_confidence, top_k=o.top_k,
-            runtime=o.runtime, onnx_dir=o.onnx_dir,
+            runtime=o.runtime, onnx_dir=o.onnx_dir, index_lists=o.index_lists,
         )  # fmt: skip
         self.localizer = localizer
         source_note = (f", following {o.follow}" if o.follow else

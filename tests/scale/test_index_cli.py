@@ -102,3 +102,28 @@ def test_lazy_tile_features_keep_stored_descriptors_and_decode_equal(small_world
     assert lazy.reads == 5
     stored = {f.descriptors.dtype for f in lazy._lru.values()}
     assert stored == {np.dtype(ext.conf["descriptor_dtype"])}
+
+
+def test_index_lists_on_disk_or_in_memory_rank_alike(small_world_map: Path):
+    from wildnav.errors import InvalidInputError
+    from wildnav.index.ondisk import OnDiskLists
+    from wildnav.localize import build_localizer
+    from wildnav.localize.factory import index_config_for
+
+    folder, manifest = load_map(small_world_map)
+    rankers = {}
+    for lists in ("disk", "memory"):
+        loc, note = build_localizer(small_world_map, "sift", levels=False, index_lists=lists,
+                                    index_exact_below=4, warm_up=False)  # fmt: skip
+        assert note.startswith("ranking: tile index")
+        rankers[lists] = loc.ranker
+    assert isinstance(rankers["disk"].tile_index.index, OnDiskLists)
+    assert not isinstance(rankers["memory"].tile_index.index, OnDiskLists)
+    feats = LazyTileFeatures(folder, manifest, get_extractor("sift"))
+    everything = [t.id for t in manifest.tiles]
+    for tile in manifest.tiles[::4]:
+        disk, memory = (rankers[k](feats[tile.id], everything) for k in ("disk", "memory"))
+        assert [(s.tile, s.score) for s in disk] == [(s.tile, s.score) for s in memory]
+        assert disk[0].tile == tile.id
+    with pytest.raises(InvalidInputError, match="--index-lists 'ram'"):
+        index_config_for("ram")

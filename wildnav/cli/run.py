@@ -65,6 +65,9 @@ def run(
     use_index: bool | None = typer.Option(None, "--index/--no-index", help="Cold-start ranking through the map's "
                                           "tile index (`tilegen index`; --index builds it when missing or stale). "
                                           "Default: use it when the map has an up-to-date one."),
+    index_lists: str = typer.Option("disk", "--index-lists", help="Where the tile index's lists wait between "
+                                    "searches: disk (a temporary file in $TMPDIR, read back by each search: ~60 MB "
+                                    "less on a 1,000-tile map, ~80 ms more a search) or memory."),
     track: bool | None = typer.Option(None, "--track/--no-track", help="The photos are a flight (capture times): "
                                       "search near the last fix and reject fixes the constant-velocity track rules "
                                       "out. Default: on with --follow, off otherwise."),
@@ -118,7 +121,8 @@ def run(
                               sysid=mavlink_sysid, compid=mavlink_compid, max_age_s=mavlink_max_age,
                               rate_hz=mavlink_rate, velocity=mavlink_velocity, repeats=mavlink_repeats)  # fmt: skip
     options = FlightOptions(
-        out=out, extractor=extractor, device=device, use_index=use_index, min_confidence=min_confidence,
+        out=out, extractor=extractor, device=device, use_index=use_index, index_lists=index_lists,
+        min_confidence=min_confidence,
         top_k=top_k, fmt=fmt, truth=truth, prior=prior, heading_offset=heading_offset, geojson=geojson_path,
         plots=plots, track=track, max_speed=max_speed, follow=follow, camera=camera, rate=rate,
         follow_timeout=follow_timeout, camera_model=camera_model, mount=mount, mavlink=link, photometric=photometric,

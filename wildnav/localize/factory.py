@@ -20,7 +20,7 @@ from wildnav.features.loading import get_extractor
 from wildnav.features.onnx_models import map_onnx_dir
 from wildnav.features.pyramid import level_names
 from wildnav.features.tilestore import LazyTileFeatures, load_tile_features
-from wildnav.index import StaleIndexError, TileIndex, rebuild_index
+from wildnav.index import IndexConfig, StaleIndexError, TileIndex, rebuild_index
 from wildnav.localize.base import PhotoLocalizer
 from wildnav.localize.config import LocalizerConfig
 from wildnav.localize.fallback import SEPARATOR, FallbackLocalizer
@@ -53,6 +53,7 @@ def build_localizer(
     levels: bool | Sequence[str] = True,
     runtime: str = "torch",
     onnx_dir: str | Path | None = None,
+    index_lists: str = "disk",
     **conf: Any,
 ) -> tuple[PhotoLocalizer, str]:
     """The localizer ``wildnav run`` uses on ``map_dir`` (a map folder or a ``.wnav`` bundle), and a one-line note
@@ -65,14 +66,16 @@ def build_localizer(
     ``extractor`` ``"aliked+disk"`` names a combination (:class:`FallbackLocalizer`: a photo the first cannot fix
     goes to the next). ``runtime`` / ``onnx_dir``: where the learned models run (:func:`load_extractor`); without
     ``onnx_dir``, the ONNX models the map carries (:func:`~wildnav.features.onnx_models.map_onnx_dir`), else the
-    user's; the note names the runtime each extractor got. ``conf``: flat options of :class:`LocalizerConfig`.
+    user's; the note names the runtime each extractor got. ``index_lists``: where the tile index's lists wait between
+    searches, ``disk`` (:mod:`wildnav.index.ondisk`) or ``memory``. ``conf``: flat options of :class:`LocalizerConfig`.
     """
+    index_config = index_config_for(index_lists)
     if isinstance(extractor, str) and SEPARATOR in extractor:
         names = [n.strip() for n in extractor.split(SEPARATOR) if n.strip()]
         if len(names) < 2:
             raise InvalidInputError(f"--extractor {extractor!r}: name two extractors or more, e.g. aliked+disk")
         built = [build_localizer(map_dir, n, device, use_index, levels=levels, runtime=runtime, onnx_dir=onnx_dir,
-                                 **conf) for n in names]  # fmt: skip
+                                 index_lists=index_lists, **conf) for n in names]  # fmt: skip
         notes = "; ".join(f"{n}: {note}" for n, (_, note) in zip(names, built, strict=True))
         return (FallbackLocalizer([loc for loc, _ in built], names),
                 f"extractors {', then '.join(names)} (the next one on a no_fix); {notes}")
@@ -82,7 +85,7 @@ def build_localizer(
     if onnx_dir is None and runtime != "torch":  # the models a bundle carries (tilegen pack) before the user cache
         onnx_dir = map_onnx_dir(folder)
     ext = load_extractor(extractor, device, runtime, onnx_dir) if isinstance(extractor, str) else extractor
-    loc, note = level_localizer(folder, manifest, ext, use_index, conf)
+    loc, note = level_localizer(folder, manifest, ext, use_index, conf, index_config=index_config)
     note = f"{note}; runtime {runtime_of(ext)}"
     names = level_names(manifest, ext.name) if levels and isinstance(extractor, str) else [ext.name]
     absent = [n for n in names[1:] if not folder.is_dir(folder.features_dir(n))]
@@ -99,8 +102,19 @@ def build_localizer(
         coarser = not name.endswith("-native")  # the native level keeps the base's fractions, at its finer scale
         level_conf = {"unknown_scale_fractions": COARSE_UNKNOWN_SCALE_FRACTIONS, **conf} if coarser else dict(conf)
         level_ext = load_extractor(name, device, runtime, onnx_dir)
-        out.append(level_localizer(folder, manifest, level_ext, use_index, level_conf, photo_extractor=ext)[0])
+        out.append(level_localizer(folder, manifest, level_ext, use_index, level_conf, photo_extractor=ext,
+                                   index_config=index_config)[0])  # fmt: skip
     return LevelledLocalizer(out), f"{note}; pyramid levels {', '.join(names)}"
+
+
+INDEX_LISTS = ("disk", "memory")
+
+
+def index_config_for(index_lists: str) -> IndexConfig:
+    """The tile index's search settings for ``--index-lists`` (disk or memory); one clear error for another name."""
+    if index_lists not in INDEX_LISTS:
+        raise InvalidInputError(f"--index-lists {index_lists!r}: name one of {', '.join(INDEX_LISTS)}")
+    return IndexConfig(lists_on_disk=index_lists == "disk")
 
 
 def runtime_of(ext: Any) -> str:
@@ -115,13 +129,14 @@ def level_localizer(
     use_index: bool | None,
     conf: dict[str, Any],
     photo_extractor: Any = None,
+    index_config: IndexConfig | None = None,
 ) -> tuple[Localizer, str]:
     """One cache level's localizer and its ranking note (see :func:`build_localizer`)."""
     if use_index is False:
         exhaustive = _assemble(folder, manifest, ext, conf, photo_extractor=photo_extractor)
         return exhaustive, "ranking: exhaustive (--no-index)" + layers_note(exhaustive.manifest)
     try:
-        index = TileIndex.load(folder, manifest, ext.name, ext.config_hash)
+        index = TileIndex.load(folder, manifest, ext.name, ext.config_hash, config=index_config)
         note = f"ranking: tile index ({len(index)} tiles, {index.meta.total} vectors, {index.meta.factory})"
     except StaleIndexError as exc:
         if use_index is None:
@@ -129,7 +144,7 @@ def level_localizer(
                 log.warning("%s; ranking every tile instead (slower on a large map)", exc)
             loc = _assemble(folder, manifest, ext, conf, photo_extractor=photo_extractor)
             return loc, f"ranking: exhaustive (no usable tile index: {exc})" + layers_note(loc.manifest)
-        index = rebuild_index(folder, manifest, ext.name, ext.config_hash, exc)
+        index = rebuild_index(folder, manifest, ext.name, ext.config_hash, exc, config=index_config)
         note = f"ranking: tile index, rebuilt ({len(index)} tiles, {index.meta.total} vectors)"
     lazy: Mapping[str, Features] = LazyTileFeatures(folder, manifest, ext)
     manifest, lazy, index, lnote = with_layers(folder, manifest, ext, lazy, index, lazy=True)

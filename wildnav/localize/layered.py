@@ -121,7 +121,7 @@ def with_layers(
         lindex = None
         if index is not None:
             try:
-                lindex = TileIndex.load(lf, lm, ext.name, ext.config_hash)
+                lindex = TileIndex.load(lf, lm, ext.name, ext.config_hash, config=index.config)
             except StaleIndexError as exc:
                 log.info("layer %s: no usable %s tile index (%s); its tiles come with their originals", rec.name,
                          ext.name, exc)
