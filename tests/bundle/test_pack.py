@@ -32,12 +32,11 @@ def _loaded_index_bytes(map_path: Path) -> bytes:
     import faiss
 
     from wildnav.features import get_extractor
-    from wildnav.index import IndexConfig, TileIndex
+    from wildnav.index import TileIndex
     from wildnav.mapformat import open_map
 
     folder = open_map(map_path)
-    index = TileIndex.load(folder, folder.load(), "sift", get_extractor("sift").config_hash,
-                           config=IndexConfig(lists_on_disk=False))  # the whole index in memory, to serialize it
+    index = TileIndex.load(folder, folder.load(), "sift", get_extractor("sift").config_hash)
     return faiss.serialize_index(index.index).tobytes()
 
 

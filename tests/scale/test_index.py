@@ -62,8 +62,8 @@ def test_lists_on_disk_give_the_in_memory_neighbours(tmp_path):
 
     folder = make_map(tmp_path / "big", rows=8, cols=10, per_tile=300)  # 24,000 vectors: IVF + SQ4
     manifest, _, meta = _build(folder)
-    on_disk = TileIndex.load(folder, manifest, CONF, HASH)
-    in_memory = TileIndex.load(folder, manifest, CONF, HASH, config=IndexConfig(lists_on_disk=False))
+    on_disk = TileIndex.load(folder, manifest, CONF, HASH, config=IndexConfig(lists_on_disk=True))
+    in_memory = TileIndex.load(folder, manifest, CONF, HASH)  # the index's own default: lists in memory
     assert isinstance(on_disk.index, OnDiskLists) and not isinstance(in_memory.index, OnDiskLists)
     assert on_disk.index.ivf.invlists.compute_ntotal() == 0  # the lists left memory
     allowed = [t.id for t in manifest.tiles[:30]]

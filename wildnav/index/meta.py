@@ -40,8 +40,9 @@ class IndexConfig:
     max_queries: int = 1024  # strongest photo descriptors used to rank
     max_sq_dist: float = 0.8  # squared L2 between unit descriptors (cosine >= 0.6) to count a vote
     # an IVF index's lists wait in a temporary file and are read a shard at a time by each search
-    # (wildnav.index.ondisk): the same neighbours, 62 MB less held on the 1,000-tile map, ~80 ms more a search
-    lists_on_disk: bool = True
+    # (wildnav.index.ondisk): the same neighbours, 62 MB less held on the 1,000-tile map, ~80 ms more a search.
+    # The flight's choice (wildnav run --index-lists, disk by default); off where an index is only checked or built.
+    lists_on_disk: bool = False
     seed: int = 1234
 
     def build_settings(self) -> dict[str, Any]:

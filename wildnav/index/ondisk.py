@@ -45,8 +45,8 @@ class OnDiskLists:
         self._ids = tempfile.TemporaryFile(dir=directory)  # noqa: SIM115
         for i in np.flatnonzero(self.sizes).tolist():
             n = int(self.sizes[i])
-            self._codes.write(faiss.rev_swig_ptr(lists.get_codes(i), n * cs).tobytes())
-            self._ids.write(faiss.rev_swig_ptr(lists.get_ids(i), n).tobytes())
+            self._codes.write(faiss.rev_swig_ptr(lists.get_codes(i), n * cs))  # views of the lists: no copy
+            self._ids.write(faiss.rev_swig_ptr(lists.get_ids(i), n))
         self._codes.flush()
         self._ids.flush()
         self._lock = threading.Lock()

@@ -31,6 +31,8 @@ from wildnav.mapformat import MapFolder, MapManifest, open_map
 
 log = logging.getLogger(__name__)
 
+INDEX_LISTS = ("disk", "memory")  # where a flight's tile index keeps its lists between searches (--index-lists)
+DEFAULT_INDEX_LISTS = "disk"
 AUTO_INDEX_MIN_TILES = 64  # with --index left to auto, smaller maps without an index rank exhaustively quietly
 
 #: Working sizes (tile widths) a photo of unknown footprint is tried at on a coarser pyramid level: together with
@@ -53,7 +55,7 @@ def build_localizer(
     levels: bool | Sequence[str] = True,
     runtime: str = "torch",
     onnx_dir: str | Path | None = None,
-    index_lists: str = "disk",
+    index_lists: str = DEFAULT_INDEX_LISTS,
     **conf: Any,
 ) -> tuple[PhotoLocalizer, str]:
     """The localizer ``wildnav run`` uses on ``map_dir`` (a map folder or a ``.wnav`` bundle), and a one-line note
@@ -107,7 +109,6 @@ def build_localizer(
     return LevelledLocalizer(out), f"{note}; pyramid levels {', '.join(names)}"
 
 
-INDEX_LISTS = ("disk", "memory")
 
 
 def index_config_for(index_lists: str) -> IndexConfig:
@@ -131,7 +132,9 @@ def level_localizer(
     photo_extractor: Any = None,
     index_config: IndexConfig | None = None,
 ) -> tuple[Localizer, str]:
-    """One cache level's localizer and its ranking note (see :func:`build_localizer`)."""
+    """One cache level's localizer and its ranking note (see :func:`build_localizer`); ``index_config``: the tile
+    index's search settings (default: the flight's, :data:`DEFAULT_INDEX_LISTS`)."""
+    index_config = index_config or index_config_for(DEFAULT_INDEX_LISTS)
     if use_index is False:
         exhaustive = _assemble(folder, manifest, ext, conf, photo_extractor=photo_extractor)
         return exhaustive, "ranking: exhaustive (--no-index)" + layers_note(exhaustive.manifest)
