@@ -45,6 +45,7 @@ from wildnav.index import (
     INDEX_LISTS,
     INDEX_META,
     INDEX_TRAINED,
+    IndexConfig,
     IndexMeta,
     StaleIndexError,
     TileIndex,
@@ -486,7 +487,8 @@ def measure_load(bundle: Path, conf: str) -> tuple[float, str]:
             continue
         ext = get_extractor(name)
         try:
-            TileIndex.load(folder, manifest, name, ext.config_hash)
+            # as the flight loads it (wildnav run's default --index-lists disk): the lists moved to a temporary file
+            TileIndex.load(folder, manifest, name, ext.config_hash, config=IndexConfig(lists_on_disk=True))
             notes.append("ranking: tile index")
         except StaleIndexError:
             load_tile_features(folder, manifest, ext)
