@@ -399,13 +399,17 @@ class Row:
         }
 
 
-def make_localizer(map_dir: Path, extractor: str, options: Any, levels: list[str] | None = None) -> Any:
+def make_localizer(map_dir: Path, extractor: str, options: Any, levels: list[str] | None = None, *,
+                   runtime: str | None = None) -> Any:
     """The localizer under test, as ``wildnav run`` makes it (tile index, pyramid levels): ``options`` is a
     ``LocalizerConfig``, a dict of its fields, or None; ``levels``: only these of the levels the map holds
-    (those ``tilegen build`` would write; a cached map may hold more from earlier runs)."""
+    (those ``tilegen build`` would write; a cached map may hold more from earlier runs); ``runtime``: where the
+    photo's models run (None: ``options``' or torch)."""
     from wildnav.localize import LocalizerConfig, build_localizer
 
     conf = {"config": options} if isinstance(options, LocalizerConfig) else dict(options or {})
+    if runtime is not None:
+        conf["runtime"] = runtime
     return build_localizer(map_dir, extractor, levels=levels if levels is not None else True, **conf)[0]
 
 
@@ -485,10 +489,11 @@ def _map_for(area: str, cond: str, source: Path) -> MapSpec:
 
 def run_real(options: Any = None, *, areas: list[str] | None = None, conditions: list[str] | None = None,
              views: int = DEFAULT_VIEWS, repro_views: int = 20, extractors: list[str] | None = None,
-             on_row: Any = None) -> list[Row]:
+             on_row: Any = None, runtime: str = "torch") -> list[Row]:
     """Localize every view of the chosen areas and conditions with ``options``; returns one Row per
     (area, condition, extractor). Maps and views are built on first use and cached. ``repro``: the issue's
-    ``repro_views`` views (its case is 20). ``on_row(row)`` is called as each row completes."""
+    ``repro_views`` views (its case is 20). ``on_row(row)`` is called as each row completes. ``runtime``: where
+    the photos' models run (``wildnav run --runtime``; the maps are built with torch either way)."""
     from wildnav.results import read_truth, truth_for
 
     found = areas_available()
@@ -505,7 +510,7 @@ def run_real(options: Any = None, *, areas: list[str] | None = None, conditions:
         key = (str(map_dir), ext)
         if key not in locs:
             locs.clear()  # one map's caches in memory at a time
-            locs[key] = make_localizer(map_dir, ext, options, info.get("levels", {}).get(ext))
+            locs[key] = make_localizer(map_dir, ext, options, info.get("levels", {}).get(ext), runtime=runtime)
         return locs[key]
 
     for area, cond, exts in _plan(areas, conditions, extractors):
@@ -658,7 +663,7 @@ def note(args: argparse.Namespace, seconds: float, load_start: float) -> str:
 ORDER = {c: i for i, c in enumerate(CONDITIONS)}
 
 
-def _rows_dir(options: Any, views: int, repro_views: int) -> Path:
+def _rows_dir(options: Any, views: int, repro_views: int, runtime: str = "torch") -> Path:
     """Where each row of a run is saved: one folder per (localizer options, view counts, cache precision of each
     extractor: rows of caches at another precision are never merged); the cross rows (two photos whatever the
     view counts) in the folder of view counts 0."""
@@ -666,8 +671,10 @@ def _rows_dir(options: Any, views: int, repro_views: int) -> Path:
 
     opts = asdict(options) if hasattr(options, "__dataclass_fields__") else dict(options or {})
     precision = {name: CONFS[name]["descriptor_dtype"] for name in ("aliked", "disk", "sift", "superpoint")}
-    return OUT / "rows" / _key({"options": opts, "views": views, "repro_views": repro_views, "level_rule": 1,
-                                "precision": precision})
+    key = {"options": opts, "views": views, "repro_views": repro_views, "level_rule": 1, "precision": precision}
+    if runtime != "torch":  # the rows of torch runs keep their folder
+        key["runtime"] = runtime
+    return OUT / "rows" / _key(key)
 
 
 def save_row(folder: Path, cross_folder: Path, row: Row) -> None:
@@ -705,6 +712,8 @@ def main(argv: list[str] | None = None) -> int:
                          f"every condition, all run {', '.join(MULTI_EXTRACTOR)}")
     ap.add_argument("--options", default="", help='localizer options as JSON, e.g. \'{"max_work_pixels": 0}\'')
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--runtime", default="torch", choices=("torch", "onnx", "openvino"),
+                    help="where the photos' models run (`wildnav run --runtime`; the maps are built with torch)")
     ap.add_argument("--no-merge", dest="merge", action="store_false",
                     help="table of this run's rows only (default: also rows measured earlier with the same options "
                          "and view counts, each with its date)")
@@ -744,8 +753,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --options: {exc}", file=sys.stderr)
         return 2
     t0, load0 = time.perf_counter(), os.getloadavg()[0]
-    rows_dir = _rows_dir(options, args.views, args.repro_views)
-    cross_dir = _rows_dir(options, 0, 0)
+    rows_dir = _rows_dir(options, args.views, args.repro_views, args.runtime)
+    cross_dir = _rows_dir(options, 0, 0, args.runtime)
     done: list[Row] = []
 
     def table() -> str:
@@ -768,7 +777,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         run_real(options, areas=areas, conditions=conditions, views=args.views, repro_views=args.repro_views,
-                 extractors=extractors, on_row=on_row)
+                 extractors=extractors, on_row=on_row, runtime=args.runtime)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

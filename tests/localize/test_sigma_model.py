@@ -66,3 +66,38 @@ def test_half_sampled_pose_sigma_covers_the_pose_error():
     assert np.mean(ratios <= 2.0) >= 0.9
     assert ratios.max() <= 4.0
     assert 0.5 <= math.sqrt(np.mean(ratios**2)) <= 1.1
+
+
+def test_half_samples_depend_on_the_points_not_their_order():
+    """The pose sigma's halves: the same for the inliers in any order, and one inlier more changes each by about
+    one point, so the sigma moves by little (a seeded draw over the indices changed most of every half)."""
+    from wildnav.localize.position import half_samples
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(0, 1400, (120, 2))
+    halves = half_samples(pts, 8)
+    assert [len(h) for h in halves] == [60] * 8 and len({tuple(h) for h in halves}) == 8
+    perm = rng.permutation(len(pts))
+    as_sets = [{tuple(p) for p in pts[h]} for h in halves]
+    assert as_sets == [{tuple(p) for p in pts[perm][h]} for h in half_samples(pts[perm], 8)]
+    more = np.vstack([pts, [[700.5, 600.25]]])
+    assert all(len(a ^ {tuple(p) for p in more[h]}) <= 2 for a, h in zip(as_sets, half_samples(more, 8), strict=True))
+
+    # the sigma itself: unchanged by the order, within a few per cent for one inlier more
+    est = PositionEstimator(PositionConfig(), gsd_m=1.0)
+    pose = CameraPose(0.0, 0.0, 120.0, 30.0, -86.0, 2.0)
+    u, v = rng.uniform(0, CAM.width, 121), rng.uniform(0, CAM.height, 121)
+    ground = image_to_ground(CAM, pose, u, v)
+    photo = np.column_stack([u, v]) + rng.normal(0, 1.0, (121, 2))
+
+    def nadir_of(h_local: np.ndarray):
+        got = pose_from_homography(h_local, CAM)
+        return None if got is None else (np.array([got.x, got.y]), got)
+
+    def sigma(idx: np.ndarray) -> float:
+        full = nadir_of(cv2.findHomography(photo[idx], ground[idx], 0)[0])
+        return est.pose_nadir_sigma_px((photo[idx], ground[idx]), np.eye(3), nadir_of, full[0])
+
+    base = sigma(np.arange(120))
+    assert sigma(rng.permutation(120)) == pytest.approx(base, rel=1e-5)  # float rounding of the refits
+    assert sigma(np.arange(121)) == pytest.approx(base, rel=0.05)

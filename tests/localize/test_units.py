@@ -265,3 +265,58 @@ def test_central_crop_keeps_the_views_scale_and_maps_photo_pixels_to_it():
     p = np.array([200.0, 150.0, 1.0])  # the photo's centre lands where the view puts it, less the cut
     assert np.allclose((crop.affine @ p)[:2], (view.affine @ p)[:2] - (x0, y0))
     assert central_crop(view, H * W) is not view and central_crop(view, H * W).image is view.image  # small: whole
+
+
+def test_early_stop_skips_weaker_tiles_after_a_strong_hypothesis_only():
+    from types import SimpleNamespace as Ns
+
+    from wildnav.localize.config import DecisionConfig
+    from wildnav.localize.decision import skippable
+
+    tiles = {"a": Ns(contains=lambda lon, lat: True), "b": Ns(contains=lambda lon, lat: False)}
+    rest = [Ns(tile="b", score=7.0)]  # ranked 0.7 x the accepted tile
+
+    def hyp(inliers: int) -> Ns:
+        return Ns(reason=None, lonlat=(24.0, 60.0), inliers=inliers, rank_score=10.0)
+
+    cfg = DecisionConfig()
+    assert skippable([hyp(59)], rest, tiles, cfg) is None  # a weak fix: tile b is verified
+    skipped = skippable([hyp(60)], rest, tiles, cfg)  # a strong one: b counts as a disagreeing proxy
+    assert skipped is not None and skipped[0][1] == pytest.approx(0.7)
+    assert skippable([hyp(500)], [Ns(tile="b", score=7.6)], tiles, cfg) is None  # above the strong ratio
+    assert skippable([hyp(500)], rest, tiles, DecisionConfig(early_stop_strong_inliers=0)) is None  # rule off
+    assert skippable([hyp(20)], [Ns(tile="b", score=5.0)], tiles, cfg)[0][1] == pytest.approx(0.5)  # the base ratio
+    overlapping = skippable([hyp(20)], [Ns(tile="a", score=9.0)], tiles, cfg)
+    assert [(s.tile, proxy) for s, proxy in overlapping] == [("a", None)]  # it holds the fix: it would agree
+
+
+def test_a_fit_does_not_depend_on_the_order_of_the_matches():
+    """MAGSAC's draws follow the correspondences' order: a fit takes them in the order of their tile points, so
+    the same matches listed in another order (another runtime's photo keypoints) give the same hypothesis."""
+    import cv2
+    from affine import Affine
+
+    from wildnav.localize.config import PositionConfig, VerificationConfig
+    from wildnav.localize.position import PositionEstimator
+    from wildnav.localize.verification import Hypothesis, Verifier
+    from wildnav.localize.views import make_view
+    from wildnav.mapformat import TileRecord
+
+    crs, t = "EPSG:32634", Affine(0.3, 0, 400000, 0, -0.3, 6700000)
+    tile = TileRecord("r0000_c0000", "tiles/r0000_c0000.tif", 0, 0, 1400, 1200, tuple(t)[:6],
+                      TileRecord.corners_for(t, crs, 1400, 1200), 1.0, "ab" * 32, crs=crs)  # fmt: skip
+    view = make_view(np.zeros((480, 640, 3), np.uint8), 0.0, 1.0, expected_scale=0.8)
+    rng = np.random.default_rng(2)
+    h = np.array([[0.8, 0.05, 300.0], [-0.05, 0.8, 250.0], [1e-5, 0.0, 1.0]])
+    p0 = rng.uniform([0, 0], [640, 480], (150, 2))
+    p1 = cv2.perspectiveTransform(p0[None], h)[0] + rng.normal(0, 1.0, (150, 2))
+    p1[100:] = rng.uniform([0, 0], [1400, 1200], (50, 2))  # outliers
+    verifier = Verifier({}, None, VerificationConfig(), AcceptanceConfig(), PositionEstimator(PositionConfig(), 0.3))
+
+    def fit(order: np.ndarray) -> Hypothesis:
+        return verifier.fit(Hypothesis(view, tile, 10.0), p0[order], p1[order], nadir_orig=(320.0, 240.0),
+                            camera=None, altitude_m=None)  # fmt: skip
+
+    a, b = fit(np.arange(150)), fit(rng.permutation(150))
+    assert a.reason is None and 95 <= a.inliers <= 100
+    assert b.inliers == a.inliers and np.array_equal(a.h, b.h) and a.lonlat == b.lonlat

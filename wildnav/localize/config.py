@@ -108,6 +108,8 @@ class DecisionConfig:
     min_confidence: float = 0.5
     early_stop: bool = True  # stop verifying once the best-ranked hypotheses settle it (decision.skippable)
     early_stop_rank_ratio: float = 0.5  # skip a tile ranked below this x the accepted tile's score (see docs)
+    early_stop_strong_inliers: int = 60  # ... an accepted tile with at least this many inliers (0: no such rule)
+    early_stop_strong_rank_ratio: float = 0.75  # ... skips those ranked below this x its score (bench "runtime")
     early_stop_track_sigmas: float = 3.0  # ... skip all once a fix lies this many sigmas from the track's prediction
     early_stop_track_max_m: float = 25.0  # ... and at most this far from it (0: never stop on the track)
     base_places: bool = True  # a layer tile's fix: its original verifies it too and matches as well -> the original

@@ -39,7 +39,10 @@ def skippable(
     agree, and agreeing hypotheses never enter the ambiguity check), or (b) ranked at most
     ``early_stop_rank_ratio`` x A's ranking score: it then counts in the ambiguity check and the confidence
     as a disagreeing hypothesis with ``rank score / A's rank score`` x A's inliers. That proxy is
-    conservative: a tile sharing few descriptors with the photo gets far fewer LightGlue inliers still.
+    conservative: a tile sharing few descriptors with the photo gets far fewer LightGlue inliers still. When A has
+    at least ``early_stop_strong_inliers`` inliers, (b)'s ratio is ``early_stop_strong_rank_ratio``: on the
+    real-imagery benchmark such an A was never wrong, and the tiles ranked below that ratio of it never verified
+    in disagreement (bench/RESULTS.md "runtime").
     Along a tracked flight (``prior.predicted``), every remaining tile is skipped as agreeing once A lies
     within ``early_stop_track_sigmas`` x the prediction's sigma (and ``early_stop_track_max_m``) of the
     predicted position: the track gate would accept A, and a wrong match landing there by chance is rare.
@@ -57,11 +60,14 @@ def skippable(
         d = GEOD.inv(lon, lat, plon, plat)[2]
         if d <= min(config.early_stop_track_sigmas * psigma, config.early_stop_track_max_m):
             return [(s, None) for s in rest]
+    strong = 0 < config.early_stop_strong_inliers <= best.inliers
+    ratio = max(config.early_stop_rank_ratio, config.early_stop_strong_rank_ratio) if strong else \
+        config.early_stop_rank_ratio
     out: list[Skipped] = []
     for s in rest:
         if tiles[s.tile].contains(lon, lat):
             out.append((s, None))
-        elif s.score <= config.early_stop_rank_ratio * best.rank_score:
+        elif s.score <= ratio * best.rank_score:
             out.append((s, s.score / best.rank_score))
         else:
             return None

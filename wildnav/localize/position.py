@@ -24,6 +24,24 @@ from wildnav.mapformat import TileRecord
 from wildnav.pose import focal_from_homography, perspective_tilt_deg, pose_from_homography
 
 
+def half_samples(points: np.ndarray, count: int) -> list[np.ndarray]:
+    """``count`` pseudo-random halves of ``points`` ``(n, 2)`` (row indices, ``n // 2`` each, ascending). Each half
+    takes the points of the smallest hashes of their coordinates and the half's number: the halves depend on the
+    points alone, not on their order, and a point more or less changes a half by about one point. So two matchers
+    that find the same inliers in another order (ONNX Runtime and torch) give the same sigma, and nearly the same
+    where one inlier differs (seeded draws over the indices changed the sigma by up to 20 %: bench "runtime")."""
+    bits = np.ascontiguousarray(points, np.float64).reshape(-1, 2).view(np.uint64)
+    key = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15) ^ bits[:, 1]
+    halves = []
+    for b in range(count):
+        z = key + np.uint64((b + 1) * 0xD1B54A32D192ED03 % 2**64)  # splitmix64's finaliser of (point, half)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z ^= z >> np.uint64(31)
+        halves.append(np.sort(np.argsort(z, kind="stable")[: len(z) // 2]))
+    return halves
+
+
 class PositionEstimator:
     """Nadir and its 1-sigma (tile px) for the tiles of one map (``gsd_m``: the tiles' ground pixel size)."""
 
@@ -163,10 +181,8 @@ class PositionEstimator:
         n = len(src)
         if n < 16:
             return None
-        rng = np.random.default_rng(n)  # deterministic per hypothesis
         dev = []
-        for _ in range(self.config.pose_bootstrap):
-            pick = rng.choice(n, n // 2, replace=False)
+        for pick in half_samples(dst, self.config.pose_bootstrap):
             h_b, _ = cv2.findHomography(src[pick], dst[pick], 0)
             got = nadir_of(to_local @ h_b) if h_b is not None else None
             if got is None:

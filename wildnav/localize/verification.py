@@ -161,6 +161,10 @@ class Verifier:
             return hyp
         p0 = np.asarray(p0, np.float64)
         p1 = np.asarray(p1, np.float64)
+        # in the order of their tile points (the map's cache: the same for every runtime), not the photo's: MAGSAC's
+        # draws follow the order, and two runtimes may list the same photo keypoints in another order
+        order = np.lexsort((p0[:, 1], p0[:, 0], p1[:, 1], p1[:, 0]))
+        p0, p1 = p0[order], p1[order]
         h, mask = cv2.findHomography(
             p0, p1, cv2.USAC_MAGSAC, self.config.ransac_px, maxIters=self.config.ransac_iterations, confidence=0.999
         )
