@@ -38,6 +38,17 @@ def test_exact_inliers_get_the_keypoint_and_map_floors():
     assert result_sigma_m(_detail(photo, tile, nadir, 2.0), gsd) == pytest.approx(0.6547, abs=0.003)
 
 
+def _inliers(rng: np.random.Generator, pose: CameraPose, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` photo points of ``pose`` with 1 px of noise, and their exact ground points."""
+    u, v = rng.uniform(0, CAM.width, n), rng.uniform(0, CAM.height, n)
+    return np.column_stack([u, v]) + rng.normal(0, 1.0, (n, 2)), image_to_ground(CAM, pose, u, v)
+
+
+def _nadir_of(h_local: np.ndarray):
+    got = pose_from_homography(h_local, CAM)
+    return None if got is None else (np.array([got.x, got.y]), got)
+
+
 def test_half_sampled_pose_sigma_covers_the_pose_error():
     """The pose's nadir from 40 noisy inliers of a tilted camera, 60 times: its half-sampled sigma (x
     pose_sigma_factor) holds >= 90 % of the errors within 2 sigma and none beyond 4 sigma, and is not inflated
@@ -48,18 +59,11 @@ def test_half_sampled_pose_sigma_covers_the_pose_error():
     for _ in range(60):
         pose = CameraPose(0.0, 0.0, float(rng.uniform(80, 150)), float(rng.uniform(0, 360)),
                           -90.0 + float(rng.normal(0, 4)), float(rng.normal(0, 4)))
-        u, v = rng.uniform(0, CAM.width, 40), rng.uniform(0, CAM.height, 40)
-        ground = image_to_ground(CAM, pose, u, v)
-        photo = np.column_stack([u, v]) + rng.normal(0, 1.0, (40, 2))
-
-        def nadir_of(h_local: np.ndarray):
-            got = pose_from_homography(h_local, CAM)
-            return None if got is None else (np.array([got.x, got.y]), got)
-
+        photo, ground = _inliers(rng, pose, 40)
         h, _ = cv2.findHomography(photo, ground, 0)
-        full = nadir_of(h)
+        full = _nadir_of(h)
         assert full is not None
-        sigma = est.pose_nadir_sigma_px((photo, ground), np.eye(3), nadir_of, full[0])
+        sigma = est.pose_nadir_sigma_px((photo, ground), np.eye(3), _nadir_of, full[0])
         assert sigma is not None and sigma > 0
         ratios.append(math.hypot(*full[0]) / sigma)
     ratios = np.array(ratios)
@@ -85,18 +89,11 @@ def test_half_samples_depend_on_the_points_not_their_order():
 
     # the sigma itself: unchanged by the order, within a few per cent for one inlier more
     est = PositionEstimator(PositionConfig(), gsd_m=1.0)
-    pose = CameraPose(0.0, 0.0, 120.0, 30.0, -86.0, 2.0)
-    u, v = rng.uniform(0, CAM.width, 121), rng.uniform(0, CAM.height, 121)
-    ground = image_to_ground(CAM, pose, u, v)
-    photo = np.column_stack([u, v]) + rng.normal(0, 1.0, (121, 2))
-
-    def nadir_of(h_local: np.ndarray):
-        got = pose_from_homography(h_local, CAM)
-        return None if got is None else (np.array([got.x, got.y]), got)
+    photo, ground = _inliers(rng, CameraPose(0.0, 0.0, 120.0, 30.0, -86.0, 2.0), 121)
 
     def sigma(idx: np.ndarray) -> float:
-        full = nadir_of(cv2.findHomography(photo[idx], ground[idx], 0)[0])
-        return est.pose_nadir_sigma_px((photo[idx], ground[idx]), np.eye(3), nadir_of, full[0])
+        full = _nadir_of(cv2.findHomography(photo[idx], ground[idx], 0)[0])
+        return est.pose_nadir_sigma_px((photo[idx], ground[idx]), np.eye(3), _nadir_of, full[0])
 
     base = sigma(np.arange(120))
     assert sigma(rng.permutation(120)) == pytest.approx(base, rel=1e-5)  # float rounding of the refits
