@@ -41,8 +41,8 @@ def skippable(
     as a disagreeing hypothesis with ``rank score / A's rank score`` x A's inliers. That proxy is
     conservative: a tile sharing few descriptors with the photo gets far fewer LightGlue inliers still. When A has
     at least ``early_stop_strong_inliers`` inliers, (b)'s ratio is ``early_stop_strong_rank_ratio``: on the
-    real-imagery benchmark such an A was never wrong, and the tiles ranked below that ratio of it never verified
-    in disagreement (bench/RESULTS.md "runtime").
+    real-imagery benchmark such an A was never wrong, and no tile ranked 0.5-1.0 x its score that was verified
+    after it was accepted elsewhere (bench/RESULTS.md "runtime").
     Along a tracked flight (``prior.predicted``), every remaining tile is skipped as agreeing once A lies
     within ``early_stop_track_sigmas`` x the prediction's sigma (and ``early_stop_track_max_m``) of the
     predicted position: the track gate would accept A, and a wrong match landing there by chance is rare.
@@ -60,9 +60,9 @@ def skippable(
         d = GEOD.inv(lon, lat, plon, plat)[2]
         if d <= min(config.early_stop_track_sigmas * psigma, config.early_stop_track_max_m):
             return [(s, None) for s in rest]
-    strong = 0 < config.early_stop_strong_inliers <= best.inliers
-    ratio = max(config.early_stop_rank_ratio, config.early_stop_strong_rank_ratio) if strong else \
-        config.early_stop_rank_ratio
+    ratio = config.early_stop_rank_ratio
+    if 0 < config.early_stop_strong_inliers <= best.inliers:  # a strong fix: weaker tiles never verified elsewhere
+        ratio = max(ratio, config.early_stop_strong_rank_ratio)
     out: list[Skipped] = []
     for s in rest:
         if tiles[s.tile].contains(lon, lat):

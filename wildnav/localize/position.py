@@ -96,11 +96,11 @@ class PositionEstimator:
         (the recorded attitude) within the pose's own noise.
 
         That noise is measured by half-sampling ``inliers`` (original photo px, tile px): the homography is
-        refitted on ``pose_bootstrap`` random halves, and the RMS distance of their nadirs from the full one is
-        the nadir's 1-sigma (a half-sample estimate deviates from the full one by about the full one's own
-        error), times ``pose_sigma_factor`` (so few half-samples give a sigma uncertain by ~18 %). The pose is
-        used only when it moves the nadir by more than ``pose_min_sigmas`` x that sigma and by more than
-        height x tan(``pose_min_shift_deg``).
+        refitted on ``pose_bootstrap`` pseudo-random halves (:func:`half_samples`), and the RMS distance of their
+        nadirs from the full one is the nadir's 1-sigma (a half-sample estimate deviates from the full one by about
+        the full one's own error), times ``pose_sigma_factor`` (so few half-samples give a sigma uncertain by
+        ~18 %). The pose is used only when it moves the nadir by more than ``pose_min_sigmas`` x that sigma and by
+        more than height x tan(``pose_min_shift_deg``).
 
         Where the photo records no attitude (``attitude_known`` False), ``fallback`` (the camera assumed
         straight down) has a 1-sigma of height x tan(``assumed_tilt_deg``): the two estimates are fused by
