@@ -320,3 +320,11 @@ def test_a_fit_does_not_depend_on_the_order_of_the_matches():
     a, b = fit(np.arange(150)), fit(rng.permutation(150))
     assert a.reason is None and 95 <= a.inliers <= 100
     assert b.inliers == a.inliers and np.array_equal(a.h, b.h) and a.lonlat == b.lonlat
+    # the homography is the least-squares fit on MAGSAC's inliers: a 1e-5 px change of the input (another runtime's
+    # keypoints) moves it by about as much, where MAGSAC's own model of its best draw may jump
+    assert np.allclose(a.h, cv2.findHomography(a.pts_work[a.inlier_mask], a.pts_tile[a.inlier_mask], 0)[0])
+    p0 = p0 + rng.uniform(-1e-5, 1e-5, p0.shape)
+    c = fit(np.arange(150))
+    centre = np.array([[[320.0, 240.0]]])
+    assert c.inliers == a.inliers
+    assert np.abs(cv2.perspectiveTransform(centre, c.h) - cv2.perspectiveTransform(centre, a.h)).max() < 1e-3

@@ -60,6 +60,7 @@ class VerificationConfig:
     match_photo_keypoints: int = 0  # cap on the photo keypoints given to the full matcher (strongest first; 0: all)
     ransac_px: float = 4.0
     ransac_iterations: int = 2000
+    refit_inliers: bool = True  # the homography refitted by least squares on MAGSAC's inliers (stable under noise)
     fast_verify: bool = True  # try a homography on the coarse window's mutual neighbours before the full matcher
     fast_min_inliers: int = 60  # ... accepted (no full matcher) only with this many inliers and every check passed
     # the retry (wildnav.localize.retry): a top-ranked tile whose windowed, capped match ends with too few inliers is

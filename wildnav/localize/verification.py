@@ -172,6 +172,13 @@ class Verifier:
             hyp.reason = "degenerate_homography"
             return hyp
         inl = mask.ravel().astype(bool)
+        if self.config.refit_inliers and inl.sum() >= 4:
+            # least squares on MAGSAC's inliers: MAGSAC's own estimate is the model of its best draw, which can change
+            # with a 1e-5 px change of the input (ONNX Runtime's keypoints against torch's moved a fix 0.7 m); the refit
+            # moves as little as its input does (bench/RESULTS.md "runtime")
+            refit, _ = cv2.findHomography(p0[inl], p1[inl], 0)
+            if refit is not None and np.all(np.isfinite(refit)):
+                h = refit
         hyp.h, hyp.inlier_mask, hyp.inliers = h, inl, int(inl.sum())
         hyp.pts_work, hyp.pts_tile = p0, p1
         h_orig = h @ view.affine
