@@ -32,6 +32,7 @@ from wildnav.framesource import Frame, FrameGrabber, frame_metadata, frames_at_r
 from wildnav.gpsbridge import DEFAULT_RATE_HZ, BridgeConfig, GpsBridge
 from wildnav.live import LiveSession
 from wildnav.localize import LocalizationResult, Prior, build_localizer, localize_file
+from wildnav.localize.factory import DEFAULT_INDEX_LISTS
 from wildnav.localize.result import CORRUPT_IMAGE, UNREADABLE_IMAGE
 from wildnav.mavlink import MESSAGES, NO_FIX_POLICIES, MavlinkLink, parse_url
 from wildnav.odometry import DEFAULT_RATE_HZ as VO_RATE_HZ
@@ -105,7 +106,7 @@ class FlightOptions:
     extractor: str = "aliked"  # the map's feature caches; "A+B": a photo A cannot fix is tried with B
     device: str = "cpu"
     use_index: bool | None = None  # the map's tile index: True (build when missing), None (when fresh), False
-    index_lists: str = "disk"  # where the index's lists wait between searches: disk (wildnav.index.ondisk) or memory
+    index_lists: str = DEFAULT_INDEX_LISTS  # where the index's lists wait between searches: disk or memory
     min_confidence: float = 0.5
     top_k: int = 3
     fmt: str = "csv"  # csv or wildnav (the original layout)

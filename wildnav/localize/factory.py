@@ -31,7 +31,7 @@ from wildnav.mapformat import MapFolder, MapManifest, open_map
 
 log = logging.getLogger(__name__)
 
-INDEX_LISTS = ("disk", "memory")  # where a flight's tile index keeps its lists between searches (--index-lists)
+INDEX_LIST_PLACES = ("disk", "memory")  # where a flight's tile index keeps its lists between searches (--index-lists)
 DEFAULT_INDEX_LISTS = "disk"
 AUTO_INDEX_MIN_TILES = 64  # with --index left to auto, smaller maps without an index rank exhaustively quietly
 
@@ -109,12 +109,10 @@ def build_localizer(
     return LevelledLocalizer(out), f"{note}; pyramid levels {', '.join(names)}"
 
 
-
-
 def index_config_for(index_lists: str) -> IndexConfig:
     """The tile index's search settings for ``--index-lists`` (disk or memory); one clear error for another name."""
-    if index_lists not in INDEX_LISTS:
-        raise InvalidInputError(f"--index-lists {index_lists!r}: name one of {', '.join(INDEX_LISTS)}")
+    if index_lists not in INDEX_LIST_PLACES:
+        raise InvalidInputError(f"--index-lists {index_lists!r}: name one of {', '.join(INDEX_LIST_PLACES)}")
     return IndexConfig(lists_on_disk=index_lists == "disk")
 
 
